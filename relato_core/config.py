@@ -1,0 +1,257 @@
+"""Typed configuration: the one place where relato's defaults live.
+
+Sections mirror the stages of the system (``preprocess``, ``model``, ``pipeline``, ``node``).
+The ROS node declares its parameters from these dataclasses (``section.field``), the YAML
+files in ``config/`` use the same names, and nothing else repeats a default.
+
+Example:
+    >>> cfg = RelatoConfig.from_dict({'pipeline': {'refine': 'gicp'}})
+    >>> cfg.pipeline.refine
+    'gicp'
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, get_args, get_origin, get_type_hints
+
+import yaml
+
+from relato_core.errors import ConfigError
+
+__all__ = [
+    'PreprocessConfig',
+    'ModelConfig',
+    'PipelineConfig',
+    'NodeConfig',
+    'RelatoConfig',
+    'flatten',
+    'load_config',
+]
+
+
+@dataclass
+class PreprocessConfig:
+    """Turning a raw LiDAR scan into the network's input (and the refiner's cloud)."""
+
+    min_range: float = 2.0  # m; drops the ego vehicle and the zero points of KITTI raw
+    max_range: float = 60.0  # m
+    voxel_size: float = 0.3  # m; voxel grid before sampling (0 disables)
+    num_random: int = 7168  # paper: random sample before FPS
+    num_points: int = 1024  # paper: FPS to the network's input size
+    refine_voxel_size: float = 0.5  # m; the classical refiner's cloud
+    seed: int = 0  # random sampling is deterministic per pair
+
+    def validate(self) -> None:
+        _check(self.min_range >= 0.0, 'preprocess.min_range must be >= 0')
+        _check(self.max_range > self.min_range, 'preprocess.max_range must exceed min_range')
+        _check(self.voxel_size >= 0.0, 'preprocess.voxel_size must be >= 0')
+        _check(self.num_points >= 64, 'preprocess.num_points must be >= 64')
+        _check(self.num_random >= self.num_points, 'preprocess.num_random < num_points')
+        _check(self.refine_voxel_size >= 0.0, 'preprocess.refine_voxel_size must be >= 0')
+
+
+@dataclass
+class ModelConfig:
+    """The ReLaTo network. ``variant='paper'`` is the paper as written; ``'yaw'`` is ours."""
+
+    variant: str = 'yaw'  # 'paper' | 'yaw' (inputs invariant to rotation about z)
+    weights: str = 'default'  # 'default' (shipped), 'none' (untrained) or a path to a .pt
+    device: str = 'cpu'
+    scale_to: float = 2.0  # paper: coordinates rescaled into [-scale_to, scale_to]
+    fps_points: list[int] = field(default_factory=lambda: [512, 256])  # paper: 1024->512->256
+    radii: list[float] = field(default_factory=lambda: [0.1, 0.2, 0.4])  # in rescaled units
+    max_neighbours: int = 16  # neighbours per Ge-Latto radius query
+    widths: list[int] = field(default_factory=lambda: [32, 64, 128])  # per encoder block
+    middle_points: int = 128  # paper: middle Ge-Latto layer on 128 points after the last FPS
+    top_k: int = 128  # paper K
+    denoise_neighbours: int = 15  # paper P
+    similarity: str = 'dot'  # 'dot' (paper) | 'cosine'
+    temperature: float = 1.0  # similarity / temperature before the softmaxes
+    loss_lambda: float = 0.6  # paper lambda
+    threads: int = 0  # torch intra-op threads at inference (0: leave torch's default)
+
+    def validate(self) -> None:
+        _check(self.variant in ('paper', 'yaw'), "model.variant must be 'paper' or 'yaw'")
+        _check(len(self.radii) == len(self.fps_points) + 1, 'model.radii: one per encoder block')
+        _check(len(self.widths) == len(self.radii), 'model.widths: one per encoder block')
+        _check(self.top_k >= 3, 'model.top_k must be >= 3')
+        _check(self.denoise_neighbours >= 1, 'model.denoise_neighbours must be >= 1')
+        _check(self.similarity in ('dot', 'cosine'), "model.similarity: 'dot' or 'cosine'")
+        _check(self.temperature > 0.0, 'model.temperature must be > 0')
+        _check(0.0 <= self.loss_lambda <= 1.0, 'model.loss_lambda must be in [0, 1]')
+
+
+@dataclass
+class PipelineConfig:
+    """What wraps the network so that the answer can be trusted."""
+
+    coarse: str = 'network'  # 'network' | 'fpfh' (classical global) | 'none' (identity/guess)
+    hypotheses: bool = True  # also try the 180-degree flip and next-best consensus clusters
+    max_hypotheses: int = 4
+    refine: str = 'gicp'  # 'gicp' (small_gicp) | 'point_to_plane' (open3d) | 'none'
+    refine_max_correspondence: float = 1.0  # m
+    refine_max_iterations: int = 30
+    inlier_distance: float = 0.3  # m; fitness = share of source points within this
+    min_fitness: float = 0.3  # below: success = False
+    max_inlier_rmse: float = 0.25  # m; above: success = False
+    min_points: int = 100  # fewer valid points after preprocessing: success = False
+    min_hypothesis_margin: float = 0.0  # best fitness must beat a distinct rival by this
+    threads: int = 2
+
+    def validate(self) -> None:
+        _check(self.coarse in ('network', 'fpfh', 'none'), "pipeline.coarse: network|fpfh|none")
+        _check(
+            self.refine in ('gicp', 'point_to_plane', 'none'),
+            "pipeline.refine: 'gicp', 'point_to_plane' or 'none'",
+        )
+        _check(self.max_hypotheses >= 1, 'pipeline.max_hypotheses must be >= 1')
+        _check(self.refine_max_correspondence > 0, 'pipeline.refine_max_correspondence > 0')
+        _check(self.inlier_distance > 0.0, 'pipeline.inlier_distance must be > 0')
+        _check(0.0 <= self.min_fitness <= 1.0, 'pipeline.min_fitness must be in [0, 1]')
+        _check(self.max_inlier_rmse > 0.0, 'pipeline.max_inlier_rmse must be > 0')
+        _check(self.min_points >= 3, 'pipeline.min_points must be >= 3')
+        _check(self.threads >= 1, 'pipeline.threads must be >= 1')
+
+
+@dataclass
+class NodeConfig:
+    """The ROS 2 node (frames, QoS, failure policy). Read by relato_ros only."""
+
+    odom_frame: str = 'odom'
+    base_frame: str = 'base_link'
+    publish_tf: bool = True
+    reliable_qos: bool = False  # False: SensorDataQoS (drivers); True: reliable (bag replay)
+    queue_depth: int = 1
+    # base_frame <- sensor extrinsic [x, y, z, roll, pitch, yaw] (m, rad); used when TF has none
+    sensor_extrinsic: list[float] = field(default_factory=lambda: [0.0] * 6)
+    use_tf_extrinsic: bool = True  # look the mounting up in TF when tf2_ros is available
+    on_failure: str = 'skip'  # 'skip' (keep previous reference) | 'constant_velocity'
+    failure_covariance_scale: float = 100.0  # inflation of the covariance for a held guess
+    max_scan_age: float = 0.5  # s; a scan older than this when picked up is dropped
+    max_consecutive_failures: int = 5  # then the reference is replaced by the current scan
+    diagnostics_period: float = 1.0  # s
+
+    def validate(self) -> None:
+        _check(bool(self.odom_frame), 'node.odom_frame must not be empty')
+        _check(bool(self.base_frame), 'node.base_frame must not be empty')
+        _check(self.odom_frame != self.base_frame, 'node.odom_frame must differ from base_frame')
+        _check(len(self.sensor_extrinsic) == 6, 'node.sensor_extrinsic: [x,y,z,roll,pitch,yaw]')
+        _check(
+            self.on_failure in ('skip', 'constant_velocity'),
+            "node.on_failure: 'skip' or 'constant_velocity'",
+        )
+        _check(self.queue_depth >= 1, 'node.queue_depth must be >= 1')
+        _check(self.failure_covariance_scale >= 1.0, 'node.failure_covariance_scale >= 1')
+        _check(self.max_scan_age > 0.0, 'node.max_scan_age must be > 0')
+        _check(self.max_consecutive_failures >= 1, 'node.max_consecutive_failures >= 1')
+        _check(self.diagnostics_period > 0.0, 'node.diagnostics_period must be > 0')
+
+
+@dataclass
+class RelatoConfig:
+    """All sections together."""
+
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    node: NodeConfig = field(default_factory=NodeConfig)
+
+    def validate(self) -> RelatoConfig:
+        for f in fields(self):
+            getattr(self, f.name).validate()
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> RelatoConfig:
+        """Builds a validated config; unknown sections or keys are errors, not ignored."""
+        data = dict(data or {})
+        sections = {f.name: f.type for f in fields(cls)}
+        hints = get_type_hints(cls)
+        unknown = set(data) - set(sections)
+        if unknown:
+            raise ConfigError(f'unknown config section(s): {sorted(unknown)}')
+        kwargs = {}
+        for name in sections:
+            kwargs[name] = _build_section(hints[name], data.get(name) or {}, name)
+        return cls(**kwargs).validate()
+
+    def replace(self, section: str, **values: Any) -> RelatoConfig:
+        """A copy with some values of one section changed (validated)."""
+        data = self.to_dict()
+        data[section].update(values)
+        return RelatoConfig.from_dict(data)
+
+
+def load_config(path: str | Path | None = None) -> RelatoConfig:
+    """Reads a YAML file of sections (or a ROS params file: ``node_name: ros__parameters:``)."""
+    if path is None:
+        return RelatoConfig().validate()
+    try:
+        raw = yaml.safe_load(Path(path).read_text()) or {}
+    except (OSError, yaml.YAMLError) as err:
+        raise ConfigError(f'cannot read config {path}: {err}') from err
+    if len(raw) == 1:
+        (only,) = raw.values()
+        if isinstance(only, dict) and 'ros__parameters' in only:
+            raw = only['ros__parameters'] or {}
+    return RelatoConfig.from_dict(raw)
+
+
+def flatten(cfg: RelatoConfig, sections: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """``{'section.field': value}`` for the given sections (default: all)."""
+    out: dict[str, Any] = {}
+    for name, values in cfg.to_dict().items():
+        if sections is not None and name not in sections:
+            continue
+        for key, value in values.items():
+            out[f'{name}.{key}'] = value
+    return out
+
+
+def _build_section(cls: type, values: dict[str, Any], name: str) -> Any:
+    if not isinstance(values, dict):
+        raise ConfigError(f'config section {name!r} must be a mapping')
+    hints = get_type_hints(cls)
+    known = {f.name for f in fields(cls)}
+    unknown = set(values) - known
+    if unknown:
+        raise ConfigError(f'unknown key(s) in {name!r}: {sorted(unknown)}')
+    kwargs = {k: _coerce(hints[k], v, f'{name}.{k}') for k, v in values.items()}
+    return cls(**kwargs)
+
+
+def _coerce(hint: Any, value: Any, key: str) -> Any:
+    origin = get_origin(hint)
+    if origin is list:
+        (item,) = get_args(hint)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f'{key} must be a list, got {value!r}')
+        return [_coerce(item, v, key) for v in value]
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f'{key} must be true or false, got {value!r}')
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f'{key} must be an integer, got {value!r}')
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f'{key} must be a number, got {value!r}')
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f'{key} must be a string, got {value!r}')
+        return value
+    return value
+
+
+def _check(ok: bool, message: str) -> None:
+    if not ok:
+        raise ConfigError(message)

@@ -1,0 +1,1 @@
+"""relato_core.geometry."""

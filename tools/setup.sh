@@ -1,0 +1,75 @@
+#!/usr/bin/env bash
+# One idempotent set-up step for relato: venv, pinned dependencies, CMake path patch,
+# colcon build of relato_interfaces + relato_ros into install/. Re-running when nothing
+# changed takes a few seconds. Usage: tools/setup.sh   (or: make setup)
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+VENV="$ROOT/.venv"
+PY_BIN="${PYTHON:-python3.11}"
+say() { printf '[setup] %s\n' "$*"; }
+hash_of() { local f; for f in "$@"; do [ -f "$f" ] && cat "$f"; done | sha256sum | cut -d' ' -f1; }
+t0=$(date +%s)
+
+# 1. Debian's libusb-1.0-0 (open3d needs libusb-1.0.so.0).
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    say 'installing Debian package libusb-1.0-0 (open3d needs it)'
+    (apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 \
+      || (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q libusb-1.0-0 >/dev/null))
+  else
+    say 'ERROR: libusb-1.0.so.0 is missing and this user cannot install it.'
+    say '       Ask an administrator to run: sudo apt-get install -y libusb-1.0-0'
+    exit 1
+  fi
+fi
+
+# 2. The virtual environment on Python 3.11.
+if [ ! -x "$VENV/bin/python" ]; then
+  command -v "$PY_BIN" >/dev/null || { say "ERROR: $PY_BIN not found (Python 3.11 is required)"; exit 1; }
+  say "creating $VENV with $($PY_BIN --version)"
+  "$PY_BIN" -m venv "$VENV"
+fi
+PY="$VENV/bin/python"
+
+# 3. Pinned dependencies (torch==2.13.0 takes the CPU wheel on disk).
+req_hash=$(hash_of requirements.txt)
+if [ "$(cat "$VENV/.relato-req" 2>/dev/null)" != "$req_hash" ]; then
+  say 'installing pinned dependencies (a few minutes on a fresh machine)'
+  "$PY" -m pip install -q --disable-pip-version-check -r requirements.txt
+  echo "$req_hash" > "$VENV/.relato-req"
+  rm -f "$VENV/.relato-patched" "$VENV/.relato-build"
+fi
+
+# 4. The wheels' CMake exports name the wheel builder's Python: point them at ours.
+if [ ! -f "$VENV/.relato-patched" ]; then
+  PYINC=$("$PY" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')
+  NPINC=$("$PY" -c 'import numpy; print(numpy.get_include())')
+  { grep -rl /opt/python/cp311-cp311 "$VENV/share" --include='*.cmake' 2>/dev/null || true; } | xargs -r sed -i \
+    -e "s#/opt/python/cp311-cp311/include/python3.11#$PYINC#g" \
+    -e "s#/opt/python/cp311-cp311/lib/python3.11/site-packages/numpy/_core/include#$NPINC#g"
+  touch "$VENV/.relato-patched"
+fi
+
+# 5. The `relato` CLI in the venv (editable, so the source tree is what runs).
+if [ "$(cat "$VENV/.relato-editable" 2>/dev/null)" != "$(hash_of setup.py setup.cfg)" ]; then
+  "$PY" -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
+  hash_of setup.py setup.cfg > "$VENV/.relato-editable"
+fi
+
+# 6. colcon build of both packages (the root package is not crawled into: name both).
+build_hash=$( { hash_of package.xml setup.py setup.cfg config/* launch/* resource/*; \
+  find relato_interfaces -type f | sort | xargs cat; ls relato_core/weights 2>/dev/null || true; } | sha256sum)
+if [ "$(cat "$VENV/.relato-build" 2>/dev/null)" != "$build_hash" ] \
+   || [ ! -x install/relato_ros/lib/relato_ros/registration_node ]; then
+  say 'colcon build (relato_interfaces, relato_ros)'
+  (
+    export CMAKE_PREFIX_PATH="$VENV" AMENT_PREFIX_PATH="$VENV" PATH="$VENV/bin:$PATH"
+    "$VENV/bin/colcon" --log-base log build --base-paths "$ROOT" "$ROOT/relato_interfaces" \
+      --symlink-install \
+      --cmake-args -DPython3_EXECUTABLE="$PY" -DBUILD_TESTING=OFF > log/colcon-last.txt 2>&1 \
+      || { mkdir -p log; cat log/colcon-last.txt; exit 1; }
+  ) || { say 'ERROR: colcon build failed (output above)'; exit 1; }
+  echo "$build_hash" > "$VENV/.relato-build"
+fi
+say "ready in $(( $(date +%s) - t0 )) s  (activate with: source tools/env.sh)"
