@@ -1,0 +1,185 @@
+"""Point subsampling: farthest point sampling (FPS) and random subsets, returning indices.
+
+FPS backends, measured with ``tools/bench_geometry.py`` (1024 samples, 1 thread): a vectorised
+numpy loop in float32 beats open3d's C++ ``farthest_point_down_sample`` (which, besides, returns
+a cloud in the input's order instead of indices in sampling order), so numpy is the default for
+numpy input; ``backend='open3d'`` stays available and maps its cloud back to indices.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from relato_core.errors import ConfigError, DataError
+
+__all__ = ['farthest_point_sampling', 'random_subsample']
+
+
+def _check_n(n: int, num: int) -> None:
+    if int(n) < 1:
+        raise ConfigError(f'farthest_point_sampling: n must be >= 1, got {n}')
+    if int(n) > num:
+        raise DataError(f'farthest_point_sampling: cannot draw {n} distinct points from {num}')
+
+
+def _fps_numpy(points: np.ndarray, n: int, start: int, dtype: Any) -> np.ndarray:
+    xyz = np.ascontiguousarray(points[:, :3].T, dtype=dtype)  # (3, N)
+    x, y, z = xyz
+    num = xyz.shape[1]
+    dist = np.full(num, np.inf, dtype=dtype)  # squared distance to the selected set
+    d = np.empty(num, dtype=dtype)
+    tmp = np.empty(num, dtype=dtype)
+    idx = np.empty(n, dtype=np.int64)
+    last = int(start)
+    for i in range(n):
+        idx[i] = last
+        np.subtract(x, x[last], out=d)
+        np.multiply(d, d, out=d)
+        np.subtract(y, y[last], out=tmp)
+        np.multiply(tmp, tmp, out=tmp)
+        d += tmp
+        np.subtract(z, z[last], out=tmp)
+        np.multiply(tmp, tmp, out=tmp)
+        d += tmp
+        np.minimum(dist, d, out=dist)
+        dist[last] = -1.0  # never pick a selected point again (duplicates stay selectable)
+        last = int(dist.argmax())
+    return idx
+
+
+def _fps_open3d(points: np.ndarray, n: int, start: int) -> np.ndarray:
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    xyz = np.ascontiguousarray(points[:, :3], dtype=np.float64)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    picked = np.asarray(cloud.farthest_point_down_sample(int(n), int(start)).points)
+    # open3d returns the selected points in input order; map them back by exact coordinates.
+    k = min(len(xyz), 8)
+    dist, cand = cKDTree(xyz).query(picked, k=k)
+    dist = dist.reshape(len(picked), k)
+    cand = cand.reshape(len(picked), k)
+    out = np.empty(len(picked), dtype=np.int64)
+    used: set[int] = set()
+    for i in range(len(picked)):
+        for j in range(k):
+            c = int(cand[i, j])
+            if dist[i, j] == 0.0 and c not in used:
+                out[i] = c
+                used.add(c)
+                break
+        else:
+            # more than k exact duplicates: fall back to an exhaustive search for this point
+            same = np.flatnonzero((xyz == picked[i]).all(1))
+            free = [int(c) for c in same if int(c) not in used]
+            if not free:
+                raise DataError('farthest_point_sampling: could not map open3d output back')
+            out[i] = free[0]
+            used.add(free[0])
+    return out
+
+
+def _fps_torch(points: torch.Tensor, n: int, start: torch.Tensor) -> torch.Tensor:
+    B, num, _ = points.shape
+    xyz = points[..., :3].detach().transpose(1, 2).contiguous()  # (B, 3, N)
+    dist = torch.full((B, num), float('inf'), dtype=xyz.dtype, device=xyz.device)
+    idx = torch.empty(B, n, dtype=torch.long, device=xyz.device)
+    rows = torch.arange(B, device=xyz.device)
+    last = start.to(device=xyz.device, dtype=torch.long).expand(B).clone()
+    for i in range(n):
+        idx[:, i] = last
+        c = xyz[rows, :, last]  # (B, 3)
+        d = (xyz - c[:, :, None]).square_().sum(1)  # (B, N)
+        torch.minimum(dist, d, out=dist)
+        dist[rows, last] = -1.0
+        last = dist.argmax(-1)
+    return idx
+
+
+def farthest_point_sampling(
+    points: Any,
+    n: int,
+    *,
+    start: int | torch.Tensor = 0,
+    backend: str = 'numpy',
+    dtype: Any = np.float32,
+) -> Any:
+    """Indices of ``n`` points chosen by farthest point sampling, in sampling order.
+
+    The first index is ``start``; each next one is the point farthest (Euclidean, xyz) from those
+    already chosen. Indices are unique; exact duplicate points may both be chosen only once every
+    distinct location is taken. Any prefix of the result is itself an FPS of that size.
+
+    Args:
+        points: numpy ``(N, C>=3)`` or torch ``(B, N, C>=3)`` / ``(N, C>=3)``; only xyz is used.
+            Points must be finite (filter with ``finite_mask`` first).
+        n: number of samples, ``1 <= n <= N``.
+        start: first index (a tensor ``(B,)`` gives one per batch element for torch input).
+        backend: numpy input only: ``'numpy'`` (vectorised, default, fastest measured) or
+            ``'open3d'`` (C++; returns indices sorted by position in the input, not in sampling
+            order).
+        dtype: numpy backend working precision (float32 default, float64 for exact ties).
+
+    Returns:
+        numpy ``(n,)`` int64, or torch ``(B, n)`` / ``(n,)`` long on the points' device.
+
+    Raises:
+        ConfigError: ``n < 1`` or an unknown backend.
+        DataError: bad shapes, ``n > N`` or ``start`` out of range.
+    """
+    if isinstance(points, torch.Tensor):
+        unbatched = points.dim() == 2
+        p = points[None] if unbatched else points
+        if p.dim() != 3 or p.shape[-1] < 3:
+            raise DataError(f'farthest_point_sampling: expected (B, N, 3), got {tuple(p.shape)}')
+        _check_n(n, p.shape[1])
+        start_t = torch.as_tensor(start, dtype=torch.long)
+        if bool(((start_t < 0) | (start_t >= p.shape[1])).any()):
+            raise DataError(f'farthest_point_sampling: start {start} out of range')
+        idx = _fps_torch(p, int(n), start_t)
+        return idx[0] if unbatched else idx
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise DataError(f'farthest_point_sampling: expected (N, 3), got {pts.shape}')
+    _check_n(n, pts.shape[0])
+    if not 0 <= int(start) < pts.shape[0]:
+        raise DataError(f'farthest_point_sampling: start {start} out of range')
+    if backend == 'numpy':
+        return _fps_numpy(pts, int(n), int(start), dtype)
+    if backend == 'open3d':
+        return _fps_open3d(pts, int(n), int(start))
+    raise ConfigError(f"farthest_point_sampling: unknown backend {backend!r} ('numpy', 'open3d')")
+
+
+def random_subsample(num: int, n: int, rng: np.random.Generator | int | None = None) -> np.ndarray:
+    """Indices of ``n`` random points out of ``num``.
+
+    Without replacement when ``num >= n``; otherwise every point once (shuffled) followed by
+    ``n - num`` indices drawn with replacement, so all points are used.
+
+    Args:
+        num: number of points available (``>= 1``).
+        n: number of indices wanted (``>= 0``).
+        rng: a numpy Generator, a seed, or None (fresh entropy).
+
+    Returns:
+        ``(n,)`` int64 indices in ``[0, num)``.
+
+    Raises:
+        DataError: ``num < 1`` (with ``n > 0``).
+        ConfigError: ``n < 0``.
+    """
+    if n < 0:
+        raise ConfigError(f'random_subsample: n must be >= 0, got {n}')
+    if n == 0:
+        return np.empty(0, dtype=np.int64)
+    if num < 1:
+        raise DataError('random_subsample: no points to sample from')
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    if num >= n:
+        return gen.choice(num, size=n, replace=False).astype(np.int64)
+    fill = gen.integers(0, num, size=n - num)
+    return np.concatenate([gen.permutation(num), fill]).astype(np.int64)
