@@ -1,0 +1,530 @@
+"""``relato kitti2bag``: a KITTI odometry sequence (real or simulated) as a ROS 2 bag.
+
+Pure Python with ``rosbags`` (no ROS installation, no rclpy). The bag holds:
+
+- ``--topic`` (default ``/points``): ``sensor_msgs/PointCloud2``, x, y, z, intensity FLOAT32,
+  ``point_step`` 16, ``frame_id`` ``velodyne``, one message per scan.
+- ``/ground_truth``: ``nav_msgs/Odometry`` of the velodyne in a ``world`` frame that is the
+  velodyne frame of the first scan written (so the first pose is the identity). KITTI gives
+  camera-0 poses ``P``; the velodyne pose is ``inv(Tr) @ inv(P_first) @ P_k @ Tr`` with ``Tr``
+  (velodyne -> camera 0) from ``calib.txt``, its rotation projected onto SO(3) (KITTI's ``Tr``
+  is rounded, not exactly orthonormal). Twist: the increment from the previous scan written,
+  in the child (velodyne) frame, over the stamp difference (zero for the first scan).
+- ``/tf_static``: ``tf2_msgs/TFMessage`` with ``base_link -> velodyne`` (``--mount``, default
+  the identity: the odometry's base frame is the sensor) and ``velodyne -> camera_0``
+  (``inv(Tr)``), written once with transient-local QoS.
+
+Stamps: KITTI's ``times.txt`` holds seconds since the start of the recording. A stamp is
+``epoch + times[frame]`` with a fixed ``--epoch`` (default 1,300,000,000 s, 2011-03-13 UTC):
+non-zero, monotonic, and reproducible. Without ``times.txt`` (a raw drive) frames are 0.1 s
+apart. The bag's log time of each message is its header stamp.
+
+Frame selection: frames ``start, start + N, start + 2N, ... <= end`` (``--every N``). A
+selected frame whose scan is absent (KITTI sequence 00 in ../shared/data has 0-10 and 15) is
+skipped and listed in the summary; the ground truth of the frames written stays exact.
+
+Extra yaw (``--yaw-per-scan D``, a sensor that spins): the k-th scan written (k = 0, 1, ...)
+is rotated by ``k * D`` degrees about its z axis, ``p' = Rz(k D) p``. The rotated scan lives in
+a frame ``velodyne'_k = velodyne_k`` turned by ``-k D``, so its ground-truth pose is
+``T_world_velodyne_k @ Rz(-k D)`` and the relative motion between written scans i and j
+becomes ``Rz(i D) @ T_i_j @ Rz(-j D)`` (for consecutive scans: ``Rz(i D) T_i_j Rz(-(i+1) D)``;
+the first scan is not rotated). The mount in ``/tf_static`` describes the unrotated sensor.
+
+The conversion's settings, frames written and frames missing are in the bag's
+``metadata.yaml`` under ``custom_data['relato.kitti2bag']`` (JSON).
+
+Example:
+    relato kitti2bag ../shared/data/kitti_odometry_00/sequences/00 /tmp/seq00 --every 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from relato_core.data.kitti import KittiSequence
+from relato_core.errors import DataError
+
+__all__ = [
+    'BASE_FRAME',
+    'CAMERA_FRAME',
+    'DEFAULT_EPOCH_S',
+    'DEFAULT_TOPIC',
+    'GT_FRAME',
+    'GT_TOPIC',
+    'METADATA_KEY',
+    'SENSOR_FRAME',
+    'STORAGES',
+    'TF_STATIC_TOPIC',
+    'BagSummary',
+    'configure',
+    'convert',
+    'ground_truth_poses',
+    'orthonormalize',
+    'read_summary',
+    'rot_z_deg',
+    'run',
+    'select_frames',
+    'typestore',
+]
+
+DEFAULT_TOPIC = '/points'
+GT_TOPIC = '/ground_truth'
+TF_STATIC_TOPIC = '/tf_static'
+SENSOR_FRAME = 'velodyne'
+GT_FRAME = 'world'
+BASE_FRAME = 'base_link'
+CAMERA_FRAME = 'camera_0'
+DEFAULT_EPOCH_S = 1_300_000_000
+METADATA_KEY = 'relato.kitti2bag'
+STORAGES = ('sqlite3', 'mcap')
+_NS = 1_000_000_000
+_RAW_PERIOD_S = 0.1  # frame spacing without times.txt (KITTI's 10 Hz)
+_BAG_VERSION = 8  # rosbag2 metadata version that Jazzy's ros2 bag reads
+
+
+@dataclass
+class BagSummary:
+    """What ``convert`` wrote.
+
+    Attributes:
+        path: the bag folder.
+        sequence: the KITTI folder it came from.
+        topic: the PointCloud2 topic.
+        frames: KITTI frame ids written, in order.
+        missing: selected frame ids whose scan was absent (skipped).
+        stamps_ns: header stamp of each written scan.
+        every: frame step.
+        yaw_per_scan_deg: extra yaw per written scan.
+        epoch_s: the stamp offset.
+        storage: ``'sqlite3'`` or ``'mcap'``.
+        has_ground_truth: whether ``/ground_truth`` was written.
+        num_points: points written in total.
+    """
+
+    path: str
+    sequence: str
+    topic: str
+    frames: list[int]
+    missing: list[int]
+    stamps_ns: list[int]
+    every: int
+    yaw_per_scan_deg: float
+    epoch_s: float
+    storage: str
+    has_ground_truth: bool
+    num_points: int = 0
+    mount: list[float] = field(default_factory=lambda: [0.0] * 6)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+
+def typestore() -> Any:
+    """The rosbags type store of ROS 2 Jazzy (messages as dataclasses, CDR (de)serializer)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def rot_z_deg(angle_deg: float) -> np.ndarray:
+    """``(4, 4)`` rotation by ``angle_deg`` degrees about z."""
+    c, s = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
+
+
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """The nearest rigid transform: rotation block projected onto SO(3) (SVD), same translation.
+
+    Args:
+        T: ``(4, 4)``.
+
+    Returns:
+        ``(4, 4)`` float64 with an exactly orthonormal rotation.
+    """
+    T = np.array(T, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    T[:3, :3] = U @ D @ Vt
+    T[3] = [0.0, 0.0, 0.0, 1.0]
+    return T
+
+
+def select_frames(
+    seq: KittiSequence, start: int | None = None, end: int | None = None, every: int = 1
+) -> tuple[list[int], list[int]]:
+    """Frames to write: ``start, start + every, ... <= end``, split into present and missing.
+
+    Args:
+        seq: the sequence.
+        start: first frame id (default: the first scan present).
+        end: last frame id, inclusive (default: the last scan present).
+        every: step (>= 1).
+
+    Returns:
+        ``(present, missing)`` frame id lists.
+
+    Raises:
+        DataError: ``every < 1`` or an empty range.
+    """
+    if every < 1:
+        raise DataError(f'--every must be >= 1, got {every}')
+    first = seq.frames[0] if start is None else int(start)
+    last = seq.frames[-1] if end is None else int(end)
+    if last < first:
+        raise DataError(f'empty frame range {first}..{last}')
+    present, missing = [], []
+    available = set(seq.frames)
+    for frame in range(first, last + 1, every):
+        (present if frame in available else missing).append(frame)
+    if not present:
+        raise DataError(f'{seq.path}: no scan in frames {first}..{last} (step {every})')
+    return present, missing
+
+
+def ground_truth_poses(
+    seq: KittiSequence, frames: list[int], yaw_per_scan_deg: float = 0.0
+) -> np.ndarray:
+    """Velodyne poses of ``frames`` in the velodyne frame of ``frames[0]``, spin included.
+
+    Args:
+        seq: a sequence with poses.
+        frames: frame ids, in the order written.
+        yaw_per_scan_deg: extra yaw of the k-th written scan is ``k * yaw_per_scan_deg``.
+
+    Returns:
+        ``(F, 4, 4)`` float64: ``orthonormalize(T_first_k) @ Rz(-k * yaw)``.
+
+    Raises:
+        DataError: the sequence has no ground truth for some frame.
+    """
+    poses = np.empty((len(frames), 4, 4))
+    for k, frame in enumerate(frames):
+        T = orthonormalize(seq.relative(frames[0], frame))
+        poses[k] = T @ rot_z_deg(-k * yaw_per_scan_deg)
+    return poses
+
+
+def _stamp(types: dict[str, type], ns: int) -> Any:
+    sec, nanosec = divmod(int(ns), _NS)
+    return types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
+
+
+def _quaternion(R: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat()  # (x, y, z, w)
+
+
+def _transform_msg(types: dict[str, type], T: np.ndarray) -> Any:
+    q = _quaternion(T[:3, :3])
+    return types['geometry_msgs/msg/Transform'](
+        translation=types['geometry_msgs/msg/Vector3'](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+        rotation=types['geometry_msgs/msg/Quaternion'](x=q[0], y=q[1], z=q[2], w=q[3]),
+    )
+
+
+def _tf_static_msg(types: dict[str, type], stamp_ns: int, mount: np.ndarray, Tr: np.ndarray):
+    header = types['std_msgs/msg/Header']
+    stamped = types['geometry_msgs/msg/TransformStamped']
+    transforms = [
+        stamped(
+            header=header(stamp=_stamp(types, stamp_ns), frame_id=BASE_FRAME),
+            child_frame_id=SENSOR_FRAME,
+            transform=_transform_msg(types, mount),
+        ),
+        stamped(
+            header=header(stamp=_stamp(types, stamp_ns), frame_id=SENSOR_FRAME),
+            child_frame_id=CAMERA_FRAME,
+            transform=_transform_msg(types, orthonormalize(np.linalg.inv(Tr))),
+        ),
+    ]
+    return types['tf2_msgs/msg/TFMessage'](transforms=transforms)
+
+
+def _odometry_msg(
+    types: dict[str, type], stamp_ns: int, T: np.ndarray, twist: tuple[np.ndarray, np.ndarray]
+) -> Any:
+    vec = types['geometry_msgs/msg/Vector3']
+    q = _quaternion(T[:3, :3])
+    pose = types['geometry_msgs/msg/Pose'](
+        position=types['geometry_msgs/msg/Point'](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+        orientation=types['geometry_msgs/msg/Quaternion'](x=q[0], y=q[1], z=q[2], w=q[3]),
+    )
+    linear, angular = twist
+    return types['nav_msgs/msg/Odometry'](
+        header=types['std_msgs/msg/Header'](stamp=_stamp(types, stamp_ns), frame_id=GT_FRAME),
+        child_frame_id=SENSOR_FRAME,
+        pose=types['geometry_msgs/msg/PoseWithCovariance'](
+            pose=pose, covariance=np.zeros(36, dtype=np.float64)
+        ),
+        twist=types['geometry_msgs/msg/TwistWithCovariance'](
+            twist=types['geometry_msgs/msg/Twist'](
+                linear=vec(x=linear[0], y=linear[1], z=linear[2]),
+                angular=vec(x=angular[0], y=angular[1], z=angular[2]),
+            ),
+            covariance=np.zeros(36, dtype=np.float64),
+        ),
+    )
+
+
+def _twist(T_prev: np.ndarray, T_cur: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Linear and angular velocity in the current child frame from the increment over dt."""
+    from scipy.spatial.transform import Rotation
+
+    if dt_s <= 0.0:
+        return np.zeros(3), np.zeros(3)
+    delta = np.linalg.inv(T_prev) @ T_cur  # T_prev_cur
+    linear = delta[:3, :3].T @ delta[:3, 3] / dt_s
+    angular = Rotation.from_matrix(delta[:3, :3]).as_rotvec() / dt_s
+    return linear, angular
+
+
+def _mount_matrix(mount: list[float]) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    if len(mount) != 6:
+        raise DataError(f'--mount takes x y z roll pitch yaw (6 numbers), got {len(mount)}')
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler('xyz', mount[3:]).as_matrix()
+    T[:3, 3] = mount[:3]
+    return T
+
+
+def _stamps_ns(seq: KittiSequence, frames: list[int], epoch_s: float) -> list[int]:
+    epoch_ns = round(epoch_s * _NS)
+    if seq.times is None:
+        return [epoch_ns + round(f * _RAW_PERIOD_S * _NS) for f in frames]
+    if frames[-1] >= len(seq.times):
+        raise DataError(f'{seq.path}/times.txt has {len(seq.times)} lines; frame {frames[-1]}')
+    stamps = [epoch_ns + round(float(seq.times[f]) * _NS) for f in frames]
+    if any(b <= a for a, b in zip(stamps, stamps[1:], strict=False)):
+        raise DataError(f'{seq.path}/times.txt: timestamps are not increasing')
+    return stamps
+
+
+def convert(
+    sequence_dir: str | Path,
+    out: str | Path,
+    *,
+    topic: str = DEFAULT_TOPIC,
+    every: int = 1,
+    yaw_per_scan_deg: float = 0.0,
+    start: int | None = None,
+    end: int | None = None,
+    storage: str = 'sqlite3',
+    epoch_s: float = DEFAULT_EPOCH_S,
+    mount: list[float] | None = None,
+    progress: bool = True,
+) -> BagSummary:
+    """Writes a KITTI sequence as a ROS 2 bag (see the module docstring for the layout).
+
+    Args:
+        sequence_dir: ``sequences/NN`` (velodyne/, calib.txt, times.txt, poses.txt) or a raw
+            drive (velodyne/ only: no ground truth, 0.1 s spacing).
+        out: the bag folder to create (must not exist).
+        topic: PointCloud2 topic.
+        every: write every N-th frame.
+        yaw_per_scan_deg: the k-th written scan is rotated by ``k * yaw`` about z.
+        start: first frame id (default: first scan present).
+        end: last frame id, inclusive (default: last scan present).
+        storage: ``'sqlite3'`` or ``'mcap'``.
+        epoch_s: added to ``times.txt``.
+        mount: ``base_link -> velodyne`` as ``[x, y, z, roll, pitch, yaw]`` (m, rad).
+        progress: show a tqdm bar.
+
+    Returns:
+        The summary (also stored in the bag's metadata).
+
+    Raises:
+        DataError: bad folder, options, or an existing ``out``.
+    """
+    from rosbags.interfaces import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
+    from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+    from tqdm import tqdm
+
+    if storage not in STORAGES:
+        raise DataError(f'--storage must be one of {STORAGES}, got {storage!r}')
+    if not topic.startswith('/'):
+        topic = '/' + topic
+    seq = KittiSequence(sequence_dir)
+    frames, missing = select_frames(seq, start, end, every)
+    stamps = _stamps_ns(seq, frames, epoch_s)
+    gt = ground_truth_poses(seq, frames, yaw_per_scan_deg) if seq.has_poses else None
+    mount = [0.0] * 6 if mount is None else [float(v) for v in mount]
+    mount_T = _mount_matrix(mount)
+    store = typestore()
+    types = store.types
+    plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+    out = Path(out)
+    summary = BagSummary(
+        path=str(out),
+        sequence=str(seq.path.resolve()),
+        topic=topic,
+        frames=frames,
+        missing=missing,
+        stamps_ns=stamps,
+        every=every,
+        yaw_per_scan_deg=float(yaw_per_scan_deg),
+        epoch_s=float(epoch_s),
+        storage=storage,
+        has_ground_truth=gt is not None,
+        mount=mount,
+    )
+    latched = Qos(
+        QosHistory.KEEP_LAST,
+        1,
+        QosReliability.RELIABLE,
+        QosDurability.TRANSIENT_LOCAL,
+        QosTime(0, 0),
+        QosTime(0, 0),
+        QosLiveliness.AUTOMATIC,
+        QosTime(0, 0),
+        False,
+    )
+    from relato_ros.pointcloud import numpy_to_cloud
+
+    try:
+        writer = Writer(out, version=_BAG_VERSION, storage_plugin=plugin)
+    except WriterError as err:
+        raise DataError(f'cannot create bag {out}: {err}') from err
+    with writer:
+        cloud_conn = writer.add_connection(topic, 'sensor_msgs/msg/PointCloud2', typestore=store)
+        tf_conn = writer.add_connection(
+            TF_STATIC_TOPIC,
+            'tf2_msgs/msg/TFMessage',
+            typestore=store,
+            offered_qos_profiles=[latched],
+        )
+        gt_conn = None
+        if gt is not None:
+            gt_conn = writer.add_connection(GT_TOPIC, 'nav_msgs/msg/Odometry', typestore=store)
+        tf_msg = _tf_static_msg(types, stamps[0], mount_T, seq.Tr)
+        writer.write(tf_conn, stamps[0], store.serialize_cdr(tf_msg, 'tf2_msgs/msg/TFMessage'))
+        bar = tqdm(
+            total=len(frames), desc=f'kitti2bag {seq.name}', unit='scan', disable=not progress
+        )
+        for k, (frame, stamp) in enumerate(zip(frames, stamps, strict=True)):
+            points = seq.scan(frame)
+            xyz = points[:, :3]
+            if yaw_per_scan_deg:
+                xyz = xyz.astype(np.float64) @ rot_z_deg(k * yaw_per_scan_deg)[:3, :3].T
+            msg = numpy_to_cloud(
+                xyz,
+                points[:, 3],
+                frame_id=SENSOR_FRAME,
+                stamp_ns=stamp,
+                msg_type=types['sensor_msgs/msg/PointCloud2'],
+            )
+            writer.write(
+                cloud_conn, stamp, store.serialize_cdr(msg, 'sensor_msgs/msg/PointCloud2')
+            )
+            summary.num_points += len(points)
+            if gt is not None and gt_conn is not None:
+                twist = (np.zeros(3), np.zeros(3))
+                if k:
+                    twist = _twist(gt[k - 1], gt[k], (stamp - stamps[k - 1]) / _NS)
+                odom = _odometry_msg(types, stamp, gt[k], twist)
+                writer.write(gt_conn, stamp, store.serialize_cdr(odom, 'nav_msgs/msg/Odometry'))
+            bar.update(1)
+        bar.close()
+        writer.set_custom_data(METADATA_KEY, summary.to_json())
+    return summary
+
+
+def read_summary(bag: str | Path) -> dict[str, Any] | None:
+    """The ``kitti2bag`` summary stored in a bag's ``metadata.yaml``, or None.
+
+    Raises:
+        DataError: the bag folder has no readable ``metadata.yaml``.
+    """
+    path = Path(bag) / 'metadata.yaml'
+    try:
+        meta = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as err:
+        raise DataError(f'{bag}: not a rosbag2 folder ({err})') from err
+    custom = (meta.get('rosbag2_bagfile_information') or {}).get('custom_data') or {}
+    text = custom.get(METADATA_KEY)
+    return None if text is None else json.loads(text)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Adds the ``relato kitti2bag`` arguments."""
+    parser.add_argument('sequence', type=Path, help='KITTI sequences/NN folder (or a raw drive)')
+    parser.add_argument('out', type=Path, help='bag folder to create')
+    parser.add_argument('--topic', default=DEFAULT_TOPIC, help='PointCloud2 topic')
+    parser.add_argument('--every', type=int, default=1, help='write every N-th frame')
+    parser.add_argument(
+        '--yaw-per-scan',
+        type=float,
+        default=0.0,
+        metavar='DEG',
+        help='rotate the k-th written scan by k*DEG about z (ground truth follows)',
+    )
+    parser.add_argument('--start', type=int, default=None, help='first frame id')
+    parser.add_argument('--end', type=int, default=None, help='last frame id (inclusive)')
+    parser.add_argument('--storage', choices=STORAGES, default='sqlite3')
+    parser.add_argument(
+        '--epoch', type=float, default=DEFAULT_EPOCH_S, help='seconds added to times.txt'
+    )
+    parser.add_argument(
+        '--mount',
+        type=float,
+        nargs=6,
+        default=None,
+        metavar=('X', 'Y', 'Z', 'ROLL', 'PITCH', 'YAW'),
+        help='base_link -> velodyne in /tf_static (m, rad; default identity)',
+    )
+    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+
+
+def run(args: argparse.Namespace) -> int:
+    """Runs the conversion and prints what was written."""
+    try:
+        summary = convert(
+            args.sequence,
+            args.out,
+            topic=args.topic,
+            every=args.every,
+            yaw_per_scan_deg=args.yaw_per_scan,
+            start=args.start,
+            end=args.end,
+            storage=args.storage,
+            epoch_s=args.epoch,
+            mount=args.mount,
+            progress=not args.no_progress,
+        )
+    except DataError as err:
+        print(f'kitti2bag: error: {err}')
+        return 1
+    span = (summary.stamps_ns[-1] - summary.stamps_ns[0]) / _NS
+    print(
+        f'kitti2bag: wrote {len(summary.frames)} scans (frames {summary.frames[0]}..'
+        f'{summary.frames[-1]}, every {summary.every}, {span:.1f} s) to {summary.path} '
+        f'on {summary.topic} [{summary.storage}]'
+    )
+    if summary.missing:
+        print(f'kitti2bag: skipped {len(summary.missing)} missing frame(s): {summary.missing}')
+    if summary.yaw_per_scan_deg:
+        print(f'kitti2bag: scan k rotated by k * {summary.yaw_per_scan_deg:g} deg about z')
+    if summary.has_ground_truth:
+        print(f'kitti2bag: ground truth on {GT_TOPIC} (velodyne frame), extrinsics on /tf_static')
+    else:
+        print('kitti2bag: no poses.txt: no ground truth written')
+    return 0
