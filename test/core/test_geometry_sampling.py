@@ -1,0 +1,121 @@
+"""Tests of relato_core.geometry.sampling: farthest point sampling and random subsets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from relato_core.errors import ConfigError, DataError
+from relato_core.geometry import farthest_point_sampling, random_subsample
+
+
+def _min_pairwise(p: np.ndarray) -> float:
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    d[np.diag_indices(len(p))] = np.inf
+    return float(d.min())
+
+
+def _fps_reference(p: np.ndarray, n: int, start: int = 0) -> list[int]:
+    """Plain-loop FPS in float64, the definition the fast paths must follow."""
+    chosen = [start]
+    dist = np.full(len(p), np.inf)
+    for _ in range(n - 1):
+        dist = np.minimum(dist, ((p - p[chosen[-1]]) ** 2).sum(1))
+        dist[chosen] = -1.0
+        chosen.append(int(dist.argmax()))
+    return chosen
+
+
+class TestFarthestPointSampling:
+    def test_smoke_numpy(self) -> None:
+        p = np.random.default_rng(0).uniform(-30, 30, (3000, 4)).astype(np.float32)
+        idx = farthest_point_sampling(p, 128)
+        assert idx.shape == (128,) and idx.dtype == np.int64 and idx[0] == 0
+        assert len(np.unique(idx)) == 128
+
+    def test_matches_reference_definition(self) -> None:
+        p = np.random.default_rng(1).normal(size=(500, 3))
+        ref = _fps_reference(p, 64)
+        assert farthest_point_sampling(p, 64, dtype=np.float64).tolist() == ref
+        assert farthest_point_sampling(torch.from_numpy(p), 64).tolist() == ref
+
+    def test_spread_over_cloud(self) -> None:
+        p = np.random.default_rng(2).uniform(0, 50, (20000, 3))
+        idx = farthest_point_sampling(p, 256)
+        rand = np.random.default_rng(3).choice(len(p), 256, replace=False)
+        # FPS keeps samples apart: its closest pair is far larger than a random subset's.
+        assert _min_pairwise(p[idx]) > 5.0 * _min_pairwise(p[rand])
+        # and covers the cloud: no point is farther from the samples than the samples are
+        # from each other (the FPS covering property)
+        cover = np.min(np.linalg.norm(p[:, None] - p[idx][None], axis=-1), axis=1).max()
+        assert cover <= _min_pairwise(p[idx]) * (1 + 1e-5)
+
+    def test_open3d_backend_same_set(self) -> None:
+        p = np.random.default_rng(4).normal(size=(2000, 3)) * 10
+        a = farthest_point_sampling(p, 100)
+        b = farthest_point_sampling(p, 100, backend='open3d')
+        assert len(np.unique(b)) == 100 and set(a.tolist()) == set(b.tolist())
+
+    @pytest.mark.parametrize('backend', ['numpy', 'open3d'])
+    def test_duplicates_give_unique_indices(self, backend: str) -> None:
+        base = np.random.default_rng(5).normal(size=(10, 3))
+        p = np.repeat(base, 3, axis=0)  # every point three times
+        idx = farthest_point_sampling(p, 30, backend=backend)
+        assert sorted(idx.tolist()) == list(range(30))
+        first = farthest_point_sampling(p, 10, backend=backend)
+        assert len({tuple(x) for x in p[first]}) == 10  # distinct locations first
+
+    def test_start(self) -> None:
+        p = np.random.default_rng(6).normal(size=(100, 3))
+        assert farthest_point_sampling(p, 5, start=42)[0] == 42
+        pt = torch.from_numpy(p)[None].expand(2, -1, -1)
+        idx = farthest_point_sampling(pt, 5, start=torch.tensor([3, 7]))
+        assert idx[:, 0].tolist() == [3, 7]
+
+    @pytest.mark.parametrize('batch', [1, 2, 4])
+    def test_torch_batch_equals_loop(self, batch: int) -> None:
+        p = torch.randn(batch, 400, 3, generator=torch.Generator().manual_seed(batch))
+        idx = farthest_point_sampling(p, 32)
+        assert idx.shape == (batch, 32) and idx.dtype == torch.long
+        for b in range(batch):
+            assert torch.equal(idx[b], farthest_point_sampling(p[b], 32))
+            assert len(set(idx[b].tolist())) == 32
+
+    def test_torch_no_grad_needed(self) -> None:
+        p = torch.randn(1, 50, 3, requires_grad=True)
+        assert farthest_point_sampling(p, 10).shape == (1, 10)
+
+    def test_exception(self) -> None:
+        p = np.zeros((10, 3))
+        with pytest.raises(DataError, match='cannot draw 11 distinct'):
+            farthest_point_sampling(p, 11)
+        with pytest.raises(ConfigError, match='n must be >= 1'):
+            farthest_point_sampling(p, 0)
+        with pytest.raises(DataError, match='expected'):
+            farthest_point_sampling(np.zeros((10, 2)), 3)
+        with pytest.raises(DataError, match='start'):
+            farthest_point_sampling(p, 3, start=10)
+        with pytest.raises(ConfigError, match='unknown backend'):
+            farthest_point_sampling(p, 3, backend='cuda')
+
+
+class TestRandomSubsample:
+    def test_without_replacement(self) -> None:
+        idx = random_subsample(100, 40, np.random.default_rng(0))
+        assert idx.shape == (40,) and idx.dtype == np.int64 and len(np.unique(idx)) == 40
+        assert idx.min() >= 0 and idx.max() < 100
+
+    def test_fills_up_with_replacement(self) -> None:
+        idx = random_subsample(7, 20, 1)
+        assert idx.shape == (20,) and set(idx.tolist()) == set(range(7))
+
+    def test_reproducible(self) -> None:
+        assert np.array_equal(random_subsample(1000, 10, 5), random_subsample(1000, 10, 5))
+
+    def test_exception(self) -> None:
+        with pytest.raises(DataError, match='no points'):
+            random_subsample(0, 3, 0)
+        with pytest.raises(ConfigError, match='n must be >= 0'):
+            random_subsample(3, -1, 0)
+        assert random_subsample(0, 0, 0).shape == (0,)
