@@ -136,10 +136,9 @@ def typestore() -> Any:
 
 def rot_z_deg(angle_deg: float) -> np.ndarray:
     """``(4, 4)`` rotation by ``angle_deg`` degrees about z."""
-    c, s = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
-    T = np.eye(4)
-    T[:2, :2] = [[c, -s], [s, c]]
-    return T
+    from relato_core.geometry.transforms import rot_z
+
+    return np.asarray(rot_z(math.radians(angle_deg)), dtype=np.float64)
 
 
 def orthonormalize(T: np.ndarray) -> np.ndarray:
@@ -220,9 +219,9 @@ def _stamp(types: dict[str, type], ns: int) -> Any:
 
 
 def _quaternion(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
+    from relato_core.geometry.transforms import quaternion_from_matrix
 
-    return Rotation.from_matrix(R).as_quat()  # (x, y, z, w)
+    return np.asarray(quaternion_from_matrix(np.asarray(R, dtype=np.float64)))  # (x, y, z, w)
 
 
 def _transform_msg(types: dict[str, type], T: np.ndarray) -> Any:
@@ -290,14 +289,11 @@ def _twist(T_prev: np.ndarray, T_cur: np.ndarray, dt_s: float) -> tuple[np.ndarr
 
 
 def _mount_matrix(mount: list[float]) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
+    from relato_core.geometry.transforms import xyzrpy_to_transform
 
     if len(mount) != 6:
         raise DataError(f'--mount takes x y z roll pitch yaw (6 numbers), got {len(mount)}')
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler('xyz', mount[3:]).as_matrix()
-    T[:3, 3] = mount[:3]
-    return T
+    return np.asarray(xyzrpy_to_transform(np.asarray(mount, dtype=np.float64)), np.float64)
 
 
 def _stamps_ns(seq: KittiSequence, frames: list[int], epoch_s: float) -> list[int]:

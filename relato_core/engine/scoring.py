@@ -138,14 +138,14 @@ def _jsonable(value: Any) -> Any:
 
 
 def _pose_matrix(position: Any, orientation: Any) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
+    from relato_core.geometry.transforms import matrix_from_quaternion
 
     q = np.array([orientation.x, orientation.y, orientation.z, orientation.w], dtype=np.float64)
     norm = np.linalg.norm(q)
     if not np.isfinite(norm) or norm < 1e-9:
         raise DataError('pose with a zero or non-finite quaternion')
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(q / norm).as_matrix()
+    T[:3, :3] = matrix_from_quaternion(q / norm)
     T[:3, 3] = [position.x, position.y, position.z]
     return T
 
@@ -209,9 +209,10 @@ def read_custom_data(bag: str | Path, key: str) -> Any:
 
 def _errors(T_pred: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     """Geodesic rotation error (deg) and translation error (m) of one ``(4, 4)`` pair."""
-    R = T_pred[:3, :3].T @ T_gt[:3, :3]
-    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    return math.degrees(math.acos(cos)), float(np.linalg.norm(T_pred[:3, 3] - T_gt[:3, 3]))
+    from relato_core.geometry.metrics import transform_errors
+
+    re, te = transform_errors(T_pred, T_gt)
+    return float(re), float(te)
 
 
 def relative_errors(
