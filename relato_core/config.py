@@ -68,10 +68,37 @@ class ModelConfig:
     middle_points: int = 128  # paper: middle Ge-Latto layer on 128 points after the last FPS
     top_k: int = 128  # paper K
     denoise_neighbours: int = 15  # paper P
-    similarity: str = 'dot'  # 'dot' (paper) | 'cosine'
-    temperature: float = 1.0  # similarity / temperature before the softmaxes
+    similarity: str = 'cosine'  # 'dot' (paper) | 'cosine'
+    temperature: float = 0.05  # similarity / temperature before the softmaxes (paper: 1, dot)
     loss_lambda: float = 0.6  # paper lambda
     threads: int = 0  # torch intra-op threads at inference (0: leave torch's default)
+    middle_radius: float = 0.8  # rescaled units; the middle Ge-Latto layer on 128 points
+    decoder_dim: int = 32  # width of the decoder features used by the denoising
+    trans_loss_scale: float = 10.0  # m; L_trans = |t_gt - t| / this (metres / 10)
+    corr_loss: bool = True  # ours: per-point correspondence terms from the gt pose (paper: off)
+    corr_weight: float = 1.0  # weight of the correspondence terms
+    corr_distance: float = 2.0  # m; a pooled point's gt neighbour counts within this
+    refine_corr_distance: float = 3.0  # m; a selected pair's denoising target counts within this
+    hypotheses: int = 2  # extra transforms from the next-best consensus clusters (inference)
+    hypothesis_inlier: float = 1.5  # m; residual under which a pair is explained by a hypothesis
+    lr: float = 1e-4  # paper; Adam
+    adam_betas: list[float] = field(default_factory=lambda: [0.9, 0.98])  # paper
+    adam_eps: float = 1e-9  # paper
+    train_yaw_range: float = 180.0  # deg; source yaw augmentation (paper: 45)
+    train_tilt: float = 2.0  # deg; roll/pitch jitter
+    train_noise: float = 0.02  # m; Gaussian noise per point
+    train_dropout: float = 0.1  # share of raw points dropped before sampling
+
+    @staticmethod
+    def paper_overrides() -> dict[str, Any]:
+        """The values that make ``variant='paper'`` the paper as written (training included)."""
+        return {
+            'variant': 'paper',
+            'similarity': 'dot',
+            'temperature': 1.0,
+            'corr_loss': False,
+            'train_yaw_range': 45.0,
+        }
 
     def validate(self) -> None:
         _check(self.variant in ('paper', 'yaw'), "model.variant must be 'paper' or 'yaw'")
@@ -82,6 +109,16 @@ class ModelConfig:
         _check(self.similarity in ('dot', 'cosine'), "model.similarity: 'dot' or 'cosine'")
         _check(self.temperature > 0.0, 'model.temperature must be > 0')
         _check(0.0 <= self.loss_lambda <= 1.0, 'model.loss_lambda must be in [0, 1]')
+        _check(self.middle_radius > 0.0, 'model.middle_radius must be > 0')
+        _check(self.decoder_dim >= 1, 'model.decoder_dim must be >= 1')
+        _check(self.trans_loss_scale > 0.0, 'model.trans_loss_scale must be > 0')
+        _check(self.corr_distance > 0.0, 'model.corr_distance must be > 0')
+        _check(self.refine_corr_distance > 0.0, 'model.refine_corr_distance must be > 0')
+        _check(self.hypotheses >= 0, 'model.hypotheses must be >= 0')
+        _check(self.lr > 0.0, 'model.lr must be > 0')
+        _check(len(self.adam_betas) == 2, 'model.adam_betas: [beta1, beta2]')
+        _check(0.0 <= self.train_dropout < 1.0, 'model.train_dropout must be in [0, 1)')
+        _check(self.train_yaw_range >= 0.0, 'model.train_yaw_range must be >= 0')
 
 
 @dataclass
@@ -98,8 +135,19 @@ class PipelineConfig:
     min_fitness: float = 0.3  # below: success = False
     max_inlier_rmse: float = 0.25  # m; above: success = False
     min_points: int = 100  # fewer valid points after preprocessing: success = False
-    min_hypothesis_margin: float = 0.0  # best fitness must beat a distinct rival by this
+    min_hypothesis_margin: float = 0.05  # best fitness must beat a distinct rival by this
     threads: int = 2
+    preprocess: bool = True  # False: only drop non-finite/zero points (no range crop, no grid)
+    use_refined: bool = True  # False: the network's coarse estimate leads (ablation)
+    verify: bool = True  # False: no fitness/RMSE/ambiguity/degeneracy checks (success = True)
+    refine_schedule: list[float] = field(default_factory=lambda: [2.0])  # m; before the final
+    refine_neighbours: int = 10  # neighbours for GICP covariances / plane normals
+    prescore_distance: float = 1.0  # m; quick fitness that ranks hypotheses before refinement
+    prescore_keep: float = 0.5  # refine hypotheses whose quick fitness >= this x the best
+    distinct_rotation_deg: float = 5.0  # hypotheses closer than this (and distinct_translation)
+    distinct_translation: float = 1.0  # m; are the same one
+    max_degeneracy: float = 1e-3  # smallest/largest eigenvalue of the scaled Hessian below: fail
+    ransac_max_iterations: int = 100_000  # coarse='fpfh': RANSAC budget (0.999 confidence)
 
     def validate(self) -> None:
         _check(self.coarse in ('network', 'fpfh', 'none'), "pipeline.coarse: network|fpfh|none")
@@ -114,17 +162,25 @@ class PipelineConfig:
         _check(self.max_inlier_rmse > 0.0, 'pipeline.max_inlier_rmse must be > 0')
         _check(self.min_points >= 3, 'pipeline.min_points must be >= 3')
         _check(self.threads >= 1, 'pipeline.threads must be >= 1')
+        _check(all(d > 0 for d in self.refine_schedule), 'pipeline.refine_schedule: all > 0')
+        _check(self.refine_neighbours >= 3, 'pipeline.refine_neighbours must be >= 3')
+        _check(self.prescore_distance > 0.0, 'pipeline.prescore_distance must be > 0')
+        _check(0.0 <= self.prescore_keep <= 1.0, 'pipeline.prescore_keep must be in [0, 1]')
+        _check(self.distinct_rotation_deg > 0.0, 'pipeline.distinct_rotation_deg must be > 0')
+        _check(self.distinct_translation > 0.0, 'pipeline.distinct_translation must be > 0')
+        _check(self.max_degeneracy >= 0.0, 'pipeline.max_degeneracy must be >= 0')
+        _check(self.ransac_max_iterations >= 1, 'pipeline.ransac_max_iterations must be >= 1')
 
 
 @dataclass
 class NodeConfig:
     """The ROS 2 node (frames, QoS, failure policy). Read by relato_ros only."""
 
-    odom_frame: str = 'odom'
-    base_frame: str = 'base_link'
-    publish_tf: bool = True
+    odom_frame: str = 'odom'  # frame of the published pose (the base at the first scan)
+    base_frame: str = 'base_link'  # child frame of the published pose (the vehicle)
+    publish_tf: bool = True  # broadcast TF odom_frame -> base_frame (when tf2_ros is installed)
     reliable_qos: bool = False  # False: SensorDataQoS (drivers); True: reliable (bag replay)
-    queue_depth: int = 1
+    queue_depth: int = 1  # depth of the 'points' subscription
     # base_frame <- sensor extrinsic [x, y, z, roll, pitch, yaw] (m, rad); used when TF has none
     sensor_extrinsic: list[float] = field(default_factory=lambda: [0.0] * 6)
     use_tf_extrinsic: bool = True  # look the mounting up in TF when tf2_ros is available
@@ -132,7 +188,7 @@ class NodeConfig:
     failure_covariance_scale: float = 100.0  # inflation of the covariance for a held guess
     max_scan_age: float = 0.5  # s; a scan older than this when picked up is dropped
     max_consecutive_failures: int = 5  # then the reference is replaced by the current scan
-    diagnostics_period: float = 1.0  # s
+    diagnostics_period: float = 1.0  # s; period of /diagnostics
 
     def validate(self) -> None:
         _check(bool(self.odom_frame), 'node.odom_frame must not be empty')
