@@ -41,13 +41,16 @@ def _ret(x: torch.Tensor, unbatched: bool, was_numpy: bool) -> Any:
     return x.cpu().numpy() if was_numpy else x
 
 
-def _knn(q: torch.Tensor, r: torch.Tensor, k: int, chunk: int | None) -> tuple[Any, Any]:
+def _knn(
+    q: torch.Tensor, r: torch.Tensor, k: int, chunk: int | None, exact: bool = True
+) -> tuple[Any, Any]:
     B, M, _ = q.shape
     N = r.shape[1]
     step = chunk or max(1, _CHUNK_ELEMENTS // max(1, B * N))
+    mode = 'donot_use_mm_for_euclid_dist' if exact else 'use_mm_for_euclid_dist'
     dists, idxs = [], []
     for s in range(0, M, step):
-        d = torch.cdist(q[:, s : s + step], r, compute_mode='donot_use_mm_for_euclid_dist')
+        d = torch.cdist(q[:, s : s + step], r, compute_mode=mode)
         dd, ii = torch.topk(d, k, dim=-1, largest=False, sorted=True)
         dists.append(dd)
         idxs.append(ii)
@@ -57,7 +60,9 @@ def _knn(q: torch.Tensor, r: torch.Tensor, k: int, chunk: int | None) -> tuple[A
     return torch.cat(dists, 1), torch.cat(idxs, 1)
 
 
-def knn(query: Any, ref: Any, k: int, *, chunk: int | None = None) -> tuple[Any, Any]:
+def knn(
+    query: Any, ref: Any, k: int, *, chunk: int | None = None, exact: bool = True
+) -> tuple[Any, Any]:
     """The ``k`` nearest reference points of every query point.
 
     Args:
@@ -65,6 +70,9 @@ def knn(query: Any, ref: Any, k: int, *, chunk: int | None = None) -> tuple[Any,
         ref: ``(B, N, D)`` (or ``(N, D)``) reference points, ``N >= k``.
         k: number of neighbours.
         chunk: queries per distance block (default: bounded to ~16M entries).
+        exact: direct differences (default). False uses the matrix-product expansion
+            ``|q|^2 - 2 q.r + |r|^2``: about 2x faster on CPU but with absolute errors of order
+            ``1e-7 * |x|^2`` (float32), which can swap close neighbours far from the origin.
 
     Returns:
         ``(dist, idx)``, both ``(B, M, k)``, sorted by increasing Euclidean (not squared)
@@ -79,7 +87,7 @@ def knn(query: Any, ref: Any, k: int, *, chunk: int | None = None) -> tuple[Any,
         raise ConfigError(f'knn: k must be >= 1, got {k}')
     if int(k) > r.shape[1]:
         raise DataError(f'knn: k={k} exceeds the {r.shape[1]} reference points')
-    d, i = _knn(q, r, int(k), chunk)
+    d, i = _knn(q, r, int(k), chunk, exact)
     return _ret(d, unbatched, was_numpy), _ret(i, unbatched, was_numpy)
 
 

@@ -1,9 +1,11 @@
 """Point subsampling: farthest point sampling (FPS) and random subsets, returning indices.
 
-FPS backends, measured with ``tools/bench_geometry.py`` (1024 samples, 1 thread): a vectorised
-numpy loop in float32 beats open3d's C++ ``farthest_point_down_sample`` (which, besides, returns
-a cloud in the input's order instead of indices in sampling order), so numpy is the default for
-numpy input; ``backend='open3d'`` stays available and maps its cloud back to indices.
+FPS backends, measured with ``tools/bench_geometry.py`` (1024 samples, 1 thread, loaded 2-core
+machine): 20k points numpy float32 117 ms, open3d C++ 190 ms, torch CPU 330-500 ms; 120k points
+384 ms, 541 ms, 1400-2600 ms. open3d (legacy ``farthest_point_down_sample``; the tensor API took
+26 s) also returns a cloud in input order rather than indices in sampling order. So the
+vectorised numpy loop is the default on CPU (numpy arrays and CPU tensors); the batched torch
+loop runs on accelerators.
 """
 
 from __future__ import annotations
@@ -85,17 +87,25 @@ def _fps_open3d(points: np.ndarray, n: int, start: int) -> np.ndarray:
 def _fps_torch(points: torch.Tensor, n: int, start: torch.Tensor) -> torch.Tensor:
     B, num, _ = points.shape
     xyz = points[..., :3].detach().transpose(1, 2).contiguous()  # (B, 3, N)
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]  # (B, N) each
     dist = torch.full((B, num), float('inf'), dtype=xyz.dtype, device=xyz.device)
+    d = torch.empty_like(dist)
+    tmp = torch.empty_like(dist)
+    neg = torch.full((B, 1), -1.0, dtype=xyz.dtype, device=xyz.device)
     idx = torch.empty(B, n, dtype=torch.long, device=xyz.device)
-    rows = torch.arange(B, device=xyz.device)
-    last = start.to(device=xyz.device, dtype=torch.long).expand(B).clone()
+    last = start.to(device=xyz.device, dtype=torch.long).expand(B).reshape(B, 1).clone()
     for i in range(n):
-        idx[:, i] = last
-        c = xyz[rows, :, last]  # (B, 3)
-        d = (xyz - c[:, :, None]).square_().sum(1)  # (B, N)
+        idx[:, i : i + 1] = last
+        c = torch.gather(xyz, 2, last[:, None, :].expand(B, 3, 1))[..., 0]  # (B, 3)
+        torch.sub(x, c[:, 0:1], out=d)
+        d.mul_(d)
+        torch.sub(y, c[:, 1:2], out=tmp)
+        d.addcmul_(tmp, tmp)
+        torch.sub(z, c[:, 2:3], out=tmp)
+        d.addcmul_(tmp, tmp)
         torch.minimum(dist, d, out=dist)
-        dist[rows, last] = -1.0
-        last = dist.argmax(-1)
+        dist.scatter_(1, last, neg)  # never pick a selected point again
+        last = dist.argmax(1, keepdim=True)
     return idx
 
 
@@ -104,7 +114,7 @@ def farthest_point_sampling(
     n: int,
     *,
     start: int | torch.Tensor = 0,
-    backend: str = 'numpy',
+    backend: str = 'auto',
     dtype: Any = np.float32,
 ) -> Any:
     """Indices of ``n`` points chosen by farthest point sampling, in sampling order.
@@ -118,10 +128,14 @@ def farthest_point_sampling(
             Points must be finite (filter with ``finite_mask`` first).
         n: number of samples, ``1 <= n <= N``.
         start: first index (a tensor ``(B,)`` gives one per batch element for torch input).
-        backend: numpy input only: ``'numpy'`` (vectorised, default, fastest measured) or
-            ``'open3d'`` (C++; returns indices sorted by position in the input, not in sampling
-            order).
-        dtype: numpy backend working precision (float32 default, float64 for exact ties).
+        backend: ``'auto'`` (default): the vectorised numpy loop for numpy input and for CPU
+            tensors (one item at a time: measured 2-4x faster than torch on CPU), the batched
+            torch loop for tensors on an accelerator. ``'torch'`` forces the batched torch loop,
+            ``'numpy'`` the numpy loop; ``'open3d'`` (numpy input only) runs open3d's C++ FPS
+            and maps its cloud back to indices, which then come sorted by position in the
+            input, not in sampling order.
+        dtype: numpy-input working precision (float32 default; CPU tensors use float64 only
+            when they are float64).
 
     Returns:
         numpy ``(n,)`` int64, or torch ``(B, n)`` / ``(n,)`` long on the points' device.
@@ -139,7 +153,20 @@ def farthest_point_sampling(
         start_t = torch.as_tensor(start, dtype=torch.long)
         if bool(((start_t < 0) | (start_t >= p.shape[1])).any()):
             raise DataError(f'farthest_point_sampling: start {start} out of range')
-        idx = _fps_torch(p, int(n), start_t)
+        if backend == 'auto':
+            backend = 'numpy' if p.device.type == 'cpu' else 'torch'
+        if backend == 'numpy':
+            work = np.float64 if p.dtype == torch.float64 else np.float32
+            starts = start_t.expand(p.shape[0]).tolist()
+            xyz = p[..., :3].detach().cpu().numpy()
+            rows = [_fps_numpy(xyz[b], int(n), starts[b], work) for b in range(p.shape[0])]
+            idx = torch.from_numpy(np.stack(rows)).to(p.device)
+        elif backend == 'torch':
+            idx = _fps_torch(p, int(n), start_t)
+        else:
+            raise ConfigError(
+                f"farthest_point_sampling: unknown backend {backend!r} ('auto', 'torch', 'numpy')"
+            )
         return idx[0] if unbatched else idx
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
@@ -147,7 +174,7 @@ def farthest_point_sampling(
     _check_n(n, pts.shape[0])
     if not 0 <= int(start) < pts.shape[0]:
         raise DataError(f'farthest_point_sampling: start {start} out of range')
-    if backend == 'numpy':
+    if backend in ('numpy', 'auto'):
         return _fps_numpy(pts, int(n), int(start), dtype)
     if backend == 'open3d':
         return _fps_open3d(pts, int(n), int(start))

@@ -32,6 +32,14 @@ class TestKnn:
         b = knn(q, r, 3, chunk=7)
         assert torch.equal(a[1], b[1]) and torch.equal(a[0], b[0])
 
+    def test_fast_mode_and_gradient(self) -> None:
+        q, r = _cloud(1, 30, 8), _cloud(1, 60, 9)
+        d_exact, i_exact = knn(q, r, 3)
+        d_fast, _ = knn(q, r, 3, exact=False)
+        torch.testing.assert_close(d_fast, d_exact, atol=1e-3, rtol=0)
+        qd = q.double().requires_grad_()
+        assert torch.autograd.gradcheck(lambda x: knn(x, r.double(), 3)[0], (qd,))
+
     def test_batch_equals_loop_and_unbatched(self) -> None:
         q, r = _cloud(3, 20, 4), _cloud(3, 40, 5)
         d, i = knn(q, r, 4)

@@ -38,7 +38,9 @@ class TestFarthestPointSampling:
         p = np.random.default_rng(1).normal(size=(500, 3))
         ref = _fps_reference(p, 64)
         assert farthest_point_sampling(p, 64, dtype=np.float64).tolist() == ref
-        assert farthest_point_sampling(torch.from_numpy(p), 64).tolist() == ref
+        pt = torch.from_numpy(p)
+        assert farthest_point_sampling(pt, 64).tolist() == ref
+        assert farthest_point_sampling(pt, 64, backend='torch').tolist() == ref
 
     def test_spread_over_cloud(self) -> None:
         p = np.random.default_rng(2).uniform(0, 50, (20000, 3))
@@ -73,14 +75,27 @@ class TestFarthestPointSampling:
         idx = farthest_point_sampling(pt, 5, start=torch.tensor([3, 7]))
         assert idx[:, 0].tolist() == [3, 7]
 
+    @pytest.mark.parametrize('backend', ['auto', 'torch'])
     @pytest.mark.parametrize('batch', [1, 2, 4])
-    def test_torch_batch_equals_loop(self, batch: int) -> None:
+    def test_torch_batch_equals_loop(self, batch: int, backend: str) -> None:
         p = torch.randn(batch, 400, 3, generator=torch.Generator().manual_seed(batch))
-        idx = farthest_point_sampling(p, 32)
-        assert idx.shape == (batch, 32) and idx.dtype == torch.long
+        idx = farthest_point_sampling(p, 32, backend=backend)
+        assert idx.shape == (batch, 32) and idx.dtype == torch.long and idx.device == p.device
         for b in range(batch):
-            assert torch.equal(idx[b], farthest_point_sampling(p[b], 32))
+            assert torch.equal(idx[b], farthest_point_sampling(p[b], 32, backend=backend))
             assert len(set(idx[b].tolist())) == 32
+
+    def test_torch_backends_agree(self) -> None:
+        p = torch.randn(3, 300, 3, dtype=torch.float64)
+        a = farthest_point_sampling(p, 50, backend='numpy', start=torch.tensor([0, 5, 9]))
+        b = farthest_point_sampling(p, 50, backend='torch', start=torch.tensor([0, 5, 9]))
+        assert torch.equal(a, b)
+
+    @pytest.mark.parametrize('backend', ['auto', 'torch'])
+    def test_torch_duplicates_unique(self, backend: str) -> None:
+        p = torch.randn(2, 8, 3).repeat_interleave(4, dim=1)  # (2, 32, 3), each point 4 times
+        idx = farthest_point_sampling(p, 32, backend=backend)
+        assert all(sorted(row) == list(range(32)) for row in idx.tolist())
 
     def test_torch_no_grad_needed(self) -> None:
         p = torch.randn(1, 50, 3, requires_grad=True)
@@ -98,6 +113,10 @@ class TestFarthestPointSampling:
             farthest_point_sampling(p, 3, start=10)
         with pytest.raises(ConfigError, match='unknown backend'):
             farthest_point_sampling(p, 3, backend='cuda')
+        with pytest.raises(ConfigError, match='unknown backend'):
+            farthest_point_sampling(torch.zeros(1, 5, 3), 3, backend='open3d')
+        with pytest.raises(DataError, match='start'):
+            farthest_point_sampling(torch.zeros(2, 5, 3), 3, start=torch.tensor([0, 5]))
 
 
 class TestRandomSubsample:
