@@ -7,6 +7,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from relato_core.errors import DataError
 from relato_core.geometry import (
@@ -188,3 +190,39 @@ class TestWeightedProcrustesModule:
         torch.testing.assert_close(T_mod, T_fun)
         assert torch.equal(v_mod, v_fun)
         assert len(list(module.parameters())) == 0
+
+
+class TestProcrustesProperties:
+    @settings(max_examples=40, deadline=None)
+    @given(
+        seed=st.integers(0, 2**31 - 1),
+        n=st.integers(4, 64),
+        angles=st.tuples(*[st.floats(-math.pi, math.pi) for _ in range(3)]),
+        shift=st.tuples(*[st.floats(-100, 100) for _ in range(3)]),
+    )
+    def test_recovers_any_transform(self, seed, n, angles, shift) -> None:
+        T = torch.from_numpy(xyzrpy_to_transform(np.array([*shift, *angles])))[None]
+        rng = np.random.default_rng(seed)
+        src = torch.from_numpy(rng.uniform(-10, 10, (1, n, 3)))
+        w = torch.from_numpy(rng.uniform(0.1, 1.0, (1, n)))
+        T_est, valid = weighted_procrustes(src, apply_transform(src, T), w)
+        assert bool(valid.all())
+        re, te = transform_errors(T_est, T)
+        assert float(re) < 1e-5 and float(te) < 1e-6
+        R = T_est[0, :3, :3]
+        assert abs(float(torch.linalg.det(R)) - 1.0) < 1e-12
+
+    @settings(max_examples=40, deadline=None)
+    @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 30), zeros=st.integers(0, 30))
+    def test_never_nan(self, seed, n, zeros) -> None:
+        rng = np.random.default_rng(seed)
+        src = torch.from_numpy(rng.normal(size=(1, n, 3)))
+        if n > 1 and seed % 3 == 0:
+            src[:, :, 1:] = src[:, :, :1]  # collinear
+        tgt = src + torch.from_numpy(rng.normal(size=(1, n, 3)))
+        w = torch.from_numpy(rng.uniform(0, 1, (1, n)))
+        w[:, : min(zeros, n)] = 0.0
+        T, valid = weighted_procrustes(src, tgt, w)
+        assert bool(torch.isfinite(T).all())
+        if not bool(valid):
+            torch.testing.assert_close(T[0, :3, :3], torch.eye(3, dtype=torch.float64))
