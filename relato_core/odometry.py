@@ -1,0 +1,561 @@
+"""Scan-to-scan LiDAR odometry over a registrar: state, pose chain, failure policy (no ROS).
+
+Each scan is registered (as the source) onto the previous trusted scan (the target, called the
+*reference*); the pose of the new scan is ``T_odom_curr = T_odom_ref @ T_ref_curr``. Poses are
+of the sensor: ``odom`` is the sensor's frame at the first scan (after a reset). The ROS node
+turns them into poses of the vehicle's base with :func:`to_base_frame`.
+
+What is never integrated: a scan whose input is unusable (empty, non-finite, too few points,
+a stamp that does not advance, a different ``frame_id``) and a registration the registrar does
+not trust (``success=False``). On a failed registration ``node.on_failure`` chooses
+
+* ``skip``: nothing is published; the reference stays, so the next scan is registered onto it;
+* ``constant_velocity``: a pose predicted from the last trusted body twist is returned with
+  status ``held`` and the covariance inflated by ``node.failure_covariance_scale``; it is not
+  used as a reference either.
+
+After ``node.max_consecutive_failures`` consecutive rejections of usable scans the reference is
+replaced by the current scan (its pose is the constant-velocity prediction), so that odometry
+recovers from a scene change, a new ``frame_id`` or a bag that loops back in time.
+
+Example:
+    >>> odom = LidarOdometry(Registrar(cfg), cfg.node)  # doctest: +SKIP
+    >>> update = odom.process(points, stamp_ns, 'velodyne')  # doctest: +SKIP
+    >>> update.status, update.pose[:3, 3]  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from relato_core.config import NodeConfig
+from relato_core.errors import DataError, RelatoError
+
+__all__ = [
+    'Status',
+    'OdometryUpdate',
+    'BaseOdometry',
+    'LidarOdometry',
+    'RegistrarLike',
+    'se3_log',
+    'se3_exp',
+    'adjoint',
+    'to_base_frame',
+]
+
+_NS = 1e-9
+# Covariance of the first pose (the origin of odom, exact by definition): tiny, not zero, since
+# filters such as robot_localization reject an all-zero covariance.
+_ORIGIN_VARIANCE = 1e-9
+# Covariance used when the registrar gives none (or a non-finite one): 5 cm, ~0.6 degrees.
+_FALLBACK_VARIANCE = np.array([0.05**2] * 3 + [0.01**2] * 3)
+
+
+class RegistrarLike(Protocol):
+    """What LidarOdometry needs of a registrar (``relato_core.registrar.Registrar``)."""
+
+    def register(self, source: np.ndarray, target: np.ndarray, initial_guess: Any = None) -> Any:
+        """Returns a result with ``transform`` (T_target_source), ``covariance``, ``success``."""
+
+
+class Status(enum.StrEnum):
+    """What happened to one scan."""
+
+    FIRST = 'first'  # the first scan (after a reset): the origin of odom
+    OK = 'ok'  # registered and trusted: pose integrated, scan became the reference
+    HELD = 'held'  # registration failed; constant-velocity guess returned (not integrated)
+    FAILED = 'failed'  # registration failed (on_failure=skip): nothing to publish
+    SKIPPED = 'skipped'  # unusable input (empty, stamps, frame): not registered
+
+    @property
+    def publishable(self) -> bool:
+        """True when the update carries a pose worth publishing."""
+        return self in (Status.FIRST, Status.OK, Status.HELD)
+
+
+@dataclass
+class OdometryUpdate:
+    """The outcome of :meth:`LidarOdometry.process` for one scan (sensor frame).
+
+    Attributes:
+        status: see :class:`Status`.
+        reason: why (``'ok'`` when nothing went wrong).
+        pose: ``(4, 4)`` T_odom_sensor of this scan (for ``failed``/``skipped``: the last
+            trusted pose, i.e. the reference's).
+        increment: ``(4, 4)`` T_prev_curr, this scan in the reference scan's frame (identity for
+            ``first``/``failed``/``skipped``).
+        covariance: ``(6, 6)`` covariance of the increment, ``(x, y, z, roll, pitch, yaw)``
+            perturbations in the current scan's frame; inflated for ``held``.
+        twist: ``(6,)`` body twist ``(vx, vy, vz, wx, wy, wz)`` of the sensor in its own frame
+            (m/s, rad/s), from the increment and the stamps.
+        stamp_ns: this scan's stamp.
+        frame_id: this scan's frame.
+        prev_stamp_ns: the reference's stamp (None for ``first``).
+        prev_frame_id: the reference's frame (None for ``first``).
+        result: the registrar's result (None when no registration ran).
+        consecutive_failures: consecutive rejections of usable scans, this one included.
+        reference_replaced: the reference was replaced by this scan after too many failures.
+        dt: seconds between the reference and this scan (0 for ``first``).
+    """
+
+    status: Status
+    reason: str
+    pose: np.ndarray
+    increment: np.ndarray
+    covariance: np.ndarray
+    twist: np.ndarray
+    stamp_ns: int
+    frame_id: str
+    prev_stamp_ns: int | None = None
+    prev_frame_id: str | None = None
+    result: Any = None
+    consecutive_failures: int = 0
+    reference_replaced: bool = False
+    dt: float = 0.0
+
+    @property
+    def publishable(self) -> bool:
+        return self.status.publishable
+
+
+@dataclass
+class BaseOdometry:
+    """An update expressed for the vehicle's base frame (see :func:`to_base_frame`).
+
+    Attributes:
+        pose: ``(4, 4)`` T_odom_base.
+        increment: ``(4, 4)`` T_baseprev_basecurr.
+        twist: ``(6,)`` body twist of the base in the base frame.
+        covariance: ``(6, 6)`` pose covariance in the base frame.
+        twist_covariance: ``(6, 6)`` covariance of ``twist``.
+    """
+
+    pose: np.ndarray
+    increment: np.ndarray
+    twist: np.ndarray
+    covariance: np.ndarray
+    twist_covariance: np.ndarray
+
+
+@dataclass
+class _Reference:
+    points: np.ndarray  # (N, 3)
+    stamp_ns: int
+    frame_id: str
+    pose: np.ndarray  # (4, 4) T_odom_ref
+    covariance: np.ndarray = field(default_factory=lambda: np.diag(_FALLBACK_VARIANCE))
+
+
+def _hat(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """The twist ``(v, w)`` with ``exp(twist) = T`` (rotation angle in ``[0, pi]``).
+
+    Args:
+        T: ``(4, 4)`` rigid transform.
+
+    Returns:
+        ``(6,)`` float64 ``(vx, vy, vz, wx, wy, wz)``.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    theta = float(np.arccos(cos))
+    if theta < 1e-8:
+        w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+    elif np.pi - theta < 1e-4:
+        # near 180 degrees the antisymmetric part vanishes: the axis from R + I
+        M = (R + np.eye(3)) / 2.0
+        k = int(np.argmax(np.diag(M)))
+        axis = M[:, k] / np.sqrt(max(M[k, k], 1e-12))
+        axis /= np.linalg.norm(axis)
+        w_s = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+        if np.dot(axis, w_s) < 0:
+            axis = -axis
+        w = axis * theta
+    else:
+        w_s = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+        w = w_s * theta / (2.0 * np.sin(theta))
+    W = _hat(w)
+    if theta < 1e-8:
+        V_inv = np.eye(3) - 0.5 * W
+    else:
+        half = theta / 2.0
+        coef = (1.0 - half * np.cos(half) / np.sin(half)) / theta**2
+        V_inv = np.eye(3) - 0.5 * W + coef * (W @ W)
+    return np.concatenate([V_inv @ t, w])
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """The transform of a twist ``(v, w)`` (inverse of :func:`se3_log`).
+
+    Args:
+        xi: ``(6,)``.
+
+    Returns:
+        ``(4, 4)`` float64.
+    """
+    xi = np.asarray(xi, dtype=np.float64)
+    v, w = xi[:3], xi[3:]
+    theta = float(np.linalg.norm(w))
+    W = _hat(w)
+    if theta < 1e-8:
+        R = np.eye(3) + W
+        V = np.eye(3) + 0.5 * W
+    else:
+        a = np.sin(theta) / theta
+        b = (1.0 - np.cos(theta)) / theta**2
+        c = (theta - np.sin(theta)) / theta**3
+        R = np.eye(3) + a * W + b * (W @ W)
+        V = np.eye(3) + b * W + c * (W @ W)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = V @ v
+    return T
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """The ``(6, 6)`` adjoint of ``T`` for twists ordered ``(v, w)``.
+
+    ``T @ exp(xi) @ inv(T) = exp(adjoint(T) @ xi)``.
+    """
+    R, t = T[:3, :3], T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[:3, 3:] = _hat(t) @ R
+    A[3:, 3:] = R
+    return A
+
+
+def _rigid_inverse(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def to_base_frame(update: OdometryUpdate, T_base_sensor: np.ndarray) -> BaseOdometry:
+    """Expresses a sensor-frame update for the base the sensor is mounted on.
+
+    The odom frame is the base's frame at the first scan, so with ``E = T_base_sensor``:
+    ``T_odom_base = E @ T_odom_sensor @ inv(E)``, the increment likewise, twists and
+    covariances through the adjoint of ``E``.
+
+    Args:
+        update: from :meth:`LidarOdometry.process`.
+        T_base_sensor: ``(4, 4)`` the sensor's pose in the base frame (mounting).
+
+    Returns:
+        The base-frame pose, increment, twist and covariances.
+    """
+    E = np.asarray(T_base_sensor, dtype=np.float64)
+    E_inv = _rigid_inverse(E)
+    A = adjoint(E)
+    cov = A @ update.covariance @ A.T
+    twist = A @ update.twist
+    dt = update.dt
+    twist_cov = cov / (dt * dt) if dt > 0 else cov * 0.0 + np.diag([1e6] * 6)
+    return BaseOdometry(
+        pose=E @ update.pose @ E_inv,
+        increment=E @ update.increment @ E_inv,
+        twist=twist,
+        covariance=_symmetric(cov),
+        twist_covariance=_symmetric(twist_cov),
+    )
+
+
+def _symmetric(C: np.ndarray) -> np.ndarray:
+    return 0.5 * (C + C.T)
+
+
+def _valid_transform(T: Any) -> bool:
+    try:
+        T = np.asarray(T, dtype=np.float64)
+    except (TypeError, ValueError):
+        return False
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        return False
+    R = T[:3, :3]
+    return bool(np.allclose(R.T @ R, np.eye(3), atol=1e-4) and np.linalg.det(R) > 0.0)
+
+
+def _clean_covariance(C: Any) -> np.ndarray:
+    try:
+        C = np.asarray(C, dtype=np.float64)
+    except (TypeError, ValueError):
+        return np.diag(_FALLBACK_VARIANCE)
+    if C.shape != (6, 6) or not np.all(np.isfinite(C)) or np.any(np.diag(C) < 0.0):
+        return np.diag(_FALLBACK_VARIANCE)
+    return _symmetric(C)
+
+
+class LidarOdometry:
+    """Scan-to-previous-scan odometry with a failure policy.
+
+    Args:
+        registrar: anything with ``register(source, target, initial_guess=None)`` returning a
+            result with ``transform`` (T_target_source), ``covariance`` (6, 6) and ``success``
+            (``relato_core.registrar.Registrar``).
+        node_cfg: ``on_failure``, ``failure_covariance_scale``, ``max_consecutive_failures``.
+        min_points: scans with fewer finite points are skipped without registration (default:
+            the registrar's ``config.pipeline.min_points`` when it has one, else 3).
+    """
+
+    def __init__(
+        self, registrar: RegistrarLike, node_cfg: NodeConfig, min_points: int | None = None
+    ) -> None:
+        self._registrar = registrar
+        self._cfg = node_cfg
+        self._min_points = self._resolve_min_points(registrar, min_points)
+        self.reset()
+
+    @staticmethod
+    def _resolve_min_points(registrar: Any, min_points: int | None) -> int:
+        if min_points is not None:
+            return max(int(min_points), 3)
+        pipeline = getattr(getattr(registrar, 'config', None), 'pipeline', None)
+        return max(int(getattr(pipeline, 'min_points', 3)), 3)
+
+    # -- state ------------------------------------------------------------------------------
+
+    def reset(self, pose: np.ndarray | None = None) -> None:
+        """Forgets the reference scan, the velocity and the stamps; the next scan is ``first``.
+
+        Args:
+            pose: ``(4, 4)`` T_odom_sensor to restart from (default: identity).
+        """
+        self._reference: _Reference | None = None
+        self._pose0 = np.eye(4) if pose is None else np.asarray(pose, dtype=np.float64).copy()
+        self._twist = np.zeros(6)  # last trusted body twist (sensor frame)
+        self._last_stamp_ns: int | None = None
+        self._failures = 0
+
+    def reconfigure(self, registrar: RegistrarLike | None, node_cfg: NodeConfig) -> None:
+        """Swaps the registrar and/or the node settings, keeping the pose and the reference."""
+        if registrar is not None:
+            self._registrar = registrar
+            self._min_points = self._resolve_min_points(registrar, None)
+        self._cfg = node_cfg
+
+    @property
+    def registrar(self) -> RegistrarLike:
+        return self._registrar
+
+    @property
+    def has_reference(self) -> bool:
+        return self._reference is not None
+
+    @property
+    def pose(self) -> np.ndarray:
+        """T_odom_sensor of the reference (the last trusted scan), identity before any."""
+        return (self._reference.pose if self._reference else self._pose0).copy()
+
+    @property
+    def twist(self) -> np.ndarray:
+        """The last trusted body twist ``(6,)`` (sensor frame)."""
+        return self._twist.copy()
+
+    @property
+    def consecutive_failures(self) -> int:
+        return self._failures
+
+    def predict(self, stamp_ns: int) -> np.ndarray:
+        """Constant-velocity prediction of T_ref_curr at ``stamp_ns`` from the last twist.
+
+        Returns identity before a reference exists or for a stamp not after the reference's.
+        """
+        if self._reference is None:
+            return np.eye(4)
+        dt = (int(stamp_ns) - self._reference.stamp_ns) * _NS
+        if dt <= 0.0:
+            return np.eye(4)
+        return se3_exp(self._twist * dt)
+
+    # -- one scan ---------------------------------------------------------------------------
+
+    def process(self, points: np.ndarray, stamp_ns: int, frame_id: str) -> OdometryUpdate:
+        """Registers one scan onto the reference and updates the pose.
+
+        Args:
+            points: ``(N, 3+)`` in the sensor frame (columns past 3 are ignored; non-finite
+                rows are dropped). The array is kept (not copied) as the next reference.
+            stamp_ns: the scan's stamp (header), nanoseconds.
+            frame_id: the scan's frame.
+
+        Returns:
+            The update (never raises for bad input; see :class:`Status`).
+        """
+        stamp_ns = int(stamp_ns)
+        try:
+            xyz = self._usable_points(points)
+        except DataError as err:
+            return self._skip(str(err), stamp_ns, frame_id)
+        ref = self._reference
+        if ref is None:
+            self._reference = _Reference(xyz, stamp_ns, frame_id, self._pose0.copy())
+            self._last_stamp_ns = stamp_ns
+            self._failures = 0
+            return OdometryUpdate(
+                status=Status.FIRST,
+                reason='first scan: origin of odom',
+                pose=self._pose0.copy(),
+                increment=np.eye(4),
+                covariance=np.eye(6) * _ORIGIN_VARIANCE,
+                twist=np.zeros(6),
+                stamp_ns=stamp_ns,
+                frame_id=frame_id,
+            )
+        if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:
+            kind = 'duplicate' if stamp_ns == self._last_stamp_ns else 'non-monotonic'
+            reason = f'{kind} stamp {stamp_ns} ns (last {self._last_stamp_ns} ns)'
+            return self._reject(reason, xyz, stamp_ns, frame_id, registration_failed=False)
+        if frame_id != ref.frame_id:
+            reason = f'frame_id changed from {ref.frame_id!r} to {frame_id!r}'
+            self._last_stamp_ns = stamp_ns
+            return self._reject(reason, xyz, stamp_ns, frame_id, registration_failed=False)
+        self._last_stamp_ns = stamp_ns
+        try:
+            # the constant-velocity prediction is one more hypothesis for the registrar
+            guess = self.predict(stamp_ns) if np.any(self._twist) else None
+            result = self._registrar.register(xyz, ref.points, initial_guess=guess)
+        except (RelatoError, np.linalg.LinAlgError, ValueError, RuntimeError) as err:
+            reason = f'registration raised {type(err).__name__}: {err}'
+            return self._reject(reason, xyz, stamp_ns, frame_id, registration_failed=True)
+        if not bool(getattr(result, 'success', False)):
+            reason = f'registration not trusted: {getattr(result, "message", "failed")}'
+            return self._reject(reason, xyz, stamp_ns, frame_id, True, result=result)
+        increment = np.asarray(result.transform, dtype=np.float64)
+        if not _valid_transform(increment):
+            reason = 'registrar returned an invalid transform'
+            return self._reject(reason, xyz, stamp_ns, frame_id, True, result=result)
+        return self._accept(xyz, stamp_ns, frame_id, increment, result)
+
+    # -- internals --------------------------------------------------------------------------
+
+    def _usable_points(self, points: Any) -> np.ndarray:
+        try:
+            arr = np.asarray(points)
+        except (TypeError, ValueError) as err:
+            raise DataError(f'points are not an array: {err}') from err
+        if arr.ndim != 2 or arr.shape[1] < 3:
+            raise DataError(f'points must be (N, 3+), got shape {arr.shape}')
+        if arr.dtype.kind not in 'fiu':
+            raise DataError(f'points must be numeric, got dtype {arr.dtype}')
+        xyz = arr[:, :3]
+        finite = np.isfinite(xyz).all(axis=1)
+        if not finite.all():
+            xyz = xyz[finite]
+        n = xyz.shape[0]
+        if n == 0:
+            raise DataError('empty scan (no finite points)')
+        if n < self._min_points:
+            raise DataError(f'too few points: {n} finite, need {self._min_points}')
+        return xyz
+
+    def _skip(self, reason: str, stamp_ns: int, frame_id: str) -> OdometryUpdate:
+        return OdometryUpdate(
+            status=Status.SKIPPED,
+            reason=reason,
+            pose=self.pose,
+            increment=np.eye(4),
+            covariance=np.eye(6) * _ORIGIN_VARIANCE,
+            twist=self._twist.copy(),
+            stamp_ns=stamp_ns,
+            frame_id=frame_id,
+            prev_stamp_ns=self._reference.stamp_ns if self._reference else None,
+            prev_frame_id=self._reference.frame_id if self._reference else None,
+            consecutive_failures=self._failures,
+        )
+
+    def _accept(
+        self, xyz: np.ndarray, stamp_ns: int, frame_id: str, increment: np.ndarray, result: Any
+    ) -> OdometryUpdate:
+        ref = self._reference
+        assert ref is not None
+        dt = (stamp_ns - ref.stamp_ns) * _NS
+        pose = ref.pose @ increment
+        covariance = _clean_covariance(getattr(result, 'covariance', None))
+        self._twist = se3_log(increment) / dt
+        self._reference = _Reference(xyz, stamp_ns, frame_id, pose, covariance)
+        self._failures = 0
+        return OdometryUpdate(
+            status=Status.OK,
+            reason='ok',
+            pose=pose.copy(),
+            increment=increment.copy(),
+            covariance=covariance,
+            twist=self._twist.copy(),
+            stamp_ns=stamp_ns,
+            frame_id=frame_id,
+            prev_stamp_ns=ref.stamp_ns,
+            prev_frame_id=ref.frame_id,
+            result=result,
+            dt=dt,
+        )
+
+    def _reject(
+        self,
+        reason: str,
+        xyz: np.ndarray,
+        stamp_ns: int,
+        frame_id: str,
+        registration_failed: bool,
+        result: Any = None,
+    ) -> OdometryUpdate:
+        ref = self._reference
+        assert ref is not None
+        self._failures += 1
+        failures = self._failures
+        dt = (stamp_ns - ref.stamp_ns) * _NS
+        predicted = self.predict(stamp_ns)
+        held_pose = ref.pose @ predicted
+        inflated = ref.covariance * self._cfg.failure_covariance_scale
+        replaced = failures >= self._cfg.max_consecutive_failures
+        if replaced:
+            # Re-anchor on the current scan at its predicted pose; the time base restarts too.
+            self._reference = _Reference(xyz, stamp_ns, frame_id, held_pose, inflated)
+            self._last_stamp_ns = stamp_ns
+            self._failures = 0
+            reason = (
+                f'{reason}; {failures} consecutive failures: reference replaced by this scan '
+                '(pose held at the constant-velocity prediction)'
+            )
+        if registration_failed and self._cfg.on_failure == 'constant_velocity':
+            return OdometryUpdate(
+                status=Status.HELD,
+                reason=reason,
+                pose=held_pose,
+                increment=predicted,
+                covariance=inflated,
+                twist=self._twist.copy(),
+                stamp_ns=stamp_ns,
+                frame_id=frame_id,
+                prev_stamp_ns=ref.stamp_ns,
+                prev_frame_id=ref.frame_id,
+                result=result,
+                consecutive_failures=failures,
+                reference_replaced=replaced,
+                dt=dt,
+            )
+        return OdometryUpdate(
+            status=Status.FAILED if registration_failed else Status.SKIPPED,
+            reason=reason,
+            pose=ref.pose.copy(),
+            increment=np.eye(4),
+            covariance=inflated,
+            twist=self._twist.copy(),
+            stamp_ns=stamp_ns,
+            frame_id=frame_id,
+            prev_stamp_ns=ref.stamp_ns,
+            prev_frame_id=ref.frame_id,
+            result=result,
+            consecutive_failures=failures,
+            reference_replaced=replaced,
+            dt=dt,
+        )

@@ -1,0 +1,219 @@
+"""ROS parameters derived from the core's typed config (``section.field``), validated on set.
+
+There is no list of parameters here: every field of :class:`relato_core.config.RelatoConfig`
+becomes one parameter named ``section.field`` (``node.odom_frame``, ``pipeline.min_fitness``,
+``model.variant``), its default is the dataclass default, its description is the comment next to
+the field in ``relato_core/config.py``. A params file uses the same names, nested::
+
+    registration_node:
+      ros__parameters:
+        node: {odom_frame: odom, base_frame: base_link}
+        pipeline: {coarse: fpfh}
+
+Values are checked by ``RelatoConfig.from_dict`` (types, ranges, cross-field rules), the same
+check the CLI's YAML files get, so integers are accepted for float fields (``max_scan_age: 1``)
+and anything else is rejected with the config's own message.
+
+``python -m relato_ros.parameters`` prints the parameter table (Markdown) for the README.
+"""
+
+from __future__ import annotations
+
+import array
+import inspect
+import re
+from dataclasses import fields
+from functools import lru_cache
+from typing import Any, get_type_hints
+
+from relato_core.config import RelatoConfig, flatten
+from relato_core.errors import ConfigError
+
+__all__ = [
+    'SECTIONS',
+    'parameter_specs',
+    'ParameterSpec',
+    'declare_config_parameters',
+    'config_from_flat',
+    'apply_changes',
+    'changed_sections',
+    'parameter_table',
+]
+
+SECTIONS: tuple[str, ...] = tuple(f.name for f in fields(RelatoConfig))
+
+_FIELD_LINE = re.compile(r'^    (\w+)\s*:\s*[^=]+=.*?(?:#\s*(.*))?$')
+_COMMENT_LINE = re.compile(r'^    #\s*(.*)$')
+
+
+class ParameterSpec:
+    """One ROS parameter: name, default, the type's name and a description.
+
+    Attributes:
+        name: ``section.field``.
+        default: the config default (plain Python value).
+        type_name: ``bool``, ``int``, ``float``, ``str``, ``list[float]``, ...
+        description: from the comment next to the field in ``relato_core/config.py``.
+    """
+
+    __slots__ = ('name', 'default', 'type_name', 'description')
+
+    def __init__(self, name: str, default: Any, type_name: str, description: str) -> None:
+        self.name = name
+        self.default = default
+        self.type_name = type_name
+        self.description = description
+
+    def __repr__(self) -> str:
+        return f'ParameterSpec({self.name!r}, {self.default!r}, {self.type_name!r})'
+
+
+def _field_comments(cls: type) -> dict[str, str]:
+    """``field -> comment`` read from the dataclass source (trailing or preceding comments)."""
+    try:
+        source = inspect.getsource(cls)
+    except (OSError, TypeError):
+        return {}
+    comments: dict[str, str] = {}
+    pending: list[str] = []
+    for line in source.splitlines():
+        comment = _COMMENT_LINE.match(line)
+        if comment:
+            pending.append(comment.group(1).strip())
+            continue
+        match = _FIELD_LINE.match(line)
+        if match:
+            parts = pending + ([match.group(2).strip()] if match.group(2) else [])
+            comments[match.group(1)] = '; '.join(p for p in parts if p)
+        pending = []
+    return comments
+
+
+def _type_name(hint: Any) -> str:
+    return getattr(hint, '__name__', None) if not getattr(hint, '__args__', None) else str(hint)
+
+
+@lru_cache(maxsize=1)
+def parameter_specs() -> tuple[ParameterSpec, ...]:
+    """Every parameter the node declares, in config order."""
+    defaults = flatten(RelatoConfig())
+    specs = []
+    section_types = get_type_hints(RelatoConfig)
+    for section in SECTIONS:
+        cls = section_types[section]
+        hints = get_type_hints(cls)
+        comments = _field_comments(cls)
+        for f in fields(cls):
+            name = f'{section}.{f.name}'
+            type_name = _type_name(hints[f.name]).replace('typing.', '')
+            specs.append(ParameterSpec(name, defaults[name], type_name, comments.get(f.name, '')))
+    return tuple(specs)
+
+
+def _plain(value: Any) -> Any:
+    """A parameter value as plain Python (rclpy gives ``array.array`` for numeric arrays)."""
+    if isinstance(value, (array.array, tuple)):
+        return list(value)
+    if hasattr(value, 'tolist'):  # numpy arrays
+        return value.tolist()
+    return value
+
+
+def config_from_flat(values: dict[str, Any]) -> RelatoConfig:
+    """Builds a validated config from ``{'section.field': value}`` (unknown names are errors).
+
+    Raises:
+        ConfigError: an unknown name, a wrong type or a value out of range.
+    """
+    nested: dict[str, dict[str, Any]] = {}
+    for name, value in values.items():
+        section, dot, key = name.partition('.')
+        if not dot or section not in SECTIONS:
+            raise ConfigError(f'unknown parameter {name!r}')
+        nested.setdefault(section, {})[key] = _plain(value)
+    return RelatoConfig.from_dict(nested)
+
+
+def apply_changes(current: RelatoConfig, changes: dict[str, Any]) -> RelatoConfig:
+    """The config with some parameters changed, validated as a whole.
+
+    Args:
+        current: the config in force.
+        changes: ``{'section.field': new value}``; names outside the config's sections (e.g.
+            ``use_sim_time``) are ignored.
+
+    Raises:
+        ConfigError: the changed config is invalid (the message says why).
+    """
+    values = flatten(current)
+    for name, value in changes.items():
+        if name.partition('.')[0] not in SECTIONS:
+            continue
+        if name not in values:
+            raise ConfigError(f'unknown parameter {name!r}')
+        if value is None:
+            raise ConfigError(f'parameter {name!r} cannot be unset')
+        values[name] = value
+    return config_from_flat(values)
+
+
+def changed_sections(old: RelatoConfig, new: RelatoConfig) -> set[str]:
+    """Names of the sections whose values differ."""
+    a, b = old.to_dict(), new.to_dict()
+    return {s for s in SECTIONS if a[s] != b[s]}
+
+
+def declare_config_parameters(node: Any) -> RelatoConfig:
+    """Declares every config field on ``node`` and reads the values back as a config.
+
+    Overrides from ``--ros-args --params-file`` / ``-p`` take precedence over the defaults.
+    Parameters are dynamically typed in ROS and type-checked by the config, so an integer in
+    a YAML file is accepted for a float field.
+
+    Args:
+        node: an ``rclpy.node.Node``.
+
+    Returns:
+        The validated config.
+
+    Raises:
+        ConfigError: an override is invalid (wrong type, out of range, inconsistent).
+    """
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    declared = []
+    for spec in parameter_specs():
+        text = f'({spec.type_name}) {spec.description}'.strip()
+        descriptor = ParameterDescriptor(
+            name=spec.name,
+            description=text,
+            additional_constraints=f'type {spec.type_name}; validated by relato_core.config',
+            dynamic_typing=True,
+        )
+        declared.append((spec.name, spec.default, descriptor))
+    params = node.declare_parameters('', declared)
+    return config_from_flat({p.name: p.value for p in params})
+
+
+def _markdown_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, str):
+        return f"'{value}'"
+    return str(value)
+
+
+def parameter_table() -> str:
+    """The Markdown table of every parameter (name, type, default, description)."""
+    lines = ['| parameter | type | default | description |', '|---|---|---|---|']
+    for spec in parameter_specs():
+        description = spec.description.replace('|', '\\|')
+        lines.append(
+            f'| `{spec.name}` | {spec.type_name} | `{_markdown_value(spec.default)}` | '
+            f'{description} |'
+        )
+    return '\n'.join(lines)
+
+
+if __name__ == '__main__':
+    print(parameter_table())
