@@ -199,7 +199,7 @@ def _header(msg: Any) -> tuple[str, int]:
         header = msg.header
         frame_id = header.frame_id
         stamp_ns = stamp_to_ns(header.stamp)
-    except (AttributeError, TypeError, ValueError) as err:
+    except (AttributeError, TypeError, ValueError, OverflowError) as err:
         raise CloudFormatError(f'PointCloud2 header is malformed: {err}') from err
     if not isinstance(frame_id, str):
         raise CloudFormatError(f'header.frame_id must be a string, got {frame_id!r}')
@@ -272,10 +272,14 @@ def cloud_to_numpy(msg: Any, *, drop_invalid: bool = True, max_points: int = 5_0
     else:
         points = np.zeros(0, dtype=dtype)
     xyz = np.empty((num_raw, 3), dtype=np.float64)
-    xyz[:, 0] = points['x']
-    xyz[:, 1] = points['y']
-    xyz[:, 2] = points['z']
-    intensity = points[intensity_name].astype(np.float32) if intensity_name else None
+    intensity = None
+    # Signalling NaNs raise 'invalid' in casts; float64 beyond float32 raises 'over' (-> inf).
+    with np.errstate(over='ignore', invalid='ignore'):
+        xyz[:, 0] = points['x']
+        xyz[:, 1] = points['y']
+        xyz[:, 2] = points['z']
+        if intensity_name:
+            intensity = points[intensity_name].astype(np.float32)
     num_dropped = 0
     if drop_invalid and num_raw:
         with np.errstate(invalid='ignore'):
@@ -345,13 +349,15 @@ def numpy_to_cloud(
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise CloudFormatError(f'xyz must be (N, 3), got shape {xyz.shape}')
     num = xyz.shape[0]
-    packed = np.zeros((num, 4), dtype='<f4')
-    packed[:, :3] = xyz
     if intensity is not None:
         intensity = np.asarray(intensity)
         if intensity.shape != (num,):
             raise CloudFormatError(f'intensity must be ({num},), got shape {intensity.shape}')
-        packed[:, 3] = intensity
+    packed = np.zeros((num, 4), dtype='<f4')
+    with np.errstate(over='ignore', invalid='ignore'):  # beyond float32 -> inf, not dense
+        packed[:, :3] = xyz
+        if intensity is not None:
+            packed[:, 3] = intensity
     cloud_type, field_type, header_type, time_type, is_rosbags = _message_classes(msg_type)
     names = ('x', 'y', 'z', 'intensity') if intensity is not None else ('x', 'y', 'z')
     fields = [
