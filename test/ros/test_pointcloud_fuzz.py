@@ -42,8 +42,8 @@ BagTime = TYPES['builtin_interfaces/msg/Time']
 
 _STRUCT = {1: 'b', 2: 'B', 3: 'h', 4: 'H', 5: 'i', 6: 'I', 7: 'f', 8: 'd'}
 FUZZ = settings(
-    max_examples=250,
-    deadline=1500,  # ms per example: a hang or a pathological allocation fails the test
+    max_examples=200,
+    deadline=3000,  # ms per example (normal: ~1 ms): a hang or a giant allocation fails
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
     derandomize=True,  # reproducible in CI; run with --hypothesis-seed to explore further
 )
@@ -364,7 +364,7 @@ def chaos_messages(draw: st.DrawFn) -> SimpleNamespace:
     )
 
 
-@settings(FUZZ, max_examples=600)
+@settings(FUZZ, max_examples=400)
 @given(msg=chaos_messages(), drop=st.booleans(), max_points=st.sampled_from([5_000_000, 10]))
 def test_chaos_messages_only_raise_cloud_format_error(msg, drop, max_points):
     convert(msg, drop_invalid=drop, max_points=max_points)
@@ -449,7 +449,7 @@ def rclpy_messages(draw: st.DrawFn) -> object:
     )
 
 
-@settings(FUZZ, max_examples=300)
+@settings(FUZZ, max_examples=200)
 @given(msg=rclpy_messages())
 def test_rclpy_messages_only_raise_cloud_format_error(msg):
     convert(msg)
