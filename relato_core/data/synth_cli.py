@@ -1,0 +1,67 @@
+"""``relato synth OUT --frames N --seed S``: write a simulated KITTI odometry sequence.
+
+Example:
+    relato synth /tmp/sim --frames 100 --seed 3 --trajectory drive --hz 10
+    relato synth /tmp/sim --frames 50 --trajectory ../shared/data/kitti_odometry_00/poses/00.txt
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from relato_core.errors import DataError
+
+__all__ = ['configure', 'run']
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the ``relato synth`` arguments to ``parser``."""
+    parser.add_argument('out', type=Path, help='dataset root; writes OUT/sequences/NN/...')
+    parser.add_argument('--frames', type=int, default=100, help='number of scans')
+    parser.add_argument('--seed', type=int, default=0, help='scene, trajectory and noise seed')
+    parser.add_argument(
+        '--trajectory',
+        default='drive',
+        help="'straight', 'turns', 'spin', 'drive' or a KITTI pose file (poses/NN.txt)",
+    )
+    parser.add_argument('--hz', type=float, default=10.0, help='scan rate (scans per second)')
+    parser.add_argument(
+        '--yaw-per-scan', type=float, default=0.0, help='extra sensor yaw per scan (deg)'
+    )
+    parser.add_argument('--speed', type=float, default=8.0, help='m/s of generated trajectories')
+    parser.add_argument('--sequence', default='00', help='sequence folder name')
+    parser.add_argument(
+        '--azimuth-steps',
+        type=int,
+        default=None,
+        help='firings per beam and revolution (default: KITTI-like 2083, 0.17 deg)',
+    )
+    parser.add_argument('--quiet', action='store_true', help='no progress bar')
+
+
+def run(args: argparse.Namespace) -> int:
+    """Simulate and write the sequence; prints where it went and the scan rate."""
+    from relato_core.data.synth import HDL64E, TRAJECTORIES, simulate_sequence
+
+    trajectory = args.trajectory
+    if trajectory not in TRAJECTORIES and not Path(trajectory).is_file():
+        raise DataError(f'--trajectory: {trajectory!r} is neither {TRAJECTORIES} nor a file')
+    sensor = HDL64E() if args.azimuth_steps is None else HDL64E(azimuth_steps=args.azimuth_steps)
+    start = time.perf_counter()
+    seq_dir = simulate_sequence(
+        args.out,
+        frames=args.frames,
+        seed=args.seed,
+        trajectory=trajectory,
+        hz=args.hz,
+        yaw_per_scan=args.yaw_per_scan,
+        sequence=args.sequence,
+        speed=args.speed,
+        progress=not args.quiet,
+        sensor=sensor,
+    )
+    elapsed = time.perf_counter() - start
+    print(f'wrote {args.frames} scans to {seq_dir} in {elapsed:.1f} s (scene build included)')
+    return 0

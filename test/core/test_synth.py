@@ -1,0 +1,192 @@
+"""The HDL-64E simulator: sensor pattern, determinism, pose/scan agreement, KITTI layout, CLI."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from relato_core.cli import main as relato_main
+from relato_core.data.kitti import KittiSequence
+from relato_core.data.synth import (
+    HDL64E,
+    SceneSimulator,
+    make_trajectory,
+    simulate_sequence,
+)
+from relato_core.errors import DataError
+
+
+def _errors(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    dR = T_a[:3, :3].T @ T_b[:3, :3]
+    angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+    return float(angle), float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
+
+
+@pytest.fixture(scope='module')
+def sim() -> SceneSimulator:
+    return SceneSimulator(seed=7, trajectory='drive', frames=30, speed=8.0)
+
+
+@pytest.fixture(scope='module')
+def sequence(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp('synth')
+    return simulate_sequence(out, frames=3, seed=11, trajectory='straight', progress=False)
+
+
+class TestSensor:
+    def test_point_count_and_beam_pattern(self, sim: SceneSimulator) -> None:
+        scan = sim.scan(5)
+        assert scan.dtype == np.float32 and scan.shape[1] == 4
+        assert 100_000 <= len(scan) <= 135_000
+        r = np.linalg.norm(scan[:, :3], axis=1)
+        assert r.min() >= sim.sensor.min_range - 0.1 and r.max() <= sim.sensor.max_range + 0.1
+        elevation = np.degrees(np.arcsin(scan[:, 2] / r))
+        rings = np.unique(np.round(elevation, 2))
+        assert len(rings) == 64
+        assert rings.max() == pytest.approx(2.0, abs=0.02)
+        assert rings.min() == pytest.approx(-24.9, abs=0.02)
+        spacing = -np.diff(np.sort(rings)[::-1])
+        assert spacing[:30].mean() < spacing[34:].mean()  # denser upper block, like KITTI
+        assert 0.0 <= scan[:, 3].min() and scan[:, 3].max() <= 1.0
+        assert 0.1 < np.median(scan[:, 3]) < 0.5
+        # ground 1.73 m below the sensor
+        assert np.median(scan[r < 12, 2]) == pytest.approx(-1.73, abs=0.25)
+
+    def test_sensor_validation(self) -> None:
+        with pytest.raises(DataError, match='dropout'):
+            HDL64E(dropout=1.5)
+        assert HDL64E(azimuth_steps=4000).num_rays == 256_000
+
+
+class TestTrajectories:
+    def test_generated(self) -> None:
+        poses, _ = make_trajectory('straight', 11, hz=10, speed=8.0, seed=1)
+        step = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+        np.testing.assert_allclose(step, 0.8, atol=0.01)
+        poses, _ = make_trajectory('straight', 11, hz=2, speed=8.0, seed=1)
+        assert np.linalg.norm(poses[1, :3, 3] - poses[0, :3, 3]) == pytest.approx(4.0, abs=0.05)
+        spin, vehicle = make_trajectory('spin', 5, hz=10, seed=1, yaw_per_scan=10.0)
+        T = np.linalg.inv(spin[0]) @ spin[1]
+        assert np.linalg.norm(T[:3, 3]) < 1e-9
+        yaw = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
+        assert yaw == pytest.approx(3.6 + 10.0, abs=1e-2)  # terrain pitch
+        assert np.allclose(vehicle[:, :3, 3], spin[:, :3, 3])
+        for kind in ('turns', 'drive'):
+            poses, _ = make_trajectory(kind, 50, seed=3)
+            np.testing.assert_allclose(
+                poses[:, :3, :3] @ poses[:, :3, :3].transpose(0, 2, 1),
+                np.tile(np.eye(3), (50, 1, 1)),
+                atol=1e-9,
+            )
+        with pytest.raises(DataError, match='unknown trajectory'):
+            make_trajectory('zigzag', 5)
+
+    def test_replayed_kitti_poses(self, kitti00: Path, kitti00_seq: Path) -> None:
+        poses, _ = make_trajectory(str(kitti00 / 'poses' / '00.txt'), 16, hz=10)
+        real = KittiSequence(kitti00_seq)
+        for i, j in ((0, 1), (10, 15)):
+            T = np.linalg.inv(poses[i]) @ poses[j]
+            np.testing.assert_allclose(T, real.relative(i, j), atol=1e-9)
+        slow, _ = make_trajectory(str(kitti00 / 'poses' / '00.txt'), 3, hz=2)
+        np.testing.assert_allclose(slow[1], poses[5], atol=1e-6)
+        with pytest.raises(DataError, match='requested'):
+            make_trajectory(str(kitti00 / 'poses' / '00.txt'), 10, hz=0.001)
+
+
+class TestSequence:
+    def test_loader_reads_it_unchanged(self, sequence: Path) -> None:
+        seq = KittiSequence(sequence)
+        assert seq.frames == [0, 1, 2]
+        assert seq.has_poses and seq.times.shape == (3,)
+        np.testing.assert_allclose(seq.times, [0.0, 0.1, 0.2])
+        assert not np.allclose(seq.Tr, np.eye(4))
+        np.testing.assert_allclose(seq.pose_velo(0), np.eye(4), atol=1e-9)
+        sim = SceneSimulator(seed=11, trajectory='straight', frames=3)
+        np.testing.assert_array_equal(seq.scan(2), sim.scan(2))
+        re_deg, te = _errors(seq.relative(0, 2), sim.relative(0, 2))
+        assert te < 1e-6 and re_deg < 1e-5
+        assert seq.relative(0, 2)[0, 3] == pytest.approx(1.6, abs=0.01)
+
+    def test_same_seed_same_bytes(self, sequence: Path, tmp_path: Path) -> None:
+        again = simulate_sequence(
+            tmp_path / 'a', 3, seed=11, trajectory='straight', progress=False
+        )
+        other = simulate_sequence(
+            tmp_path / 'b', 1, seed=12, trajectory='straight', progress=False
+        )
+        for name in ('velodyne/000000.bin', 'velodyne/000002.bin', 'poses.txt', 'calib.txt'):
+            assert (again / name).read_bytes() == (sequence / name).read_bytes()
+        assert (other / 'velodyne/000000.bin').read_bytes() != (
+            sequence / 'velodyne/000000.bin'
+        ).read_bytes()
+
+    def test_icp_recovers_written_motion(self, sim: SceneSimulator) -> None:
+        import open3d as o3d
+
+        i, j = 10, 11
+        T_true = sim.relative(i, j)
+        assert np.linalg.norm(T_true[:3, 3]) > 0.3
+
+        def cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[:, :3]))
+            pcd = pcd.voxel_down_sample(0.1)
+            pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.5, max_nn=20))
+            return pcd
+
+        target, source = cloud(sim.scan(i)), cloud(sim.scan(j))
+        T = np.eye(4)
+        for dist in (1.0, 0.4, 0.15):
+            T = o3d.pipelines.registration.registration_icp(
+                source,
+                target,
+                dist,
+                T,
+                o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+                o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=50),
+            ).transformation
+        re_deg, te = _errors(T, T_true)
+        assert te < 0.05 and re_deg < 0.2, (te, re_deg)
+
+    def test_random_pairs(self, sim: SceneSimulator) -> None:
+        rng = np.random.default_rng(0)
+        scan_i, scan_j, T = next(sim.random_pairs(rng, max_gap=5, max_yaw_deg=90.0))
+        assert scan_i.shape[1] == scan_j.shape[1] == 4 and T.shape == (4, 4)
+        assert len(scan_i) > 50_000 and len(scan_j) > 50_000
+
+
+class TestCli:
+    def test_cli_end_to_end(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        code = relato_main(
+            [
+                'synth',
+                str(tmp_path),
+                '--frames',
+                '2',
+                '--seed',
+                '3',
+                '--trajectory',
+                'spin',
+                '--hz',
+                '5',
+                '--yaw-per-scan',
+                '20',
+                '--sequence',
+                '07',
+                '--azimuth-steps',
+                '500',
+                '--quiet',
+            ]
+        )
+        assert code == 0
+        assert 'wrote 2 scans' in capsys.readouterr().out
+        seq = KittiSequence(tmp_path / 'sequences' / '07')
+        assert seq.frames == [0, 1]
+        T = seq.relative(0, 1)
+        assert np.degrees(np.arctan2(T[1, 0], T[0, 0])) == pytest.approx(36.0 / 5 + 20.0, abs=1e-2)
+        assert 20_000 < len(seq.scan(1)) < 35_000
+
+    def test_cli_rejects_bad_trajectory(self, tmp_path: Path) -> None:
+        with pytest.raises(DataError, match='neither'):
+            relato_main(['synth', str(tmp_path), '--trajectory', 'nope.txt'])
