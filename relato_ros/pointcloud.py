@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import array
 import dataclasses
+import itertools
 import operator
 import sys
 from dataclasses import dataclass
@@ -27,6 +28,7 @@ from relato_core.errors import DataError
 __all__ = [
     'DATATYPES',
     'INTENSITY_NAMES',
+    'MAX_FIELDS',
     'MAX_POINT_STEP',
     'Cloud',
     'CloudFormatError',
@@ -52,6 +54,7 @@ _NAMES = {1: 'INT8', 2: 'UINT8', 3: 'INT16', 4: 'UINT16', 5: 'INT32', 6: 'UINT32
 # Names drivers give the return strength, in order of preference.
 INTENSITY_NAMES = ('intensity', 'i', 'reflectance')
 MAX_POINT_STEP = 1 << 20  # bytes; anything larger is a corrupt header, not a point layout
+MAX_FIELDS = 1024  # likewise for the number of declared fields
 _NS = 1_000_000_000
 
 
@@ -108,8 +111,6 @@ def _int_attr(obj: Any, name: str) -> int:
         value = getattr(obj, name)
     except AttributeError as err:
         raise CloudFormatError(f'PointCloud2 has no {name!r}') from err
-    if isinstance(value, bool):
-        return int(value)
     try:
         return operator.index(value)
     except TypeError as err:
@@ -150,11 +151,13 @@ def _byte_buffer(data: Any) -> np.ndarray:
 def _read_fields(msg: Any, point_step: int) -> dict[str, tuple[int, int]]:
     """Validates every declared field; returns ``name -> (offset, datatype)`` of the first ones."""
     try:
-        fields = list(msg.fields)
+        fields = list(itertools.islice(msg.fields, MAX_FIELDS + 1))
     except AttributeError as err:
         raise CloudFormatError('PointCloud2 has no fields') from err
     except TypeError as err:
         raise CloudFormatError('PointCloud2.fields is not a sequence') from err
+    if len(fields) > MAX_FIELDS:
+        raise CloudFormatError(f'PointCloud2 declares more than {MAX_FIELDS} fields')
     found: dict[str, tuple[int, int]] = {}
     wanted = {'x', 'y', 'z', *INTENSITY_NAMES}
     for index, field in enumerate(fields):

@@ -489,6 +489,15 @@ class TestRejections:
         with pytest.raises(CloudFormatError, match='data of type str is not a byte buffer'):
             cloud_to_numpy(msg)
 
+    def test_too_many_fields(self):
+        msg = build('rosbags', xyzi_columns(self.xyz(), None), 12)
+        pad = TYPES['sensor_msgs/msg/PointField'](name='pad', offset=0, datatype=U8, count=1)
+        msg.fields = list(msg.fields) + [pad] * 1021
+        assert len(cloud_to_numpy(msg)) == 8  # 1024 fields: still fine
+        msg.fields = list(msg.fields) + [pad]
+        with pytest.raises(CloudFormatError, match='more than 1024 fields'):
+            cloud_to_numpy(msg)
+
     def test_not_a_cloud(self):
         with pytest.raises(CloudFormatError, match='header is malformed'):
             cloud_to_numpy(object())
