@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import array
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from relato_ros.pointcloud import (
     stamp_to_ns,
 )
 
+ROOT = Path(__file__).resolve().parents[2]
 TYPES = get_typestore(Stores.ROS2_JAZZY).types
 F32, F64, U8, U16, I8, I16, I32, U32 = 7, 8, 2, 4, 1, 3, 5, 6
 _KINDS = {1: 'i1', 2: 'u1', 3: 'i2', 4: 'u2', 5: 'i4', 6: 'u4', 7: 'f4', 8: 'f8'}
@@ -571,3 +573,16 @@ def test_rclpy_cdr_read_by_rosbags(points):
     again = cloud_to_numpy(back)
     np.testing.assert_array_equal(again.xyz, via_bag.xyz)
     assert (again.frame_id, again.stamp_ns) == ('b', 7)
+
+
+def test_import_is_ros_free():
+    """The bag tools import this module without ROS: no rclpy/sensor_msgs at import time."""
+    import subprocess
+    import sys
+
+    code = (
+        'import sys, relato_ros.pointcloud; '
+        "bad = [m for m in ('rclpy', 'sensor_msgs', 'std_msgs') if m in sys.modules]; "
+        'assert not bad, bad'
+    )
+    subprocess.run([sys.executable, '-c', code], check=True, cwd=ROOT)
