@@ -343,7 +343,8 @@ def score_trajectory(
         name: label (``'relato'``, ``'kiss-icp'``).
         estimate: estimated poses (stamped like the ground-truth scans).
         gt: ground-truth poses of every scan.
-        relative: the relative transforms as published (optional).
+        relative: the relative transforms as published, ``T_prev_cur`` in the sensor frame
+            (optional).
         latencies_ms: per-scan latencies (optional).
         extrinsic: ``(4, 4)`` ``T_base_sensor`` when the estimate is of the base frame.
         extra: anything to carry into the JSON (timeouts, node parameters).
@@ -353,9 +354,7 @@ def score_trajectory(
     """
     if len(gt) < 2:
         raise DataError(f'ground truth has {len(gt)} poses; need at least 2 scans')
-    estimate = _sensor_frame(estimate, extrinsic)
-    if relative is not None:
-        relative = _sensor_frame(relative, extrinsic)
+    estimate = _sensor_frame(estimate, extrinsic)  # relative transforms are sensor-frame
     rows = relative_errors(estimate, gt, relative)
     done = [r for r in rows if r['status'] != 'missing']
     re = np.array([r['re_deg'] for r in done]) if done else np.array([math.nan])
@@ -435,7 +434,7 @@ def format_table(scores: list[Score]) -> str:
             lambda s: f'{_fmt(s.latency_median_ms, 0)} / {_fmt(s.latency_p95_ms, 0)}',
         ),
     ]
-    extras = sorted({k for s in scores for k in s.extra if not isinstance(s.extra[k], dict)})
+    extras = sorted({k for s in scores for k, v in s.extra.items() if isinstance(v, (int, float))})
     for key in extras:
         rows.append((key, lambda s, key=key: _fmt(s.extra.get(key))))
     header = ['metric'] + [s.name for s in scores]

@@ -1,0 +1,613 @@
+"""``relato replay BAG``: a bag through the live registration node over DDS, recorded and scored.
+
+What it does, in order:
+
+1. Starts ``registration_node`` as a user would: the executable of the colcon install
+   (``<prefix of relato_ros>/lib/relato_ros/registration_node``, found through the ament
+   index), in its own process, with ``-p node.reliable_qos:=true``, the node's ``points``
+   remapped to the bag's cloud topic, ``-p node.diagnostics_period:=0.2`` (its counters say
+   when a scan was consumed without odometry) and every ``--param k:=v`` given. Its log goes
+   to ``OUT/node.log``.
+2. Waits until the node is up (its ``/diagnostics`` arrive and it subscribed to the clouds).
+3. Publishes the bag's PointCloud2 messages (the serialized bytes as recorded) over DDS:
+   ``--rate recorded`` at the stamps' pace (``--speed`` times), never waiting: the node drops
+   what it cannot keep up with and the drops are reported; ``--rate fast``: the next scan
+   goes out once the node answered the previous one (its odometry arrived, or its diagnostics
+   counted the scan as skipped / failed / dropped), or after ``--timeout`` seconds, which is
+   counted and reported. Nothing is dropped silently.
+4. Records what the node publishes (``/odom``, ``/relative_transform``, ``/diagnostics``)
+   into ``OUT/bag`` (rosbags, sqlite3), with copies of the input's ``/ground_truth`` and
+   ``/tf_static`` and, with ``--compare-kiss``, KISS-ICP's odometry on ``/kiss_icp/odom``,
+   so that ``relato score OUT/bag`` re-scores it alone.
+5. Scores (``relato_core.engine.scoring``): prints a table, writes ``OUT/score.json`` and the
+   top view ``OUT/trajectory.png``.
+
+The latency reported is publish -> odometry arrival in this process (DDS transport of the
+cloud, conversion, registration, publication). KISS-ICP runs in this process on the same
+scans read from the bag (``deskew`` off, no per-point timestamps); its "latency" is its
+compute time per scan.
+
+Example:
+    relato replay /tmp/seq00_bag --rate fast --out /tmp/seq00_run --compare-kiss
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from relato_core.errors import DataError, RelatoError
+
+__all__ = [
+    'DONE_COUNTERS',
+    'ReplayResult',
+    'configure',
+    'find_node_executable',
+    'replay',
+    'run',
+    'run_kiss_icp',
+]
+
+NODE_PACKAGE = 'relato_ros'
+NODE_EXECUTABLE = 'registration_node'
+# /diagnostics counters of the node whose sum is the number of scans it has finished with
+DONE_COUNTERS = ('processed', 'skipped', 'failed', 'dropped_busy', 'dropped_stale')
+RECORDED_TOPICS = {
+    '/odom': 'nav_msgs/msg/Odometry',
+    '/relative_transform': 'geometry_msgs/msg/TransformStamped',
+    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+}
+COPIED_TOPICS = ('/ground_truth', '/tf_static')
+_NS = 1_000_000_000
+
+
+class ReplayError(RelatoError):
+    """The node could not be started, or died, or the bag cannot be replayed."""
+
+
+@dataclass
+class ReplayResult:
+    """What a replay did (everything but the scores)."""
+
+    out_dir: Path
+    out_bag: Path
+    published: int = 0
+    odometry: int = 0
+    relative: int = 0
+    timeouts: int = 0
+    node_no_output: int = 0  # consumed by the node without odometry (its counters say so)
+    node_counters: dict[str, int] = field(default_factory=dict)
+    latencies_ms: list[float] = field(default_factory=list)
+    wall_s: float = 0.0
+    node_command: list[str] = field(default_factory=list)
+    rate: str = 'fast'
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            'published': self.published,
+            'odometry_received': self.odometry,
+            'relative_received': self.relative,
+            'timeouts': self.timeouts,
+            'node_no_output': self.node_no_output,
+            'node_counters': self.node_counters,
+            'wall_s': round(self.wall_s, 2),
+            'rate': self.rate,
+            'node_command': ' '.join(self.node_command),
+        }
+
+
+def find_node_executable() -> Path:
+    """``lib/relato_ros/registration_node`` of the installed package (the ament index).
+
+    Raises:
+        ReplayError: the package is not installed (run tools/setup.sh, source tools/env.sh).
+    """
+    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+
+    try:
+        prefix = Path(get_package_prefix(NODE_PACKAGE))
+    except PackageNotFoundError as err:
+        raise ReplayError(
+            f'package {NODE_PACKAGE!r} is not in the ament index (AMENT_PREFIX_PATH): run '
+            'tools/setup.sh and `source tools/env.sh` first'
+        ) from err
+    exe = prefix / 'lib' / NODE_PACKAGE / NODE_EXECUTABLE
+    if not os.access(exe, os.X_OK):
+        raise ReplayError(f'{exe} is missing or not executable: rebuild with tools/setup.sh')
+    return exe
+
+
+def _read_scans(bag: Path, topic: str | None) -> tuple[str, list[tuple[int, bytes]]]:
+    """(topic, [(header stamp ns, serialized PointCloud2)]) of the bag's cloud topic."""
+    from rosbags.rosbag2 import Reader
+
+    from relato_core.data.kitti2bag import typestore
+
+    store = typestore()
+    try:
+        reader = Reader(bag)
+    except Exception as err:  # noqa: BLE001 - rosbags raises FileNotFoundError / ReaderError
+        raise DataError(f'cannot open bag {bag}: {err}') from err
+    with reader:
+        clouds = [c for c in reader.connections if c.msgtype == 'sensor_msgs/msg/PointCloud2']
+        if topic is not None:
+            topic = topic if topic.startswith('/') else '/' + topic
+            clouds = [c for c in clouds if c.topic == topic]
+        if not clouds:
+            raise DataError(f'{bag}: no sensor_msgs/PointCloud2 topic {topic or ""}'.strip())
+        if len({c.topic for c in clouds}) > 1:
+            raise DataError(f'{bag}: several cloud topics {[c.topic for c in clouds]}: --topic')
+        scans = []
+        for conn, _t, raw in reader.messages(connections=clouds):
+            header = store.deserialize_cdr(raw, conn.msgtype).header
+            scans.append((header.stamp.sec * _NS + header.stamp.nanosec, bytes(raw)))
+    return clouds[0].topic, scans
+
+
+def _copy_topics(src: Path, writer: Any, store: Any, topics: tuple[str, ...]) -> None:
+    from rosbags.rosbag2 import Reader
+
+    with Reader(src) as reader:
+        conns = [c for c in reader.connections if c.topic in topics]
+        out = {}
+        for c in conns:
+            out[c.id] = writer.add_connection(
+                c.topic,
+                c.msgtype,
+                typestore=store,
+                offered_qos_profiles=c.ext.offered_qos_profiles,
+            )
+        for conn, t, raw in reader.messages(connections=conns):
+            writer.write(out[conn.id], t, raw)
+
+
+class _Recorder:
+    """The replay's own rclpy node: publisher of clouds, raw subscriptions written to the bag."""
+
+    def __init__(self, context: Any, topic: str, store: Any) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import TransformStamped
+        from nav_msgs.msg import Odometry
+        from rclpy.node import Node
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import PointCloud2
+
+        self.node = Node('relato_replay', context=context)
+        reliable = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=100,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE,
+        )
+        self.publisher = self.node.create_publisher(PointCloud2, topic, reliable)
+        self.store = store
+        self.lock = threading.Lock()
+        self.changed = threading.Condition(self.lock)
+        self.odom_arrival: dict[int, float] = {}
+        self.relative_stamps: set[int] = set()
+        self.counters: dict[str, int] = {}
+        self.diagnostics = 0
+        # sqlite3 objects stay in the thread that made them: the bag is written at the end
+        self.recorded: list[tuple[str, int, bytes]] = []
+        classes = {'/odom': Odometry, '/relative_transform': TransformStamped}
+        classes['/diagnostics'] = DiagnosticArray
+        self.subscriptions = [
+            self.node.create_subscription(
+                classes[name], name, self._callback(name), reliable, raw=True
+            )
+            for name in RECORDED_TOPICS
+        ]
+
+    def _callback(self, name: str):
+        msgtype = RECORDED_TOPICS[name]
+
+        def on_message(raw: bytes) -> None:
+            now = time.monotonic()
+            msg = self.store.deserialize_cdr(raw, msgtype)
+            with self.changed:
+                self.recorded.append((name, time.time_ns(), raw))
+                if name == '/odom':
+                    stamp = msg.header.stamp.sec * _NS + msg.header.stamp.nanosec
+                    self.odom_arrival.setdefault(stamp, now)
+                elif name == '/relative_transform':
+                    self.relative_stamps.add(msg.header.stamp.sec * _NS + msg.header.stamp.nanosec)
+                else:
+                    self.diagnostics += 1
+                    for status in msg.status:
+                        values = {kv.key: kv.value for kv in status.values}
+                        if all(k in values for k in DONE_COUNTERS):
+                            self.counters = {
+                                k: int(v) for k, v in values.items() if v.lstrip('-').isdigit()
+                            }
+                self.changed.notify_all()
+
+        return on_message
+
+    def node_done(self) -> int:
+        """Scans the node has finished with, by its own counters (lock held by the caller)."""
+        return sum(self.counters.get(k, 0) for k in DONE_COUNTERS)
+
+    def subscriber_count(self) -> int:
+        return self.publisher.get_subscription_count()
+
+
+def _node_command(exe: Path, topic: str, params: list[str], params_file: Path | None) -> list:
+    cmd = [str(exe), '--ros-args', '-r', f'points:={topic}', '-p', 'node.reliable_qos:=true']
+    if not any(p.startswith('node.diagnostics_period:=') for p in params):
+        cmd += ['-p', 'node.diagnostics_period:=0.2']
+    if params_file is not None:
+        cmd += ['--params-file', str(params_file)]
+    for p in params:
+        if ':=' not in p:
+            raise ReplayError(f'--param takes section.field:=value, got {p!r}')
+        cmd += ['-p', p]
+    return cmd
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is not None:
+        return
+    for sig, wait_s in ((signal.SIGINT, 10.0), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=wait_s)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def _tail(path: Path, lines: int = 25) -> str:
+    try:
+        return '\n'.join(path.read_text(errors='replace').splitlines()[-lines:])
+    except OSError:
+        return ''
+
+
+def replay(
+    bag: str | Path,
+    out_dir: str | Path,
+    *,
+    rate: str = 'fast',
+    speed: float = 1.0,
+    timeout_s: float = 30.0,
+    startup_timeout_s: float = 120.0,
+    params: list[str] | None = None,
+    params_file: str | Path | None = None,
+    topic: str | None = None,
+    progress: bool = True,
+) -> ReplayResult:
+    """Replays a bag's clouds through a freshly started registration node and records it.
+
+    Args:
+        bag: input bag (``relato kitti2bag``).
+        out_dir: folder for ``bag/``, ``node.log`` (created; must not hold a ``bag/``).
+        rate: ``'fast'`` (lock-step with the node) or ``'recorded'`` (the stamps' pace).
+        speed: pace factor for ``'recorded'``.
+        timeout_s: per-scan wait in ``'fast'`` mode (counted when it expires).
+        startup_timeout_s: how long the node may take to come up.
+        params: ``section.field:=value`` ROS parameter overrides for the node.
+        params_file: a ROS params YAML for the node.
+        topic: the bag's cloud topic (default: its only PointCloud2 topic).
+        progress: tqdm bar.
+
+    Returns:
+        The replay's counts and latencies (the output bag is closed).
+
+    Raises:
+        DataError: unreadable bag. ReplayError: the node cannot be started or died.
+    """
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rosbags.rosbag2 import Writer
+    from tqdm import tqdm
+
+    from relato_core.data.kitti2bag import typestore
+
+    if rate not in ('fast', 'recorded'):
+        raise ReplayError(f"--rate must be 'fast' or 'recorded', got {rate!r}")
+    bag, out_dir = Path(bag), Path(out_dir)
+    topic, scans = _read_scans(bag, topic)
+    exe = find_node_executable()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    out_bag = out_dir / 'bag'
+    if out_bag.exists():
+        raise ReplayError(f'{out_bag} exists already (choose another --out or --overwrite)')
+    cmd = _node_command(exe, topic, list(params or []), Path(params_file) if params_file else None)
+    result = ReplayResult(out_dir=out_dir, out_bag=out_bag, node_command=cmd, rate=rate)
+    store = typestore()
+    log_path = out_dir / 'node.log'
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    writer = Writer(out_bag, version=8)
+    writer.open()
+    proc = None
+    rec = None
+    executor = None
+    spin_thread = None
+    publish_time: dict[int, float] = {}
+    t_start = time.monotonic()
+    try:
+        rec = _Recorder(context, topic, store)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(rec.node)
+        spin_thread = threading.Thread(target=executor.spin, daemon=True)
+        spin_thread.start()
+        with open(log_path, 'wb') as log:
+            proc = subprocess.Popen(
+                cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+            )
+
+        def check_alive() -> None:
+            if not spin_thread.is_alive():
+                raise ReplayError('the replay executor stopped (see the traceback above)')
+            if proc.poll() is not None:
+                raise ReplayError(
+                    f'registration_node exited with code {proc.returncode}; its log '
+                    f'({log_path}):\n{_tail(log_path)}'
+                )
+
+        deadline = time.monotonic() + startup_timeout_s
+        with rec.changed:
+            while not (rec.diagnostics and rec.subscriber_count() >= 1):
+                check_alive()
+                if time.monotonic() > deadline:
+                    raise ReplayError(
+                        f'registration_node not up after {startup_timeout_s:.0f} s; its log:\n'
+                        f'{_tail(log_path)}'
+                    )
+                rec.changed.wait(timeout=0.2)
+        done_before = rec.node_done()
+        bar = tqdm(total=len(scans), desc='replay', unit='scan', disable=not progress)
+        stamp0 = scans[0][0]
+        t0 = time.monotonic()
+        for k, (stamp, raw) in enumerate(scans):
+            if rate == 'recorded':
+                due = t0 + (stamp - stamp0) / _NS / speed
+                delay = due - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+            check_alive()
+            publish_time[stamp] = time.monotonic()
+            rec.publisher.publish(raw)
+            result.published += 1
+            if rate == 'fast':
+                wait_until = time.monotonic() + timeout_s
+                with rec.changed:
+                    while stamp not in rec.odom_arrival and rec.node_done() - done_before <= k:
+                        remaining = wait_until - time.monotonic()
+                        if remaining <= 0:
+                            result.timeouts += 1
+                            break
+                        rec.changed.wait(timeout=min(remaining, 0.5))
+                        check_alive()
+            bar.update(1)
+        bar.close()
+        # let the node finish: every scan answered, or nothing new for timeout_s
+        last_change, last_state = time.monotonic(), None
+        with rec.changed:
+            while rec.node_done() - done_before < len(scans):
+                state = (len(rec.odom_arrival), rec.node_done())
+                if state != last_state:
+                    last_state, last_change = state, time.monotonic()
+                if time.monotonic() - last_change > timeout_s:
+                    break
+                rec.changed.wait(timeout=0.5)
+            time.sleep(0.0)
+        time.sleep(0.5)  # the last diagnostics and relative transform
+        with rec.changed:
+            result.odometry = sum(1 for s in publish_time if s in rec.odom_arrival)
+            result.relative = len(rec.relative_stamps & set(publish_time))
+            result.latencies_ms = [
+                1e3 * (rec.odom_arrival[s] - t) for s, t in publish_time.items()
+                if s in rec.odom_arrival
+            ]  # fmt: skip
+            result.node_counters = dict(rec.counters)
+            done = rec.node_done() - done_before
+            result.node_no_output = max(0, min(done, result.published) - result.odometry)
+    finally:
+        if proc is not None:
+            _stop(proc)
+        if executor is not None:
+            executor.shutdown(timeout_sec=2.0)
+        rclpy.try_shutdown(context=context)
+        if spin_thread is not None:
+            spin_thread.join(timeout=5.0)
+        result.wall_s = time.monotonic() - t_start
+        try:
+            if rec is not None:
+                _write_recorded(writer, store, rec.recorded)
+            _copy_topics(bag, writer, store, COPIED_TOPICS)
+        finally:
+            _write_replay_metadata(writer, result, bag)
+            writer.close()
+    return result
+
+
+def _write_recorded(writer: Any, store: Any, recorded: list[tuple[str, int, bytes]]) -> None:
+    conns = {
+        name: writer.add_connection(name, msgtype, typestore=store)
+        for name, msgtype in RECORDED_TOPICS.items()
+    }
+    for name, t, raw in recorded:
+        writer.write(conns[name], t, raw)
+
+
+def _write_replay_metadata(writer: Any, result: ReplayResult, bag: Path) -> None:
+    from relato_core.data.kitti2bag import read_summary
+    from relato_core.engine.scoring import REPLAY_METADATA_KEY
+
+    info: dict[str, Any] = {'relato': {**result.summary(), 'latencies_ms': result.latencies_ms}}
+    try:
+        source = read_summary(bag)
+    except DataError:
+        source = None
+    info['source_bag'] = str(bag.resolve())
+    if source is not None:
+        info['source'] = {k: source[k] for k in ('sequence', 'every', 'yaw_per_scan_deg')}
+    writer.set_custom_data(REPLAY_METADATA_KEY, json.dumps(info))
+
+
+def run_kiss_icp(bag: str | Path, writer_bag: Path | None = None) -> tuple[Any, list[float]]:
+    """KISS-ICP over the bag's scans, in this process.
+
+    Args:
+        bag: the input bag.
+        writer_bag: an output bag folder to append ``/kiss_icp/odom`` to (rewritten in place:
+            rosbags cannot append, so it is copied into a new bag).
+
+    Returns:
+        ``(Trajectory of KISS-ICP poses, per-scan compute times in ms)``.
+    """
+    from kiss_icp.config import KISSConfig
+    from kiss_icp.kiss_icp import KissICP
+    from rosbags.rosbag2 import Reader
+
+    from relato_core.data.kitti2bag import typestore
+    from relato_core.engine.scoring import Trajectory
+    from relato_ros.pointcloud import cloud_to_numpy
+
+    config = KISSConfig()
+    config.data.deskew = False
+    config.data.max_range = 100.0
+    config.mapping.voxel_size = config.data.max_range / 100.0  # kiss_icp's own default rule
+    kiss = KissICP(config)
+    store = typestore()
+    stamps, poses, times = [], [], []
+    with Reader(Path(bag)) as reader:
+        conns = [c for c in reader.connections if c.msgtype == 'sensor_msgs/msg/PointCloud2']
+        for conn, _t, raw in reader.messages(connections=conns):
+            cloud = cloud_to_numpy(store.deserialize_cdr(raw, conn.msgtype))
+            t = time.perf_counter()
+            # empty timestamps: zero per-point stamps make KISS-ICP abort the process
+            kiss.register_frame(np.ascontiguousarray(cloud.xyz), timestamps=np.array([]))
+            times.append(1e3 * (time.perf_counter() - t))
+            stamps.append(cloud.stamp_ns)
+            poses.append(kiss.last_pose.copy())
+    traj = Trajectory.from_poses(stamps, np.stack(poses), 'odom', 'velodyne')
+    return traj, times
+
+
+def _append_kiss(out_bag: Path, traj: Any, times_ms: list[float]) -> None:
+    """Rewrites ``out_bag`` with ``/kiss_icp/odom`` added (rosbags writers cannot append)."""
+    from rosbags.rosbag2 import Reader, Writer
+
+    from relato_core.data.kitti2bag import _odometry_msg, typestore
+    from relato_core.engine.scoring import REPLAY_METADATA_KEY, read_custom_data
+
+    store = typestore()
+    tmp = out_bag.with_name(out_bag.name + '.tmp')
+    info = read_custom_data(out_bag, REPLAY_METADATA_KEY) or {}
+    info['kiss-icp'] = {'latencies_ms': times_ms, 'note': 'in-process compute time per scan'}
+    with Reader(out_bag) as reader, Writer(tmp, version=8) as writer:
+        conns = {}
+        for c in reader.connections:
+            conns[c.id] = writer.add_connection(
+                c.topic,
+                c.msgtype,
+                typestore=store,
+                offered_qos_profiles=c.ext.offered_qos_profiles,
+            )
+        for conn, t, raw in reader.messages():
+            writer.write(conns[conn.id], t, raw)
+        kconn = writer.add_connection('/kiss_icp/odom', 'nav_msgs/msg/Odometry', typestore=store)
+        zero = (np.zeros(3), np.zeros(3))
+        for stamp, T in zip(traj.stamps_ns, traj.poses, strict=True):
+            msg = _odometry_msg(store.types, int(stamp), T, zero)
+            msg.header.frame_id, msg.child_frame_id = 'kiss_odom', 'velodyne'
+            writer.write(kconn, int(stamp), store.serialize_cdr(msg, 'nav_msgs/msg/Odometry'))
+        writer.set_custom_data(REPLAY_METADATA_KEY, json.dumps(info))
+    shutil.rmtree(out_bag)
+    tmp.rename(out_bag)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Adds the ``relato replay`` arguments."""
+    parser.add_argument('bag', type=Path, help='input bag (relato kitti2bag)')
+    parser.add_argument(
+        '--out', type=Path, default=None, help='output folder (default BAG_replay)'
+    )
+    parser.add_argument('--overwrite', action='store_true', help='replace an existing output')
+    parser.add_argument(
+        '--rate',
+        choices=('fast', 'recorded'),
+        default='fast',
+        help="fast: next scan once the node answered; recorded: the stamps' pace",
+    )
+    parser.add_argument('--speed', type=float, default=1.0, help='pace factor (recorded)')
+    parser.add_argument('--timeout', type=float, default=30.0, help='per-scan wait (s, fast)')
+    parser.add_argument('--startup-timeout', type=float, default=120.0, help='node start (s)')
+    parser.add_argument('--topic', default=None, help="the bag's cloud topic (default: its only)")
+    parser.add_argument(
+        '--param',
+        action='append',
+        default=[],
+        metavar='SECTION.FIELD:=VALUE',
+        help='node parameter, e.g. pipeline.coarse:=fpfh (repeatable)',
+    )
+    parser.add_argument('--params-file', type=Path, default=None, help='ROS params YAML')
+    parser.add_argument('--compare-kiss', action='store_true', help='also score KISS-ICP')
+    parser.add_argument('--no-progress', action='store_true')
+
+
+def run(args: argparse.Namespace) -> int:
+    """Replays, scores, prints the table and where the files are."""
+    from relato_core.engine.scoring import format_table, score_bags, write_report
+
+    out = args.out or args.bag.with_name(args.bag.name + '_replay')
+    if args.overwrite:
+        for name in ('bag', 'bag.tmp', 'score.json', 'trajectory.png', 'node.log'):
+            target = out / name
+            if target.is_dir():
+                shutil.rmtree(target)
+            elif target.exists():
+                target.unlink()
+    try:
+        print(f'replay: starting registration_node and replaying {args.bag} ({args.rate})')
+        result = replay(
+            args.bag,
+            out,
+            rate=args.rate,
+            speed=args.speed,
+            timeout_s=args.timeout,
+            startup_timeout_s=args.startup_timeout,
+            params=args.param,
+            params_file=args.params_file,
+            topic=args.topic,
+            progress=not args.no_progress,
+        )
+        s = result.summary()
+        print(
+            f'replay: published {s["published"]} scans, odometry for {s["odometry_received"]}, '
+            f'node consumed {s["node_no_output"]} without odometry, {s["timeouts"]} timeouts, '
+            f'{s["wall_s"]} s'
+        )
+        if args.compare_kiss:
+            print('replay: running KISS-ICP on the same scans (in-process)')
+            traj, times = run_kiss_icp(args.bag)
+            _append_kiss(result.out_bag, traj, times)
+        scores, gt, trajs = score_bags(result.out_bag, result.out_bag)
+    except (RelatoError, DataError) as err:
+        print(f'replay: error: {err}')
+        return 1
+    print(format_table(scores))
+    json_path, png_path = out / 'score.json', out / 'trajectory.png'
+    write_report(scores, gt, trajs, json_path, png_path)
+    print(f'replay: recorded bag {result.out_bag}')
+    print(f'replay: scores {json_path}')
+    print(f'replay: top view {png_path}')
+    print(f'replay: node log {out / "node.log"}')
+    return 0
