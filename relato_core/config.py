@@ -144,9 +144,10 @@ class PipelineConfig:
     refine_neighbours: int = 10  # neighbours for GICP covariances / plane normals
     prescore_distance: float = 1.0  # m; quick fitness that ranks hypotheses before refinement
     prescore_keep: float = 0.5  # refine hypotheses whose quick fitness >= this x the best
+    min_prescore: float = 0.1  # best quick fitness below this: no overlap, nothing refined
     distinct_rotation_deg: float = 5.0  # hypotheses closer than this (and distinct_translation)
     distinct_translation: float = 1.0  # m; are the same one
-    max_degeneracy: float = 1e-3  # smallest/largest eigenvalue of the scaled Hessian below: fail
+    max_degeneracy: float = 2e-3  # weakest/strongest eigenvalue of the scaled Hessian below: fail
     ransac_max_iterations: int = 100_000  # coarse='fpfh': RANSAC budget (0.999 confidence)
 
     def validate(self) -> None:
@@ -166,6 +167,7 @@ class PipelineConfig:
         _check(self.refine_neighbours >= 3, 'pipeline.refine_neighbours must be >= 3')
         _check(self.prescore_distance > 0.0, 'pipeline.prescore_distance must be > 0')
         _check(0.0 <= self.prescore_keep <= 1.0, 'pipeline.prescore_keep must be in [0, 1]')
+        _check(0.0 <= self.min_prescore <= 1.0, 'pipeline.min_prescore must be in [0, 1]')
         _check(self.distinct_rotation_deg > 0.0, 'pipeline.distinct_rotation_deg must be > 0')
         _check(self.distinct_translation > 0.0, 'pipeline.distinct_translation must be > 0')
         _check(self.max_degeneracy >= 0.0, 'pipeline.max_degeneracy must be >= 0')

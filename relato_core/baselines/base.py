@@ -1,0 +1,161 @@
+"""The interface every pair registrar (peer) implements, and the score they all share.
+
+A peer takes two raw clouds ``(N, 3+)`` in metres and returns ``T_target_source``. The base class
+cleans the input (non-finite and all-zero points), times the method's own work, and scores the
+answer with the same honest measure the pipeline uses: the share of source points with a target
+point within ``inlier_distance`` after the transform (fitness) and the RMSE of those inliers.
+
+Example:
+    >>> reg = BASELINES['icp']()  # doctest: +SKIP
+    >>> res = reg.register(source, target)  # doctest: +SKIP
+    >>> res.transform.shape, res.success  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from relato_core.errors import DataError
+from relato_core.geometry import voxel_downsample
+
+__all__ = [
+    'BaselineResult',
+    'PairRegistrar',
+    'as_xyz',
+    'inlier_score',
+    'SCORE_VOXEL',
+    'INLIER_DISTANCE',
+    'MIN_FITNESS',
+    'MAX_RMSE',
+]
+
+SCORE_VOXEL = 0.5  # m; both clouds are voxelised before scoring (same as the pipeline's refiner)
+INLIER_DISTANCE = 0.3  # m; the pipeline's default inlier distance
+MIN_FITNESS = 0.3  # the pipeline's default thresholds, so that success means the same thing
+MAX_RMSE = 0.25
+
+
+@dataclass
+class BaselineResult:
+    """What a peer answers.
+
+    Attributes:
+        transform: ``(4, 4)`` float64 ``T_target_source``.
+        fitness: share of (voxelised) source points with a target point within the inlier
+            distance after ``transform``.
+        inlier_rmse: RMSE (m) of those inlier distances (``inf`` without inliers).
+        time_ms: wall time of the method itself (input cleaning and scoring excluded).
+        success: the method's own convergence flag and the score's thresholds together.
+    """
+
+    transform: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    time_ms: float
+    success: bool
+
+
+def as_xyz(points: np.ndarray, min_points: int = 3) -> np.ndarray:
+    """Finite, non-zero ``(N, 3)`` float64 coordinates of an ``(N, 3+)`` cloud.
+
+    Args:
+        points: ``(N, 3+)`` array (extra columns such as reflectance are dropped).
+        min_points: fewer valid points than this is an error.
+
+    Returns:
+        ``(M, 3)`` float64.
+
+    Raises:
+        DataError: not an ``(N, 3+)`` array, or fewer than ``min_points`` valid points.
+    """
+    arr = np.asarray(points)
+    if arr.ndim != 2 or arr.shape[1] < 3:
+        raise DataError(f'a cloud must be (N, 3+), got shape {arr.shape}')
+    xyz = arr[:, :3].astype(np.float64, copy=False)
+    keep = np.all(np.isfinite(xyz), axis=1) & np.any(xyz != 0.0, axis=1)
+    xyz = np.ascontiguousarray(xyz[keep])
+    if len(xyz) < min_points:
+        raise DataError(f'a cloud needs at least {min_points} valid points, got {len(xyz)}')
+    return xyz
+
+
+def inlier_score(
+    source: np.ndarray,
+    target: np.ndarray | cKDTree,
+    transform: np.ndarray,
+    distance: float,
+) -> tuple[float, float]:
+    """Fitness and inlier RMSE of ``source`` mapped by ``transform`` against ``target``.
+
+    Args:
+        source: ``(N, 3)`` source points.
+        target: ``(M, 3)`` target points, or a ``cKDTree`` already built on them.
+        transform: ``(4, 4)`` ``T_target_source``.
+        distance: inlier distance (m).
+
+    Returns:
+        ``(fitness, rmse)``: the share of source points within ``distance`` of a target point,
+        and the RMSE of those distances (``inf`` when there is none).
+    """
+    tree = target if isinstance(target, cKDTree) else cKDTree(np.asarray(target)[:, :3])
+    if len(source) == 0:
+        return 0.0, float('inf')
+    moved = source[:, :3] @ transform[:3, :3].T + transform[:3, 3]
+    dist, _ = tree.query(moved, k=1, distance_upper_bound=distance, workers=2)
+    inl = np.isfinite(dist)
+    if not inl.any():
+        return 0.0, float('inf')
+    return float(inl.mean()), float(np.sqrt(np.mean(dist[inl] ** 2)))
+
+
+class PairRegistrar(ABC):
+    """A registration method for one pair of clouds, from no prior (identity or global).
+
+    Subclasses implement :meth:`_align` on clean ``(N, 3)`` float64 clouds and may report their
+    own convergence; the base class times it and scores the answer.
+    """
+
+    name: str = 'base'
+
+    def __init__(self, inlier_distance: float = INLIER_DISTANCE) -> None:
+        self.inlier_distance = inlier_distance
+
+    @abstractmethod
+    def _align(self, source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, bool]:
+        """``(T_target_source (4, 4), converged)`` for clean ``(N, 3)`` clouds."""
+
+    def register(self, source: np.ndarray, target: np.ndarray) -> BaselineResult:
+        """Registers ``source`` onto ``target``.
+
+        Args:
+            source: ``(N, 3+)`` cloud (m).
+            target: ``(M, 3+)`` cloud (m).
+
+        Returns:
+            The :class:`BaselineResult`; ``success`` is ``False`` when the method did not
+            converge or the score is below the shared thresholds.
+
+        Raises:
+            DataError: a cloud is malformed or has fewer than 3 valid points.
+        """
+        src = as_xyz(source)
+        tgt = as_xyz(target)
+        t0 = time.perf_counter()
+        T, converged = self._align(src, tgt)
+        elapsed = (time.perf_counter() - t0) * 1e3
+        T = np.asarray(T, dtype=np.float64).reshape(4, 4)
+        if not np.all(np.isfinite(T)):
+            T, converged = np.eye(4), False
+        fitness, rmse = inlier_score(
+            voxel_downsample(src, SCORE_VOXEL),
+            voxel_downsample(tgt, SCORE_VOXEL),
+            T,
+            self.inlier_distance,
+        )
+        ok = bool(converged and fitness >= MIN_FITNESS and rmse <= MAX_RMSE)
+        return BaselineResult(T, fitness, rmse, elapsed, ok)

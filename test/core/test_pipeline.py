@@ -1,0 +1,147 @@
+"""The registration pipeline on real KITTI scans: a large yaw recovered, bad inputs refused."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from relato_core.config import RelatoConfig
+from relato_core.data.kitti import KittiSequence, load_cloud
+from relato_core.geometry import rot_z, transform_errors
+from relato_core.model.inference import default_weights_path
+from relato_core.registrar import Registrar, RegistrationResult
+
+FPFH = {'pipeline': {'coarse': 'fpfh', 'ransac_max_iterations': 30_000}}
+
+
+def _need_weights() -> None:
+    path = default_weights_path(RelatoConfig().model.variant)
+    if not path.is_file():
+        pytest.skip(f'no shipped network weights at {path} yet')
+
+
+@pytest.fixture(scope='module')
+def seq(kitti00_seq):
+    return KittiSequence(kitti00_seq)
+
+
+@pytest.fixture(scope='module')
+def refs(seq):
+    return {(i, j): T for i, j, T, _f, _r in seq.reference_pairs()}
+
+
+def _rotated(points: np.ndarray, yaw_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    R = rot_z(np.deg2rad(yaw_deg))
+    out = points.copy()
+    out[:, :3] = points[:, :3] @ R[:3, :3].T
+    return out, R
+
+
+def _check_result(res: RegistrationResult) -> None:
+    assert res.transform.shape == (4, 4) and res.transform.dtype == np.float64
+    assert res.covariance.shape == (6, 6)
+    assert np.all(np.isfinite(res.covariance))
+    assert np.allclose(res.covariance, res.covariance.T)
+    assert set(res.timings) >= {'preprocess', 'network', 'refine', 'verify', 'total'}
+
+
+@pytest.mark.data
+@pytest.mark.parametrize('coarse', ['network', 'fpfh'])
+def test_recovers_a_large_yaw_on_a_real_pair(coarse, seq, refs):
+    if coarse == 'network':
+        _need_weights()
+        reg = Registrar()
+    else:
+        reg = Registrar(RelatoConfig.from_dict(FPFH))
+    source, R = _rotated(seq.scan(5), 135.0)
+    res = reg.register(source, seq.scan(0))
+    _check_result(res)
+    re, te = transform_errors(res.transform, refs[(0, 5)] @ np.linalg.inv(R))
+    assert res.success, res.message
+    assert res.message == 'ok'
+    assert re < 0.5 and te < 0.15, (re, te)
+    assert res.fitness > 0.5 and res.inlier_rmse < 0.25
+    assert res.hypotheses and res.hypotheses[0][1] == pytest.approx(res.fitness)
+    sigma = np.sqrt(np.diag(res.covariance))
+    assert np.all(sigma > 0) and sigma[:3].max() < 0.1 and sigma[3:].max() < 0.01
+    if coarse == 'network':
+        assert res.network_transform is not None and res.coarse_transform is not None
+    else:
+        assert res.network_transform is None
+
+
+@pytest.mark.data
+def test_initial_guess_alone_is_refined(seq, refs):
+    cfg = RelatoConfig.from_dict({'pipeline': {'coarse': 'none'}})
+    guess = refs[(0, 1)].copy()
+    guess[:3, 3] += [1.0, -0.5, 0.0]
+    res = Registrar(cfg).register(seq.scan(1), seq.scan(0), initial_guess=guess)
+    re, te = transform_errors(res.transform, refs[(0, 1)])
+    assert res.success and re < 0.3 and te < 0.1
+    assert res.network_transform is None and res.coarse_transform is None
+
+
+@pytest.mark.data
+def test_too_few_points_is_refused(seq):
+    res = Registrar(RelatoConfig.from_dict(FPFH)).register(seq.scan(0)[:10], seq.scan(1))
+    _check_result(res)
+    assert not res.success and res.message.startswith('too few points')
+    assert np.array_equal(res.transform, np.eye(4))
+
+
+def test_flat_plane_is_degenerate():
+    rng = np.random.default_rng(0)
+    plane = np.c_[rng.uniform(-30, 30, (8000, 2)), np.full(8000, -1.7)]
+    cfg = RelatoConfig.from_dict({'pipeline': {'coarse': 'none'}})
+    res = Registrar(cfg).register(plane + [0.4, 0.2, 0.0], plane)
+    _check_result(res)
+    assert not res.success and 'degenerate' in res.message
+
+
+@pytest.mark.data
+def test_unrelated_scans_are_refused(seq, raw22):
+    other = load_cloud(raw22 / 'velodyne' / '0000000010.bin')
+    res = Registrar(RelatoConfig.from_dict(FPFH)).register(other, seq.scan(0))
+    _check_result(res)
+    assert not res.success and 'low fitness' in res.message
+
+
+@pytest.mark.data
+def test_random_cloud_is_refused_quickly(seq):
+    rng = np.random.default_rng(1)
+    noise = rng.uniform(-30.0, 30.0, (20000, 3))
+    cfg = RelatoConfig.from_dict({'pipeline': {'coarse': 'none'}})
+    res = Registrar(cfg).register(noise, seq.scan(0))
+    assert not res.success and 'low fitness' in res.message
+    assert res.timings['refine'] < 2000.0
+
+
+@pytest.mark.data
+def test_two_threads_share_one_registrar(seq, refs):
+    cfg = RelatoConfig.from_dict({'pipeline': {'coarse': 'none'}})
+    reg = Registrar(cfg)
+    results: list[RegistrationResult] = []
+
+    def work() -> None:
+        results.append(reg.register(seq.scan(1), seq.scan(0), initial_guess=refs[(0, 1)]))
+
+    threads = [threading.Thread(target=work) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(results) == 2 and all(r.success for r in results)
+    assert np.allclose(results[0].transform, results[1].transform, atol=1e-6)
+
+
+def test_stages_switch_off():
+    rng = np.random.default_rng(2)
+    cloud = rng.uniform(-20, 20, (3000, 3))
+    cfg = RelatoConfig.from_dict(
+        {'pipeline': {'coarse': 'none', 'refine': 'none', 'verify': False, 'hypotheses': False}}
+    )
+    res = Registrar(cfg).register(cloud, cloud)
+    assert res.success and np.allclose(res.transform, np.eye(4))
+    assert len(res.hypotheses) == 1
