@@ -7,8 +7,9 @@ topic, e.g. by adding ``remappings=[('points', '/velodyne_points')]`` below).
 from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
-from launch import LaunchDescription
 from launch_ros.actions import Node
+
+from launch import LaunchDescription
 
 __all__ = ['generate_launch_description']
 

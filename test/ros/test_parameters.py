@@ -41,7 +41,7 @@ def test_parameter_table_lists_every_parameter():
     table = parameter_table()
     for name in flatten(RelatoConfig()):
         assert f'`{name}`' in table
-    assert '`node.odom_frame` | str | `\'odom\'`' in table
+    assert "`node.odom_frame` | str | `'odom'`" in table
 
 
 def test_apply_changes_validates_the_whole_config():
@@ -157,7 +157,7 @@ def test_params_file_overrides(ros_context, tmp_path):
 
 
 def test_launch_file_imports_where_launch_is_installed():
-    if importlib.util.find_spec('launch') is None or importlib.util.find_spec('launch_ros') is None:
+    if not all(importlib.util.find_spec(name) for name in ('launch', 'launch_ros')):
         pytest.skip('the ROS 2 `launch`/`launch_ros` packages are not installed (not on PyPI)')
     spec = importlib.util.spec_from_file_location(
         'registration_launch', ROOT / 'launch' / 'registration.launch.py'
