@@ -1,0 +1,256 @@
+"""Training pairs at frame gaps, cached as pre-processed network clouds.
+
+A :class:`PairCache` holds, for every frame used, a few pre-processed variants of its
+``num_points`` cloud (each from a different random sampling and point dropout) and a list of
+pairs ``(target frame, source frame, T_tgt_src)``. Building it costs one pre-processing per
+variant; training then draws pairs, variants and augmentations from it at no cost. It saves to
+and loads from one ``.npz``.
+
+Sources: KITTI-format sequence folders (ground-truth poses, or ``reference_pairs_icp.txt`` for
+a raw drive) and the HDL-64E simulator (``synth:N`` for about ``N`` simulated pairs, along
+generated trajectories and real KITTI pose files).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from relato_core.config import PreprocessConfig
+from relato_core.data.augment import augment_pair, dropout, swap
+from relato_core.data.kitti import KittiSequence
+from relato_core.data.preprocess import preprocess
+from relato_core.errors import DataError
+
+__all__ = [
+    'PairCache',
+    'sequence_pairs',
+    'cache_sequence',
+    'cache_synth',
+    'build_cache',
+    'sample_batch',
+]
+
+
+@dataclass
+class PairCache:
+    """Pre-processed frames and the pairs between them.
+
+    Attributes:
+        clouds: ``(F, V, N, 3)`` float32: ``V`` variants of each of ``F`` frames.
+        pairs: ``(P, 2)`` int: (target frame, source frame) rows into ``clouds``.
+        transforms: ``(P, 4, 4)`` float64 ``T_tgt_src``.
+        names: ``(F,)`` a label per frame (``source:frame``).
+    """
+
+    clouds: np.ndarray
+    pairs: np.ndarray
+    transforms: np.ndarray
+    names: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def save(self, path: str | Path) -> None:
+        np.savez_compressed(
+            path,
+            clouds=self.clouds,
+            pairs=self.pairs,
+            transforms=self.transforms,
+            names=np.array(self.names),
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> PairCache:
+        try:
+            with np.load(path) as data:
+                return cls(data['clouds'], data['pairs'], data['transforms'], list(data['names']))
+        except (OSError, KeyError, ValueError) as err:
+            raise DataError(f'cannot read pair cache {path}: {err}') from err
+
+    @staticmethod
+    def concat(parts: Iterable[PairCache]) -> PairCache:
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            raise DataError('no training pairs')
+        clouds, pairs, transforms, names, offset = [], [], [], [], 0
+        variants = min(p.clouds.shape[1] for p in parts)
+        for p in parts:
+            clouds.append(p.clouds[:, :variants])
+            pairs.append(p.pairs + offset)
+            transforms.append(p.transforms)
+            names += p.names
+            offset += len(p.clouds)
+        return PairCache(
+            np.concatenate(clouds), np.concatenate(pairs), np.concatenate(transforms), names
+        )
+
+    def split(self, share: float, rng: np.random.Generator) -> tuple[PairCache, PairCache]:
+        """Two caches over the same frames with disjoint pairs (``share`` in the second)."""
+        order = rng.permutation(len(self.pairs))
+        cut = len(order) - max(1, int(round(share * len(order))))
+        a, b = order[:cut], order[cut:]
+        return (
+            PairCache(self.clouds, self.pairs[a], self.transforms[a], self.names),
+            PairCache(self.clouds, self.pairs[b], self.transforms[b], self.names),
+        )
+
+
+def sequence_pairs(seq: KittiSequence, steps: Iterable[int]) -> list[tuple[int, int, np.ndarray]]:
+    """``(i, j, T_i_j)`` pairs ``j - i`` in ``steps`` apart (poses, else the ICP references)."""
+    steps = sorted(set(int(s) for s in steps))
+    if seq.has_poses:
+        present = set(seq.frames)
+        return [
+            (f, f + s, seq.relative(f, f + s))
+            for f in seq.frames
+            for s in steps
+            if f + s in present
+        ]
+    return [(i, j, T) for i, j, T, *_ in seq.reference_pairs() if j - i in steps]
+
+
+def _prepare(
+    scan: np.ndarray, pre: PreprocessConfig, variants: int, drop: float, rng: np.random.Generator
+) -> np.ndarray:
+    out = []
+    for v in range(variants):
+        raw = scan if v == 0 else dropout(scan, drop, rng)
+        out.append(preprocess(raw, pre, rng).net_points)
+    return np.stack(out)
+
+
+def cache_sequence(
+    path: str | Path,
+    steps: Iterable[int],
+    pre: PreprocessConfig,
+    variants: int,
+    drop: float,
+    rng: np.random.Generator,
+) -> PairCache:
+    """A cache over one KITTI-format sequence folder."""
+    seq = KittiSequence(path)
+    pairs = sequence_pairs(seq, steps)
+    frames = sorted({f for i, j, _ in pairs for f in (i, j)})
+    index = {f: k for k, f in enumerate(frames)}
+    clouds = np.stack([_prepare(seq.scan(f), pre, variants, drop, rng) for f in frames])
+    return PairCache(
+        clouds,
+        np.array([(index[i], index[j]) for i, j, _ in pairs], dtype=np.int64).reshape(-1, 2),
+        np.array([T for *_, T in pairs], dtype=np.float64).reshape(-1, 4, 4),
+        [f'{seq.name}:{f}' for f in frames],
+    )
+
+
+def cache_synth(
+    num_pairs: int,
+    steps: Iterable[int],
+    pre: PreprocessConfig,
+    variants: int,
+    drop: float,
+    seed: int,
+    pose_files: list[Path] | None = None,
+    frames_per_scene: int = 31,
+    progress: bool = True,
+) -> PairCache:
+    """About ``num_pairs`` simulated pairs (10 Hz HDL-64E scans along several scenes).
+
+    Scenes alternate between generated trajectories (``drive``, ``turns``, ``straight``) and
+    the given KITTI pose files, each with ``frames_per_scene`` scans.
+    """
+    from relato_core.data.synth import SceneSimulator  # heavy; only when asked for
+
+    steps = sorted(set(int(s) for s in steps))
+    per_scene = sum(max(0, frames_per_scene - s) for s in steps)
+    scenes = max(1, int(np.ceil(num_pairs / max(1, per_scene))))
+    kinds: list[str] = []
+    files = list(pose_files or [])
+    for k in range(scenes):
+        if files and k % 2 == 1:
+            kinds.append(str(files[(k // 2) % len(files)]))
+        else:
+            kinds.append(('drive', 'turns', 'straight')[k % 3])
+    rng = np.random.default_rng(seed)
+    parts = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=scenes * frames_per_scene, unit='scan', desc='synth cache')
+    for k, kind in enumerate(kinds):
+        sim = SceneSimulator(seed=seed * 1000 + k, trajectory=kind, frames=frames_per_scene)
+        clouds = []
+        for f in range(frames_per_scene):
+            clouds.append(_prepare(sim.scan(f), pre, variants, drop, rng))
+            if bar is not None:
+                bar.update(1)
+        pairs = [(i, i + s) for s in steps for i in range(frames_per_scene - s)]
+        parts.append(
+            PairCache(
+                np.stack(clouds),
+                np.array(pairs, dtype=np.int64),
+                np.stack([sim.relative(i, j) for i, j in pairs]),
+                [f'synth{k}:{f}' for f in range(frames_per_scene)],
+            )
+        )
+    if bar is not None:
+        bar.close()
+    return PairCache.concat(parts)
+
+
+def build_cache(
+    specs: list[str],
+    steps: Iterable[int],
+    pre: PreprocessConfig,
+    variants: int,
+    drop: float,
+    seed: int,
+    pose_files: list[Path] | None = None,
+) -> PairCache:
+    """Caches for a mix of sequence folders and ``synth:N`` specs (or ``.npz`` caches)."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for spec in specs:
+        if spec.startswith('synth:'):
+            try:
+                n = int(spec.split(':', 1)[1])
+            except ValueError as err:
+                raise DataError(f'bad data spec {spec!r} (synth:N)') from err
+            parts.append(cache_synth(n, steps, pre, variants, drop, seed, pose_files))
+        elif spec.endswith('.npz'):
+            parts.append(PairCache.load(spec))
+        else:
+            parts.append(cache_sequence(spec, steps, pre, variants, drop, rng))
+    return PairCache.concat(parts)
+
+
+def sample_batch(
+    cache: PairCache,
+    batch: int,
+    rng: np.random.Generator,
+    yaw_deg: float,
+    tilt_deg: float,
+    noise: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A random augmented batch ``src (B, N, 3)``, ``tgt (B, N, 3)``, ``T_tgt_src (B, 4, 4)``.
+
+    Each item: a random pair, a random variant of each frame, source and target swapped half
+    of the time, then :func:`augment_pair`.
+    """
+    V = cache.clouds.shape[1]
+    srcs, tgts, Ts = [], [], []
+    for p in rng.integers(0, len(cache.pairs), size=batch):
+        a, b = cache.pairs[p]
+        tgt = cache.clouds[a, rng.integers(V)]
+        src = cache.clouds[b, rng.integers(V)]
+        T = cache.transforms[p]
+        if rng.random() < 0.5:
+            src, tgt, T = swap(src, tgt, T)
+        src, tgt, T = augment_pair(src, tgt, T, rng, yaw_deg, tilt_deg, noise)
+        srcs.append(src)
+        tgts.append(tgt)
+        Ts.append(T)
+    return np.stack(srcs), np.stack(tgts), np.stack(Ts)

@@ -1,0 +1,164 @@
+"""The network as a numpy-in, numpy-out estimator with the shipped weights.
+
+Example:
+    >>> est = NetworkEstimator(RelatoConfig())  # doctest: +SKIP
+    >>> out = est.estimate(source_scan, target_scan)  # doctest: +SKIP
+    >>> out.refined  # (4, 4) float64 T_target_source  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from relato_core.config import ModelConfig, RelatoConfig
+from relato_core.data.preprocess import PreparedCloud, preprocess
+from relato_core.errors import DataError, WeightsError
+from relato_core.model.network import ReLaTo
+from relato_core.model.serialization import configs_of, load_checkpoint
+
+__all__ = ['NetworkEstimate', 'NetworkEstimator', 'default_weights_path', 'load_network']
+
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / 'weights'
+# Fields of the model section that may differ from the training config at inference.
+RUNTIME_FIELDS = ('weights', 'device', 'threads', 'top_k', 'hypotheses', 'hypothesis_inlier')
+
+
+@dataclass
+class NetworkEstimate:
+    """The network's answer for one pair (all transforms ``T_target_source``, metres).
+
+    Attributes:
+        coarse: ``(4, 4)`` float64 from the softmax pooling.
+        refined: ``(4, 4)`` float64 after target-guided denoising.
+        candidates: extra ``(4, 4)`` hypotheses from the next-best consensus clusters.
+        weights: ``(K,)`` consensus weights of the selected pairs.
+        timings: ms: ``preprocess``, ``network``, ``total``.
+        source: the prepared source cloud (its ``refine_points`` serve the refiner).
+        target: the prepared target cloud.
+    """
+
+    coarse: np.ndarray
+    refined: np.ndarray
+    candidates: list[np.ndarray] = field(default_factory=list)
+    weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    timings: dict[str, float] = field(default_factory=dict)
+    source: PreparedCloud | None = None
+    target: PreparedCloud | None = None
+
+
+def default_weights_path(variant: str) -> Path:
+    """``relato_core/weights/relato_<variant>.pt``."""
+    return WEIGHTS_DIR / f'relato_{variant}.pt'
+
+
+def load_network(model_cfg: ModelConfig) -> tuple[ReLaTo, ModelConfig]:
+    """The network for ``model_cfg`` with its weights (``default``, ``none`` or a path).
+
+    The architecture comes from the checkpoint's own training config; the runtime fields
+    (device, threads, top_k, hypotheses) come from ``model_cfg``.
+
+    Raises:
+        WeightsError: missing file, a checkpoint of another variant, or weights that do not fit.
+    """
+    if model_cfg.weights == 'none':
+        net = ReLaTo(model_cfg)
+        return net.to(model_cfg.device).eval(), model_cfg
+    path = (
+        default_weights_path(model_cfg.variant)
+        if model_cfg.weights == 'default'
+        else Path(model_cfg.weights)
+    )
+    if not path.is_file():
+        raise WeightsError(
+            f'no weights for variant {model_cfg.variant!r} at {path} '
+            "(train them with `relato train`, or set model.weights: 'none')"
+        )
+    data = load_checkpoint(path)
+    trained, _pre = configs_of(data)
+    if trained.variant != model_cfg.variant:
+        raise WeightsError(
+            f'{path} holds a {trained.variant!r} network, model.variant is {model_cfg.variant!r}'
+        )
+    runtime = {name: getattr(model_cfg, name) for name in RUNTIME_FIELDS}
+    cfg = dataclasses.replace(trained, **runtime)
+    net = ReLaTo(cfg)
+    try:
+        net.load_state_dict(data['state_dict'])
+    except (RuntimeError, KeyError) as err:
+        raise WeightsError(f'{path} does not fit the network its config describes: {err}') from err
+    return net.to(cfg.device).eval(), cfg
+
+
+class NetworkEstimator:
+    """Loads the network once; estimates ``T_target_source`` for numpy clouds.
+
+    Args:
+        cfg: the whole configuration (``model`` and ``preprocess`` sections are used).
+
+    Raises:
+        WeightsError: see :func:`load_network`.
+    """
+
+    def __init__(self, cfg: RelatoConfig | None = None) -> None:
+        self.cfg = (cfg or RelatoConfig()).validate()
+        if self.cfg.model.threads > 0:
+            torch.set_num_threads(self.cfg.model.threads)
+        self.net, self.model_cfg = load_network(self.cfg.model)
+        self.device = torch.device(self.model_cfg.device)
+
+    def prepare(self, points: np.ndarray | PreparedCloud) -> PreparedCloud:
+        """Pre-processes a raw ``(N, 3+)`` cloud (a :class:`PreparedCloud` passes through)."""
+        if isinstance(points, PreparedCloud):
+            return points
+        return preprocess(points, self.cfg.preprocess, self.cfg.preprocess.seed)
+
+    def estimate(
+        self, src_points: np.ndarray | PreparedCloud, tgt_points: np.ndarray | PreparedCloud
+    ) -> NetworkEstimate:
+        """Registers a source cloud onto a target cloud.
+
+        Args:
+            src_points: ``(N, 3+)`` metres, or a prepared cloud.
+            tgt_points: ``(M, 3+)`` metres, or a prepared cloud.
+
+        Returns:
+            The estimate (``refined`` maps source coordinates into the target frame).
+
+        Raises:
+            DataError: malformed or nearly empty clouds.
+        """
+        t0 = time.perf_counter()
+        src, tgt = self.prepare(src_points), self.prepare(tgt_points)
+        if src.net_points.shape != tgt.net_points.shape:
+            raise DataError(
+                f'prepared clouds differ in size: {src.net_points.shape} vs {tgt.net_points.shape}'
+            )
+        t1 = time.perf_counter()
+        with torch.inference_mode():
+            out = self.net(
+                torch.from_numpy(src.net_points).to(self.device)[None],
+                torch.from_numpy(tgt.net_points).to(self.device)[None],
+            )
+        coarse = out['coarse'][0].double().cpu().numpy()
+        refined = out['refined'][0].double().cpu().numpy()
+        candidates = [c.double().cpu().numpy() for c in out['candidates'][0]]
+        t2 = time.perf_counter()
+        return NetworkEstimate(
+            coarse=coarse,
+            refined=refined,
+            candidates=candidates,
+            weights=out['weights'][0].double().cpu().numpy(),
+            timings={
+                'preprocess': 1e3 * (t1 - t0),
+                'network': 1e3 * (t2 - t1),
+                'total': 1e3 * (t2 - t0),
+            },
+            source=src,
+            target=tgt,
+        )

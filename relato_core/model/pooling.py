@@ -1,0 +1,103 @@
+"""Softmax pooling: similarity, bilateral consensus, the top-K pairs and weighted SVD.
+
+``S = F_X F_Y^T`` (dot product, the paper; or cosine), ``C = softmax_rows(S) * softmax_cols(S)``;
+each source point's best target is the argmax of its row of ``C``; the ``K`` source points
+with the highest consensus value are kept and those values weight the Procrustes solve.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from relato_core.geometry import weighted_procrustes
+
+__all__ = ['similarity', 'bilateral_consensus', 'top_k_pairs', 'solve', 'next_hypotheses']
+
+
+def similarity(
+    feat_x: torch.Tensor, feat_y: torch.Tensor, kind: str, temperature: float
+) -> torch.Tensor:
+    """Similarity logits ``S / temperature``.
+
+    Args:
+        feat_x: ``(B, M, D)`` source features.
+        feat_y: ``(B, M, D)`` target features.
+        kind: ``'dot'`` or ``'cosine'``.
+        temperature: divides the similarities.
+
+    Returns:
+        ``(B, M, M)``.
+    """
+    if kind == 'cosine':
+        feat_x = F.normalize(feat_x, dim=-1)
+        feat_y = F.normalize(feat_y, dim=-1)
+    return feat_x @ feat_y.transpose(1, 2) / temperature
+
+
+def bilateral_consensus(logits: torch.Tensor) -> torch.Tensor:
+    """``softmax_rows(S) * softmax_cols(S)``: ``(B, M, M)`` -> ``(B, M, M)`` in [0, 1]."""
+    return torch.softmax(logits, dim=2) * torch.softmax(logits, dim=1)
+
+
+def top_k_pairs(
+    consensus: torch.Tensor, k: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The ``k`` rows whose best consensus value is highest.
+
+    Args:
+        consensus: ``(B, M, M)``.
+        k: pairs to keep (clipped to ``M``).
+
+    Returns:
+        ``src_idx (B, k)``, ``tgt_idx (B, k)`` and their consensus values ``weights (B, k)``
+        (differentiable).
+    """
+    best, col = consensus.max(dim=2)  # (B, M)
+    k = min(k, consensus.shape[1])
+    weights, src_idx = best.topk(k, dim=1)
+    tgt_idx = torch.gather(col, 1, src_idx)
+    return src_idx, tgt_idx, weights
+
+
+def solve(src: torch.Tensor, tgt: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Weighted Procrustes (float64 inside): ``(B, K, 3)`` x2, ``(B, K)`` -> ``(B, 4, 4)``."""
+    T, _valid = weighted_procrustes(src, tgt, weights)
+    return T.to(src.dtype)
+
+
+def next_hypotheses(
+    src: torch.Tensor,
+    tgt: torch.Tensor,
+    weights: torch.Tensor,
+    T_best: torch.Tensor,
+    inlier: float,
+    count: int,
+    min_pairs: int = 8,
+) -> list[torch.Tensor]:
+    """Transforms from the next-best clusters of pairs (those the best one leaves unexplained).
+
+    Args:
+        src: ``(B, K, 3)`` matched source points.
+        tgt: ``(B, K, 3)`` matched target points.
+        weights: ``(B, K)``.
+        T_best: ``(B, 4, 4)`` the best transform (same units).
+        inlier: residual below which a pair counts as explained.
+        count: most extra hypotheses.
+        min_pairs: fewer unexplained pairs than this stops the search.
+
+    Returns:
+        Up to ``count`` tensors ``(B, 4, 4)`` (a hypothesis is only produced when every batch
+        item has enough unexplained pairs).
+    """
+    out: list[torch.Tensor] = []
+    free = torch.ones_like(weights, dtype=torch.bool)
+    T = T_best
+    for _ in range(count):
+        moved = src @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+        free = free & (torch.linalg.norm(moved - tgt, dim=-1) > inlier)
+        if int(free.sum(dim=1).min()) < min_pairs:
+            break
+        T = solve(src, tgt, weights * free)
+        out.append(T)
+    return out

@@ -1,0 +1,248 @@
+"""The ReLaTo network: shapes, invariances, gradients, overfitting, weights I/O."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from relato_core.config import ModelConfig, RelatoConfig
+from relato_core.errors import WeightsError
+from relato_core.geometry import rot_z, transform_errors
+from relato_core.model.inference import NetworkEstimator, load_network
+from relato_core.model.losses import total_loss
+from relato_core.model.network import ReLaTo
+from relato_core.model.serialization import save_checkpoint
+
+N = 256
+
+
+def tiny(variant: str = 'yaw', **kw) -> ModelConfig:
+    base = dict(
+        variant=variant,
+        fps_points=[128, 64],
+        middle_points=32,
+        widths=[16, 16, 24],
+        radii=[0.3, 0.6, 1.0],
+        middle_radius=1.5,
+        max_neighbours=8,
+        top_k=32,
+        denoise_neighbours=6,
+        decoder_dim=16,
+    )
+    if variant == 'paper':
+        base.update(ModelConfig.paper_overrides())
+    base.update(kw)
+    return RelatoConfig.from_dict({'model': base}).model
+
+
+def scene(n: int = N, seed: int = 0) -> np.ndarray:
+    """A small street: ground, two facades and some poles, ``(n, 3)`` float32 metres."""
+    rng = np.random.default_rng(seed)
+    k = n // 4
+    ground = np.c_[rng.uniform(-25, 25, (k, 2)), rng.normal(-1.7, 0.02, k)]
+    left = np.c_[rng.uniform(-25, 25, k), np.full(k, 8.0), rng.uniform(-1.7, 4, k)]
+    right = np.c_[rng.uniform(-25, 10, k), np.full(k, -6.0), rng.uniform(-1.7, 6, k)]
+    m = n - 3 * k
+    poles = np.c_[rng.choice([-12.0, 3.0, 15.0], m), rng.choice([-4.0, 5.0], m)]
+    poles = np.c_[poles + rng.normal(0, 0.1, (m, 2)), rng.uniform(-1.7, 3, m)]
+    return np.concatenate([ground, left, right, poles]).astype(np.float32)
+
+
+def pair(yaw_deg: float = 30.0, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    tgt = scene(seed=seed)
+    T = rot_z(math.radians(yaw_deg))
+    T[:3, 3] = [1.0, 0.5, 0.0]
+    # source = inv(T) applied to target, so that T_tgt_src = T
+    Ti = np.linalg.inv(T)
+    src = (tgt @ Ti[:3, :3].T + Ti[:3, 3]).astype(np.float32)
+    src = src[np.random.default_rng(seed + 1).permutation(len(src))]
+    return torch.from_numpy(src)[None], torch.from_numpy(tgt)[None], torch.from_numpy(T)[None]
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+
+
+class TestForward:
+    @pytest.mark.parametrize('variant', ['yaw', 'paper'])
+    @pytest.mark.parametrize('batch', [1, 2])
+    def test_shapes_and_finite(self, variant: str, batch: int) -> None:
+        cfg = tiny(variant)
+        net = ReLaTo(cfg).eval()
+        src, tgt, _ = pair()
+        src, tgt = src.expand(batch, -1, -1), tgt.expand(batch, -1, -1)
+        out = net(src, tgt)
+        assert out['coarse'].shape == (batch, 4, 4)
+        assert out['refined'].shape == (batch, 4, 4)
+        assert out['consensus'].shape == (batch, 64, 64)
+        assert out['weights'].shape == (batch, 32)
+        assert out['src_idx'].shape == out['tgt_idx'].shape == (batch, 32)
+        assert out['relocated'].shape == (batch, 32, 3)
+        assert out['candidates'].shape[0] == batch and out['candidates'].shape[2:] == (4, 4)
+        for key in ('coarse', 'refined', 'consensus', 'weights', 'candidates'):
+            assert torch.isfinite(out[key]).all(), key
+        R = out['refined'][:, :3, :3].double()
+        assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3, dtype=R.dtype), atol=1e-4)
+
+    @pytest.mark.parametrize('variant', ['yaw', 'paper'])
+    def test_permutation_invariance(self, variant: str) -> None:
+        net = ReLaTo(tiny(variant)).eval()
+        src, tgt, _ = pair()
+        g = torch.Generator().manual_seed(3)
+        ps, pt = torch.randperm(N, generator=g), torch.randperm(N, generator=g)
+        a = net(src, tgt)
+        b = net(src[:, ps], tgt[:, pt])
+        for key in ('coarse', 'refined'):
+            assert torch.allclose(a[key], b[key], atol=1e-4), key
+        assert torch.allclose(a['weights'], b['weights'], atol=1e-5)
+
+    def test_identical_clouds_give_identity_and_diagonal_consensus(self) -> None:
+        # Untrained features of nearby points are nearly parallel, so the consensus has ties
+        # off the diagonal; a few training steps (on other clouds) make it peak on the
+        # diagonal. Honest: this needs the training, it is not true of random weights. Only
+        # the yaw variant (cosine similarity): with the paper's raw dot product, 25 steps
+        # leave a few large-norm "hub" features winning every row.
+        cfg = tiny('yaw', lr=3e-3)
+        net = ReLaTo(cfg).train()
+        opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+        for step in range(25):
+            src, tgt, T = pair(yaw_deg=20.0 * step, seed=10 + step % 3)
+            loss, _ = total_loss(net(src, tgt), T, cfg)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        net.eval()
+        src, _, _ = pair(seed=0)
+        out = net(src, src.clone())
+        C = out['consensus'][0]
+        assert (C.argmax(dim=1) == torch.arange(C.shape[0])).float().mean() > 0.9
+        assert (out['src_idx'] == out['tgt_idx']).float().mean() > 0.9
+        eye = torch.eye(4).expand(1, 4, 4).double()
+        re, te = transform_errors(out['coarse'].double(), eye)
+        assert float(re) < 0.5 and float(te) < 0.2
+        re, te = transform_errors(out['refined'].double(), eye)
+        assert float(re) < 3.0 and float(te) < 1.0  # denoising moves points within P-NN
+
+
+class TestYawInvariance:
+    def test_features_unchanged_under_z_rotation(self) -> None:
+        net = ReLaTo(tiny('yaw')).eval()
+        src, _, _ = pair()
+        R = torch.from_numpy(rot_z(1.234)[:3, :3]).float()
+        with torch.no_grad():
+            scale = 30.0
+            a_levels, a_dec = net.embed(src / scale)
+            b_levels, b_dec = net.embed((src @ R.T) / scale)
+        for la, lb in zip(a_levels, b_levels, strict=True):
+            assert torch.equal(la.idx, lb.idx)
+            assert torch.allclose(la.feats, lb.feats, atol=1e-4)
+        assert torch.allclose(a_dec, b_dec, atol=1e-4)
+
+    def test_output_follows_the_rotation(self) -> None:
+        net = ReLaTo(tiny('yaw')).eval()
+        src, tgt, _ = pair()
+        A = rot_z(2.5)
+        a = net(src, tgt)
+        b = net(src @ torch.from_numpy(A[:3, :3]).float().T, tgt)
+        expected = a['refined'].double() @ torch.from_numpy(np.linalg.inv(A))[None]
+        re, te = transform_errors(b['refined'].double(), expected)
+        assert float(re) < 1e-2 and float(te) < 1e-3
+
+
+class TestTraining:
+    def test_gradients_reach_the_encoder_through_the_top_k_weights(self) -> None:
+        # Pose loss on the coarse estimate only: the selected points are fixed coordinates, so
+        # the only path from the encoder to the loss is the consensus weights.
+        cfg = tiny('paper', loss_lambda=1.0)
+        net = ReLaTo(cfg).train()
+        src, tgt, T = pair()
+        out = net(src, tgt)
+        assert not out['src_selected'].requires_grad
+        assert out['weights'].requires_grad
+        loss, _ = total_loss(out, T, cfg)
+        loss.backward()
+        grad = net.encoder.stem[0].weight.grad
+        assert grad is not None and torch.isfinite(grad).all() and grad.abs().sum() > 0
+        dgrad = net.denoiser.mlp[0].weight.grad
+        assert dgrad is None or dgrad.abs().sum() == 0  # lambda = 1: refinement not in the loss
+
+    def test_tiny_model_overfits_one_pair(self) -> None:
+        cfg = tiny('yaw', lr=3e-3)
+        net = ReLaTo(cfg).train()
+        opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, betas=tuple(cfg.adam_betas))
+        src, tgt, T = pair(yaw_deg=100.0)
+        start = time.monotonic()
+        losses = []
+        while time.monotonic() - start < 25.0 and len(losses) < 300:
+            loss, _ = total_loss(net(src, tgt), T, cfg)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss))
+            if len(losses) > 20 and min(losses[-5:]) < losses[0] / 10:
+                break
+        assert min(losses[-5:]) < losses[0] / 10, (losses[0], losses[-5:], len(losses))
+
+
+class TestWeights:
+    def test_save_load_round_trip(self, tmp_path) -> None:
+        cfg = tiny('yaw')
+        net = ReLaTo(cfg).eval()
+        path = save_checkpoint(tmp_path / 'w.pt', net, cfg, RelatoConfig().preprocess, 7)
+        loaded, loaded_cfg = load_network(dataclasses.replace(cfg, weights=str(path)))
+        assert loaded_cfg.widths == cfg.widths
+        src, tgt, _ = pair()
+        a, b = net(src, tgt), loaded(src, tgt)
+        assert torch.equal(a['refined'], b['refined'])
+
+    def test_estimator_numpy_in_numpy_out(self, tmp_path) -> None:
+        cfg = tiny('yaw')
+        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, RelatoConfig().preprocess)
+        full = RelatoConfig.from_dict(
+            {
+                'model': {**dataclasses.asdict(cfg), 'weights': str(path)},
+                'preprocess': {'num_random': 600, 'num_points': 256, 'voxel_size': 0.2},
+            }
+        )
+        est = NetworkEstimator(full)
+        src, tgt, _ = pair()
+        out = est.estimate(src[0].numpy(), tgt[0].numpy())
+        assert out.coarse.shape == out.refined.shape == (4, 4)
+        assert out.refined.dtype == np.float64 and np.isfinite(out.refined).all()
+        assert all(c.shape == (4, 4) for c in out.candidates)
+        assert set(out.timings) == {'preprocess', 'network', 'total'}
+        again = est.estimate(out.source, out.target)  # prepared clouds pass through
+        np.testing.assert_allclose(again.refined, out.refined, atol=1e-6)
+
+    def test_missing_weights(self, tmp_path) -> None:
+        cfg = dataclasses.replace(tiny('yaw'), weights=str(tmp_path / 'none.pt'))
+        with pytest.raises(WeightsError, match='no weights'):
+            load_network(cfg)
+
+    def test_variant_mismatch(self, tmp_path) -> None:
+        cfg = tiny('yaw')
+        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, RelatoConfig().preprocess)
+        with pytest.raises(WeightsError, match="holds a 'yaw' network"):
+            load_network(dataclasses.replace(tiny('paper'), weights=str(path)))
+
+    def test_not_a_checkpoint(self, tmp_path) -> None:
+        bad = tmp_path / 'bad.pt'
+        torch.save({'hello': 1}, bad)
+        with pytest.raises(WeightsError, match='not a relato checkpoint'):
+            load_network(dataclasses.replace(tiny('yaw'), weights=str(bad)))
+
+    def test_state_dict_mismatch(self, tmp_path) -> None:
+        cfg = tiny('yaw')
+        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, RelatoConfig().preprocess)
+        data = torch.load(path, weights_only=False)
+        data['state_dict'].pop(next(iter(data['state_dict'])))
+        torch.save(data, path)
+        with pytest.raises(WeightsError, match='does not fit'):
+            load_network(dataclasses.replace(cfg, weights=str(path)))
