@@ -1,0 +1,173 @@
+"""``relato register SOURCE TARGET``: register two clouds and print ``T_target_source``.
+
+Reads ``.bin`` (KITTI), ``.pcd``, ``.ply`` and ``.npy``. ``--method`` picks the relato pipeline
+or one of the peers; ``--yaw`` rotates the source about z first (a large-rotation demo);
+``--json`` prints one JSON object for scripts; ``--png`` writes a before/after top view.
+
+Example:
+    relato register 000005.bin 000000.bin --yaw 135 --png out.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from relato_core.config import load_config
+from relato_core.data.kitti import load_cloud
+from relato_core.errors import RelatoError
+from relato_core.geometry import rot_z
+
+__all__ = ['configure', 'run', 'register_pair', 'write_png', 'METHODS']
+
+METHODS = ('relato', 'icp', 'gicp', 'fpfh_ransac', 'fgr', 'kiss_icp')
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Adds the command's arguments."""
+    parser.add_argument('source', type=Path, help='source cloud (.bin .pcd .ply .npy)')
+    parser.add_argument('target', type=Path, help='target cloud (.bin .pcd .ply .npy)')
+    parser.add_argument('--method', choices=METHODS, default='relato', help='default: relato')
+    parser.add_argument('--config', type=Path, help='YAML config (sections as config.py)')
+    parser.add_argument(
+        '--coarse', choices=('network', 'fpfh', 'none'), help='override pipeline.coarse'
+    )
+    parser.add_argument('--yaw', type=float, default=0.0, help='rotate the source first (deg)')
+    parser.add_argument('--json', action='store_true', help='print one JSON object')
+    parser.add_argument('--png', type=Path, help='write a before/after top view here')
+
+
+def register_pair(
+    source: np.ndarray, target: np.ndarray, method: str, config: Any
+) -> dict[str, Any]:
+    """Runs one method on one pair.
+
+    Args:
+        source: ``(N, 3+)`` cloud (m).
+        target: ``(M, 3+)`` cloud (m).
+        method: ``'relato'`` or a peer name.
+        config: the :class:`~relato_core.config.RelatoConfig`.
+
+    Returns:
+        A JSON-able dict: ``method, transform (4x4 list), fitness, inlier_rmse, success,
+        message, timings`` (ms) and, for relato, ``network_transform`` and ``covariance``.
+    """
+    if method == 'relato':
+        from relato_core.registrar import Registrar
+
+        res = Registrar(config).register(source, target)
+        return {
+            'method': method,
+            'transform': res.transform.tolist(),
+            'network_transform': None
+            if res.network_transform is None
+            else res.network_transform.tolist(),
+            'fitness': res.fitness,
+            'inlier_rmse': res.inlier_rmse,
+            'success': res.success,
+            'message': res.message,
+            'covariance': res.covariance.tolist(),
+            'timings': res.timings,
+        }
+    from relato_core.baselines import make_baseline
+
+    peer = make_baseline(method, inlier_distance=config.pipeline.inlier_distance)
+    out = peer.register(source, target)
+    return {
+        'method': method,
+        'transform': out.transform.tolist(),
+        'fitness': out.fitness,
+        'inlier_rmse': out.inlier_rmse,
+        'success': out.success,
+        'message': 'ok' if out.success else 'low fitness, high RMSE or not converged',
+        'timings': {'total': out.time_ms},
+    }
+
+
+def write_png(
+    path: Path, source: np.ndarray, target: np.ndarray, T: np.ndarray, title: str = ''
+) -> None:
+    """Top view (x-y) of the target and the source before and after ``T``.
+
+    Args:
+        path: the PNG to write (parents are created).
+        source: ``(N, 3+)`` source cloud.
+        target: ``(M, 3+)`` target cloud.
+        T: ``(4, 4)`` ``T_target_source``.
+        title: figure title.
+    """
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(0)
+
+    def thin(p: np.ndarray) -> np.ndarray:
+        p = p[np.all(np.isfinite(p[:, :3]), axis=1), :3]
+        p = p[np.linalg.norm(p, axis=1) < 50.0]
+        return p[rng.choice(len(p), min(len(p), 20000), replace=False)] if len(p) else p
+
+    src, tgt = thin(source), thin(target)
+    moved = src @ T[:3, :3].T + T[:3, 3]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 6), sharex=True, sharey=True)
+    for ax, pts, name in ((axes[0], src, 'before'), (axes[1], moved, 'after')):
+        ax.scatter(tgt[:, 0], tgt[:, 1], s=0.2, c='0.55', label='target')
+        ax.scatter(pts[:, 0], pts[:, 1], s=0.2, c='tab:red', label='source')
+        ax.set_title(name)
+        ax.set_aspect('equal')
+        ax.set_xlabel('x (m)')
+    axes[0].set_ylabel('y (m)')
+    axes[0].legend(loc='upper right', markerscale=20)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Runs the command; 0 when the registration succeeded, 1 when untrusted, 2 on errors."""
+    try:
+        config = load_config(args.config)
+        if args.coarse:
+            config = config.replace('pipeline', coarse=args.coarse)
+        source = load_cloud(args.source)
+        target = load_cloud(args.target)
+        if args.yaw:
+            R = rot_z(np.deg2rad(args.yaw))
+            source = source.copy()
+            source[:, :3] = source[:, :3] @ R[:3, :3].T.astype(source.dtype)
+        out = register_pair(source, target, args.method, config)
+    except RelatoError as err:
+        print(f'relato register: {err}', file=sys.stderr)
+        return 2
+    out['source'], out['target'], out['yaw_deg'] = str(args.source), str(args.target), args.yaw
+    if args.png:
+        title = f'{args.method}: fitness {out["fitness"]:.3f}, {out["message"]}'
+        write_png(args.png, source, target, np.array(out['transform']), title)
+        out['png'] = str(args.png)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        _print_text(out)
+    return 0 if out['success'] else 1
+
+
+def _print_text(out: dict[str, Any]) -> None:
+    T = np.array(out['transform'])
+    print(f'method: {out["method"]}  (source yawed by {out["yaw_deg"]:g} deg)')
+    print('T_target_source:')
+    for row in T:
+        print('  ' + ' '.join(f'{v: .6f}' for v in row))
+    print(f'fitness: {out["fitness"]:.3f}  inlier RMSE: {out["inlier_rmse"]:.3f} m')
+    print(f'success: {out["success"]}  message: {out["message"]}')
+    print('timings (ms): ' + ', '.join(f'{k} {v:.1f}' for k, v in out['timings'].items()))
+    if 'png' in out:
+        print(f'wrote {out["png"]}')

@@ -1,0 +1,67 @@
+"""``relato register`` on real files in tmp_path."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from relato_core.cli import main
+from relato_core.data.kitti import KittiSequence
+from relato_core.geometry import rot_z, transform_errors
+
+
+@pytest.fixture(scope='module')
+def files(kitti00_seq, tmp_path_factory):
+    """Scan 1 as ``.npy`` and scan 0 as ``.pcd``, with the reference ``T_0_1``."""
+    seq = KittiSequence(kitti00_seq)
+    ref = {(i, j): T for i, j, T, _f, _r in seq.reference_pairs()}
+    out = tmp_path_factory.mktemp('clouds')
+    np.save(out / 'src.npy', seq.scan(1))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(seq.scan(0)[:, :3].astype(float)))
+    o3d.io.write_point_cloud(str(out / 'tgt.pcd'), cloud)
+    return out / 'src.npy', out / 'tgt.pcd', ref[(0, 1)]
+
+
+@pytest.mark.data
+def test_register_json_with_yaw_and_png(files, tmp_path, capsys):
+    src, tgt, gt = files
+    png = tmp_path / 'view.png'
+    argv = ['register', str(src), str(tgt), '--coarse', 'fpfh', '--yaw', '90', '--json']
+    rc = main([*argv, '--png', str(png)])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out['success'] and out['message'] == 'ok'
+    R = rot_z(np.deg2rad(90.0))
+    re, te = transform_errors(np.array(out['transform']), gt @ np.linalg.inv(R))
+    assert re < 0.5 and te < 0.15
+    assert set(out['timings']) >= {'preprocess', 'network', 'refine', 'verify', 'total'}
+    assert np.array(out['covariance']).shape == (6, 6)
+    assert png.stat().st_size > 10_000
+
+
+@pytest.mark.data
+def test_register_with_a_peer_prints_text(files, capsys):
+    src, tgt, gt = files
+    rc = main(['register', str(src), str(tgt), '--method', 'gicp'])
+    text = capsys.readouterr().out
+    assert rc == 0
+    assert 'T_target_source' in text and 'success: True' in text and 'timings (ms)' in text
+
+
+def test_register_reports_bad_files(tmp_path, capsys):
+    bad = tmp_path / 'cloud.xyz'
+    bad.write_text('1 2 3\n')
+    rc = main(['register', str(bad), str(bad), '--json'])
+    assert rc == 2
+    assert 'relato register:' in capsys.readouterr().err
+
+
+def test_register_untrusted_exits_1(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    np.save(tmp_path / 'a.npy', rng.uniform(-20, 20, (5000, 3)))
+    np.save(tmp_path / 'b.npy', rng.uniform(-20, 20, (5000, 3)))
+    rc = main(['register', str(tmp_path / 'a.npy'), str(tmp_path / 'b.npy'), '--coarse', 'none'])
+    assert rc == 1
+    assert 'success: False' in capsys.readouterr().out
