@@ -191,7 +191,7 @@ def _planar_path(
                 radius = rng.uniform(15.0, 80.0)
                 angle = np.radians(rng.uniform(20.0, 100.0))
                 seg = (radius * angle, rng.choice([-1.0, 1.0]) / radius, min(target, speed))
-            elif roll < 0.9:
+            elif roll < 0.9 and segments:
                 seg = (rng.uniform(3.0, 12.0), 0.0, 0.0)  # stop (arc = seconds standing)
             else:
                 radius = rng.uniform(8.0, 14.0)
@@ -202,7 +202,7 @@ def _planar_path(
         total += seg[0]
     state = np.zeros((steps, 3))
     x = y = yaw = 0.0
-    v = speed if kind != 'drive' else 0.5 * speed
+    v = speed
     seg_i, seg_done = 0, 0.0
     accel = 1.5  # m/s^2
     for k in range(steps):
@@ -384,7 +384,7 @@ def _unit_meshes() -> dict[str, tuple[np.ndarray, np.ndarray]]:
     box.translate((-0.5, -0.5, 0.0))
     cyl = o3d.geometry.TriangleMesh.create_cylinder(radius=1.0, height=1.0, resolution=10)
     cyl.translate((0.0, 0.0, 0.5))
-    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=8)
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=10)
     return {
         name: (np.asarray(m.vertices, dtype=np.float64), np.asarray(m.triangles, np.int64))
         for name, m in (('box', box), ('cylinder', cyl), ('ellipsoid', sphere))
@@ -410,9 +410,15 @@ class _MeshBuilder:
         base: np.ndarray,
         material: str,
         reflectance: float | None = None,
+        lumpy: float = 0.0,
     ) -> None:
-        """Place a unit shape scaled by ``size`` (x, y, z extents; radii for round shapes)."""
+        """Place a unit shape scaled by ``size`` (x, y, z extents; radii for round shapes).
+
+        ``lumpy`` > 0 pushes each vertex in or out by up to that fraction (foliage).
+        """
         verts, tris = self.units[shape]
+        if lumpy > 0.0:
+            verts = verts * (1.0 + lumpy * self.rng.uniform(-1.0, 1.0, (len(verts), 1)))
         c, s = np.cos(yaw), np.sin(yaw)
         R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         self.add_mesh((verts * np.asarray(size)) @ R.T + base, tris, material, reflectance)
@@ -474,7 +480,7 @@ class Scene:
             raise DataError(f'vehicle_poses must be (K, 4, 4), got {poses.shape}')
         rng = np.random.default_rng([seed, 1])
         self.rng = rng
-        self.half_width = rng.uniform(3.5, 6.5)
+        self.half_width = rng.uniform(4.5, 7.5)
         self.sidewalk = rng.uniform(1.8, 4.0)
         self.curb = rng.uniform(0.10, 0.18)
         self._undulation = (rng.uniform(0.2, 1.0), rng.uniform(25, 70), rng.uniform(25, 70))
@@ -516,11 +522,12 @@ class Scene:
         base = np.sum(w * self._gz[idx], axis=1) / np.sum(w, axis=1)
         d = self.street_distance(xy)
         curb = self.curb * np.clip((d - self.half_width) / 0.2 + 0.5, 0.0, 1.0)
+        camber = -0.02 * np.minimum(d, self.half_width)  # roads drain to the curbs
         amp, lx, ly = self._undulation
         edge = self.half_width + self.sidewalk + 3.0
         ramp = np.clip((d - edge) / 15.0, 0.0, 1.0) ** 2
         relief = np.sin(xy[:, 0] / lx + self._phase[0]) * np.sin(xy[:, 1] / ly + self._phase[1])
-        return base + curb + amp * ramp * relief
+        return base + curb + camber + amp * ramp * relief
 
     def _build_ground(self, builder: _MeshBuilder, margin: float, step: float) -> None:
         lo = self.street.min(axis=0) - margin
@@ -533,6 +540,8 @@ class Scene:
         near = d <= margin + 2 * step
         z = np.zeros(len(xy))  # vertices off the kept cells stay unused (never NaN: BVH)
         z[near] = self.ground_height(xy[near])
+        rough = np.where(d > self.half_width + self.sidewalk, 0.04, 0.008)  # grass vs paving
+        z += rough * self.rng.standard_normal(len(z))
         cell = (np.arange(ny - 1)[:, None] * nx + np.arange(nx - 1)[None]).ravel()
         quads = np.stack([cell, cell + 1, cell + nx + 1, cell + nx], axis=1)
         quads = quads[np.all(near[quads], axis=1)]
@@ -578,14 +587,15 @@ class Scene:
         for side in (1.0, -1.0):
             i = 0
             while i < n:
-                zone_len = int(rng.uniform(25, 90) / step)
+                zone_len = int(rng.uniform(15, 50) / step)
                 kind = rng.choice(
                     ['buildings', 'trees', 'fence', 'hedge', 'open'],
-                    p=[0.4, 0.2, 0.12, 0.13, 0.15],
+                    p=[0.42, 0.24, 0.1, 0.16, 0.08],
                 )
                 self._zone(b, kind, i, i + zone_len, side)
-                if kind != 'open' and rng.random() < 0.55:
+                if kind != 'open' and rng.random() < 0.7:
                     self._parked_cars(b, i, i + zone_len, side)
+                self._clutter(b, i, i + zone_len, side)
                 i += zone_len
             # street furniture along the whole side
             i = int(rng.uniform(0, 30) / step)
@@ -606,6 +616,13 @@ class Scene:
                         plate = base + np.array([0.0, 0.0, 2.0])
                         b.add('box', (0.05, 0.7, 0.7), yaw, plate, 'sign')
                 i += int(rng.uniform(18, 45) / step)
+            # trees and bushes behind the first row
+            i = int(rng.uniform(0, 10) / step)
+            while i < n:
+                xy, yaw, _ = self._local(i, side, hw + sw + rng.uniform(6.0, 25.0))
+                if self._clear(xy, yaw, 4.0, 4.0, hw + sw + 2.0):
+                    self._tree(b, xy, yaw) if rng.random() < 0.6 else self._bush(b, xy, yaw)
+                i += int(rng.uniform(6, 20) / step)
             # a second row of buildings farther back
             i = int(rng.uniform(0, 40) / step)
             while i < n:
@@ -618,7 +635,7 @@ class Scene:
         hw, sw = self.half_width, self.sidewalk
         step = 0.5
         if kind == 'buildings':
-            setback = rng.uniform(0.0, 6.0)
+            setback = rng.uniform(0.0, 5.0)
             i = start
             while i < stop:
                 length = rng.uniform(8.0, 25.0)
@@ -638,7 +655,7 @@ class Scene:
                     xy, yaw, _ = self._local(i, side, hw + sw + rng.uniform(2.0, 15.0))
                     if self._clear(xy, yaw, 3.0, 3.0, hw + 1.0):
                         self._bush(b, xy, yaw) if rng.random() < 0.5 else self._tree(b, xy, yaw)
-                i += int(rng.uniform(6.0, 14.0) / step)
+                i += int(rng.uniform(5.0, 11.0) / step)
         elif kind in ('fence', 'hedge'):
             offset = hw + sw + rng.uniform(0.0, 2.0)
             height = rng.uniform(1.0, 2.0) if kind == 'fence' else rng.uniform(1.0, 1.8)
@@ -658,11 +675,11 @@ class Scene:
             if kind == 'hedge':
                 self._building(b, (start + stop) // 2, side, offset + rng.uniform(4, 10), 12.0)
         else:  # open: terrain, a few trees, maybe a parking lot
-            for _ in range(int(rng.integers(0, 4))):
+            for _ in range(int(rng.integers(2, 7))):
                 i = int(rng.integers(start, stop))
-                xy, yaw, _ = self._local(i, side, hw + sw + rng.uniform(3.0, 30.0))
+                xy, yaw, _ = self._local(i, side, hw + sw + rng.uniform(1.0, 30.0))
                 if self._clear(xy, yaw, 4.0, 4.0, hw + 1.0):
-                    self._tree(b, xy, yaw)
+                    self._tree(b, xy, yaw) if rng.random() < 0.6 else self._bush(b, xy, yaw)
             if rng.random() < 0.35:
                 for row in range(int(rng.integers(1, 3))):
                     offset = hw + sw + 4.0 + row * 6.0
@@ -670,6 +687,34 @@ class Scene:
                         if rng.random() < 0.6:
                             xy, yaw, _ = self._local(i, side, offset)
                             self._car(b, xy, yaw + np.pi / 2 + rng.normal(0, 0.05), 1.5)
+
+    def _clutter(self, b: _MeshBuilder, start: int, stop: int, side: float) -> None:
+        """Small things on and behind the sidewalk: bins, bollards, low walls, bushes."""
+        rng = self.rng
+        hw, sw = self.half_width, self.sidewalk
+        for _ in range(int(rng.poisson(0.08 * (stop - start) * 0.5))):
+            i = int(rng.integers(start, max(start + 1, stop)))
+            kind = rng.random()
+            if kind < 0.35:  # bin / box
+                xy, yaw, _ = self._local(i, side, hw + rng.uniform(0.4, sw))
+                if self._clear(xy, yaw, 0.7, 0.7, hw + 0.2):
+                    size = (rng.uniform(0.5, 1.2), rng.uniform(0.5, 0.9), rng.uniform(0.8, 1.4))
+                    b.add('box', size, yaw + rng.normal(0, 0.3), self._base(xy, yaw, 1, 1), 'car')
+            elif kind < 0.55:  # bollard
+                xy, yaw, _ = self._local(i, side, hw + 0.3)
+                if self._clear(xy, yaw, 0.2, 0.2, hw + 0.1):
+                    base = self._base(xy, yaw, 0.2, 0.2)
+                    b.add('cylinder', (0.08, 0.08, rng.uniform(0.7, 1.1)), 0.0, base, 'metal')
+            elif kind < 0.75:  # low wall
+                length = rng.uniform(3.0, 12.0)
+                xy, yaw, _ = self._local(i, side, hw + sw + rng.uniform(0.0, 1.0))
+                if self._clear(xy, yaw, length, 0.4, hw + 0.5):
+                    size = (length, 0.3, rng.uniform(0.4, 1.0))
+                    b.add('box', size, yaw, self._base(xy, yaw, length, 0.3), 'facade')
+            else:  # bush
+                xy, yaw, _ = self._local(i, side, hw + sw + rng.uniform(0.5, 6.0))
+                if self._clear(xy, yaw, 2.0, 2.0, hw + 0.6):
+                    self._bush(b, xy, yaw)
 
     def _building(self, b: _MeshBuilder, i: int, side: float, offset: float, length: float):
         rng = self.rng
@@ -703,8 +748,8 @@ class Scene:
         i = start + int(rng.uniform(0, 6) / 0.5)
         while i < stop:
             if rng.random() < 0.7:
-                xy, yaw, _ = self._local(i, side, self.half_width - 1.05)
-                self._car(b, xy, yaw + rng.normal(0, 0.03), 1.4)
+                xy, yaw, _ = self._local(i, side, self.half_width - 1.1)
+                self._car(b, xy, yaw + rng.normal(0, 0.03), 2.4)
             i += int(rng.uniform(5.2, 8.0) / 0.5)
 
     def _car(self, b: _MeshBuilder, xy: np.ndarray, yaw: float, min_d: float) -> None:
@@ -730,13 +775,13 @@ class Scene:
         b.add('cylinder', (trunk_r, trunk_r, trunk_h + 0.5), 0.0, base, 'trunk')
         rx, rz = rng.uniform(1.5, 3.5), rng.uniform(1.5, 4.0)
         crown = base + np.array([0.0, 0.0, trunk_h + 0.7 * rz])
-        b.add('ellipsoid', (rx, rx * rng.uniform(0.8, 1.2), rz), yaw, crown, 'foliage')
+        b.add('ellipsoid', (rx, rx * rng.uniform(0.8, 1.2), rz), yaw, crown, 'foliage', lumpy=0.3)
 
     def _bush(self, b: _MeshBuilder, xy: np.ndarray, yaw: float) -> None:
         rng = self.rng
         r = rng.uniform(0.5, 1.5)
         base = self._base(xy, yaw, r, r)
-        b.add('ellipsoid', (r * rng.uniform(1, 2), r, r * 0.7), yaw, base, 'foliage')
+        b.add('ellipsoid', (r * rng.uniform(1, 2), r, r * 0.7), yaw, base, 'foliage', lumpy=0.3)
 
     # -- sensing -----------------------------------------------------------------------------
 
