@@ -215,6 +215,8 @@ class RegistrationNode(Node):
         self._extrinsics: dict[str, np.ndarray] = {}
         self._qos_changed = False
         self._period_changed = False
+        self._reset_requests = 0  # incremented by the reset service
+        self._resets_done = 0  # applied by the worker
 
         self._odom_pub = self.create_publisher(Odometry, 'odom', 10)
         self._transform_pub = self.create_publisher(TransformStamped, 'transform', 10)
@@ -297,6 +299,9 @@ class RegistrationNode(Node):
         except CloudFormatError as err:
             self._reject_input(f'bad PointCloud2: {err}')
             return
+        except Exception as err:  # noqa: BLE001 - an exception here would stop the executor
+            self._reject_input(f'unreadable PointCloud2 ({type(err).__name__}: {err})')
+            return
         if len(cloud) == 0:
             self._reject_input(
                 f'empty scan: all {cloud.num_raw} points are non-finite or zero'
@@ -346,14 +351,25 @@ class RegistrationNode(Node):
     def _process(self, scan: _Scan) -> None:
         with self._state_lock:
             self._apply_pending()
+            self._apply_reset()
+            epoch = self._reset_requests
             with self._registrar_lock:
                 update = self._odometry.process(scan.xyz, scan.stamp_ns, scan.frame_id)
+            if self._reset_requests != epoch:  # reset while this scan was registered: drop it
+                self._apply_reset()
+                return
             cfg = self._config
             if update.publishable:
                 self._publish(update, cfg)
         latency_ms = (time.monotonic() - scan.arrival) * 1e3
         self.stats.finished(update, latency_ms)
         self._log_update(update)
+
+    def _apply_reset(self) -> None:
+        requests = self._reset_requests
+        if requests != self._resets_done:
+            self._odometry.reset()
+            self._resets_done = requests
 
     def _apply_pending(self) -> None:
         if self._pending is None:
@@ -439,6 +455,12 @@ class RegistrationNode(Node):
             )
 
     def _publish_diagnostics(self) -> None:
+        try:
+            self._publish_diagnostics_once()
+        except Exception as err:  # noqa: BLE001 - a timer callback must not stop the executor
+            self.get_logger().error(f'diagnostics failed: {err}', throttle_duration_sec=10.0)
+
+    def _publish_diagnostics_once(self) -> None:
         s = self.stats.snapshot()
         cfg = self._config
         level, message = DiagnosticStatus.OK, 'ok'
@@ -524,10 +546,11 @@ class RegistrationNode(Node):
         return response
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Any:
+        # Answered at once: the worker applies the reset before its next scan, and a scan being
+        # registered right now is not published.
         with self._slot_cond:
             self._slot = None
-        with self._state_lock:
-            self._odometry.reset()
+            self._reset_requests += 1
         self.get_logger().info('reset: reference cleared, pose back to identity')
         response.success = True
         response.message = 'odometry reset: the next scan is the origin of odom'

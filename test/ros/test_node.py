@@ -185,3 +185,50 @@ def test_stale_scans_are_dropped(system, seq):
         _wait_counts(node, dropped_stale=before['dropped_stale'] + 1)
     finally:
         node.set_parameters([Parameter('node.max_scan_age', value=0.5)])
+
+
+def test_busy_worker_keeps_only_the_newest_scan(system, seq):
+    node, client = system
+    node.set_parameters([Parameter('node.max_scan_age', value=60.0)])  # fpfh is slow here
+    try:
+        client.call(client.reset, Trigger.Request())
+        client.publish_and_wait_odom(yawed(seq, 5, 0.0), ns(seq.times[5]))
+        before = node.stats.snapshot_counts()
+        n_diag = len(client.diagnostics)
+        for frame in (6, 7, 8):  # 6 is being registered while 7 waits and 8 replaces it
+            client.publish(yawed(seq, frame, 0.0), ns(seq.times[frame]))
+            time.sleep(0.15)
+        last = client.publish_and_wait_odom(yawed(seq, 9, 0.0), ns(seq.times[9]), timeout=60.0)
+        counts = node.stats.snapshot_counts()
+        assert counts['dropped_busy'] - before['dropped_busy'] >= 1
+        stamps = {(m.header.stamp.sec, m.header.stamp.nanosec) for m in client.odom}
+        assert divmod(ns(seq.times[7]), 10**9) not in stamps  # waited and was replaced
+        assert last.child_frame_id == 'base_link'
+        # the executor kept serving timers while the worker registered
+        assert len(client.diagnostics) - n_diag >= 3
+    finally:
+        node.set_parameters([Parameter('node.max_scan_age', value=0.5)])
+
+
+def test_constant_velocity_hold_is_published_with_inflated_covariance(system, seq):
+    node, client = system
+    assert node.set_parameters([Parameter('node.on_failure', value='constant_velocity')])[
+        0
+    ].successful
+    try:
+        client.call(client.reset, Trigger.Request())
+        client.publish_and_wait_odom(yawed(seq, 0, 0.0), ns(seq.times[0]))
+        ok = client.publish_and_wait_odom(yawed(seq, 1, 0.0), ns(seq.times[1]))
+        before = node.stats.snapshot_counts()
+        # only the ego vehicle in view (inside preprocess.min_range): registration fails
+        ego = np.random.default_rng(1).uniform(-1.2, 1.2, size=(3000, 3))
+        held = client.publish_and_wait_odom(ego, ns(seq.times[2]))
+        cov_ok = np.array(ok.pose.covariance).reshape(6, 6)
+        cov_held = np.array(held.pose.covariance).reshape(6, 6)
+        assert np.allclose(cov_held, cov_ok * node.config.node.failure_covariance_scale)
+        p_ok, p_held = pose_matrix(ok.pose.pose), pose_matrix(held.pose.pose)
+        assert 0.3 < np.linalg.norm(p_held[:3, 3] - p_ok[:3, 3]) < 1.5  # moved on at ~7 m/s
+        counts = node.stats.snapshot_counts()
+        assert counts['held'] == before['held'] + 1 and counts['failed'] == before['failed'] + 1
+    finally:
+        node.set_parameters([Parameter('node.on_failure', value='skip')])
