@@ -65,3 +65,19 @@ def test_register_untrusted_exits_1(tmp_path, capsys):
     rc = main(['register', str(tmp_path / 'a.npy'), str(tmp_path / 'b.npy'), '--coarse', 'none'])
     assert rc == 1
     assert 'success: False' in capsys.readouterr().out
+
+
+@pytest.mark.data
+def test_benchmark_cli_writes_json_csv_png(kitti00, tmp_path, capsys):
+    out = tmp_path / 'bench'
+    argv = ['benchmark', '--data', str(kitti00), '--methods', 'gicp,kiss_icp']
+    argv += ['--levels', '0,90', '--steps', '1', '--max-pairs', '1', '--out', str(out)]
+    assert main([*argv, '--no-progress']) == 0
+    assert '| gicp | +0 | 1 |' in capsys.readouterr().out
+    data = json.loads((out / 'results.json').read_text())
+    assert {r['method'] for r in data['pairs']} == {'gicp', 'kiss_icp'}
+    by = {(e['method'], e['level']): e for e in data['summary']}
+    assert by[('gicp', 0.0)]['success'] == 1.0 and by[('gicp', 90.0)]['success'] == 0.0
+    assert by[('gicp', 'all')]['pairs'] == 2
+    assert (out / 'summary.csv').read_text().startswith('method,level,pairs,')
+    assert (out / 'pairs.csv').is_file() and (out / 'figure.png').stat().st_size > 10_000

@@ -1,0 +1,448 @@
+"""``relato benchmark``: the relato pipeline against its peers, per rotation level.
+
+Protocol (the paper's, on KITTI-format sequences): scan pairs ``(i, j)`` at steps 1, 5, 10; the
+source (scan ``j``) rotated about z by ``theta`` in -180..180 by 45 deg; ground truth
+``T_i_j @ inv(Rz(theta))``. ``T_i_j`` comes from ``reference_pairs_icp.txt`` where a sequence
+has one (the real KITTI data: dense ICP, accurate to centimetres), else from its poses (the
+simulated sequences). Every method registers the same rotated pair.
+
+Per method and level: median and mean +- std of RE (deg) and TE (m), success rate (RE < 5 deg
+and TE < 0.6 m), time per pair (median, p95; wall clock around the whole call: preprocessing
+included) and peak memory (the rise of the process's resident set during the call, sampled by
+psutil every 2 ms; ``ru_maxrss`` only grows, so it is reported once per run).
+
+Methods: ``relato`` (the pipeline), the peers of :mod:`relato_core.baselines`, and the
+ablations (``--ablations``): ``relato_k32/k64/k256`` (model.top_k), ``relato_paper``
+(model.variant='paper'), ``relato_norefine`` (pipeline.refine='none'). Each relato run also
+yields ``<name>:network`` (the network's refined estimate, before classical refinement) and
+``<name>:coarse`` (its coarse estimate) at no extra cost.
+
+Writes ``results.json`` (config, environment, summary, per-pair rows), ``summary.csv``,
+``pairs.csv`` and ``figure.png`` (median RE and TE against rotation level, one line per
+method, like the paper's Figure 1).
+
+Example:
+    relato benchmark --methods relato,fpfh_ransac,gicp --max-pairs 6 --out runs/bench
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import platform
+import resource
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from relato_core.config import RelatoConfig, load_config
+from relato_core.data.kitti import KittiSequence
+from relato_core.errors import ConfigError, DataError, RelatoError
+from relato_core.geometry import rot_z, transform_errors
+
+__all__ = [
+    'LEVELS',
+    'STEPS',
+    'PEERS',
+    'ABLATIONS',
+    'Pair',
+    'configure',
+    'run',
+    'collect_pairs',
+    'benchmark',
+    'summarise',
+    'write_outputs',
+]
+
+ROOT = Path(__file__).resolve().parents[2]
+SHARED = ROOT.parent / 'shared' / 'data'
+DEFAULT_DATA = [SHARED / 'kitti_odometry_00', SHARED / 'kitti_raw_drive_22frames']
+LEVELS = [-180, -135, -90, -45, 0, 45, 90, 135, 180]
+STEPS = [1, 5, 10]
+PEERS = ['icp', 'gicp', 'fpfh_ransac', 'fgr', 'kiss_icp']
+ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
+    'relato_k32': {'model': {'top_k': 32}},
+    'relato_k64': {'model': {'top_k': 64}},
+    'relato_k256': {'model': {'top_k': 256}},
+    'relato_paper': {'model': {'variant': 'paper'}},
+    'relato_norefine': {'pipeline': {'refine': 'none'}},
+}
+SUCCESS_RE = 5.0  # deg
+SUCCESS_TE = 0.6  # m
+
+
+@dataclass
+class Pair:
+    """One scan pair: scan ``j`` (source) onto scan ``i`` (target), ``T_i_j`` its truth."""
+
+    name: str
+    seq: KittiSequence
+    i: int
+    j: int
+    T_ij: np.ndarray
+
+    @property
+    def step(self) -> int:
+        return self.j - self.i
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Adds the ``relato benchmark`` arguments."""
+    parser.add_argument(
+        '--data',
+        nargs='+',
+        default=[str(p) for p in DEFAULT_DATA],
+        help='KITTI-format sequence folders or roots (default: the real ones in ../shared/data)',
+    )
+    parser.add_argument(
+        '--synth', type=int, default=0, help='also simulate a sequence of this many scans'
+    )
+    parser.add_argument(
+        '--methods',
+        default='relato,' + ','.join(PEERS),
+        help=f'comma list of relato, {", ".join(PEERS)}, {", ".join(ABLATIONS)}',
+    )
+    parser.add_argument('--ablations', action='store_true', help='add every ablation method')
+    parser.add_argument('--levels', default=','.join(str(v) for v in LEVELS), help='degrees')
+    parser.add_argument('--steps', default=','.join(str(s) for s in STEPS))
+    parser.add_argument('--max-pairs', type=int, default=0, help='pairs in all (0: every one)')
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--config', type=Path, help='YAML config for the relato methods')
+    parser.add_argument('--out', type=Path, default=Path('runs/benchmark'))
+    parser.add_argument('--no-progress', action='store_true')
+
+
+def _sequence_folders(path: Path) -> list[Path]:
+    if (path / 'velodyne').is_dir():
+        return [path]
+    seqs = path / 'sequences'
+    if seqs.is_dir():
+        return sorted(p for p in seqs.iterdir() if (p / 'velodyne').is_dir())
+    raise DataError(f'{path}: neither a sequence folder (velodyne/) nor a root (sequences/)')
+
+
+def collect_pairs(
+    paths: Iterable[Path], steps: list[int], max_pairs: int, seed: int
+) -> list[Pair]:
+    """The benchmark's pairs: reference pairs where present, else pairs from the poses.
+
+    With ``max_pairs``, a seeded draw that keeps the steps (and sequences) balanced.
+    """
+    groups: dict[tuple[str, int], list[Pair]] = {}
+    for root in paths:
+        for folder in _sequence_folders(Path(root)):
+            seq = KittiSequence(folder)
+            name = f'{Path(root).name}/{folder.name}' if folder != Path(root) else folder.name
+            refs = seq.reference_pairs()
+            if refs:
+                items = [(i, j, T) for i, j, T, *_ in refs if j - i in steps]
+            elif seq.has_poses:
+                present = set(seq.frames)
+                items = [
+                    (f, f + s, seq.relative(f, f + s))
+                    for f in seq.frames
+                    for s in steps
+                    if f + s in present
+                ]
+            else:
+                raise DataError(f'{folder}: no reference pairs and no poses: no ground truth')
+            for i, j, T in items:
+                groups.setdefault((name, j - i), []).append(Pair(name, seq, i, j, T))
+    if not groups:
+        raise DataError(f'no pairs at steps {steps}')
+    rng = np.random.default_rng(seed)
+    ordered = []
+    for key in sorted(groups):
+        items = groups[key]
+        ordered.append([items[k] for k in rng.permutation(len(items))])
+    pairs: list[Pair] = []
+    while any(ordered):
+        for queue in ordered:
+            if queue:
+                pairs.append(queue.pop(0))
+    return pairs[:max_pairs] if max_pairs > 0 else pairs
+
+
+class _PeakRss:
+    """Samples the resident set size in a thread; ``peak - start`` in MiB (psutil)."""
+
+    def __init__(self, period: float = 0.002) -> None:
+        import psutil
+
+        self._proc = psutil.Process()
+        self._period = period
+        self._stop = threading.Event()
+        self.start = self.peak = self._proc.memory_info().rss
+
+    def __enter__(self) -> _PeakRss:
+        self.start = self.peak = self._proc.memory_info().rss
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+        return self
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self._period):
+            self.peak = max(self.peak, self._proc.memory_info().rss)
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self._proc.memory_info().rss)
+
+    @property
+    def mib(self) -> float:
+        return (self.peak - self.start) / 2**20
+
+
+Runner = Callable[[np.ndarray, np.ndarray], dict[str, np.ndarray | None]]
+
+
+def _runners(methods: list[str], base: RelatoConfig) -> dict[str, Runner]:
+    """Method name -> ``f(source, target) -> {name or name:network/coarse: transform}``."""
+    from relato_core.baselines import BASELINES, make_baseline
+    from relato_core.registrar import Registrar
+
+    runners: dict[str, Runner] = {}
+    for name in methods:
+        if name in BASELINES:
+            peer = make_baseline(name, inlier_distance=base.pipeline.inlier_distance)
+            runners[name] = lambda s, t, p=peer, n=name: {n: p.register(s, t).transform}
+        elif name == 'relato' or name in ABLATIONS:
+            data = base.to_dict()
+            for section, values in ABLATIONS.get(name, {}).items():
+                data[section].update(values)
+            if name == 'relato_paper':
+                data['model'].update(RelatoConfig().model.paper_overrides())
+            reg = Registrar(RelatoConfig.from_dict(data))
+
+            def relato(s: np.ndarray, t: np.ndarray, r: Registrar = reg, n: str = name) -> dict:
+                res = r.register(s, t)
+                out = {n: res.transform}
+                if r.config.pipeline.coarse == 'network':
+                    out[f'{n}:network'] = res.network_transform
+                    out[f'{n}:coarse'] = res.coarse_transform
+                return out
+
+            runners[name] = relato
+        else:
+            raise ConfigError(
+                f'unknown method {name!r}; choose from relato, {PEERS}, {list(ABLATIONS)}'
+            )
+    return runners
+
+
+def benchmark(
+    pairs: list[Pair],
+    levels: list[float],
+    methods: list[str],
+    config: RelatoConfig,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Runs every method on every pair at every level.
+
+    Returns:
+        One row per (pair, level, method output): ``sequence, i, j, step, level, method, re,
+        te, success, ms, mem_mib`` (``ms`` and ``mem_mib`` belong to the call that produced
+        the output; derived ``:network``/``:coarse`` rows repeat their call's).
+    """
+    from tqdm import tqdm
+
+    runners = _runners(methods, config)
+    rows: list[dict[str, Any]] = []
+    bar = tqdm(total=len(pairs) * len(levels) * len(runners), disable=not progress, ncols=100)
+    for pair in pairs:
+        target = pair.seq.scan(pair.i)
+        raw = pair.seq.scan(pair.j)
+        for level in levels:
+            Rz = rot_z(math.radians(level))
+            source = raw.copy()
+            source[:, :3] = raw[:, :3] @ Rz[:3, :3].T.astype(raw.dtype)
+            gt = pair.T_ij @ np.linalg.inv(Rz)
+            for name, runner in runners.items():
+                bar.set_description(f'{pair.name} {pair.i}-{pair.j} {level:+.0f} {name}')
+                with _PeakRss() as mem:
+                    t0 = time.perf_counter()
+                    outputs = runner(source, target)
+                    ms = (time.perf_counter() - t0) * 1e3
+                for method, T in outputs.items():
+                    if T is None:
+                        continue
+                    re, te = (float(v) for v in transform_errors(np.asarray(T), gt))
+                    rows.append(
+                        {
+                            'sequence': pair.name,
+                            'i': pair.i,
+                            'j': pair.j,
+                            'step': pair.step,
+                            'level': float(level),
+                            'method': method,
+                            're': re,
+                            'te': te,
+                            'success': bool(re < SUCCESS_RE and te < SUCCESS_TE),
+                            'ms': ms,
+                            'mem_mib': mem.mib,
+                        }
+                    )
+                bar.update(1)
+    bar.close()
+    return rows
+
+
+def _stats(sel: list[dict[str, Any]]) -> dict[str, float]:
+    re = np.array([r['re'] for r in sel])
+    te = np.array([r['te'] for r in sel])
+    ms = np.array([r['ms'] for r in sel])
+    mem = np.array([r['mem_mib'] for r in sel])
+    return {
+        'pairs': len(sel),
+        're_median': float(np.median(re)),
+        're_mean': float(np.mean(re)),
+        're_std': float(np.std(re)),
+        'te_median': float(np.median(te)),
+        'te_mean': float(np.mean(te)),
+        'te_std': float(np.std(te)),
+        'success': float(np.mean([r['success'] for r in sel])),
+        'ms_median': float(np.median(ms)),
+        'ms_p95': float(np.percentile(ms, 95)),
+        'mem_mib_median': float(np.median(mem)),
+        'mem_mib_max': float(np.max(mem)),
+    }
+
+
+def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (method, level) statistics, plus ``level='all'`` per method."""
+    out = []
+    methods = list(dict.fromkeys(r['method'] for r in rows))
+    for method in methods:
+        mine = [r for r in rows if r['method'] == method]
+        for level in sorted({r['level'] for r in mine}):
+            sel = [r for r in mine if r['level'] == level]
+            out.append({'method': method, 'level': level, **_stats(sel)})
+        out.append({'method': method, 'level': 'all', **_stats(mine)})
+    return out
+
+
+def format_table(summary: list[dict[str, Any]]) -> str:
+    """A Markdown table of the summary."""
+    lines = [
+        '| method | level | pairs | RE med (deg) | RE mean±std | TE med (m) | TE mean±std '
+        '| success | ms med | ms p95 | mem MiB |',
+        '|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|',
+    ]
+    for e in summary:
+        level = e['level'] if e['level'] == 'all' else f'{e["level"]:+.0f}'
+        lines.append(
+            f'| {e["method"]} | {level} | {e["pairs"]} | {e["re_median"]:.2f} | '
+            f'{e["re_mean"]:.2f}±{e["re_std"]:.2f} | {e["te_median"]:.3f} | '
+            f'{e["te_mean"]:.2f}±{e["te_std"]:.2f} | {100 * e["success"]:.1f} % | '
+            f'{e["ms_median"]:.0f} | {e["ms_p95"]:.0f} | {e["mem_mib_max"]:.0f} |'
+        )
+    return '\n'.join(lines)
+
+
+def _figure(path: Path, summary: list[dict[str, Any]]) -> None:
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    methods = list(dict.fromkeys(e['method'] for e in summary))
+    for method in methods:
+        sel = [e for e in summary if e['method'] == method and e['level'] != 'all']
+        x = [e['level'] for e in sel]
+        style = '-' if ':' not in method else ':'
+        axes[0].plot(x, [max(e['re_median'], 1e-3) for e in sel], style, marker='o', label=method)
+        axes[1].plot(x, [max(e['te_median'], 1e-4) for e in sel], style, marker='o', label=method)
+    for ax, name in ((axes[0], 'median RE (deg)'), (axes[1], 'median TE (m)')):
+        ax.set_yscale('log')
+        ax.set_xlabel('source yaw (deg)')
+        ax.set_ylabel(name)
+        ax.set_xticks(LEVELS)
+        ax.grid(True, which='both', alpha=0.3)
+    axes[0].axhline(SUCCESS_RE, color='k', lw=0.8, ls='--')
+    axes[1].axhline(SUCCESS_TE, color='k', lw=0.8, ls='--')
+    axes[1].legend(fontsize=7, loc='center left', bbox_to_anchor=(1.0, 0.5))
+    fig.suptitle('Registration error against rotation level (dashed: success bounds)')
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_outputs(
+    out: Path, rows: list[dict[str, Any]], summary: list[dict[str, Any]], meta: dict[str, Any]
+) -> None:
+    """``results.json``, ``summary.csv``, ``pairs.csv`` and ``figure.png`` under ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / 'results.json').write_text(
+        json.dumps({'meta': meta, 'summary': summary, 'pairs': rows}, indent=1)
+    )
+    for name, table in (('summary.csv', summary), ('pairs.csv', rows)):
+        with open(out / name, 'w', newline='') as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(table[0]))
+            writer.writeheader()
+            writer.writerows(table)
+    _figure(out / 'figure.png', summary)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``relato benchmark``."""
+    try:
+        config = load_config(args.config)
+        methods = [m for m in args.methods.split(',') if m]
+        if args.ablations:
+            methods += [m for m in ABLATIONS if m not in methods]
+        levels = [float(v) for v in args.levels.split(',') if v]
+        steps = [int(s) for s in args.steps.split(',') if s]
+        data = [Path(p) for p in args.data]
+        if args.synth:
+            from relato_core.data.synth import simulate_sequence
+
+            synth_root = args.out / 'synth'
+            if not (synth_root / 'sequences' / '00' / 'poses.txt').is_file():
+                simulate_sequence(synth_root, args.synth, seed=args.seed, progress=False)
+            data.append(synth_root)
+        pairs = collect_pairs(data, steps, args.max_pairs, args.seed)
+        maxrss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        start = time.time()
+        rows = benchmark(pairs, levels, methods, config, progress=not args.no_progress)
+    except RelatoError as err:
+        print(f'relato benchmark: {err}', file=sys.stderr)
+        return 2
+    summary = summarise(rows)
+    meta = {
+        'command': 'relato benchmark ' + ' '.join(sys.argv[2:] if len(sys.argv) > 2 else []),
+        'methods': methods,
+        'levels': levels,
+        'steps': steps,
+        'pairs': [f'{p.name}:{p.i}-{p.j}' for p in pairs],
+        'seed': args.seed,
+        'success': f'RE < {SUCCESS_RE} deg and TE < {SUCCESS_TE} m',
+        'time': 'wall clock around each call (preprocessing included), ms',
+        'memory': 'rise of resident set size during the call, psutil sampled every 2 ms, MiB',
+        'ru_maxrss_mib': {
+            'before': maxrss0 / 1024,
+            'after': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        },
+        'seconds': time.time() - start,
+        'host': {
+            'cpus': os.cpu_count(),
+            'omp_num_threads': os.environ.get('OMP_NUM_THREADS'),
+            'python': platform.python_version(),
+            'machine': platform.machine(),
+        },
+        'config': config.to_dict(),
+    }
+    write_outputs(args.out, rows, summary, meta)
+    print(format_table(summary))
+    print(f'wrote {args.out}/results.json, summary.csv, pairs.csv, figure.png')
+    return 0
