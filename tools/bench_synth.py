@@ -25,6 +25,8 @@ REAL_SCAN = ROOT.parent / 'shared/data/kitti_odometry_00/sequences/00/velodyne/0
 
 
 def bench(args: argparse.Namespace) -> None:
+    import open3d  # noqa: F401  (its import takes seconds; not part of the scene build)
+
     sensor = HDL64E(azimuth_steps=args.azimuth_steps, threads=args.threads)
     start = time.perf_counter()
     sim = SceneSimulator(args.seed, args.trajectory, max(args.scans, 2), sensor=sensor)

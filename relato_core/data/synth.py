@@ -508,19 +508,23 @@ class Scene:
 
     # -- ground ------------------------------------------------------------------------------
 
-    def street_distance(self, xy: np.ndarray) -> np.ndarray:
-        """Distance ``(N,)`` of points ``(N, 2)`` to the street's centre line."""
-        return self._stree.query(xy, k=1)[0]
+    def street_distance(self, xy: np.ndarray, upper: float = np.inf) -> np.ndarray:
+        """Distance ``(N,)`` of points ``(N, 2)`` to the street's centre line (``inf`` past
+        ``upper``)."""
+        return self._stree.query(xy, k=1, distance_upper_bound=upper)[0]
 
-    def ground_height(self, xy: np.ndarray) -> np.ndarray:
-        """Ground height ``(N,)`` at ``(N, 2)``: path heights + curb/sidewalk + off-road relief."""
+    def ground_height(self, xy: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        """Ground height ``(N,)`` at ``(N, 2)``: path heights + curb/sidewalk + off-road relief.
+
+        ``d``: the points' street distances when already known.
+        """
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         k = min(6, len(self._gxy))
         dist, idx = self._gtree.query(xy, k=k)
         dist, idx = dist.reshape(len(xy), k), idx.reshape(len(xy), k)
         w = 1.0 / (dist + 0.5) ** 2
         base = np.sum(w * self._gz[idx], axis=1) / np.sum(w, axis=1)
-        d = self.street_distance(xy)
+        d = self.street_distance(xy) if d is None else d
         curb = self.curb * np.clip((d - self.half_width) / 0.2 + 0.5, 0.0, 1.0)
         camber = -0.02 * np.minimum(d, self.half_width)  # roads drain to the curbs
         amp, lx, ly = self._undulation
@@ -536,10 +540,10 @@ class Scene:
         ny = int(np.ceil((hi[1] - lo[1]) / step)) + 1
         gx, gy = np.meshgrid(lo[0] + step * np.arange(nx), lo[1] + step * np.arange(ny))
         xy = np.stack([gx.ravel(), gy.ravel()], axis=1)
-        d = self.street_distance(xy)
-        near = d <= margin + 2 * step
+        d = self.street_distance(xy, upper=margin + 2 * step)
+        near = np.isfinite(d)
         z = np.zeros(len(xy))  # vertices off the kept cells stay unused (never NaN: BVH)
-        z[near] = self.ground_height(xy[near])
+        z[near] = self.ground_height(xy[near], d[near])
         rough = np.where(d > self.half_width + self.sidewalk, 0.04, 0.008)  # grass vs paving
         z += rough * self.rng.standard_normal(len(z))
         cell = (np.arange(ny - 1)[:, None] * nx + np.arange(nx - 1)[None]).ravel()
@@ -556,7 +560,8 @@ class Scene:
         for value, material in enumerate(('road', 'sidewalk', 'terrain')):
             sel = tris[kinds == value]
             if len(sel):
-                builder.add_mesh(verts, sel, material, texture=0.04)
+                used, local = np.unique(sel, return_inverse=True)
+                builder.add_mesh(verts[used], local.reshape(-1, 3), material, texture=0.04)
 
     # -- objects -----------------------------------------------------------------------------
 
