@@ -595,7 +595,7 @@ class Scene:
                 zone_len = int(rng.uniform(15, 50) / step)
                 kind = rng.choice(
                     ['buildings', 'trees', 'fence', 'hedge', 'open'],
-                    p=[0.42, 0.24, 0.1, 0.16, 0.08],
+                    p=[0.36, 0.22, 0.08, 0.24, 0.10],
                 )
                 self._zone(b, kind, i, i + zone_len, side)
                 if kind != 'open' and rng.random() < 0.7:
@@ -645,6 +645,12 @@ class Scene:
             while i < stop:
                 length = rng.uniform(8.0, 25.0)
                 self._building(b, i + int(length / 2 / step), side, hw + sw + setback, length)
+                if setback > 1.5 and rng.random() < 0.4:  # front hedge
+                    xy, yaw, _ = self._local(i + int(length / 2 / step), side, hw + sw + 0.5)
+                    if self._clear(xy, yaw, length, 1.0, hw + 0.5):
+                        size = (length, rng.uniform(0.6, 1.2), rng.uniform(0.8, 2.0))
+                        base = self._base(xy, yaw, length, 1.0)
+                        b.add('box', size, yaw, base, 'foliage', lumpy=0.05)
                 if setback > 2.5 and rng.random() < 0.5:  # front garden bushes
                     xy, yaw, _ = self._local(i, side, hw + sw + rng.uniform(0.5, setback - 0.8))
                     self._bush(b, xy, yaw)
@@ -776,9 +782,9 @@ class Scene:
     def _tree(self, b: _MeshBuilder, xy: np.ndarray, yaw: float) -> None:
         rng = self.rng
         base = self._base(xy, yaw, 0.5, 0.5)
-        trunk_h, trunk_r = rng.uniform(1.8, 4.0), rng.uniform(0.12, 0.3)
+        trunk_h, trunk_r = rng.uniform(1.2, 3.0), rng.uniform(0.12, 0.3)
         b.add('cylinder', (trunk_r, trunk_r, trunk_h + 0.5), 0.0, base, 'trunk')
-        rx, rz = rng.uniform(1.5, 3.5), rng.uniform(1.5, 4.0)
+        rx, rz = rng.uniform(1.5, 3.5), rng.uniform(1.2, 3.5)
         crown = base + np.array([0.0, 0.0, trunk_h + 0.7 * rz])
         b.add('ellipsoid', (rx, rx * rng.uniform(0.8, 1.2), rz), yaw, crown, 'foliage', lumpy=0.3)
 
