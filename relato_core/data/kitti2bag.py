@@ -10,6 +10,10 @@ Pure Python with ``rosbags`` (no ROS installation, no rclpy). The bag holds:
   (velodyne -> camera 0) from ``calib.txt``, its rotation projected onto SO(3) (KITTI's ``Tr``
   is rounded, not exactly orthonormal). Twist: the increment from the previous scan written,
   in the child (velodyne) frame, over the stamp difference (zero for the first scan).
+  ``--ground-truth reference`` chains the dense-ICP pairs of ``reference_pairs_icp.txt``
+  instead (found next to the sequence or up to two folders above it), one pair per two
+  consecutive written frames: KITTI's official poses of sequence 00, frames 0-13, move at a
+  constant 0.86 m/frame where the scans say 0.69-0.82 (../shared/data/README.md).
 - ``/tf_static``: ``tf2_msgs/TFMessage`` with ``base_link -> velodyne`` (``--mount``, default
   the identity: the odometry's base frame is the sensor) and ``velodyne -> camera_0``
   (``inv(Tr)``), written once with transient-local QoS.
@@ -57,6 +61,7 @@ __all__ = [
     'CAMERA_FRAME',
     'DEFAULT_EPOCH_S',
     'DEFAULT_TOPIC',
+    'GT_SOURCES',
     'GT_FRAME',
     'GT_TOPIC',
     'METADATA_KEY',
@@ -85,6 +90,7 @@ CAMERA_FRAME = 'camera_0'
 DEFAULT_EPOCH_S = 1_300_000_000
 METADATA_KEY = 'relato.kitti2bag'
 STORAGES = ('sqlite3', 'mcap')
+GT_SOURCES = ('poses', 'reference')
 _NS = 1_000_000_000
 _RAW_PERIOD_S = 0.1  # frame spacing without times.txt (KITTI's 10 Hz)
 _BAG_VERSION = 8  # rosbag2 metadata version that Jazzy's ros2 bag reads
@@ -107,6 +113,8 @@ class BagSummary:
         storage: ``'sqlite3'`` or ``'mcap'``.
         has_ground_truth: whether ``/ground_truth`` was written.
         num_points: points written in total.
+        mount: ``base_link -> velodyne`` [x, y, z, roll, pitch, yaw].
+        ground_truth: ``'poses'``, ``'reference'`` or ``'none'``.
     """
 
     path: str
@@ -122,6 +130,7 @@ class BagSummary:
     has_ground_truth: bool
     num_points: int = 0
     mount: list[float] = field(default_factory=lambda: [0.0] * 6)
+    ground_truth: str = 'poses'
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -191,25 +200,49 @@ def select_frames(
 
 
 def ground_truth_poses(
-    seq: KittiSequence, frames: list[int], yaw_per_scan_deg: float = 0.0
+    seq: KittiSequence,
+    frames: list[int],
+    yaw_per_scan_deg: float = 0.0,
+    source: str = 'poses',
 ) -> np.ndarray:
     """Velodyne poses of ``frames`` in the velodyne frame of ``frames[0]``, spin included.
 
     Args:
-        seq: a sequence with poses.
+        seq: a sequence with poses (``source='poses'``) or reference pairs (``'reference'``).
         frames: frame ids, in the order written.
         yaw_per_scan_deg: extra yaw of the k-th written scan is ``k * yaw_per_scan_deg``.
+        source: ``'poses'``: KITTI's ``poses.txt`` (``T_first_k``, rotation projected onto
+            SO(3)); ``'reference'``: the dense-ICP pairs of ``reference_pairs_icp.txt`` chained
+            along the written frames (``T_0_k = T_0_1 @ ... @ T_(k-1)_k``; accurate to cm where
+            the official poses are not, e.g. sequence 00 frames 0-13).
 
     Returns:
-        ``(F, 4, 4)`` float64: ``orthonormalize(T_first_k) @ Rz(-k * yaw)``.
+        ``(F, 4, 4)`` float64: ``T_first_k @ Rz(-k * yaw)``.
 
     Raises:
-        DataError: the sequence has no ground truth for some frame.
+        DataError: no ground truth for some frame, or no reference pair between two written
+            consecutive frames.
     """
-    poses = np.empty((len(frames), 4, 4))
-    for k, frame in enumerate(frames):
-        T = orthonormalize(seq.relative(frames[0], frame))
-        poses[k] = T @ rot_z_deg(-k * yaw_per_scan_deg)
+    if source not in GT_SOURCES:
+        raise DataError(f'--ground-truth must be one of {GT_SOURCES}, got {source!r}')
+    if source == 'poses':
+        chain = [orthonormalize(seq.relative(frames[0], frame)) for frame in frames]
+    else:
+        pairs = {(i, j): T for i, j, T, _f, _r in seq.reference_pairs()}
+        if not pairs:
+            raise DataError(f'{seq.path}: no reference_pairs_icp.txt for --ground-truth reference')
+        chain = [np.eye(4)]
+        for i, j in zip(frames, frames[1:], strict=False):
+            if (i, j) in pairs:
+                step = pairs[(i, j)]
+            elif (j, i) in pairs:
+                step = np.linalg.inv(pairs[(j, i)])
+            else:
+                raise DataError(f'{seq.path}: no reference pair ({i}, {j}) for the written frames')
+            chain.append(chain[-1] @ orthonormalize(step))
+    poses = np.stack(chain)
+    for k in range(len(frames)):
+        poses[k] = poses[k] @ rot_z_deg(-k * yaw_per_scan_deg)
     return poses
 
 
@@ -320,6 +353,7 @@ def convert(
     storage: str = 'sqlite3',
     epoch_s: float = DEFAULT_EPOCH_S,
     mount: list[float] | None = None,
+    ground_truth: str = 'poses',
     progress: bool = True,
 ) -> BagSummary:
     """Writes a KITTI sequence as a ROS 2 bag (see the module docstring for the layout).
@@ -336,6 +370,8 @@ def convert(
         storage: ``'sqlite3'`` or ``'mcap'``.
         epoch_s: added to ``times.txt``.
         mount: ``base_link -> velodyne`` as ``[x, y, z, roll, pitch, yaw]`` (m, rad).
+        ground_truth: ``'poses'`` (poses.txt) or ``'reference'`` (chained
+            reference_pairs_icp.txt); see ``ground_truth_poses``.
         progress: show a tqdm bar.
 
     Returns:
@@ -362,7 +398,9 @@ def convert(
     seq = KittiSequence(sequence_dir)
     frames, missing = select_frames(seq, start, end, every)
     stamps = _stamps_ns(seq, frames, epoch_s)
-    gt = ground_truth_poses(seq, frames, yaw_per_scan_deg) if seq.has_poses else None
+    gt = None
+    if ground_truth == 'reference' or seq.has_poses:
+        gt = ground_truth_poses(seq, frames, yaw_per_scan_deg, ground_truth)
     mount = [0.0] * 6 if mount is None else [float(v) for v in mount]
     mount_T = _mount_matrix(mount)
     store = typestore()
@@ -382,6 +420,7 @@ def convert(
         storage=storage,
         has_ground_truth=gt is not None,
         mount=mount,
+        ground_truth=ground_truth if gt is not None else 'none',
     )
     latched = Qos(
         QosHistory.KEEP_LAST,
@@ -487,6 +526,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar=('X', 'Y', 'Z', 'ROLL', 'PITCH', 'YAW'),
         help='base_link -> velodyne in /tf_static (m, rad; default identity)',
     )
+    parser.add_argument(
+        '--ground-truth',
+        choices=GT_SOURCES,
+        default='poses',
+        help='poses: KITTI poses.txt; reference: chained reference_pairs_icp.txt (dense ICP)',
+    )
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
 
 
@@ -504,6 +549,7 @@ def run(args: argparse.Namespace) -> int:
             storage=args.storage,
             epoch_s=args.epoch,
             mount=args.mount,
+            ground_truth=args.ground_truth,
             progress=not args.no_progress,
         )
     except DataError as err:
@@ -520,7 +566,10 @@ def run(args: argparse.Namespace) -> int:
     if summary.yaw_per_scan_deg:
         print(f'kitti2bag: scan k rotated by k * {summary.yaw_per_scan_deg:g} deg about z')
     if summary.has_ground_truth:
-        print(f'kitti2bag: ground truth on {GT_TOPIC} (velodyne frame), extrinsics on /tf_static')
+        print(
+            f'kitti2bag: ground truth ({summary.ground_truth}) on {GT_TOPIC} (velodyne frame), '
+            'extrinsics on /tf_static'
+        )
     else:
         print('kitti2bag: no poses.txt: no ground truth written')
     return 0

@@ -129,6 +129,25 @@ def test_round_trip_handmade_sequence(tmp_path: Path) -> None:
     assert np.allclose(np.diff(stamps), 0.5e9)
 
 
+def test_reference_ground_truth(kitti00_seq: Path, tmp_path: Path) -> None:
+    seq = KittiSequence(kitti00_seq)
+    pairs = {(i, j): T for i, j, T, _f, _r in seq.reference_pairs()}
+    summary = convert(kitti00_seq, tmp_path / 'ref', every=5, ground_truth='reference',
+                      yaw_per_scan_deg=90.0, progress=False)  # fmt: skip
+    assert summary.ground_truth == 'reference'
+    gt = read_odometry(tmp_path / 'ref', GT_TOPIC)
+    for k, (i, j) in enumerate(zip(summary.frames, summary.frames[1:], strict=False)):
+        T = np.linalg.inv(gt.poses[k]) @ gt.poses[k + 1]
+        expected = rot_z_deg(90.0 * k) @ orthonormalize(pairs[(i, j)]) @ rot_z_deg(-90.0 * (k + 1))
+        np.testing.assert_allclose(T, expected, atol=1e-9)
+    # 0 -> 5 by dense ICP is 3.57 m; KITTI's poses say 4.3 m there
+    assert np.linalg.norm(gt.poses[1][:3, 3]) == pytest.approx(3.57, abs=0.01)
+    with pytest.raises(DataError, match=r'no reference pair \(10, 12\)'):
+        ground_truth_poses(seq, [10, 12], source='reference')
+    with pytest.raises(DataError, match='--ground-truth'):
+        ground_truth_poses(seq, [0, 1], source='gps')
+
+
 def test_stamps_and_tf_static(tmp_path: Path) -> None:
     seq = _fake_sequence(tmp_path, frames=3)
     bag = tmp_path / 'bag'

@@ -1,0 +1,91 @@
+#!/usr/bin/env bash
+# The README's first command (`make demo`, after tools/setup.sh): LiDAR odometry on a drive,
+# end to end, the way a ROS 2 user would run it.
+#
+#   1. a KITTI-format sequence: simulated (default) or a real one (SEQ=/path/to/sequences/NN)
+#   2. converted to a ROS 2 bag (PointCloud2 scans, ground truth, static TF)
+#   3. replayed over DDS into the live registration_node from the colcon install
+#   4. what the node published is recorded and scored against the ground truth
+#      (KISS-ICP runs on the same scans for comparison)
+#
+# Settings (environment variables):
+#   SEQ=DIR      a real KITTI sequence folder instead of the simulator
+#                (e.g. SEQ=../shared/data/kitti_odometry_00/sequences/00)
+#   STEP=N       keep every N-th scan (a lower frame rate: 10 Hz / N for KITTI)   [1]
+#   YAW=DEG      add DEG of yaw per scan, as if the sensor spun                   [0]
+#   FRAMES=N HZ=H SEED=S TRAJ=KIND   the simulated drive                  [36, 2, 4, drive]
+#   START=I END=J                    frame range of the sequence            [all]
+#   PARAMS="k:=v k2:=v2"             node parameters (e.g. pipeline.coarse:=fpfh)
+#   RATE=fast|recorded               replay pace                            [fast]
+#   KISS=0                           skip the KISS-ICP comparison
+#   OUT=DIR                          where everything goes                  [out/demo]
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+say() { printf '\n\033[1m[demo] %s\033[0m\n' "$*"; }
+note() { printf '[demo]   %s\n' "$*"; }
+
+if [ ! -x .venv/bin/python ] || [ ! -x install/relato_ros/lib/relato_ros/registration_node ]; then
+  echo '[demo] the environment is not set up yet: run tools/setup.sh (or make demo) first'
+  exit 1
+fi
+# shellcheck disable=SC1091
+source tools/env.sh
+export OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}"
+# a private DDS domain, so that other ROS 2 systems on this machine do not interfere
+export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( (RANDOM % 60) + 140 ))}"
+
+OUT="${OUT:-$ROOT/out/demo}"
+STEP="${STEP:-1}"
+YAW="${YAW:-0}"
+RATE="${RATE:-fast}"
+BAG="$OUT/bag"
+RUN="$OUT/replay"
+t0=$(date +%s)
+mkdir -p "$OUT"
+rm -rf "$BAG" "$RUN"
+
+if [ -z "${SEQ:-}" ]; then
+  FRAMES="${FRAMES:-36}" HZ="${HZ:-2}" SEED="${SEED:-4}" TRAJ="${TRAJ:-drive}"
+  say "1/4  Simulating a drive: $FRAMES scans of a Velodyne HDL-64E at $HZ Hz ($TRAJ, seed $SEED)"
+  note 'a procedural street scene, ray-cast like the KITTI car'"'"'s sensor, written in the'
+  note 'KITTI odometry layout (velodyne/*.bin, poses.txt, calib.txt, times.txt)'
+  rm -rf "$OUT/sim"
+  relato synth "$OUT/sim" --frames "$FRAMES" --hz "$HZ" --trajectory "$TRAJ" --seed "$SEED" --quiet
+  SEQ="$OUT/sim/sequences/00"
+else
+  say "1/4  Using the KITTI sequence $SEQ"
+  [ -d "$SEQ/velodyne" ] || { echo "[demo] $SEQ has no velodyne/ folder (not a KITTI sequence)"; exit 1; }
+fi
+
+say "2/4  Converting it to a ROS 2 bag: $BAG"
+note "every $STEP scan(s), $YAW deg of extra yaw per scan; clouds on /points, ground truth on"
+note '/ground_truth, mounting on /tf_static (no ROS tools needed: rosbags)'
+range_args=()
+[ -n "${START:-}" ] && range_args+=(--start "$START")
+[ -n "${END:-}" ] && range_args+=(--end "$END")
+relato kitti2bag "$SEQ" "$BAG" --every "$STEP" --yaw-per-scan "$YAW" "${range_args[@]}" --no-progress
+
+param_args=()
+for p in ${PARAMS:-}; do param_args+=(--param "$p"); done
+if ! ls relato_core/weights/relato_*.pt >/dev/null 2>&1 && [[ "${PARAMS:-}" != *pipeline.coarse* ]]; then
+  note 'no trained network weights in relato_core/weights yet: the node uses its classical'
+  note 'global stage instead (pipeline.coarse:=fpfh); results are labelled accordingly'
+  param_args+=(--param pipeline.coarse:=fpfh)
+fi
+kiss_args=(--compare-kiss)
+[ "${KISS:-1}" = 0 ] && kiss_args=()
+
+say "3/4  Replaying the bag through the live node (install/relato_ros/lib/relato_ros/registration_node)"
+note "ROS_DOMAIN_ID=$ROS_DOMAIN_ID, rate=$RATE: each scan is published over DDS to 'points';"
+note "the node's odom, relative_transform and /diagnostics are recorded into $RUN/bag"
+say '4/4  Scoring against the ground truth (RE/TE per scan, success rate, ATE, KITTI metrics)'
+relato replay "$BAG" --out "$RUN" --rate "$RATE" "${param_args[@]}" "${kiss_args[@]}" --no-progress
+
+say "Done in $(( $(date +%s) - t0 )) s. Files:"
+note "scores (JSON)          $RUN/score.json"
+note "top view (PNG)         $RUN/trajectory.png"
+note "recorded bag           $RUN/bag    (re-score with: relato score $RUN/bag)"
+note "node log               $RUN/node.log"
+note 'Try a real KITTI sequence at 2 Hz with a spinning sensor:'
+note '  SEQ=../shared/data/kitti_odometry_00/sequences/00 STEP=5 YAW=90 make demo'
