@@ -364,15 +364,15 @@ def poses_from_kitti_file(
 
 # name -> (reflectance, per-object spread, range-noise scale, extra dropout)
 _MATERIALS: dict[str, tuple[float, float, float, float]] = {
-    'road': (0.22, 0.03, 1.0, 0.0),
-    'sidewalk': (0.30, 0.03, 1.0, 0.0),
-    'terrain': (0.34, 0.06, 1.5, 0.02),
-    'facade': (0.30, 0.12, 1.0, 0.0),
+    'road': (0.30, 0.04, 1.0, 0.0),
+    'sidewalk': (0.36, 0.04, 1.0, 0.0),
+    'terrain': (0.40, 0.06, 1.5, 0.02),
+    'facade': (0.36, 0.12, 1.0, 0.0),
     'car': (0.25, 0.15, 1.0, 0.05),
     'metal': (0.40, 0.08, 1.0, 0.05),
     'sign': (0.90, 0.05, 1.0, 0.0),
     'trunk': (0.30, 0.05, 1.5, 0.05),
-    'foliage': (0.32, 0.06, 4.0, 0.30),
+    'foliage': (0.40, 0.08, 4.0, 0.30),
     'fence': (0.30, 0.08, 1.0, 0.10),
 }
 
@@ -837,7 +837,7 @@ class Scene:
         rng_noise = rng.standard_normal(len(idx)).astype(np.float32)
         r = t + sensor.range_noise * mat[:, 1] * rng_noise
         cos_inc = np.abs(np.sum(hit['normals'][idx] * world[idx], axis=1))
-        refl = mat[:, 0] * (0.35 + 0.65 * cos_inc) * (1.0 - 0.25 * frac)
+        refl = mat[:, 0] * (0.75 + 0.25 * cos_inc) * (1.0 - 0.2 * frac)
         refl = refl + 0.02 * rng.standard_normal(len(idx)).astype(np.float32)
         out = np.empty((len(idx), 4), dtype=np.float32)
         out[:, :3] = local[idx] * r[:, None]
@@ -942,14 +942,18 @@ class SceneSimulator:
     def __len__(self) -> int:
         return len(self.poses)
 
-    def scan_at(self, pose_velo: np.ndarray, key: int | None = None) -> np.ndarray:
+    def scan_at(
+        self, pose_velo: np.ndarray, key: int | tuple[int, ...] | None = None
+    ) -> np.ndarray:
         """Scan ``(N, 4)`` float32 from sensor pose ``T_w_velo`` (4, 4).
 
         Args:
             pose_velo: where the sensor is.
-            key: noise stream; the same key gives the same scan (``None``: fresh noise).
+            key: noise stream (non-negative ints); the same key gives the same scan
+                (``None``: fresh noise).
         """
-        rng = np.random.default_rng([self.seed, 2, key] if key is not None else None)
+        keys = () if key is None else (key,) if isinstance(key, int) else tuple(key)
+        rng = np.random.default_rng([self.seed, 2, *keys] if key is not None else None)
         return self.scene.scan(pose_velo, self.sensor, rng)
 
     def scan(self, k: int) -> np.ndarray:
@@ -969,7 +973,7 @@ class SceneSimulator:
             ``(scan_i (N, 4), scan_j (M, 4), T_i_j (4, 4))``.
         """
         pose_j = self.poses[j] @ _rot_z(np.radians(yaw_deg))
-        key_j = int(j) if yaw_deg == 0.0 else None
+        key_j = int(j) if yaw_deg == 0.0 else (int(j), round((yaw_deg % 360.0) * 1e4))
         scan_j = self.scan_at(pose_j, key=key_j)
         return self.scan(i), scan_j, np.linalg.inv(self.poses[i]) @ pose_j
 

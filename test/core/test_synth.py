@@ -154,6 +154,11 @@ class TestSequence:
         scan_i, scan_j, T = next(sim.random_pairs(rng, max_gap=5, max_yaw_deg=90.0))
         assert scan_i.shape[1] == scan_j.shape[1] == 4 and T.shape == (4, 4)
         assert len(scan_i) > 50_000 and len(scan_j) > 50_000
+        _, turned, T = sim.pair(3, 4, yaw_deg=90.0)
+        c, s = np.cos(np.pi / 2), np.sin(np.pi / 2)
+        Rz = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+        np.testing.assert_allclose(T, sim.relative(3, 4) @ Rz, atol=1e-12)
+        np.testing.assert_array_equal(turned, sim.pair(3, 4, yaw_deg=90.0)[1])
 
 
 class TestCli:
