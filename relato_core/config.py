@@ -61,10 +61,12 @@ class ModelConfig:
     weights: str = 'default'  # 'default' (shipped), 'none' (untrained) or a path to a .pt
     device: str = 'cpu'
     scale_to: float = 2.0  # paper: coordinates rescaled into [-scale_to, scale_to]
+    rescale_range: float = 60.0  # m mapped to scale_to (one fixed scale; = preprocess.max_range)
     fps_points: list[int] = field(default_factory=lambda: [512, 256])  # paper: 1024->512->256
     radii: list[float] = field(default_factory=lambda: [0.1, 0.2, 0.4])  # in rescaled units
     max_neighbours: int = 16  # neighbours per Ge-Latto radius query
-    widths: list[int] = field(default_factory=lambda: [32, 64, 128])  # per encoder block
+    widths: list[int] = field(default_factory=lambda: [32, 48, 64])  # per encoder block
+    attn_groups: int = 8  # Ge-Latto attention weights per group of channels (0: per channel)
     middle_points: int = 128  # paper: middle Ge-Latto layer on 128 points after the last FPS
     top_k: int = 128  # paper K
     denoise_neighbours: int = 15  # paper P
@@ -110,6 +112,11 @@ class ModelConfig:
         _check(self.temperature > 0.0, 'model.temperature must be > 0')
         _check(0.0 <= self.loss_lambda <= 1.0, 'model.loss_lambda must be in [0, 1]')
         _check(self.middle_radius > 0.0, 'model.middle_radius must be > 0')
+        _check(self.rescale_range > 0.0 and self.scale_to > 0.0, 'model rescaling must be > 0')
+        _check(
+            self.attn_groups == 0 or all(w % self.attn_groups == 0 for w in self.widths),
+            'model.widths must be multiples of model.attn_groups',
+        )
         _check(self.decoder_dim >= 1, 'model.decoder_dim must be >= 1')
         _check(self.trans_loss_scale > 0.0, 'model.trans_loss_scale must be > 0')
         _check(self.corr_distance > 0.0, 'model.corr_distance must be > 0')
@@ -147,11 +154,12 @@ class PipelineConfig:
     min_prescore: float = 0.1  # best quick fitness below this: no overlap, nothing refined
     distinct_rotation_deg: float = 5.0  # hypotheses closer than this (and distinct_translation)
     distinct_translation: float = 1.0  # m; are the same one
-    max_degeneracy: float = 2e-3  # weakest/strongest eigenvalue of the scaled Hessian below: fail
+    max_degeneracy: float = 1e-2  # weakest/strongest eigenvalue of the scaled Hessian below: fail
     ransac_max_iterations: int = 100_000  # coarse='fpfh': RANSAC budget (0.999 confidence)
+    cache_clouds: bool = True  # keep the last 2 prepared scans (odometry prepares each once)
 
     def validate(self) -> None:
-        _check(self.coarse in ('network', 'fpfh', 'none'), "pipeline.coarse: network|fpfh|none")
+        _check(self.coarse in ('network', 'fpfh', 'none'), 'pipeline.coarse: network|fpfh|none')
         _check(
             self.refine in ('gicp', 'point_to_plane', 'none'),
             "pipeline.refine: 'gicp', 'point_to_plane' or 'none'",

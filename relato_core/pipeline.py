@@ -105,6 +105,8 @@ class Pipeline:
         self.p = config.pipeline
         self._estimator = estimator
         self._lock = threading.Lock()
+        self._cache_lock = threading.Lock()
+        self._cache: dict[tuple, Cloud] = {}  # fingerprint -> prepared cloud (at most 2)
         if not self.p.preprocess:
             self._pre = replace(config.preprocess, min_range=0.0, max_range=1e9, voxel_size=0.0)
         else:
@@ -112,6 +114,32 @@ class Pipeline:
 
     # 1. preprocessing -------------------------------------------------------------------
     def prepare(self, points: np.ndarray) -> Cloud:
+        """Filters, voxelises and samples one raw scan (cached: see ``pipeline.cache_clouds``).
+
+        In odometry each scan is the source of one call and the target of the next; the last
+        two prepared clouds are kept, keyed by a fingerprint of the array (its buffer, shape
+        and a sample of its rows), so a scan is prepared once.
+        """
+        if not self.p.cache_clouds:
+            return self._prepare(points)
+        key = _fingerprint(points)
+        with self._cache_lock:
+            hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        cloud = self._prepare(points)
+        with self._cache_lock:
+            self._cache[key] = cloud
+            while len(self._cache) > 2:
+                self._cache.pop(next(iter(self._cache)))
+        return cloud
+
+    def clear_cache(self) -> None:
+        """Forgets the prepared clouds (cold timings)."""
+        with self._cache_lock:
+            self._cache.clear()
+
+    def _prepare(self, points: np.ndarray) -> Cloud:
         """Filters, voxelises and samples one raw scan.
 
         Args:
@@ -341,6 +369,18 @@ class Pipeline:
                     f'(< {self.p.min_points})'
                 )
         return None
+
+
+def _fingerprint(points: np.ndarray) -> tuple:
+    """Identity of a cloud's content: buffer address, shape, dtype and 64 sampled rows."""
+    arr = np.asarray(points)
+    rows = arr[:: max(1, len(arr) // 64)][:64]
+    return (
+        arr.__array_interface__['data'][0],
+        arr.shape,
+        arr.dtype.str,
+        hash(np.ascontiguousarray(rows).tobytes()),
+    )
 
 
 def _stride(points: np.ndarray, n: int) -> np.ndarray:

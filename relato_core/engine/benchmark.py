@@ -118,6 +118,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--config', type=Path, help='YAML config for the relato methods')
     parser.add_argument('--out', type=Path, default=Path('runs/benchmark'))
+    parser.add_argument(
+        '--warm',
+        action='store_true',
+        help='let relato reuse the prepared target (as in odometry); default: cold pairs',
+    )
     parser.add_argument('--no-progress', action='store_true')
 
 
@@ -206,7 +211,7 @@ class _PeakRss:
 Runner = Callable[[np.ndarray, np.ndarray], dict[str, np.ndarray | None]]
 
 
-def _runners(methods: list[str], base: RelatoConfig) -> dict[str, Runner]:
+def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Runner]:
     """Method name -> ``f(source, target) -> {name or name:network/coarse: transform}``."""
     from relato_core.baselines import BASELINES, make_baseline
     from relato_core.registrar import Registrar
@@ -225,6 +230,8 @@ def _runners(methods: list[str], base: RelatoConfig) -> dict[str, Runner]:
             reg = Registrar(RelatoConfig.from_dict(data))
 
             def relato(s: np.ndarray, t: np.ndarray, r: Registrar = reg, n: str = name) -> dict:
+                if not warm:
+                    r.pipeline.clear_cache()  # cold: both scans prepared inside the call
                 res = r.register(s, t)
                 out = {n: res.transform}
                 if r.config.pipeline.coarse == 'network':
@@ -246,6 +253,7 @@ def benchmark(
     methods: list[str],
     config: RelatoConfig,
     progress: bool = True,
+    warm: bool = False,
 ) -> list[dict[str, Any]]:
     """Runs every method on every pair at every level.
 
@@ -256,7 +264,7 @@ def benchmark(
     """
     from tqdm import tqdm
 
-    runners = _runners(methods, config)
+    runners = _runners(methods, config, warm)
     rows: list[dict[str, Any]] = []
     bar = tqdm(total=len(pairs) * len(levels) * len(runners), disable=not progress, ncols=100)
     for pair in pairs:
@@ -414,7 +422,9 @@ def run(args: argparse.Namespace) -> int:
         pairs = collect_pairs(data, steps, args.max_pairs, args.seed)
         maxrss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         start = time.time()
-        rows = benchmark(pairs, levels, methods, config, progress=not args.no_progress)
+        rows = benchmark(
+            pairs, levels, methods, config, progress=not args.no_progress, warm=args.warm
+        )
     except RelatoError as err:
         print(f'relato benchmark: {err}', file=sys.stderr)
         return 2
@@ -427,7 +437,8 @@ def run(args: argparse.Namespace) -> int:
         'pairs': [f'{p.name}:{p.i}-{p.j}' for p in pairs],
         'seed': args.seed,
         'success': f'RE < {SUCCESS_RE} deg and TE < {SUCCESS_TE} m',
-        'time': 'wall clock around each call (preprocessing included), ms',
+        'time': 'wall clock around each call (preprocessing included), ms; '
+        + ('warm: relato reuses the prepared target' if args.warm else 'cold pairs'),
         'memory': 'rise of resident set size during the call, psutil sampled every 2 ms, MiB',
         'ru_maxrss_mib': {
             'before': maxrss0 / 1024,
