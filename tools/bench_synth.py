@@ -12,6 +12,7 @@ KITTI scan (from ``../shared/data``, never copied) at the same scale, coloured b
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -31,13 +32,16 @@ def bench(args: argparse.Namespace) -> None:
     start = time.perf_counter()
     sim = SceneSimulator(args.seed, args.trajectory, max(args.scans, 2), sensor=sensor)
     build = time.perf_counter() - start
-    print(f'scene: {sim.scene.num_triangles} triangles, built in {build:.2f} s')
+    print(
+        f'scene: {sim.scene.num_triangles} triangles, built in {build:.2f} s; '
+        f'cores visible: {os.cpu_count()}, load average {os.getloadavg()[0]:.1f}'
+    )
     sim.scan(0)  # the first cast builds Embree's BVH
     counts = []
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for k in range(args.scans):
         counts.append(len(sim.scan(k)))
-    cast = time.perf_counter() - start
+    cast, cpu = time.perf_counter() - start, time.process_time() - cpu
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         for k in range(args.scans):
@@ -47,7 +51,8 @@ def bench(args: argparse.Namespace) -> None:
     print(
         f'{args.scans} scans, {len(sensor.elevations_deg)}x{sensor.azimuth_steps} rays '
         f'({rays} per scan), threads={args.threads}:\n'
-        f'  simulate: {args.scans / cast:.2f} scans/s ({1000 * cast / args.scans:.0f} ms/scan)\n'
+        f'  simulate: {args.scans / cast:.2f} scans/s ({1000 * cast / args.scans:.0f} ms/scan, '
+        f'{1000 * cpu / args.scans:.0f} ms CPU/scan)\n'
         f'  simulate + write .bin: {args.scans / written:.2f} scans/s\n'
         f'  points/scan: mean {np.mean(counts):.0f}, min {min(counts)}, max {max(counts)}'
     )
