@@ -157,6 +157,7 @@ class PipelineConfig:
     max_degeneracy: float = 1e-2  # weakest/strongest eigenvalue of the scaled Hessian below: fail
     ransac_max_iterations: int = 100_000  # coarse='fpfh': RANSAC budget (0.999 confidence)
     cache_clouds: bool = True  # keep the last 2 prepared scans (odometry prepares each once)
+    fallback: str = 'fpfh'  # 'fpfh': FPFH + RANSAC when the network's hypotheses fail; 'none'
 
     def validate(self) -> None:
         _check(self.coarse in ('network', 'fpfh', 'none'), 'pipeline.coarse: network|fpfh|none')
@@ -180,6 +181,7 @@ class PipelineConfig:
         _check(self.distinct_translation > 0.0, 'pipeline.distinct_translation must be > 0')
         _check(self.max_degeneracy >= 0.0, 'pipeline.max_degeneracy must be >= 0')
         _check(self.ransac_max_iterations >= 1, 'pipeline.ransac_max_iterations must be >= 1')
+        _check(self.fallback in ('fpfh', 'none'), "pipeline.fallback: 'fpfh' or 'none'")
 
 
 @dataclass

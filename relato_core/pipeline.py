@@ -184,6 +184,20 @@ class Pipeline:
             return self._fpfh(src, tgt)
         return Coarse()
 
+    def wants_fallback(self, verdict: Verdict) -> bool:
+        """Whether to try the classical global stage after the network's hypotheses failed.
+
+        Only for a poor or ambiguous score: too few points or degenerate geometry stay failures.
+        """
+        if self.p.fallback != 'fpfh' or self.p.coarse != 'network' or verdict.success:
+            return False
+        return 'degenerate' not in verdict.message
+
+    def fallback(self, src: Cloud, tgt: Cloud) -> list[Hypothesis]:
+        """The FPFH + RANSAC estimate as one more hypothesis, labelled ``fallback``."""
+        T = self._fpfh(src, tgt).coarse
+        return [Hypothesis('fallback', T.copy(), T.copy())]
+
     def _network(self, src: Cloud, tgt: Cloud) -> Coarse:
         with self._lock:
             if self._estimator is None:

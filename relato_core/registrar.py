@@ -37,7 +37,8 @@ class RegistrationResult:
         covariance: ``(6, 6)`` in ``x, y, z, roll, pitch, yaw`` (source frame, m and rad).
         success: whether the answer can be trusted.
         message: ``'ok'``, or why not.
-        timings: milliseconds: ``preprocess, network, refine, verify, total``.
+        timings: milliseconds: ``preprocess, network, refine, verify, total`` (and
+            ``fallback`` when the classical global stage had to step in).
         hypotheses: ``(T, fitness, rmse)`` of every refined hypothesis, best first.
     """
 
@@ -98,6 +99,10 @@ class Registrar:
             refined = self.pipeline.refine(hyps, src, tgt)
         with _timed(ms, 'verify'):
             verdict = self.pipeline.verify(refined, src, tgt)
+        if self.pipeline.wants_fallback(verdict):
+            with _timed(ms, 'fallback'):
+                refined += self.pipeline.refine(self.pipeline.fallback(src, tgt), src, tgt)
+                verdict = self.pipeline.verify(refined, src, tgt)
         ms['total'] = (time.perf_counter() - start) * 1e3
         ranked = sorted(refined, key=lambda h: (-h.fitness, h.rmse))
         network = coarse.refined if self.config.pipeline.coarse == 'network' else None
