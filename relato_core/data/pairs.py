@@ -234,23 +234,28 @@ def sample_batch(
     yaw_deg: float,
     tilt_deg: float,
     noise: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return_keys: bool = False,
+) -> tuple[np.ndarray, ...]:
     """A random augmented batch ``src (B, N, 3)``, ``tgt (B, N, 3)``, ``T_tgt_src (B, 4, 4)``.
 
     Each item: a random pair, a random variant of each frame, source and target swapped half
-    of the time, then :func:`augment_pair`.
+    of the time, then :func:`augment_pair`. With ``return_keys``, also ``(B, 2)`` flat indices
+    ``frame * V + variant`` of the source and target clouds (their rigidly moved originals).
     """
     V = cache.clouds.shape[1]
-    srcs, tgts, Ts = [], [], []
+    srcs, tgts, Ts, keys = [], [], [], []
     for p in rng.integers(0, len(cache.pairs), size=batch):
         a, b = cache.pairs[p]
-        tgt = cache.clouds[a, rng.integers(V)]
-        src = cache.clouds[b, rng.integers(V)]
-        T = cache.transforms[p]
+        va, vb = rng.integers(V), rng.integers(V)
+        tgt, src, T = cache.clouds[a, va], cache.clouds[b, vb], cache.transforms[p]
+        key = (b * V + vb, a * V + va)
         if rng.random() < 0.5:
             src, tgt, T = swap(src, tgt, T)
+            key = key[::-1]
         src, tgt, T = augment_pair(src, tgt, T, rng, yaw_deg, tilt_deg, noise)
         srcs.append(src)
         tgts.append(tgt)
         Ts.append(T)
-    return np.stack(srcs), np.stack(tgts), np.stack(Ts)
+        keys.append(key)
+    out = (np.stack(srcs), np.stack(tgts), np.stack(Ts))
+    return (*out, np.array(keys, dtype=np.int64)) if return_keys else out

@@ -33,7 +33,7 @@ from relato_core.engine.checkpoints import load_checkpoint, save_checkpoint
 from relato_core.errors import ConfigError, RelatoError
 from relato_core.geometry import transform_errors
 from relato_core.model.losses import total_loss
-from relato_core.model.network import ReLaTo
+from relato_core.model.network import ReLaTo, Structure
 from relato_core.model.serialization import configs_of
 
 __all__ = ['configure', 'run', 'resolve_model_config', 'validate', 'Trainer']
@@ -214,6 +214,7 @@ class Trainer:
             self.best = float(data['meta'].get('best', math.inf))
         steps = [int(s) for s in str(args.steps).split(',') if s]
         self.train_cache = self._cache(args.data, steps, args.cache, args.seed)
+        self.structures = self._structures(self.train_cache)
         val_cache = self._cache([args.val_data], steps, None, args.seed + 7919)
         self.val = self._val_set(val_cache, min(24, max(8, len(val_cache))))
         (self.out / 'config.yaml').write_text(
@@ -244,6 +245,14 @@ class Trainer:
         if path:
             cache.save(path)
         return cache
+
+    def _structures(self, cache: PairCache, chunk: int = 16) -> list[Structure]:
+        """FPS/neighbourhoods of every cached cloud, once (valid under rigid augmentation)."""
+        flat = torch.from_numpy(cache.clouds.reshape(-1, *cache.clouds.shape[2:]))
+        out: list[Structure] = []
+        for s in range(0, len(flat), chunk):
+            out += self.net.structure(flat[s : s + chunk]).split()
+        return out
 
     def _val_set(self, cache: PairCache, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rng = np.random.default_rng(12345)
@@ -293,15 +302,20 @@ class Trainer:
         self.net.train()
         try:
             while self.iteration < end_iter and time.monotonic() - started < budget_s:
-                src, tgt, T = sample_batch(
+                src, tgt, T, keys = sample_batch(
                     self.train_cache,
                     args.batch,
                     self.rng,
                     cfg.train_yaw_range,
                     cfg.train_tilt,
                     cfg.train_noise,
+                    return_keys=True,
                 )
-                out = self.net(torch.from_numpy(src), torch.from_numpy(tgt))
+                structure = Structure.cat(
+                    [self.structures[k] for k in keys[:, 0]]
+                    + [self.structures[k] for k in keys[:, 1]]
+                )
+                out = self.net(torch.from_numpy(src), torch.from_numpy(tgt), structure=structure)
                 loss, terms = total_loss(out, torch.from_numpy(T), cfg)
                 self.opt.zero_grad(set_to_none=True)
                 if torch.isfinite(loss):

@@ -3,8 +3,8 @@
 For each centre point ``i`` and its neighbours ``j`` within a radius (at most ``k``, nearest
 first), a geometric head encodes the relative position and a latent head the feature
 difference ``f_j - f_i``; their scores are added and soft-maxed over the neighbours, per
-channel, and the output is ``sum_j attn_ij * (value_j + pos_ij)``. Everything is vectorised
-over ``(B, M, k, C)``.
+channel (or per group of channels, ``model.attn_groups``, to save compute), and the output
+is ``sum_j attn_ij * (value_j + pos_ij)``. Everything is vectorised over ``(B, M, k, C)``.
 
 The ``yaw`` flavour expresses each relative position in the centre point's yaw-canonical
 frame (its offset rotated by minus the centre's bearing ``atan2(y, x)`` about the sensor's
@@ -79,25 +79,34 @@ class GeLatto(nn.Module):
     """
 
     def __init__(
-        self, in_dim: int, out_dim: int, radius: float, max_neighbours: int, yaw_canonical: bool
+        self,
+        in_dim: int,
+        out_dim: int,
+        radius: float,
+        max_neighbours: int,
+        yaw_canonical: bool,
+        groups: int = 0,
     ) -> None:
         super().__init__()
         self.radius = float(radius)
         self.k = int(max_neighbours)
         self.yaw_canonical = bool(yaw_canonical)
+        self.groups = out_dim if groups <= 0 else int(groups)
+        if out_dim % self.groups:
+            raise ValueError(f'Ge-Latto width {out_dim} is not a multiple of {self.groups} groups')
         self.latent = nn.Linear(in_dim, out_dim)
         self.value = nn.Linear(in_dim, out_dim)
         self.geometric = nn.Sequential(
             nn.Linear(3, out_dim), nn.ReLU(inplace=True), nn.Linear(out_dim, out_dim)
         )
-        self.geo_score = nn.Linear(out_dim, out_dim)
-        self.latent_score = nn.Sequential(
-            nn.Linear(out_dim, out_dim), nn.ReLU(inplace=True), nn.Linear(out_dim, out_dim)
-        )
+        self.geo_score = nn.Linear(out_dim, self.groups)
+        self.latent_score = nn.Sequential(nn.ReLU(), nn.Linear(out_dim, self.groups))
 
-    def neighbours(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``idx, mask (B, N, k)`` and relative positions ``rel (B, N, k, 3)`` of ``points``."""
-        idx, mask = neighbourhood(points, points, self.radius, self.k)
+    def neighbours(
+        self, points: torch.Tensor, hood: tuple[torch.Tensor, torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``idx, mask (B, N, k)`` (searched unless given) and ``rel (B, N, k, 3)``."""
+        idx, mask = neighbourhood(points, points, self.radius, self.k) if hood is None else hood
         rel = relative_positions(points, gather(points, idx), self.yaw_canonical)
         return idx, mask, rel
 
@@ -124,6 +133,8 @@ class GeLatto(nn.Module):
         diff = gather(lat, idx) - lat.unsqueeze(2)  # (B, N, k, C)
         score = self.latent_score(diff) + self.geo_score(pos)
         score = score.masked_fill(~mask.unsqueeze(-1), _NEG)
-        attn = torch.softmax(score, dim=2)  # over the neighbours, per channel
-        values = gather(self.value(feats), idx) + pos
-        return (attn * values).sum(dim=2)
+        attn = torch.softmax(score, dim=2)  # (B, N, k, G): over the neighbours, per group
+        values = gather(self.value(feats), idx) + pos  # (B, N, k, C)
+        B, N, k, C = values.shape
+        out = attn.unsqueeze(-1) * values.view(B, N, k, self.groups, C // self.groups)
+        return out.sum(dim=2).reshape(B, N, C)

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from relato_core.geometry import farthest_point_sampling, gather
-from relato_core.model.attention import GeLatto
+from relato_core.model.attention import GeLatto, neighbourhood
 
 __all__ = ['Level', 'ResNetLayer', 'Encoder', 'input_features', 'take']
 
@@ -51,11 +51,17 @@ class ResNetLayer(nn.Module):
     """
 
     def __init__(
-        self, in_dim: int, out_dim: int, radius: float, max_neighbours: int, yaw_canonical: bool
+        self,
+        in_dim: int,
+        out_dim: int,
+        radius: float,
+        max_neighbours: int,
+        yaw_canonical: bool,
+        groups: int = 0,
     ) -> None:
         super().__init__()
         self.pre = nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
-        self.attn = GeLatto(out_dim, out_dim, radius, max_neighbours, yaw_canonical)
+        self.attn = GeLatto(out_dim, out_dim, radius, max_neighbours, yaw_canonical, groups)
         self.norm = nn.LayerNorm(out_dim)
         self.post = nn.Sequential(nn.Linear(out_dim, out_dim), nn.LayerNorm(out_dim))
         self.shortcut = nn.Identity() if in_dim == out_dim else nn.Linear(in_dim, out_dim)
@@ -96,6 +102,7 @@ class Encoder(nn.Module):
         middle_radius: its radius.
         max_neighbours: Ge-Latto neighbours.
         yaw_canonical: yaw-canonical relative positions.
+        groups: attention groups (0: one per channel).
     """
 
     def __init__(
@@ -108,6 +115,7 @@ class Encoder(nn.Module):
         middle_radius: float,
         max_neighbours: int,
         yaw_canonical: bool,
+        groups: int = 0,
     ) -> None:
         super().__init__()
         self.fps_points = list(fps_points)
@@ -119,38 +127,67 @@ class Encoder(nn.Module):
             blocks.append(
                 nn.ModuleList(
                     [
-                        ResNetLayer(prev, width, radius, max_neighbours, yaw_canonical),
-                        ResNetLayer(width, width, radius, max_neighbours, yaw_canonical),
+                        ResNetLayer(prev, width, radius, max_neighbours, yaw_canonical, groups),
+                        ResNetLayer(width, width, radius, max_neighbours, yaw_canonical, groups),
                     ]
                 )
             )
             prev = width
         self.blocks = nn.ModuleList(blocks)
-        self.middle = ResNetLayer(prev, prev, middle_radius, max_neighbours, yaw_canonical)
+        self.middle = ResNetLayer(prev, prev, middle_radius, max_neighbours, yaw_canonical, groups)
 
-    def forward(self, points: torch.Tensor, feats: torch.Tensor) -> list[Level]:
+    def structure(self, points: torch.Tensor) -> tuple[list, list]:
+        """The parameter-free part: each level's neighbourhoods and the FPS between levels.
+
+        It depends only on distances, so it holds for any rigid motion of ``points`` (and,
+        approximately, for slightly noisy copies), which lets training compute it once per
+        cached cloud.
+
+        Args:
+            points: ``(B, N, 3)`` rescaled, canonical first point.
+
+        Returns:
+            ``hoods``: per level (blocks then middle) ``(idx, mask)`` ``(B, N_l, k)``;
+            ``sels``: per block ``(B, N_{l+1})`` FPS indices into level ``l``.
+        """
+        hoods, sels = [], []
+        sizes = self.fps_points + [self.middle_points]
+        with torch.no_grad():
+            for block, size in zip(self.blocks, sizes, strict=True):
+                attn = block[0].attn
+                hoods.append(neighbourhood(points, points, attn.radius, attn.k))
+                sel = farthest_point_sampling(points, min(size, points.shape[1]))
+                sels.append(sel)
+                points = take(points, sel)
+            attn = self.middle.attn
+            hoods.append(neighbourhood(points, points, attn.radius, attn.k))
+        return hoods, sels
+
+    def forward(
+        self, points: torch.Tensor, feats: torch.Tensor, structure: tuple | None = None
+    ) -> list[Level]:
         """Runs every block.
 
         Args:
             points: ``(B, N, 3)`` rescaled, with a canonical first point (FPS starts there).
             feats: ``(B, N, C_in)`` input features.
+            structure: ``(hoods, sels)`` from :meth:`structure` (computed when ``None``).
 
         Returns:
             Levels from the finest (input) to the middle one: ``len(widths) + 1`` of them.
             ``levels[-2]`` holds the pooled (e.g. 256-point) features.
         """
+        hoods, sels = self.structure(points) if structure is None else structure
         B, N, _ = points.shape
         idx = torch.arange(N, device=points.device).expand(B, N)
         h = self.stem(feats)
         levels: list[Level] = []
-        sizes = self.fps_points + [self.middle_points]
-        for block, size in zip(self.blocks, sizes, strict=True):
-            hood = block[0].attn.neighbours(points)  # shared by the block's two layers
+        for block, hood, sel in zip(self.blocks, hoods[:-1], sels, strict=True):
+            full = block[0].attn.neighbours(points, hood)  # shared by the block's two layers
             for layer in block:
-                h = layer(points, h, hood)
+                h = layer(points, h, full)
             levels.append(Level(points, h, idx))
-            sel = farthest_point_sampling(points, min(size, points.shape[1]))  # (B, size)
             points, h, idx = take(points, sel), take(h, sel), torch.gather(idx, 1, sel)
-        h = self.middle(points, h)
+        h = self.middle(points, h, self.middle.attn.neighbours(points, hoods[-1]))
         levels.append(Level(points, h, idx))
         return levels

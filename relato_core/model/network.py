@@ -1,12 +1,18 @@
 """ReLaTo: siamese Ge-Latto encoder-decoder, softmax pooling, target-guided denoising.
 
-Inputs and outputs are in metres. Inside, each pair is rescaled by one scalar (its largest
-point norm mapped to ``scale_to``, the same for source and target) and, for the paper variant
+Inputs and outputs are in metres. Inside, both clouds are rescaled by one scalar
+(``rescale_range`` metres -> ``scale_to``, the paper's [-2, 2]) and, for the paper variant
 only, each cloud is centred on its centroid. The yaw variant keeps the sensor origin, so a
 rotation of the source about the sensor's z axis leaves its features unchanged.
+
+The parameter-free part of a forward pass (canonical order, FPS, neighbourhoods, interpolation
+weights: a :class:`Structure`) depends only on distances; training computes it once per cached
+cloud and reuses it under every rigid augmentation.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -22,7 +28,7 @@ from relato_core.model.pooling import (
 )
 from relato_core.model.refinement import Decoder, Denoiser
 
-__all__ = ['ReLaTo', 'canonical_order']
+__all__ = ['ReLaTo', 'Structure', 'canonical_order']
 
 
 def canonical_order(points: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
@@ -46,6 +52,52 @@ def canonical_order(points: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
     return perm
 
 
+@dataclass
+class Structure:
+    """The parameter-free part of a pass over ``B`` clouds (all tensors batch first).
+
+    Attributes:
+        perm: ``(B, N)`` canonical order of the input points.
+        hoods: per encoder level and the middle one, ``(idx, mask)`` ``(B, N_l, k)``.
+        sels: per encoder block, FPS indices ``(B, N_{l+1})`` into its level.
+        interp: per decoder stage, interpolation ``(idx, w)`` ``(B, N_l, 3)``.
+    """
+
+    perm: torch.Tensor
+    hoods: list[tuple[torch.Tensor, torch.Tensor]]
+    sels: list[torch.Tensor]
+    interp: list[tuple[torch.Tensor, torch.Tensor]]
+
+    @staticmethod
+    def cat(parts: list[Structure]) -> Structure:
+        """Concatenates structures along the batch."""
+
+        def pairs(get):
+            return [
+                tuple(torch.cat(t, dim=0) for t in zip(*items, strict=True))
+                for items in zip(*[get(p) for p in parts], strict=True)
+            ]
+
+        return Structure(
+            torch.cat([p.perm for p in parts]),
+            pairs(lambda p: p.hoods),
+            [torch.cat(t) for t in zip(*[p.sels for p in parts], strict=True)],
+            pairs(lambda p: p.interp),
+        )
+
+    def split(self) -> list[Structure]:
+        """One structure per batch element."""
+        return [
+            Structure(
+                self.perm[b : b + 1],
+                [(i[b : b + 1], m[b : b + 1]) for i, m in self.hoods],
+                [s[b : b + 1] for s in self.sels],
+                [(i[b : b + 1], w[b : b + 1]) for i, w in self.interp],
+            )
+            for b in range(self.perm.shape[0])
+        ]
+
+
 class ReLaTo(nn.Module):
     """The network.
 
@@ -67,43 +119,56 @@ class ReLaTo(nn.Module):
             middle_radius=cfg.middle_radius,
             max_neighbours=cfg.max_neighbours,
             yaw_canonical=self.yaw,
+            groups=cfg.attn_groups,
         )
         level_widths = list(cfg.widths) + [cfg.widths[-1]]
         self.decoder = Decoder(level_widths, cfg.decoder_dim)
         self.denoiser = Denoiser(cfg.decoder_dim, cfg.denoise_neighbours)
 
-    def _normalise(
-        self, src: torch.Tensor, tgt: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        if self.yaw:
-            cs = torch.zeros_like(src[:, 0])
-            ct = torch.zeros_like(tgt[:, 0])
-        else:
-            cs, ct = src.mean(dim=1), tgt.mean(dim=1)
-        xs, ys = src - cs[:, None], tgt - ct[:, None]
-        reach = torch.maximum(
-            torch.linalg.norm(xs, dim=-1).amax(dim=1), torch.linalg.norm(ys, dim=-1).amax(dim=1)
-        )
-        scale = (reach / self.cfg.scale_to).clamp_min(1e-6).detach()  # metres per unit (B,)
-        return xs / scale[:, None, None], ys / scale[:, None, None], scale, cs, ct
+    @property
+    def scale(self) -> float:
+        """Metres per rescaled unit."""
+        return self.cfg.rescale_range / self.cfg.scale_to
 
-    @staticmethod
-    def _to_metres(
-        T: torch.Tensor, scale: torch.Tensor, cs: torch.Tensor, ct: torch.Tensor
-    ) -> torch.Tensor:
+    def _frame(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rescaled ``(B, N, 3)`` and the centre ``(B, 3)`` (metres) it was taken about."""
+        centre = torch.zeros_like(points[:, 0]) if self.yaw else points.mean(dim=1)
+        return (points - centre[:, None]) / self.scale, centre
+
+    def _to_metres(self, T: torch.Tensor, cs: torch.Tensor, ct: torch.Tensor) -> torch.Tensor:
         R = T[:, :3, :3]
-        t = T[:, :3, 3] * scale[:, None] + ct - (R @ cs.unsqueeze(-1)).squeeze(-1)
+        t = T[:, :3, 3] * self.scale + ct - (R @ cs.unsqueeze(-1)).squeeze(-1)
         out = T.clone()
         out[:, :3, 3] = t
         return out
 
-    def embed(self, points: torch.Tensor) -> tuple[list, torch.Tensor]:
-        """Encoder levels and decoder features of rescaled points ``(B, N, 3)``."""
-        levels = self.encoder(points, input_features(points, self.yaw))
-        return levels, self.decoder(levels)
+    def structure(self, points: torch.Tensor) -> Structure:
+        """The parameter-free part of the pass for clouds ``(B, N, 3)`` in metres."""
+        with torch.no_grad():
+            xs, _ = self._frame(points)
+            perm = canonical_order(xs, torch.zeros_like(xs[:, 0]))
+            xs = take(xs, perm)
+            hoods, sels = self.encoder.structure(xs)
+            level_points = [xs]
+            for sel in sels:
+                level_points.append(take(level_points[-1], sel))
+            interp = self.decoder.structure(level_points)
+        return Structure(perm, hoods, sels, interp)
+
+    def embed(
+        self, points: torch.Tensor, structure: Structure | None = None
+    ) -> tuple[list, torch.Tensor]:
+        """Encoder levels and decoder features of rescaled, canonically ordered points."""
+        enc = None if structure is None else (structure.hoods, structure.sels)
+        levels = self.encoder(points, input_features(points, self.yaw), enc)
+        return levels, self.decoder(levels, None if structure is None else structure.interp)
 
     def forward(
-        self, src: torch.Tensor, tgt: torch.Tensor, top_k: int | None = None
+        self,
+        src: torch.Tensor,
+        tgt: torch.Tensor,
+        top_k: int | None = None,
+        structure: Structure | None = None,
     ) -> dict[str, torch.Tensor]:
         """Registers ``src`` onto ``tgt``.
 
@@ -111,24 +176,27 @@ class ReLaTo(nn.Module):
             src: ``(B, N, 3)`` source points in metres.
             tgt: ``(B, N, 3)`` target points in metres.
             top_k: overrides ``cfg.top_k`` (the K ablation).
+            structure: of ``cat([src, tgt])`` (:meth:`structure`, up to rigid motions of each
+                cloud); computed when ``None``.
 
         Returns:
             ``coarse``, ``refined`` ``(B, 4, 4)`` ``T_tgt_src`` in metres; ``consensus`` and
             ``logits`` ``(B, M, M)`` over the pooled points; ``src_idx``, ``tgt_idx`` ``(B, K)``
             into the pooled points; ``weights (B, K)``; ``src_pooled``, ``tgt_pooled``
-            ``(B, M, 3)`` and ``relocated (B, K, 3)`` in metres; ``candidates``
-            ``(B, H, 4, 4)`` next-best hypotheses (``H`` may be 0).
+            ``(B, M, 3)``, ``src_selected``, ``tgt_selected`` and ``relocated`` ``(B, K, 3)``
+            in metres; ``candidates`` ``(B, H, 4, 4)`` next-best hypotheses (``H`` may be 0).
         """
         cfg = self.cfg
-        xs, ys, scale, cs, ct = self._normalise(src, tgt)
-        perm_s, perm_t = (
-            canonical_order(xs, torch.zeros_like(cs)),
-            canonical_order(ys, torch.zeros_like(ct)),
-        )
-        xs, ys = take(xs, perm_s), take(ys, perm_t)
+        B = src.shape[0]
+        both = torch.cat([src, tgt], dim=0)
+        if structure is None:
+            structure = self.structure(both)
+        xy, centre = self._frame(both)
+        xy = take(xy, structure.perm)
+        cs, ct = centre[:B], centre[B:]
         # Siamese: one pass over source and target stacked on the batch.
-        B = xs.shape[0]
-        levels, dec = self.embed(torch.cat([xs, ys], dim=0))
+        levels, dec = self.embed(xy, structure)
+        xs = xy[:B]
         pooled = levels[-2]
         px, py = pooled.points[:B], pooled.points[B:]
         logits = similarity(pooled.feats[:B], pooled.feats[B:], cfg.similarity, cfg.temperature)
@@ -140,32 +208,29 @@ class ReLaTo(nn.Module):
         tgt_dec_sel = take(dec[B:], take(pooled.idx[B:, :, None], tgt_idx).squeeze(-1))
         relocated, theta, _ = self.denoiser(x_sel, xs, dec[:B], tgt_dec_sel)
         refined = solve(relocated, y_sel, weights)
-        s3 = scale[:, None, None]
-        hyps = (
-            next_hypotheses(
-                x_sel, y_sel, weights, coarse, cfg.hypothesis_inlier / scale.max(), cfg.hypotheses
-            )
-            if not self.training and cfg.hypotheses
-            else []
-        )
+        hyps = []
+        if not self.training and cfg.hypotheses:
+            inlier = cfg.hypothesis_inlier / self.scale
+            hyps = next_hypotheses(x_sel, y_sel, weights, coarse, inlier, cfg.hypotheses)
         candidates = (
-            torch.stack([self._to_metres(T, scale, cs, ct) for T in hyps], dim=1)
+            torch.stack([self._to_metres(T, cs, ct) for T in hyps], dim=1)
             if hyps
             else src.new_zeros((B, 0, 4, 4))
         )
+        s = self.scale
         return {
-            'coarse': self._to_metres(coarse, scale, cs, ct),
-            'refined': self._to_metres(refined, scale, cs, ct),
+            'coarse': self._to_metres(coarse, cs, ct),
+            'refined': self._to_metres(refined, cs, ct),
             'consensus': consensus,
             'logits': logits,
             'src_idx': src_idx,
             'tgt_idx': tgt_idx,
             'weights': weights,
-            'src_pooled': px * s3 + cs[:, None],
-            'tgt_pooled': py * s3 + ct[:, None],
-            'src_selected': x_sel * s3 + cs[:, None],
-            'tgt_selected': y_sel * s3 + ct[:, None],
-            'relocated': relocated * s3 + cs[:, None],
+            'src_pooled': px * s + cs[:, None],
+            'tgt_pooled': py * s + ct[:, None],
+            'src_selected': x_sel * s + cs[:, None],
+            'tgt_selected': y_sel * s + ct[:, None],
+            'relocated': relocated * s + cs[:, None],
             'theta': theta,
             'candidates': candidates,
         }

@@ -15,26 +15,25 @@ from torch import nn
 from relato_core.geometry import gather, knn
 from relato_core.model.encoder import Level
 
-__all__ = ['interpolate', 'Decoder', 'Denoiser']
+__all__ = ['interpolation_weights', 'interpolate', 'Decoder', 'Denoiser']
 
 
-def interpolate(
-    fine: torch.Tensor, coarse: torch.Tensor, feats: torch.Tensor, k: int = 3
-) -> torch.Tensor:
-    """Inverse-distance interpolation of ``feats`` at ``coarse`` onto ``fine``.
-
-    Args:
-        fine: ``(B, N, 3)`` where to interpolate.
-        coarse: ``(B, M, 3)`` where the features are.
-        feats: ``(B, M, C)``.
-        k: neighbours (3: the "trilinear" interpolation of PointNet++).
+def interpolation_weights(
+    fine: torch.Tensor, coarse: torch.Tensor, k: int = 3
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """3-NN inverse-distance weights of ``coarse (B, M, 3)`` points for ``fine (B, N, 3)``.
 
     Returns:
-        ``(B, N, C)``.
+        ``idx (B, N, k)`` into ``coarse`` and normalised weights ``(B, N, k)``.
     """
-    dist, idx = knn(fine, coarse, min(k, coarse.shape[1]))  # (B, N, k)
-    w = 1.0 / (dist + 1e-8)
-    w = w / w.sum(dim=-1, keepdim=True)
+    with torch.no_grad():
+        dist, idx = knn(fine, coarse, min(k, coarse.shape[1]))  # (B, N, k)
+        w = 1.0 / (dist + 1e-8)
+        return idx, w / w.sum(dim=-1, keepdim=True)
+
+
+def interpolate(feats: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``feats (B, M, C)`` interpolated with ``idx, w (B, N, k)`` -> ``(B, N, C)``."""
     return (gather(feats, idx) * w.unsqueeze(-1)).sum(dim=2)
 
 
@@ -64,14 +63,24 @@ class Decoder(nn.Module):
             prev = width
         self.stages = nn.ModuleList(stages)
 
-    def forward(self, levels: list[Level]) -> torch.Tensor:
-        """``levels`` from the encoder -> decoder features ``(B, N_0, out_dim)``."""
+    @staticmethod
+    def structure(level_points: list[torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Interpolation ``(idx, w)`` per stage, from each level's points (finest first)."""
+        pairs = list(zip(level_points[:-1], level_points[1:], strict=True))
+        return [interpolation_weights(fine, coarse) for fine, coarse in reversed(pairs)]
+
+    def forward(self, levels: list[Level], structure: list | None = None) -> torch.Tensor:
+        """``levels`` from the encoder -> decoder features ``(B, N_0, out_dim)``.
+
+        ``structure``: from :meth:`structure` (computed when ``None``).
+        """
+        if structure is None:
+            structure = self.structure([level.points for level in levels])
         h = levels[-1].feats
-        coarse = levels[-1].points
-        for stage, level in zip(self.stages, reversed(levels[:-1]), strict=True):
-            up = interpolate(level.points, coarse, h)
-            h = stage(torch.cat([up, level.feats], dim=-1))
-            coarse = level.points
+        for stage, level, (idx, w) in zip(
+            self.stages, reversed(levels[:-1]), structure, strict=True
+        ):
+            h = stage(torch.cat([interpolate(h, idx, w), level.feats], dim=-1))
         return h
 
 

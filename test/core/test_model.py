@@ -15,7 +15,7 @@ from relato_core.errors import WeightsError
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.model.inference import NetworkEstimator, load_network
 from relato_core.model.losses import total_loss
-from relato_core.model.network import ReLaTo
+from relato_core.model.network import ReLaTo, Structure
 from relato_core.model.serialization import save_checkpoint
 
 N = 256
@@ -130,6 +130,21 @@ class TestForward:
         re, te = transform_errors(out['refined'].double(), eye)
         assert float(re) < 3.0 and float(te) < 1.0  # denoising moves points within P-NN
 
+    @pytest.mark.parametrize('variant', ['yaw', 'paper'])
+    def test_structure_reused_under_rigid_motion(self, variant: str) -> None:
+        # Training computes FPS/neighbourhoods once per cached cloud and reuses them under
+        # every rigid augmentation: the result must equal a fresh pass.
+        net = ReLaTo(tiny(variant)).eval()
+        src, tgt, _ = pair()
+        parts = net.structure(torch.cat([src, tgt])).split()
+        A = torch.from_numpy(rot_z(0.7)[:3, :3] @ rot_z(0.0)[:3, :3]).float()
+        A = A @ torch.tensor([[1, 0, 0], [0, 0.99939, -0.0349], [0, 0.0349, 0.99939]])
+        moved = src @ A.T + torch.tensor([0.3, -0.2, 0.05])
+        fresh = net(moved, tgt)
+        reused = net(moved, tgt, structure=Structure.cat(parts))
+        for key in ('coarse', 'refined'):
+            assert torch.allclose(fresh[key], reused[key], atol=1e-4), key
+
 
 class TestYawInvariance:
     def test_features_unchanged_under_z_rotation(self) -> None:
@@ -174,21 +189,29 @@ class TestTraining:
         assert dgrad is None or dgrad.abs().sum() == 0  # lambda = 1: refinement not in the loss
 
     def test_tiny_model_overfits_one_pair(self) -> None:
-        cfg = tiny('yaw', lr=3e-3)
+        # "Loss" here is the paper's pose loss; the total (with our correspondence terms) is
+        # checked to fall too, by 5x: its cross-entropy keeps a floor over similar neighbours.
+        cfg = tiny('yaw', lr=5e-3)
         net = ReLaTo(cfg).train()
         opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, betas=tuple(cfg.adam_betas))
         src, tgt, T = pair(yaw_deg=100.0)
+        lam = cfg.loss_lambda
         start = time.monotonic()
-        losses = []
-        while time.monotonic() - start < 25.0 and len(losses) < 300:
-            loss, _ = total_loss(net(src, tgt), T, cfg)
+        pose, total = [], []
+        while time.monotonic() - start < 25.0 and len(pose) < 300:
+            loss, terms = total_loss(net(src, tgt), T, cfg)
             opt.zero_grad()
             loss.backward()
             opt.step()
-            losses.append(float(loss))
-            if len(losses) > 20 and min(losses[-5:]) < losses[0] / 10:
+            total.append(terms['loss'])
+            pose.append(
+                lam * (terms['rot_coarse'] + terms['trans_coarse'])
+                + (1 - lam) * (terms['rot_refined'] + terms['trans_refined'])
+            )
+            if len(pose) > 20 and max(pose[-3:]) < pose[0] / 10 and min(total) < total[0] / 5:
                 break
-        assert min(losses[-5:]) < losses[0] / 10, (losses[0], losses[-5:], len(losses))
+        assert max(pose[-3:]) < pose[0] / 10, (pose[0], pose[-3:], len(pose))
+        assert min(total) < total[0] / 5, (total[0], min(total))
 
 
 class TestWeights:
