@@ -362,18 +362,19 @@ def poses_from_kitti_file(
 # ---------------------------------------------------------------------------------------------
 # Scenes.
 
-# name -> (reflectance, per-object spread, range-noise scale, extra dropout)
-_MATERIALS: dict[str, tuple[float, float, float, float]] = {
-    'road': (0.30, 0.04, 1.0, 0.0),
-    'sidewalk': (0.36, 0.04, 1.0, 0.0),
-    'terrain': (0.40, 0.06, 1.5, 0.02),
-    'facade': (0.36, 0.12, 1.0, 0.0),
-    'car': (0.25, 0.15, 1.0, 0.05),
-    'metal': (0.40, 0.08, 1.0, 0.05),
-    'sign': (0.90, 0.05, 1.0, 0.0),
-    'trunk': (0.30, 0.05, 1.5, 0.05),
-    'foliage': (0.40, 0.08, 4.0, 0.30),
-    'fence': (0.30, 0.08, 1.0, 0.10),
+# name -> (reflectance, per-object spread, range-noise scale, extra dropout, penetration m)
+# penetration: mean depth (exponential) a return reaches behind the surface (leaves, grass)
+_MATERIALS: dict[str, tuple[float, float, float, float, float]] = {
+    'road': (0.30, 0.04, 1.0, 0.0, 0.0),
+    'sidewalk': (0.36, 0.04, 1.0, 0.0, 0.0),
+    'terrain': (0.40, 0.06, 1.5, 0.02, 0.02),
+    'facade': (0.36, 0.12, 1.0, 0.0, 0.0),
+    'car': (0.25, 0.15, 1.0, 0.05, 0.0),
+    'metal': (0.40, 0.08, 1.0, 0.05, 0.0),
+    'sign': (0.90, 0.05, 1.0, 0.0, 0.0),
+    'trunk': (0.30, 0.05, 1.5, 0.05, 0.0),
+    'foliage': (0.40, 0.08, 2.0, 0.25, 0.35),
+    'fence': (0.30, 0.08, 1.0, 0.10, 0.0),
 }
 
 
@@ -399,7 +400,7 @@ class _MeshBuilder:
     rng: np.random.Generator
     vertices: list[np.ndarray] = field(default_factory=list)
     triangles: list[np.ndarray] = field(default_factory=list)
-    materials: list[np.ndarray] = field(default_factory=list)  # (F, 3) refl, noise, dropout
+    materials: list[np.ndarray] = field(default_factory=list)  # (F, 4) refl noise drop depth
     count: int = 0
 
     def add(
@@ -431,15 +432,16 @@ class _MeshBuilder:
         reflectance: float | None = None,
         texture: float = 0.03,
     ) -> None:
-        refl, spread, noise, drop = _MATERIALS[material]
+        refl, spread, noise, drop, depth = _MATERIALS[material]
         if reflectance is None:
             reflectance = refl + spread * self.rng.standard_normal()
-        per_tri = np.empty((len(tris), 3), dtype=np.float32)
+        per_tri = np.empty((len(tris), 4), dtype=np.float32)
         per_tri[:, 0] = np.clip(
             reflectance + texture * self.rng.standard_normal(len(tris)), 0.02, 1
         )
         per_tri[:, 1] = noise
         per_tri[:, 2] = drop
+        per_tri[:, 3] = depth
         self.vertices.append(np.asarray(verts, dtype=np.float32))
         self.triangles.append(np.asarray(tris, dtype=np.int64) + self.count)
         self.materials.append(per_tri)
@@ -836,6 +838,7 @@ class Scene:
         idx, t, mat, frac = idx[keep], t[keep], mat[keep], frac[keep]
         rng_noise = rng.standard_normal(len(idx)).astype(np.float32)
         r = t + sensor.range_noise * mat[:, 1] * rng_noise
+        r += mat[:, 3] * rng.standard_exponential(len(idx), dtype=np.float32)
         cos_inc = np.abs(np.sum(hit['normals'][idx] * world[idx], axis=1))
         refl = mat[:, 0] * (0.75 + 0.25 * cos_inc) * (1.0 - 0.2 * frac)
         refl = refl + 0.02 * rng.standard_normal(len(idx)).astype(np.float32)
