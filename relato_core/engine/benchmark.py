@@ -7,9 +7,10 @@ has one (the real KITTI data: dense ICP, accurate to centimetres), else from its
 simulated sequences). Every method registers the same rotated pair.
 
 Per method and level: median and mean +- std of RE (deg) and TE (m), success rate (RE < 5 deg
-and TE < 0.6 m), time per pair (median, p95; wall clock around the whole call: preprocessing
-included) and peak memory (the rise of the process's resident set during the call, sampled by
-psutil every 2 ms; ``ru_maxrss`` only grows, so it is reported once per run).
+and TE < 0.6 m), time per pair (median, p95; wall clock around the whole call, preprocessing
+included; also the process CPU time, which a loaded host does not inflate) and peak memory
+(the rise of the process's resident set during the call, sampled by psutil every 2 ms;
+``ru_maxrss`` only grows, so it is reported once per run).
 
 Methods: ``relato`` (the pipeline), the peers of :mod:`relato_core.baselines`, and the
 ablations (``--ablations``): ``relato_k32/k64/k256`` (model.top_k), ``relato_paper``
@@ -278,9 +279,10 @@ def benchmark(
             for name, runner in runners.items():
                 bar.set_description(f'{pair.name} {pair.i}-{pair.j} {level:+.0f} {name}')
                 with _PeakRss() as mem:
-                    t0 = time.perf_counter()
+                    c0, t0 = time.process_time(), time.perf_counter()
                     outputs = runner(source, target)
                     ms = (time.perf_counter() - t0) * 1e3
+                    cpu_ms = (time.process_time() - c0) * 1e3
                 for method, T in outputs.items():
                     if T is None:
                         continue
@@ -297,6 +299,7 @@ def benchmark(
                             'te': te,
                             'success': bool(re < SUCCESS_RE and te < SUCCESS_TE),
                             'ms': ms,
+                            'cpu_ms': cpu_ms,
                             'mem_mib': mem.mib,
                         }
                     )
@@ -309,6 +312,7 @@ def _stats(sel: list[dict[str, Any]]) -> dict[str, float]:
     re = np.array([r['re'] for r in sel])
     te = np.array([r['te'] for r in sel])
     ms = np.array([r['ms'] for r in sel])
+    cpu = np.array([r['cpu_ms'] for r in sel])
     mem = np.array([r['mem_mib'] for r in sel])
     return {
         'pairs': len(sel),
@@ -321,6 +325,7 @@ def _stats(sel: list[dict[str, Any]]) -> dict[str, float]:
         'success': float(np.mean([r['success'] for r in sel])),
         'ms_median': float(np.median(ms)),
         'ms_p95': float(np.percentile(ms, 95)),
+        'cpu_ms_median': float(np.median(cpu)),
         'mem_mib_median': float(np.median(mem)),
         'mem_mib_max': float(np.max(mem)),
     }
@@ -343,8 +348,8 @@ def format_table(summary: list[dict[str, Any]]) -> str:
     """A Markdown table of the summary."""
     lines = [
         '| method | level | pairs | RE med (deg) | RE mean±std | TE med (m) | TE mean±std '
-        '| success | ms med | ms p95 | mem MiB |',
-        '|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|',
+        '| success | ms med | ms p95 | CPU ms med | mem MiB |',
+        '|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|',
     ]
     for e in summary:
         level = e['level'] if e['level'] == 'all' else f'{e["level"]:+.0f}'
@@ -352,7 +357,8 @@ def format_table(summary: list[dict[str, Any]]) -> str:
             f'| {e["method"]} | {level} | {e["pairs"]} | {e["re_median"]:.2f} | '
             f'{e["re_mean"]:.2f}±{e["re_std"]:.2f} | {e["te_median"]:.3f} | '
             f'{e["te_mean"]:.2f}±{e["te_std"]:.2f} | {100 * e["success"]:.1f} % | '
-            f'{e["ms_median"]:.0f} | {e["ms_p95"]:.0f} | {e["mem_mib_max"]:.0f} |'
+            f'{e["ms_median"]:.0f} | {e["ms_p95"]:.0f} | {e["cpu_ms_median"]:.0f} | '
+            f'{e["mem_mib_max"]:.0f} |'
         )
     return '\n'.join(lines)
 
@@ -437,6 +443,7 @@ def run(args: argparse.Namespace) -> int:
         'pairs': [f'{p.name}:{p.i}-{p.j}' for p in pairs],
         'seed': args.seed,
         'success': f'RE < {SUCCESS_RE} deg and TE < {SUCCESS_TE} m',
+        'cpu_time': 'process CPU time of the call (all threads), ms: its cost on an idle host',
         'time': 'wall clock around each call (preprocessing included), ms; '
         + ('warm: relato reuses the prepared target' if args.warm else 'cold pairs'),
         'memory': 'rise of resident set size during the call, psutil sampled every 2 ms, MiB',
