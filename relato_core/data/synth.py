@@ -839,6 +839,8 @@ class Scene:
         rng_noise = rng.standard_normal(len(idx)).astype(np.float32)
         r = t + sensor.range_noise * mat[:, 1] * rng_noise
         r += mat[:, 3] * rng.standard_exponential(len(idx), dtype=np.float32)
+        inside = (r < sensor.max_range) & (r > sensor.min_range)
+        idx, r, mat, frac = idx[inside], r[inside], mat[inside], frac[inside]
         cos_inc = np.abs(np.sum(hit['normals'][idx] * world[idx], axis=1))
         refl = mat[:, 0] * (0.75 + 0.25 * cos_inc) * (1.0 - 0.2 * frac)
         refl = refl + 0.02 * rng.standard_normal(len(idx)).astype(np.float32)
