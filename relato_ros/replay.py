@@ -92,6 +92,7 @@ class ReplayResult:
     wall_s: float = 0.0
     node_command: list[str] = field(default_factory=list)
     rate: str = 'fast'
+    mount: list[float] | None = None  # base_link -> sensor given to the node, when not identity
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -242,6 +243,20 @@ class _Recorder:
         return self.publisher.get_subscription_count()
 
 
+def _bag_mount(bag: Path) -> list[float] | None:
+    """The ``base_link -> velodyne`` mount a kitti2bag bag declares, when not the identity."""
+    from relato_core.data.kitti2bag import read_summary
+
+    try:
+        summary = read_summary(bag)
+    except DataError:
+        return None
+    mount = (summary or {}).get('mount')
+    if not mount or not any(float(v) for v in mount):
+        return None
+    return [float(v) for v in mount]
+
+
 def _node_command(exe: Path, topic: str, params: list[str], params_file: Path | None) -> list:
     cmd = [str(exe), '--ros-args', '-r', f'points:={topic}', '-p', 'node.reliable_qos:=true']
     if not any(p.startswith('node.diagnostics_period:=') for p in params):
@@ -326,8 +341,13 @@ def replay(
     out_bag = out_dir / 'bag'
     if out_bag.exists():
         raise ReplayError(f'{out_bag} exists already (choose another --out or --overwrite)')
-    cmd = _node_command(exe, topic, list(params or []), Path(params_file) if params_file else None)
+    params = list(params or [])
+    extrinsic = _bag_mount(bag)
+    if extrinsic is not None and not any(p.startswith('node.sensor_extrinsic:=') for p in params):
+        params.append('node.sensor_extrinsic:=[' + ', '.join(f'{v!r}' for v in extrinsic) + ']')
+    cmd = _node_command(exe, topic, params, Path(params_file) if params_file else None)
     result = ReplayResult(out_dir=out_dir, out_bag=out_bag, node_command=cmd, rate=rate)
+    result.mount = extrinsic
     store = typestore()
     log_path = out_dir / 'node.log'
     context = rclpy.Context()
@@ -456,6 +476,11 @@ def _write_replay_metadata(writer: Any, result: ReplayResult, bag: Path) -> None
     except DataError:
         source = None
     info['source_bag'] = str(bag.resolve())
+    if result.mount is not None:
+        from relato_core.geometry.transforms import xyzrpy_to_transform
+
+        T = np.asarray(xyzrpy_to_transform(np.asarray(result.mount, dtype=np.float64)))
+        info['extrinsic'] = T.reshape(-1).tolist()  # T_base_sensor, for the scoring
     if source is not None:
         info['source'] = {k: source[k] for k in ('sequence', 'every', 'yaw_per_scan_deg')}
     writer.set_custom_data(REPLAY_METADATA_KEY, json.dumps(info))

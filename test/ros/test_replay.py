@@ -1,0 +1,137 @@
+"""relato replay: real bags through the live registration node (its colcon install) over DDS.
+
+Each test converts real KITTI scans (../shared/data) or a simulated drive to a bag, starts
+``install/relato_ros/lib/relato_ros/registration_node`` in its own process on a private
+ROS_DOMAIN_ID, replays, and asserts the score against the bag's ground truth.
+
+Thresholds: a working system passes them; a broken one fails them (the identity, i.e. a node
+that reports no motion, gives TE ~0.8 m per scan at 10 Hz, ~4 m at step 5, RE 90 deg with
++90 deg per scan, RE 15-45 deg in the simulated turn). Sequence 00's ground truth is good to
+~0.2 m per frame only in frames 0-13 (see ../shared/data/README.md): the bags here carry the
+dense-ICP reference pairs as ground truth instead (``--ground-truth reference``, accurate to a
+few cm).
+"""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from relato_core.data.kitti import KittiSequence
+from relato_core.data.kitti2bag import convert, read_summary
+from relato_core.engine.scoring import read_odometry, score_bags
+from relato_ros.replay import find_node_executable, replay
+
+pytestmark = [pytest.mark.ros, pytest.mark.data]
+
+WEIGHTS = Path(__file__).resolve().parents[2] / 'relato_core' / 'weights'
+
+
+@pytest.fixture
+def node_params() -> list[str]:
+    """The node's default pipeline once the network weights ship; the FPFH coarse before."""
+    if any(WEIGHTS.glob('relato_*.pt')):
+        return []
+    return ['pipeline.coarse:=fpfh']
+
+
+@pytest.fixture(autouse=True)
+def private_domain(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(random.randint(201, 232)))
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    try:
+        find_node_executable()
+    except Exception as err:  # noqa: BLE001
+        pytest.skip(f'registration_node not installed: {err}')
+
+
+def _replay_and_score(bag: Path, out: Path, params: list[str], **kwargs):
+    result = replay(bag, out, params=params, progress=False, **kwargs)
+    (score,) = [s for s in score_bags(result.out_bag, bag)[0] if s.name == 'relato']
+    return result, score
+
+
+@pytest.mark.slow
+def test_real_scans_at_10hz(kitti00_seq: Path, tmp_path: Path, node_params: list[str]) -> None:
+    bag = tmp_path / 'seq00'
+    convert(kitti00_seq, bag, end=10, ground_truth='reference', progress=False)
+    result, s = _replay_and_score(bag, tmp_path / 'run', node_params)
+    assert (result.published, result.odometry, result.timeouts) == (11, 11, 0)
+    assert s.num_pairs == 10 and s.success_rate >= 0.9
+    assert s.re_median_deg < 1.0 and s.te_median_m < 0.15
+    assert s.latency_median_ms is not None and s.latency_median_ms > 0
+    # the output bag alone re-scores: it carries the ground truth
+    assert len(read_odometry(result.out_bag, '/ground_truth')) == 11
+
+
+@pytest.mark.slow
+def test_real_scans_at_step_5(kitti00_seq: Path, tmp_path: Path, node_params: list[str]) -> None:
+    bag = tmp_path / 'step5'
+    # a sensor mounted turned by 0.5 rad on the base: the node reports base_link's odometry
+    # (node.sensor_extrinsic from the bag's mount), the scoring turns it back into the sensor's
+    mount = [0.3, 0.0, 1.7, 0.0, 0.0, 0.5]
+    convert(kitti00_seq, bag, every=5, ground_truth='reference', mount=mount, progress=False)
+    assert read_summary(bag)['frames'] == [0, 5, 10, 15]
+    result, s = _replay_and_score(bag, tmp_path / 'run', node_params)
+    assert result.published == 4 and result.timeouts == 0
+    assert result.mount == mount
+    assert any(a.startswith('node.sensor_extrinsic:=[0.3') for a in result.node_command)
+    base = read_odometry(result.out_bag, '/odom')
+    assert base.child_frame_id == 'base_link'
+    step = base.poses[1][:3, 3]  # ~3.6 m forward in the sensor's frame, turned 0.5 rad
+    assert abs(np.degrees(np.arctan2(step[1], step[0])) - np.degrees(0.5)) < 3.0
+    assert s.num_pairs == 3 and s.num_success == 3
+    assert s.re_max_deg < 2.0 and s.te_max_m < 0.3
+
+
+@pytest.mark.slow
+def test_real_scans_with_90_deg_per_scan(
+    kitti00_seq: Path, tmp_path: Path, node_params: list[str]
+) -> None:
+    bag = tmp_path / 'spin'
+    convert(kitti00_seq, bag, end=5, yaw_per_scan_deg=90.0, ground_truth='reference',
+            progress=False)  # fmt: skip
+    result, s = _replay_and_score(bag, tmp_path / 'run', node_params)
+    assert result.published == 6 and result.timeouts == 0
+    assert s.num_pairs == 5 and s.success_rate >= 0.8
+    assert s.re_median_deg < 2.0 and s.te_median_m < 0.2
+
+
+@pytest.mark.slow
+def test_simulated_hard_turn_at_1hz(tmp_path: Path, node_params: list[str]) -> None:
+    from relato_core.data.synth import simulate_sequence
+
+    seq_dir = simulate_sequence(tmp_path / 'sim', 9, seed=5, trajectory='turns', hz=1.0,
+                                progress=False)  # fmt: skip
+    seq = KittiSequence(seq_dir)
+    yaw = [abs(np.degrees(np.arctan2(T[1, 0], T[0, 0])))
+           for T in (seq.relative(k - 1, k) for k in range(1, 9))]  # fmt: skip
+    turn = int(np.argmax(yaw)) + 1  # the scan after the hardest turn
+    assert yaw[turn - 1] >= 25.0, f'the simulated drive does not turn hard: {yaw}'
+    start = max(0, turn - 3)
+    bag = tmp_path / 'turn'
+    convert(seq_dir, bag, start=start, end=min(8, start + 5), progress=False)
+    result, s = _replay_and_score(bag, tmp_path / 'run', node_params)
+    assert result.timeouts == 0
+    assert s.success_rate >= 0.8 and s.re_median_deg < 2.0 and s.te_median_m < 0.3
+
+
+@pytest.mark.slow
+def test_recorded_rate_accounts_for_every_scan(
+    kitti00_seq: Path, tmp_path: Path, node_params: list[str]
+) -> None:
+    """At the recorded pace the node may drop scans; each is answered or counted, none lost."""
+    bag = tmp_path / 'rec'
+    convert(kitti00_seq, bag, start=4, end=8, ground_truth='reference', progress=False)
+    result, s = _replay_and_score(bag, tmp_path / 'run', node_params, rate='recorded')
+    assert result.published == 5
+    counters = result.node_counters
+    consumed = sum(counters.get(k, 0) for k in ('processed', 'skipped', 'failed',
+                                                'dropped_busy', 'dropped_stale'))  # fmt: skip
+    assert counters.get('received') == 5 and consumed == 5
+    assert result.odometry + result.node_no_output == 5
+    assert s.num_pairs == 4 and s.num_estimated == result.odometry - 1
+    assert s.success_rate == s.num_success / 4
