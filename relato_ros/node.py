@@ -376,8 +376,6 @@ class RegistrationNode(Node):
             return
         cfg, registrar = self._pending
         self._pending = None
-        if registrar is not None:
-            self._registrar = registrar
         self._odometry.reconfigure(registrar, cfg.node)
         self._extrinsics.clear()
         self.get_logger().info('parameters applied')
@@ -575,6 +573,8 @@ class RegistrationNode(Node):
                 )
         old = self._config
         self._config = new
+        if registrar is not None:
+            self._registrar = registrar  # register_clouds uses it at once, odometry next scan
         self._pending = (new, registrar)
         self._qos_changed = _qos(old) != _qos(new)
         self._period_changed = old.node.diagnostics_period != new.node.diagnostics_period

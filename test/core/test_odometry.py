@@ -36,6 +36,12 @@ def registrar() -> Registrar:
 
 
 @pytest.fixture(scope='module')
+def local_registrar() -> Registrar:
+    """No global stage (GICP from the guess): enough for consecutive scans without added yaw."""
+    return Registrar(RelatoConfig.from_dict({'pipeline': {'coarse': 'none'}}))
+
+
+@pytest.fixture(scope='module')
 def seq(kitti00_seq) -> KittiSequence:
     return KittiSequence(kitti00_seq)
 
@@ -141,9 +147,9 @@ class TestRealScans:
             assert np.all(np.isfinite(update.covariance))
             assert update.prev_frame_id == 'velodyne' and update.result.success
 
-    def test_bad_input_is_skipped_and_never_integrated(self, seq, registrar):
+    def test_bad_input_is_skipped_and_never_integrated(self, seq, local_registrar):
         cfg = NodeConfig(max_consecutive_failures=3)
-        odom = LidarOdometry(registrar, cfg)
+        odom = LidarOdometry(local_registrar, cfg)
         scan0 = _yawed(seq, 0, 0.0)
         t0 = _ns(seq.times[0])
         assert odom.process(scan0, t0, 'velodyne').status is Status.FIRST
@@ -179,7 +185,7 @@ class TestRealScans:
         update = odom.process(scan1, last + 2 * 10**8, 'lidar_top')
         assert update.status is Status.OK, update.reason
 
-    def test_failure_policies_and_reset(self, seq, registrar):
+    def test_failure_policies_and_reset(self, seq, local_registrar):
         rng = np.random.default_rng(0)
         # A scan that only sees the ego vehicle (all points inside preprocess.min_range): a
         # usable array the registrar cannot register (it says why), at no RANSAC cost.
@@ -188,7 +194,7 @@ class TestRealScans:
         t = [_ns(seq.times[f]) for f in range(4)]
         for policy in ('skip', 'constant_velocity'):
             cfg = NodeConfig(on_failure=policy, max_consecutive_failures=2)
-            odom = LidarOdometry(registrar, cfg)
+            odom = LidarOdometry(local_registrar, cfg)
             odom.process(scan0, t[0], 'velodyne')
             ok = odom.process(scan1, t[1], 'velodyne')
             assert ok.status is Status.OK, ok.reason
@@ -210,9 +216,11 @@ class TestRealScans:
                 assert good.status is Status.OK, good.reason
                 assert good.prev_stamp_ns == t[1]
             # two failures in a row replace the reference (with a warning reason)
-            odom.process(noise, t[3] + 10**8, 'velodyne')
-            second = odom.process(noise, t[3] + 2 * 10**8, 'velodyne')
-            assert second.reference_replaced and 'reference replaced' in second.reason
+            # max_consecutive_failures failures in a row replace the reference (with a reason)
+            for k in range(cfg.max_consecutive_failures - odom.consecutive_failures):
+                last = odom.process(noise, t[3] + (k + 1) * 10**8, 'velodyne')
+            assert last.reference_replaced and 'reference replaced' in last.reason
+            assert odom.consecutive_failures == 0
             odom.reset()
             assert not odom.has_reference and np.allclose(odom.pose, np.eye(4))
             first = odom.process(scan0, t[0], 'velodyne')  # old stamps are fine after a reset

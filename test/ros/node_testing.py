@@ -125,8 +125,12 @@ class Recorder:
 
     def publish_and_wait_odom(self, xyz: np.ndarray, stamp_ns: int, timeout: float = 30.0,
                               frame_id: str = 'velodyne') -> Any:  # fmt: skip
-        """Publishes one scan and returns the odometry message stamped with it."""
-        self.publish(xyz, stamp_ns, frame_id)
+        """Publishes one scan and returns the odometry message stamped with it.
+
+        Over a best-effort subscription a 2 MB cloud can be lost in transport; the scan is sent
+        again (same stamp: a second copy that does arrive is skipped as a duplicate) when no
+        odometry came back within a third of ``timeout``.
+        """
         sec, nanosec = divmod(stamp_ns, 10**9)
 
         def arrived() -> bool:
@@ -134,7 +138,11 @@ class Recorder:
                 m.header.stamp.sec == sec and m.header.stamp.nanosec == nanosec for m in self.odom
             )
 
-        if not self.wait_for(arrived, timeout):
+        for _ in range(3):
+            self.publish(xyz, stamp_ns, frame_id)
+            if self.wait_for(arrived, timeout / 3.0):
+                break
+        else:
             raise TimeoutError(f'no odom for the scan stamped {stamp_ns} ns within {timeout} s')
         with self.lock:
             return next(

@@ -36,8 +36,12 @@ def seq(kitti00_seq) -> KittiSequence:
 def system():
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
+    # No global stage for the odometry here (consecutive scans, no added yaw: GICP from the
+    # constant-velocity guess); the large-rotation cases switch FPFH on where they need it.
     overrides = [Parameter(k, value=v) for k, v in FAST_PARAMS.items()]
+    overrides.append(Parameter('pipeline.coarse', value='none'))
     overrides.append(Parameter('node.diagnostics_period', value=0.3))
+    overrides.append(Parameter('node.reliable_qos', value=True))  # the e2e test: best effort
     node = RegistrationNode(context=ctx, parameter_overrides=overrides)
     executor = MultiThreadedExecutor(num_threads=3, context=ctx)
     executor.add_node(node)
@@ -121,6 +125,14 @@ def test_register_clouds_on_a_rotated_pair_and_on_bad_clouds(system, seq):
     node, client = system
     ref = {(i, j): T for i, j, T, _, _ in seq.reference_pairs()}
     yaw = np.deg2rad(135.0)
+    assert node.set_parameters([Parameter('pipeline.coarse', value='fpfh')])[0].successful
+    try:
+        _register_checks(client, seq, ref, yaw)
+    finally:
+        node.set_parameters([Parameter('pipeline.coarse', value='none')])
+
+
+def _register_checks(client, seq, ref, yaw):
     request = RegisterClouds.Request()
     request.source = numpy_to_cloud(yawed(seq, 1, yaw), frame_id='lidar_b', stamp_ns=5)
     request.target = numpy_to_cloud(yawed(seq, 0, 0.0), frame_id='lidar_a', stamp_ns=4)
@@ -165,7 +177,7 @@ def test_parameter_changes_validated_and_applied(system, seq):
          Parameter('model.weights', value='/nonexistent/w.pt')]
     )  # fmt: skip
     assert not result.successful and 'pipeline cannot be built' in result.reason
-    assert node.config.pipeline.coarse == 'fpfh'  # nothing of it was applied
+    assert node.config.pipeline.coarse == 'none'  # nothing of it was applied
     # an accepted change is applied between scans
     results = node.set_parameters([Parameter('node.odom_frame', value='odom_b')])
     assert results[0].successful
@@ -189,7 +201,9 @@ def test_stale_scans_are_dropped(system, seq):
 
 def test_busy_worker_keeps_only_the_newest_scan(system, seq):
     node, client = system
-    node.set_parameters([Parameter('node.max_scan_age', value=60.0)])  # fpfh is slow here
+    # FPFH makes each registration take seconds here: long enough for scans to pile up
+    node.set_parameters([Parameter('node.max_scan_age', value=60.0),
+                         Parameter('pipeline.coarse', value='fpfh')])  # fmt: skip
     try:
         client.call(client.reset, Trigger.Request())
         client.publish_and_wait_odom(yawed(seq, 5, 0.0), ns(seq.times[5]))
@@ -207,7 +221,8 @@ def test_busy_worker_keeps_only_the_newest_scan(system, seq):
         # the executor kept serving timers while the worker registered
         assert len(client.diagnostics) - n_diag >= 3
     finally:
-        node.set_parameters([Parameter('node.max_scan_age', value=0.5)])
+        node.set_parameters([Parameter('node.max_scan_age', value=0.5),
+                             Parameter('pipeline.coarse', value='none')])  # fmt: skip
 
 
 def test_constant_velocity_hold_is_published_with_inflated_covariance(system, seq):
@@ -228,7 +243,6 @@ def test_constant_velocity_hold_is_published_with_inflated_covariance(system, se
         assert np.allclose(cov_held, cov_ok * node.config.node.failure_covariance_scale)
         p_ok, p_held = pose_matrix(ok.pose.pose), pose_matrix(held.pose.pose)
         assert 0.3 < np.linalg.norm(p_held[:3, 3] - p_ok[:3, 3]) < 1.5  # moved on at ~7 m/s
-        counts = node.stats.snapshot_counts()
-        assert counts['held'] == before['held'] + 1 and counts['failed'] == before['failed'] + 1
+        _wait_counts(node, held=before['held'] + 1, failed=before['failed'] + 1)
     finally:
         node.set_parameters([Parameter('node.on_failure', value='skip')])
