@@ -117,6 +117,11 @@ def test_bad_clouds_are_counted_and_the_node_keeps_publishing(system, seq):
     assert client.wait_for(lambda: len(client.diagnostics) > 0, 5.0)
     values = diagnostics_values(client.diagnostics[-1])
     assert int(values['skipped']) >= len(bad) + 3
+    warn = b'\x01'  # diagnostic_msgs/DiagnosticStatus.WARN
+    assert client.wait_for(
+        lambda: any(m.status[0].level == warn and 'skipped' in m.status[0].message
+                    for m in client.diagnostics), 5.0
+    )  # fmt: skip
     assert {'input_rate_hz', 'latency_median_ms', 'latency_max_ms', 'fitness', 'failed',
             'dropped_stale', 'dropped_busy', 'received', 'processed'} <= set(values)  # fmt: skip
 
