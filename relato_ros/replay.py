@@ -51,6 +51,7 @@ from relato_core.errors import DataError, RelatoError
 
 __all__ = [
     'DONE_COUNTERS',
+    'ReplayError',
     'ReplayResult',
     'configure',
     'find_node_executable',

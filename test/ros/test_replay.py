@@ -135,3 +135,27 @@ def test_recorded_rate_accounts_for_every_scan(
     assert result.odometry + result.node_no_output == 5
     assert s.num_pairs == 4 and s.num_estimated == result.odometry - 1
     assert s.success_rate == s.num_success / 4
+
+
+def test_replay_rejects_bad_input(kitti00_seq: Path, tmp_path: Path) -> None:
+    from rosbags.rosbag2 import Writer
+
+    from relato_core.errors import DataError
+    from relato_ros.replay import ReplayError
+
+    empty = tmp_path / 'empty'
+    with Writer(empty, version=8):
+        pass
+    with pytest.raises(DataError, match='no sensor_msgs/PointCloud2'):
+        replay(empty, tmp_path / 'a', progress=False)
+    with pytest.raises(DataError, match='cannot open bag'):
+        replay(tmp_path / 'missing', tmp_path / 'b', progress=False)
+    bag = tmp_path / 'bag'
+    convert(kitti00_seq, bag, end=1, progress=False)
+    with pytest.raises(ReplayError, match='section.field:=value'):
+        replay(bag, tmp_path / 'c', params=['pipeline.coarse=fpfh'], progress=False)
+    with pytest.raises(ReplayError, match="--rate must be 'fast' or 'recorded'"):
+        replay(bag, tmp_path / 'd', rate='slow', progress=False)
+    (tmp_path / 'e' / 'bag').mkdir(parents=True)
+    with pytest.raises(ReplayError, match='exists already'):
+        replay(bag, tmp_path / 'e', progress=False)
