@@ -120,20 +120,30 @@ def main() -> int:
             print('node did not start; see log/bench_node_latency.node.log')
             return 1
         time.sleep(0.1)
-    print(f'node up after {time.monotonic() - t_start:.1f} s, RSS {rss_mib(proc.pid):.0f} MiB')
+    print(f'node up after {time.monotonic() - t_start:.1f} s, RSS {rss_mib(proc.pid):.0f} MiB; '
+          f'{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}')  # fmt: skip
+    time.sleep(1.0)  # let discovery settle both ways
 
     frame_iter = ping_pong(frames)
     stamp = [10**9]  # ns
     yaw = [0.0]
 
+    built: dict[int, PointCloud2] = {}
+
     def next_msg():
         frame = next(frame_iter)
-        xyz = scans[frame][:, :3]
+        stamp[0] += 10**8
         if args.yaw_step:
             yaw[0] += np.deg2rad(args.yaw_step)
-            xyz = xyz @ rot_z(yaw[0])[:3, :3].T
-        stamp[0] += 10**8
-        msg = numpy_to_cloud(xyz, scans[frame][:, 3], frame_id='velodyne', stamp_ns=stamp[0])
+            xyz = scans[frame][:, :3] @ rot_z(yaw[0])[:3, :3].T
+            msg = numpy_to_cloud(xyz, scans[frame][:, 3], frame_id='velodyne', stamp_ns=0)
+        else:  # the 11 messages are built once; only the stamp changes
+            if frame not in built:
+                built[frame] = numpy_to_cloud(
+                    scans[frame][:, :3], scans[frame][:, 3], frame_id='velodyne', stamp_ns=0
+                )
+            msg = built[frame]
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp[0], 10**9)
         return msg, stamp[0]
 
     # 0. warm-up: the first scan is the origin (no registration); repeat it until it arrives,
@@ -197,6 +207,7 @@ def main() -> int:
                   f"busy {d['dropped_busy']}, stale {d['dropped_stale']}, failed {d['failed']}, "
                   f"rate in {d['input_rate_hz']} Hz")  # fmt: skip
 
+    print(f'load average at the end {os.getloadavg()[0]:.1f}')
     proc.send_signal(2)
     try:
         proc.wait(timeout=15)
