@@ -106,6 +106,7 @@ class ReplayResult:
             'wall_s': round(self.wall_s, 2),
             'rate': self.rate,
             'node_command': ' '.join(self.node_command),
+            'note': 'scan published -> its odometry received, over DDS',
         }
 
 
@@ -427,7 +428,6 @@ def replay(
                 if time.monotonic() - last_change > timeout_s:
                     break
                 rec.changed.wait(timeout=0.5)
-            time.sleep(0.0)
         time.sleep(0.5)  # the last diagnostics and relative transform
         with rec.changed:
             result.odometry = sum(1 for s in publish_time if s in rec.odom_arrival)
@@ -630,6 +630,7 @@ def run(args: argparse.Namespace) -> int:
         print(f'replay: error: {err}')
         return 1
     print(format_table(scores))
+    print(f'node parameters: {" ".join(args.param) or "(the defaults)"}')
     json_path, png_path = out / 'score.json', out / 'trajectory.png'
     write_report(scores, gt, trajs, json_path, png_path)
     print(f'replay: recorded bag {result.out_bag}')

@@ -445,6 +445,9 @@ def format_table(scores: list[Score]) -> str:
     out += ['  '.join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in body]
     if scores:
         out.append(f'path length of the ground truth: {scores[0].path_length_m:.1f} m')
+    for s in scores:
+        if isinstance(s.extra.get('note'), str):
+            out.append(f'{s.name} latency: {s.extra["note"]}')
     return '\n'.join(out)
 
 
