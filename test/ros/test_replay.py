@@ -40,7 +40,7 @@ def node_params() -> list[str]:
 
 @pytest.fixture(autouse=True)
 def private_domain(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv('ROS_DOMAIN_ID', str(random.randint(201, 232)))
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(random.randint(201, 230)))
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     try:
         find_node_executable()
