@@ -163,6 +163,8 @@ def _copy_topics(src: Path, writer: Any, store: Any, topics: tuple[str, ...]) ->
 
     with Reader(src) as reader:
         conns = [c for c in reader.connections if c.topic in topics]
+        if not conns:  # rosbags reads every connection when given none
+            return
         out = {}
         for c in conns:
             out[c.id] = writer.add_connection(
