@@ -242,3 +242,23 @@ def test_odometry_never_integrates_an_empty_field(kitti, on_failure):
 
 def ref_cov(odom: LidarOdometry) -> np.ndarray:
     return odom._reference.covariance  # noqa: SLF001 - the trusted covariance, for comparison
+
+
+@pytest.mark.data
+@pytest.mark.xfail(
+    strict=True,
+    reason='bug (reported): with pipeline.coarse=none the registrar only tries the '
+    'constant-velocity guess, extrapolated over the whole 3 s gap (~21 m); after '
+    'node.max_consecutive_failures the reference is re-anchored at that guess and the next '
+    'poses are published as ok, ~21 m off',
+)
+def test_local_odometry_after_a_long_silence_never_publishes_a_wrong_ok_pose(kitti):
+    scans, ref = kitti
+    odom = make_odometry()
+    for k in range(3):
+        odom.process(scans[k], (10 + k) * NS, 'velodyne')
+    for k in range(3, 10):  # 3 s of silence, then the scans of a vehicle that stopped
+        update = odom.process(scans[k], (40 + k) * NS, 'velodyne')
+        if update.status is Status.OK:
+            re, te = transform_errors(update.pose, chain(ref, 0, k))
+            assert re < MAX_RE_DEG and te < MAX_TE_M, f'scan {k}: ok but {te:.1f} m off'
