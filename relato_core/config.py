@@ -158,6 +158,9 @@ class PipelineConfig:
     ransac_max_iterations: int = 100_000  # coarse='fpfh': RANSAC budget (0.999 confidence)
     cache_clouds: bool = True  # keep the last 2 prepared scans (odometry prepares each once)
     fallback: str = 'fpfh'  # 'fpfh': FPFH + RANSAC when the network's hypotheses fail; 'none'
+    confident_fitness: float = 0.45  # a passing answer below this is checked by the fallback
+    max_correction: float = 3.0  # m; ...and so is one refinement moved farther than this
+    max_correction_deg: float = 10.0  # ...or turned by more than this
 
     def validate(self) -> None:
         _check(self.coarse in ('network', 'fpfh', 'none'), 'pipeline.coarse: network|fpfh|none')
@@ -182,6 +185,9 @@ class PipelineConfig:
         _check(self.max_degeneracy >= 0.0, 'pipeline.max_degeneracy must be >= 0')
         _check(self.ransac_max_iterations >= 1, 'pipeline.ransac_max_iterations must be >= 1')
         _check(self.fallback in ('fpfh', 'none'), "pipeline.fallback: 'fpfh' or 'none'")
+        _check(0.0 <= self.confident_fitness <= 1.0, 'pipeline.confident_fitness in [0, 1]')
+        _check(self.max_correction > 0.0, 'pipeline.max_correction must be > 0')
+        _check(self.max_correction_deg > 0.0, 'pipeline.max_correction_deg must be > 0')
 
 
 @dataclass

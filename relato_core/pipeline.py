@@ -89,6 +89,7 @@ class Verdict:
     covariance: np.ndarray
     success: bool
     message: str
+    reasons: list[str] = field(default_factory=list)  # low_fitness high_rmse ambiguous degenerate
 
 
 class Pipeline:
@@ -185,13 +186,23 @@ class Pipeline:
         return Coarse()
 
     def wants_fallback(self, verdict: Verdict) -> bool:
-        """Whether to try the classical global stage after the network's hypotheses failed.
+        """Whether the classical global stage should check the network's answer.
 
-        Only for a poor or ambiguous score: too few points or degenerate geometry stay failures.
+        When the answer failed for a poor or ambiguous score, and when it passed but is not
+        clearly right: fitness below ``confident_fitness``, or refinement had to move the
+        network's estimate farther than ``max_correction``/``max_correction_deg`` (the
+        estimate was outside the refiner's basin, so a wrong local minimum is possible).
+        Degenerate geometry stays a failure: another start cannot make it observable.
         """
-        if self.p.fallback != 'fpfh' or self.p.coarse != 'network' or verdict.success:
+        if self.p.fallback != 'fpfh' or self.p.coarse != 'network':
             return False
-        return 'degenerate' not in verdict.message
+        if not verdict.success:
+            return bool({'low_fitness', 'high_rmse', 'ambiguous'} & set(verdict.reasons))
+        best = verdict.best
+        if best.fitness < self.p.confident_fitness:
+            return True
+        re, te = transform_errors(best.transform, best.init)
+        return bool(re > self.p.max_correction_deg or te > self.p.max_correction)
 
     def fallback(self, src: Cloud, tgt: Cloud) -> list[Hypothesis]:
         """The FPFH + RANSAC estimate as one more hypothesis, labelled ``fallback``."""
@@ -335,16 +346,16 @@ class Pipeline:
             covariance = cov.covariance_from_hessian(best.hessian, best.residual_variance)
         if not self.p.verify:
             return Verdict(best, covariance, True, 'ok (verification off)')
-        reasons = []
+        reasons: dict[str, str] = {}
         if best.fitness < self.p.min_fitness:
-            reasons.append(f'low fitness {best.fitness:.3f} < {self.p.min_fitness}')
+            reasons['low_fitness'] = f'low fitness {best.fitness:.3f} < {self.p.min_fitness}'
         if best.rmse > self.p.max_inlier_rmse:
-            reasons.append(f'high inlier RMSE {best.rmse:.3f} m > {self.p.max_inlier_rmse}')
+            reasons['high_rmse'] = f'high inlier RMSE {best.rmse:.3f} m > {self.p.max_inlier_rmse}'
         for rival in ranked[1:]:
             if self._same(rival.transform, best.transform):
                 continue
             if rival.fitness > best.fitness - self.p.min_hypothesis_margin:
-                reasons.append(
+                reasons['ambiguous'] = (
                     f'ambiguous: {rival.label} scores {rival.fitness:.3f} vs '
                     f'{best.label} {best.fitness:.3f}'
                 )
@@ -353,8 +364,11 @@ class Pipeline:
             ratio, weak = cov.degeneracy(best.hessian, src.length)
             if ratio < self.p.max_degeneracy:
                 axis = ('x', 'y', 'z', 'roll', 'pitch', 'yaw')[int(np.argmax(np.abs(weak)))]
-                reasons.append(f'degenerate geometry: weakest direction ~{axis} ({ratio:.1e})')
-        return Verdict(best, covariance, not reasons, '; '.join(reasons) or 'ok')
+                reasons['degenerate'] = (
+                    f'degenerate geometry: weakest direction ~{axis} ({ratio:.1e})'
+                )
+        message = '; '.join(reasons.values()) or 'ok'
+        return Verdict(best, covariance, not reasons, message, list(reasons))
 
     def _information(self, h: Hypothesis, src: Cloud, tgt: Cloud) -> None:
         """Point-to-plane Hessian and residual variance of ``h`` over its inliers.
