@@ -634,7 +634,8 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(scores))
     print(f'node parameters: {" ".join(args.param) or "(the defaults)"}')
     json_path, png_path = out / 'score.json', out / 'trajectory.png'
-    write_report(scores, gt, trajs, json_path, png_path)
+    title = f'{args.bag.name}, top view; node: {" ".join(args.param) or "defaults"}'
+    write_report(scores, gt, trajs, json_path, png_path, title)
     print(f'replay: recorded bag {result.out_bag}')
     print(f'replay: scores {json_path}')
     print(f'replay: top view {png_path}')

@@ -451,7 +451,9 @@ def format_table(scores: list[Score]) -> str:
     return '\n'.join(out)
 
 
-def plot_trajectories(path: str | Path, gt: Trajectory, estimates: dict[str, Trajectory]) -> None:
+def plot_trajectories(
+    path: str | Path, gt: Trajectory, estimates: dict[str, Trajectory], title: str = ''
+) -> None:
     """Top view (x, y) of the ground truth and the estimates, each from its first pose."""
     import matplotlib
 
@@ -472,7 +474,7 @@ def plot_trajectories(path: str | Path, gt: Trajectory, estimates: dict[str, Tra
     ax.set_aspect('equal', adjustable='datalim')
     ax.grid(True, alpha=0.3)
     ax.legend()
-    ax.set_title('trajectory, top view (first scan at the origin)')
+    ax.set_title(title or 'trajectory, top view (first scan at the origin)', fontsize=10)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -539,7 +541,12 @@ def score_bags(
 
 
 def write_report(
-    scores: list[Score], gt: Trajectory, trajs: dict[str, Trajectory], json_path, png_path
+    scores: list[Score],
+    gt: Trajectory,
+    trajs: dict[str, Trajectory],
+    json_path: str | Path | None,
+    png_path: str | Path | None,
+    title: str = '',
 ) -> None:
     """Writes the JSON (all scores, per-scan rows) and the PNG (top view)."""
     if json_path:
@@ -548,7 +555,7 @@ def write_report(
         payload['thresholds'] = {'re_deg': RE_THRESHOLD_DEG, 'te_m': TE_THRESHOLD_M}
         Path(json_path).write_text(json.dumps(payload, indent=1))
     if png_path:
-        plot_trajectories(png_path, gt, trajs)
+        plot_trajectories(png_path, gt, trajs, title)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
