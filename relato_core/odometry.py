@@ -51,6 +51,9 @@ _NS = 1e-9
 # Covariance of the first pose (the origin of odom, exact by definition): tiny, not zero, since
 # filters such as robot_localization reject an all-zero covariance.
 _ORIGIN_VARIANCE = 1e-9
+# A scan later than this many times the last trusted interval is after a gap: the constant-
+# velocity guess is then also retried without (see LidarOdometry.process).
+_GAP_FACTOR = 1.5
 # Covariance used when the registrar gives none (or a non-finite one): 5 cm, ~0.6 degrees.
 _FALLBACK_VARIANCE = np.array([0.05**2] * 3 + [0.01**2] * 3)
 
@@ -274,6 +277,12 @@ def _symmetric(C: np.ndarray) -> np.ndarray:
     return 0.5 * (C + C.T)
 
 
+def _trusted(result: Any) -> bool:
+    return bool(getattr(result, 'success', False)) and _valid_transform(
+        getattr(result, 'transform', None)
+    )
+
+
 def _valid_transform(T: Any) -> bool:
     try:
         T = np.asarray(T, dtype=np.float64)
@@ -333,6 +342,7 @@ class LidarOdometry:
         self._reference: _Reference | None = None
         self._pose0 = np.eye(4) if pose is None else np.asarray(pose, dtype=np.float64).copy()
         self._twist = np.zeros(6)  # last trusted body twist (sensor frame)
+        self._last_dt = 0.0  # s between the last two trusted scans
         self._last_stamp_ns: int | None = None
         self._failures = 0
 
@@ -424,6 +434,14 @@ class LidarOdometry:
             # the constant-velocity prediction is one more hypothesis for the registrar
             guess = self.predict(stamp_ns) if np.any(self._twist) else None
             result = self._registrar.register(xyz, ref.points, initial_guess=guess)
+            dt = (stamp_ns - ref.stamp_ns) * _NS
+            if guess is not None and not _trusted(result) and dt > _GAP_FACTOR * self._last_dt:
+                # After a gap the extrapolated guess is the least reliable part (the vehicle may
+                # have stopped): without a global stage it would be the only start. Try once
+                # more without it before calling the scan a failure.
+                retry = self._registrar.register(xyz, ref.points, initial_guess=None)
+                if _trusted(retry):
+                    result = retry
         except (RelatoError, np.linalg.LinAlgError, ValueError, RuntimeError) as err:
             reason = f'registration raised {type(err).__name__}: {err}'
             return self._reject(reason, xyz, stamp_ns, frame_id, registration_failed=True)
@@ -482,6 +500,7 @@ class LidarOdometry:
         pose = ref.pose @ increment
         covariance = _clean_covariance(getattr(result, 'covariance', None))
         self._twist = se3_log(increment) / dt
+        self._last_dt = dt
         self._reference = _Reference(xyz, stamp_ns, frame_id, pose, covariance)
         self._failures = 0
         return OdometryUpdate(

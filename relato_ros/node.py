@@ -78,8 +78,10 @@ class _Scan:
 class NodeStats:
     """Counters and windows behind ``/diagnostics`` (thread-safe)."""
 
-    COUNTERS = ('received', 'processed', 'skipped', 'dropped_busy', 'dropped_stale', 'failed',
-                'held', 'replaced_reference')  # fmt: skip
+    # received = processed + skipped + failed + dropped_busy + dropped_stale + dropped_reset
+    # (held counts the failed scans published as a constant-velocity guess)
+    COUNTERS = ('received', 'processed', 'skipped', 'dropped_busy', 'dropped_stale',
+                'dropped_reset', 'failed', 'held', 'replaced_reference')  # fmt: skip
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -357,6 +359,7 @@ class RegistrationNode(Node):
                 update = self._odometry.process(scan.xyz, scan.stamp_ns, scan.frame_id)
             if self._reset_requests != epoch:  # reset while this scan was registered: drop it
                 self._apply_reset()
+                self.stats.add('dropped_reset')
                 return
             cfg = self._config
             if update.publishable:
@@ -547,6 +550,8 @@ class RegistrationNode(Node):
         # Answered at once: the worker applies the reset before its next scan, and a scan being
         # registered right now is not published.
         with self._slot_cond:
+            if self._slot is not None:
+                self.stats.add('dropped_reset')
             self._slot = None
             self._reset_requests += 1
         self.get_logger().info('reset: reference cleared, pose back to identity')

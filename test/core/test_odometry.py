@@ -225,3 +225,16 @@ class TestRealScans:
             assert not odom.has_reference and np.allclose(odom.pose, np.eye(4))
             first = odom.process(scan0, t[0], 'velodyne')  # old stamps are fine after a reset
             assert first.status is Status.FIRST and np.allclose(first.pose, np.eye(4))
+
+    def test_after_a_gap_the_guess_is_retried_without_extrapolation(self, seq, local_registrar):
+        # 0, 1, 2 at 10 Hz, then scan 3 after 3 s of silence (the vehicle had stopped): the
+        # constant-velocity guess (~21 m ahead) fails; the retry from identity does not.
+        ref = _reference(seq)
+        odom = LidarOdometry(local_registrar, NodeConfig())
+        for f in (0, 1, 2):
+            assert odom.process(_yawed(seq, f, 0.0), _ns(f * 0.1), 'velodyne').publishable
+        update = odom.process(_yawed(seq, 3, 0.0), _ns(3.2), 'velodyne')
+        assert update.status is Status.OK, update.reason
+        gt = ref[(0, 1)] @ ref[(1, 2)] @ ref[(2, 3)]
+        re, te = transform_errors(update.pose, gt)
+        assert re < 1.0 and te < 0.2
