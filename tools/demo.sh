@@ -15,6 +15,9 @@
 #   YAW=DEG      add DEG of yaw per scan, as if the sensor spun                   [0]
 #   FRAMES=N HZ=H SEED=S TRAJ=KIND   the simulated drive                  [36, 2, 4, drive]
 #   START=I END=J                    frame range of the sequence            [all]
+#   GT=poses|reference               ground truth: KITTI's poses.txt or the dense-ICP pairs of
+#                                    reference_pairs_icp.txt [reference where it covers the
+#                                    frames, else poses]
 #   PARAMS="k:=v k2:=v2"             node parameters (e.g. pipeline.coarse:=fpfh)
 #   RATE=fast|recorded               replay pace                            [fast]
 #   KISS=0                           skip the KISS-ICP comparison
@@ -45,7 +48,9 @@ t0=$(date +%s)
 mkdir -p "$OUT"
 rm -rf "$BAG" "$RUN"
 
+SIMULATED=0
 if [ -z "${SEQ:-}" ]; then
+  SIMULATED=1
   FRAMES="${FRAMES:-36}" HZ="${HZ:-2}" SEED="${SEED:-4}" TRAJ="${TRAJ:-drive}"
   say "1/4  Simulating a drive: $FRAMES scans of a Velodyne HDL-64E at $HZ Hz ($TRAJ, seed $SEED)"
   note 'a procedural street scene, ray-cast like the KITTI car'"'"'s sensor, written in the'
@@ -64,7 +69,18 @@ note '/ground_truth, mounting on /tf_static (no ROS tools needed: rosbags)'
 range_args=()
 [ -n "${START:-}" ] && range_args+=(--start "$START")
 [ -n "${END:-}" ] && range_args+=(--end "$END")
-relato kitti2bag "$SEQ" "$BAG" --every "$STEP" --yaw-per-scan "$YAW" "${range_args[@]}" --no-progress
+k2b=(relato kitti2bag "$SEQ" "$BAG" --every "$STEP" --yaw-per-scan "$YAW" "${range_args[@]}" --no-progress)
+if [ -n "${GT:-}" ]; then
+  "${k2b[@]}" --ground-truth "$GT"
+elif [ "$SIMULATED" = 0 ] && "${k2b[@]}" --ground-truth reference > "$OUT/kitti2bag.txt" 2>&1; then
+  cat "$OUT/kitti2bag.txt"
+  note 'ground truth: the dense-ICP reference pairs next to the sequence (accurate to a few cm;'
+  note "KITTI's own poses of sequence 00, frames 0-13, are off by ~0.15 m per frame). GT=poses"
+  note 'uses poses.txt instead.'
+else
+  rm -rf "$BAG"
+  "${k2b[@]}" --ground-truth poses
+fi
 
 param_args=()
 for p in ${PARAMS:-}; do param_args+=(--param "$p"); done
