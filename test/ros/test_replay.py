@@ -14,12 +14,14 @@ few cm).
 
 from __future__ import annotations
 
+import json
 import random
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from relato_core.cli import main as cli_main
 from relato_core.data.kitti import KittiSequence
 from relato_core.data.kitti2bag import convert, read_summary
 from relato_core.engine.scoring import read_odometry, score_bags
@@ -88,16 +90,28 @@ def test_real_scans_at_step_5(kitti00_seq: Path, tmp_path: Path, node_params: li
 
 
 @pytest.mark.slow
-def test_real_scans_with_90_deg_per_scan(
-    kitti00_seq: Path, tmp_path: Path, node_params: list[str]
+def test_real_scans_with_90_deg_per_scan_through_the_cli(
+    kitti00_seq: Path, tmp_path: Path, node_params: list[str], capsys: pytest.CaptureFixture
 ) -> None:
+    """``relato replay`` as a user runs it, KISS-ICP alongside; then ``relato score``."""
     bag = tmp_path / 'spin'
     convert(kitti00_seq, bag, end=5, yaw_per_scan_deg=90.0, ground_truth='reference',
             progress=False)  # fmt: skip
-    result, s = _replay_and_score(bag, tmp_path / 'run', node_params)
-    assert result.published == 6 and result.timeouts == 0
-    assert s.num_pairs == 5 and s.success_rate >= 0.8
-    assert s.re_median_deg < 2.0 and s.te_median_m < 0.2
+    out = tmp_path / 'run'
+    argv = ['replay', str(bag), '--out', str(out), '--compare-kiss', '--no-progress']
+    for p in node_params:
+        argv += ['--param', p]
+    assert cli_main(argv) == 0
+    printed = capsys.readouterr().out
+    assert 'published 6 scans, odometry for 6' in printed and '0 timeouts' in printed
+    data = json.loads((out / 'score.json').read_text())
+    s = data['relato']
+    assert s['num_pairs'] == 5 and s['success_rate'] >= 0.8
+    assert s['re_median_deg'] < 2.0 and s['te_median_m'] < 0.2
+    assert data['kiss-icp']['num_pairs'] == 5  # scored side by side (it fails at 90 deg/scan)
+    assert (out / 'trajectory.png').stat().st_size > 10_000
+    assert cli_main(['score', str(out / 'bag')]) == 0
+    assert f'{s["num_success"]}/5' in capsys.readouterr().out
 
 
 @pytest.mark.slow
