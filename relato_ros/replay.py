@@ -339,6 +339,9 @@ def replay(
     if rate not in ('fast', 'recorded'):
         raise ReplayError(f"--rate must be 'fast' or 'recorded', got {rate!r}")
     bag, out_dir = Path(bag), Path(out_dir)
+    domain = os.environ.get('ROS_DOMAIN_ID', '0') or '0'
+    if not domain.isdigit() or int(domain) > 232:  # Fast DDS aborts the process beyond 232
+        raise ReplayError(f'ROS_DOMAIN_ID={domain!r}: must be an integer in 0..232')
     topic, scans = _read_scans(bag, topic)
     exe = find_node_executable()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -365,7 +368,10 @@ def replay(
     publish_time: dict[int, float] = {}
     t_start = time.monotonic()
     try:
-        rec = _Recorder(context, topic, store)
+        try:
+            rec = _Recorder(context, topic, store)
+        except Exception as err:  # noqa: BLE001 - rclpy raises RCLError and others
+            raise ReplayError(f'cannot create the replay node: {err}') from err
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(rec.node)
         spin_thread = threading.Thread(target=executor.spin, daemon=True)
@@ -593,7 +599,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Replays, scores, prints the table and where the files are."""
-    from relato_core.engine.scoring import format_table, score_bags, write_report
+    from relato_core.engine.scoring import format_table, read_odometry, score_bags, write_report
 
     out = args.out or args.bag.with_name(args.bag.name + '_replay')
     if args.overwrite:
@@ -627,6 +633,10 @@ def run(args: argparse.Namespace) -> int:
             print('replay: running KISS-ICP on the same scans (in-process)')
             traj, times = run_kiss_icp(args.bag)
             _append_kiss(result.out_bag, traj, times)
+        if len(read_odometry(result.out_bag, '/ground_truth')) < 2:
+            print(f'replay: {args.bag} has no /ground_truth: recorded, not scored')
+            print(f'replay: recorded bag {result.out_bag}, node log {out / "node.log"}')
+            return 0
         scores, gt, trajs = score_bags(result.out_bag, result.out_bag)
     except (RelatoError, DataError) as err:
         print(f'replay: error: {err}')

@@ -170,6 +170,10 @@ def test_replay_rejects_bad_input(kitti00_seq: Path, tmp_path: Path) -> None:
         replay(bag, tmp_path / 'c', params=['pipeline.coarse=fpfh'], progress=False)
     with pytest.raises(ReplayError, match="--rate must be 'fast' or 'recorded'"):
         replay(bag, tmp_path / 'd', rate='slow', progress=False)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv('ROS_DOMAIN_ID', '240')
+        with pytest.raises(ReplayError, match='ROS_DOMAIN_ID'):
+            replay(bag, tmp_path / 'f', progress=False)
     (tmp_path / 'e' / 'bag').mkdir(parents=True)
     with pytest.raises(ReplayError, match='exists already'):
         replay(bag, tmp_path / 'e', progress=False)
