@@ -51,7 +51,7 @@ __all__ = [
 ]
 
 ROOT = Path(__file__).resolve().parents[1]
-DONE = ('processed', 'skipped', 'failed', 'dropped_busy', 'dropped_stale')
+DONE = ('processed', 'skipped', 'failed', 'dropped_busy', 'dropped_stale', 'dropped_reset')
 NS = 1_000_000_000
 
 

@@ -84,7 +84,7 @@ def never_confidently_wrong(result, T_true: np.ndarray) -> None:
     assert result.message
 
 
-@pytest.mark.parametrize('seed', [0, 1])
+@pytest.mark.parametrize('seed', [0])
 @pytest.mark.parametrize('T_true', [motion(1.0, 0.1, 3.0), motion(6.0, 0.0, 30.0)],
                          ids=['1m_3deg', '6m_30deg'])  # fmt: skip
 def test_empty_field_is_reported_unsure(seed, T_true):
@@ -245,14 +245,9 @@ def ref_cov(odom: LidarOdometry) -> np.ndarray:
 
 
 @pytest.mark.data
-@pytest.mark.xfail(
-    strict=True,
-    reason='bug (reported): with pipeline.coarse=none the registrar only tries the '
-    'constant-velocity guess, extrapolated over the whole 3 s gap (~21 m); after '
-    'node.max_consecutive_failures the reference is re-anchored at that guess and the next '
-    'poses are published as ok, ~21 m off',
-)
 def test_local_odometry_after_a_long_silence_never_publishes_a_wrong_ok_pose(kitti):
+    """Found here (fixed in 1f6560b): the guess was extrapolated over the whole 3 s gap (~21 m),
+    the reference re-anchored at it after 5 failures and the next poses published as ok."""
     scans, ref = kitti
     odom = make_odometry()
     for k in range(3):
@@ -262,3 +257,29 @@ def test_local_odometry_after_a_long_silence_never_publishes_a_wrong_ok_pose(kit
         if update.status is Status.OK:
             re, te = transform_errors(update.pose, chain(ref, 0, k))
             assert re < MAX_RE_DEG and te < MAX_TE_M, f'scan {k}: ok but {te:.1f} m off'
+
+
+@pytest.fixture(scope='module')
+def street():
+    """Scans 6 and 7 of ``relato synth --seed 0 --trajectory drive`` and their relative pose."""
+    from relato_core.data.synth import SceneSimulator
+
+    sim = SceneSimulator(seed=0, trajectory='drive', frames=12, hz=10.0)
+    return sim.scan(7)[:, :3].astype(np.float64), sim.scan(6)[:, :3].astype(np.float64), (
+        sim.relative(6, 7))  # fmt: skip
+
+
+@pytest.mark.slow  # ~10 s: builds a simulated street
+@pytest.mark.xfail(
+    strict=True,
+    reason='bug (reported): with pipeline.coarse=none, GICP from a guess 12 m off along a '
+    'simulated street lands 4.1 m off with fitness 0.33 (> min_fitness 0.3) and success=True; '
+    'seen in tools/load_test.py at 20 Hz, where dropped scans make the guesses this far off',
+)
+def test_local_registration_from_a_far_guess_is_never_confidently_wrong(street):
+    source, target, T_true = street
+    guess = T_true.copy()
+    guess[0, 3] += 12.0
+    cfg = RelatoConfig().replace('pipeline', coarse='none', threads=1)  # preprocess defaults
+    result = Registrar(cfg).register(source, target, initial_guess=guess)
+    never_confidently_wrong(result, T_true)

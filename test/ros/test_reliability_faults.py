@@ -55,7 +55,7 @@ PARAMS = {
     'node.reliable_qos': True,
     'node.queue_depth': 10,
 }
-DONE = ('processed', 'skipped', 'failed', 'dropped_busy', 'dropped_stale')
+DONE = ('processed', 'skipped', 'failed', 'dropped_busy', 'dropped_stale', 'dropped_reset')
 STEP = np.deg2rad(3.0)  # the turning sensor: 3 degrees per scan
 # (frame, stamp s): a gap (3, 4 missing), a duplicate (6), an out-of-order stamp (8 before 7)
 FAULTY = [(0, 0.0), (1, 0.1), (2, 0.2), (5, 0.5), (6, 0.6), (6, 0.6), (7, 0.7), (8, 0.65),
@@ -139,11 +139,11 @@ def system():
 def settle(node: RegistrationNode, before: dict[str, int], n: int, timeout: float = 30.0):
     """Waits until ``n`` more scans than in ``before`` arrived and all were finished with."""
     deadline = time.monotonic() + timeout
-    done_before = sum(before[k] for k in DONE)
+    done_before = sum(before.get(k, 0) for k in DONE)
     while True:
         c = node.stats.snapshot_counts()
         received = c['received'] - before['received']
-        if received >= n and sum(c[k] for k in DONE) - done_before == received:
+        if received >= n and sum(c.get(k, 0) for k in DONE) - done_before == received:
             return c
         if time.monotonic() > deadline:
             raise AssertionError(f'node never settled: {c} (before: {before}, {n} more)')
@@ -264,13 +264,9 @@ def test_reset_mid_stream(system, kitti):
         assert re < 0.5 and te < 0.2, (k, k0, re, te)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason='bug (reported): a reset drops the waiting scan (_on_reset clears the slot) and the '
-    'scan being registered (_process returns on a new epoch) without counting either, so '
-    'received != processed + skipped + failed + dropped afterwards',
-)
 def test_reset_mid_stream_accounts_for_every_scan(system, kitti):
+    """Found here (fixed in 1f6560b, counter dropped_reset): a reset dropped the waiting scan
+    and the one being registered without counting either."""
     node, client = system
     scans, _ = kitti
     before = counts(node)

@@ -52,7 +52,7 @@ PARAMS = {
     'node.reliable_qos': True,  # nothing lost in transport: every message must be accounted for
     'node.queue_depth': 10,
 }
-DONE = ('processed', 'skipped', 'failed', 'dropped_busy', 'dropped_stale')
+DONE = ('processed', 'skipped', 'failed', 'dropped_busy', 'dropped_stale', 'dropped_reset')
 FRAMES = 11  # KITTI 00 frames 0..10
 
 
@@ -92,7 +92,7 @@ def system():
 
 
 def done(counts: dict[str, int]) -> int:
-    return sum(counts[k] for k in DONE)
+    return sum(counts.get(k, 0) for k in DONE)
 
 
 def settle(node: RegistrationNode, received: int, timeout: float = 20.0) -> dict[str, int]:
