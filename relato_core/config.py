@@ -149,6 +149,7 @@ class PipelineConfig:
     verify: bool = True  # False: no fitness/RMSE/ambiguity/degeneracy checks (success = True)
     refine_schedule: list[float] = field(default_factory=lambda: [2.0])  # m; before the final
     refine_neighbours: int = 10  # neighbours for GICP covariances / plane normals
+    refine_source_points: int = 4000  # GICP's source side is strided down to this (0: all)
     prescore_distance: float = 1.0  # m; quick fitness that ranks hypotheses before refinement
     prescore_keep: float = 0.5  # refine hypotheses whose quick fitness >= this x the best
     min_prescore: float = 0.1  # best quick fitness below this: no overlap, nothing refined
@@ -156,6 +157,7 @@ class PipelineConfig:
     distinct_translation: float = 1.0  # m; are the same one
     max_degeneracy: float = 1e-2  # weakest/strongest eigenvalue of the scaled Hessian below: fail
     ransac_max_iterations: int = 100_000  # coarse='fpfh': RANSAC budget (0.999 confidence)
+    fpfh_voxel: float = 1.0  # m; FPFH grid of coarse='fpfh' and the fallback (GICP refines)
     cache_clouds: bool = True  # keep the last 2 prepared scans (odometry prepares each once)
     fallback: str = 'fpfh'  # 'fpfh': FPFH + RANSAC when the network's hypotheses fail; 'none'
     confident_fitness: float = 0.45  # a passing answer below this is checked by the fallback
@@ -177,6 +179,7 @@ class PipelineConfig:
         _check(self.threads >= 1, 'pipeline.threads must be >= 1')
         _check(all(d > 0 for d in self.refine_schedule), 'pipeline.refine_schedule: all > 0')
         _check(self.refine_neighbours >= 3, 'pipeline.refine_neighbours must be >= 3')
+        _check(self.refine_source_points >= 0, 'pipeline.refine_source_points must be >= 0')
         _check(self.prescore_distance > 0.0, 'pipeline.prescore_distance must be > 0')
         _check(0.0 <= self.prescore_keep <= 1.0, 'pipeline.prescore_keep must be in [0, 1]')
         _check(0.0 <= self.min_prescore <= 1.0, 'pipeline.min_prescore must be in [0, 1]')
@@ -185,6 +188,7 @@ class PipelineConfig:
         _check(self.max_degeneracy >= 0.0, 'pipeline.max_degeneracy must be >= 0')
         _check(self.ransac_max_iterations >= 1, 'pipeline.ransac_max_iterations must be >= 1')
         _check(self.fallback in ('fpfh', 'none'), "pipeline.fallback: 'fpfh' or 'none'")
+        _check(self.fpfh_voxel > 0.0, 'pipeline.fpfh_voxel must be > 0')
         _check(0.0 <= self.confident_fitness <= 1.0, 'pipeline.confident_fitness in [0, 1]')
         _check(self.max_correction > 0.0, 'pipeline.max_correction must be > 0')
         _check(self.max_correction_deg > 0.0, 'pipeline.max_correction_deg must be > 0')

@@ -55,6 +55,7 @@ class Cloud:
     tree: Any = None
     length: float = 1.0
     prepared: PreparedCloud | None = None
+    sub: Any = None  # small_gicp cloud of at most refine_source_points, made on first use
 
 
 @dataclass
@@ -227,9 +228,10 @@ class Pipeline:
     def _fpfh(self, src: Cloud, tgt: Cloud) -> Coarse:
         from relato_core.baselines.fpfh_ransac import fpfh_cloud, ransac_fpfh
 
-        voxel = max(self._pre.refine_voxel_size, 0.3)
-        s, s_f = fpfh_cloud(src.points, voxel, downsample=False)
-        t, t_f = fpfh_cloud(tgt.points, voxel, downsample=False)
+        voxel = self.p.fpfh_voxel
+        coarser = voxel > self._pre.refine_voxel_size
+        s, s_f = fpfh_cloud(src.points, voxel, downsample=coarser)
+        t, t_f = fpfh_cloud(tgt.points, voxel, downsample=coarser)
         T, _ = ransac_fpfh(
             s, s_f, t, t_f, voxel, self.p.ransac_max_iterations, 0.999, self._pre.seed
         )
@@ -304,12 +306,30 @@ class Pipeline:
     def _schedule(self) -> list[float]:
         return [*self.p.refine_schedule, self.p.refine_max_correspondence]
 
+    def _source(self, src: Cloud) -> Any:
+        """The source side of GICP: at most ``refine_source_points`` points, evenly strided.
+
+        Halves the refinement's cost for ~0.01 m of accuracy (the target keeps every point).
+        """
+        cap = self.p.refine_source_points
+        if cap <= 0 or len(src.points) <= cap:
+            return src.gicp
+        if src.sub is None:
+            sub = small_gicp.PointCloud(np.ascontiguousarray(_stride(src.points, cap)))
+            tree = small_gicp.KdTree(sub, num_threads=self.p.threads)
+            small_gicp.estimate_covariances(
+                sub, tree, self.p.refine_neighbours, num_threads=self.p.threads
+            )
+            src.sub = sub
+        return src.sub
+
     def _gicp(self, h: Hypothesis, src: Cloud, tgt: Cloud) -> None:
         T = h.init
+        source = self._source(src)
         for dist in self._schedule():
             res = small_gicp.align(
                 tgt.gicp,
-                src.gicp,
+                source,
                 tgt.tree,
                 T,
                 'GICP',
