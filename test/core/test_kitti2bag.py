@@ -129,6 +129,21 @@ def test_round_trip_handmade_sequence(tmp_path: Path) -> None:
     assert np.allclose(np.diff(stamps), 0.5e9)
 
 
+def test_round_trip_simulated_sequence(tmp_path: Path) -> None:
+    from relato_core.data.synth import make_trajectory, simulate_sequence
+
+    seq_dir = simulate_sequence(tmp_path / 'sim', 3, seed=2, trajectory='turns', hz=1.0,
+                                progress=False)  # fmt: skip
+    _check_round_trip(seq_dir, tmp_path / 'bag', yaw_per_scan_deg=45.0)
+    # the bag's ground truth is the simulator's sensor motion (plus the added spin)
+    sensor, _vehicle = make_trajectory('turns', 3, hz=1.0, seed=2)
+    gt = read_odometry(tmp_path / 'bag', GT_TOPIC)
+    for k in range(3):
+        expected = np.linalg.inv(sensor[0]) @ sensor[k] @ rot_z_deg(-45.0 * k)
+        np.testing.assert_allclose(gt.poses[k], expected, atol=1e-6)
+    assert np.allclose(np.diff(read_summary(tmp_path / 'bag')['stamps_ns']), 1e9)
+
+
 def test_reference_ground_truth(kitti00_seq: Path, tmp_path: Path) -> None:
     seq = KittiSequence(kitti00_seq)
     pairs = {(i, j): T for i, j, T, _f, _r in seq.reference_pairs()}
