@@ -73,6 +73,21 @@ def test_recovers_a_large_yaw_on_a_real_pair(coarse, seq, refs):
 
 
 @pytest.mark.data
+def test_fallback_rescues_a_wrong_network(seq, refs):
+    """An untrained network answers nonsense; the FPFH fallback must find the real pose."""
+    cfg = RelatoConfig.from_dict({'model': {'weights': 'none'}})
+    source, R = _rotated(seq.scan(5), -135.0)
+    res = Registrar(cfg).register(source, seq.scan(0))
+    _check_result(res)
+    gt = refs[(0, 5)] @ np.linalg.inv(R)
+    assert 'fallback' in res.timings
+    re, te = transform_errors(res.transform, gt)
+    assert res.success and re < 0.5 and te < 0.15, (res.message, re, te)
+    net_re, _ = transform_errors(res.network_transform, gt)
+    assert net_re > 5.0  # the network really was wrong
+
+
+@pytest.mark.data
 def test_initial_guess_alone_is_refined(seq, refs):
     cfg = RelatoConfig.from_dict({'pipeline': {'coarse': 'none'}})
     guess = refs[(0, 1)].copy()
