@@ -511,7 +511,8 @@ class RegistrationNode(Node):
             target = cloud_to_numpy(request.target)
             guess = None
             if request.use_initial_guess:
-                guess = transform_msg_to_matrix(request.initial_guess)
+                # as strict as tf2 (TF_DENORMALIZED_QUATERNION): |q| within 0.01 of 1
+                guess = transform_msg_to_matrix(request.initial_guess, unit_tolerance=0.01)
             response.transform.header.stamp = request.source.header.stamp
             response.transform.header.frame_id = target.frame_id
             response.transform.child_frame_id = source.frame_id

@@ -43,11 +43,17 @@ def matrix_to_pose_msg(T: np.ndarray) -> Any:
     return Pose(position=Point(x=tx, y=ty, z=tz), orientation=Quaternion(x=x, y=y, z=z, w=w))
 
 
-def transform_msg_to_matrix(msg: Any) -> np.ndarray:
+def transform_msg_to_matrix(msg: Any, unit_tolerance: float | None = None) -> np.ndarray:
     """``(4, 4)`` float64 of a ``geometry_msgs/Transform`` (or anything with its fields).
 
+    Args:
+        msg: the Transform.
+        unit_tolerance: when given, a quaternion whose norm differs from 1 by more than this
+            is refused (tf2 refuses beyond 0.01); otherwise any non-zero one is normalised.
+
     Raises:
-        DataError: a zero or non-finite quaternion, or a non-finite translation.
+        DataError: a zero, non-unit (see ``unit_tolerance``) or non-finite quaternion, or a
+            non-finite translation.
     """
     t = msg.translation
     q = msg.rotation
@@ -55,8 +61,11 @@ def transform_msg_to_matrix(msg: Any) -> np.ndarray:
     trans = np.array([t.x, t.y, t.z], dtype=np.float64)
     if not (np.all(np.isfinite(quat)) and np.all(np.isfinite(trans))):
         raise DataError('transform has non-finite values')
-    if np.linalg.norm(quat) < 1e-9:
+    norm = float(np.linalg.norm(quat))
+    if norm < 1e-9:
         raise DataError('transform has a zero quaternion')
+    if unit_tolerance is not None and abs(norm - 1.0) > unit_tolerance:
+        raise DataError(f'transform quaternion is not unit (|q| = {norm:.4g})')
     T = np.eye(4)
     T[:3, :3] = matrix_from_quaternion(quat)
     T[:3, 3] = trans

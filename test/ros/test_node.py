@@ -150,6 +150,12 @@ def _register_checks(client, seq, ref, yaw):
     assert re < 1.0 and te < 0.2
     assert 0.0 < response.fitness <= 1.0 and response.total_ms > 0.0
     assert np.all(np.isfinite(response.covariance))
+    # a non-unit quaternion in the guess is refused (as tf2 would), not silently normalised
+    request.use_initial_guess = True
+    request.initial_guess.rotation.w = 2.0
+    response = client.call(client.register, request)
+    assert not response.success and 'quaternion' in response.message
+    request.use_initial_guess = False
     # bad clouds: success=False with a reason, never an exception
     request.source = _raw_cloud(1000, b'\x00' * 100)
     response = client.call(client.register, request)
