@@ -177,13 +177,9 @@ def test_bad_initial_guesses_never_give_a_wrong_answer(system, kitti, name):
         assert np.all(np.isfinite(transform_msg_to_matrix(response.transform.transform)))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason='contract question (reported): the node normalises a non-unit quaternion in the '
-    'initial guess; tf2 rejects |q| off by > 0.01 (TF_DENORMALIZED_QUATERNION)',
-)
 @pytest.mark.parametrize('norm', [0.5, 2.0])
 def test_non_unit_quaternion_in_the_guess_is_refused(system, kitti, norm):
+    """Found here: it was normalised and used; refused since eba9daf (as tf2, |q| within 0.01)."""
     node, client, _ = system
     scans, _ = kitti
     guess = _transform(q=(0.0, 0.0, 0.0, norm))
