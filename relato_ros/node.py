@@ -58,7 +58,7 @@ from relato_ros.transforms_msg import (
     transform_msg_to_matrix,
 )
 
-__all__ = ['RegistrationNode', 'NodeStats', 'build_registrar', 'main']
+__all__ = ['RegistrationNode', 'NodeStats', 'build_registrars', 'main']
 
 _REGISTRAR_SECTIONS = {'preprocess', 'model', 'pipeline'}
 _LATENCY_WINDOW = 50  # scans, for the median/max latency in diagnostics
@@ -181,8 +181,11 @@ def _timing(timings: Any, *keys: str) -> float:
     return 0.0
 
 
-def build_registrar(cfg: RelatoConfig) -> Registrar:
-    """The registrar for ``cfg``, with the network loaded now (not at the first scan).
+def build_registrars(cfg: RelatoConfig) -> tuple[Registrar, Registrar]:
+    """Two registrars for ``cfg`` (odometry, service) sharing one network loaded now.
+
+    Two pipelines, so that ``register_clouds`` calls never make a scan wait (nor evict the
+    odometry's cached reference cloud); one set of weights in memory.
 
     Raises:
         WeightsError: ``pipeline.coarse == 'network'`` and the weights cannot be loaded.
@@ -192,7 +195,7 @@ def build_registrar(cfg: RelatoConfig) -> Registrar:
         from relato_core.model.inference import NetworkEstimator
 
         estimator = NetworkEstimator(cfg)
-    return Registrar(cfg, estimator)
+    return Registrar(cfg, estimator), Registrar(cfg, estimator)
 
 
 class RegistrationNode(Node):
@@ -208,10 +211,11 @@ class RegistrationNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('registration_node', **kwargs)
         self._config = declare_config_parameters(self)
-        self._registrar_lock = threading.Lock()  # one registration at a time
+        self._registrar_lock = threading.Lock()  # the worker's registration
+        self._service_lock = threading.Lock()  # one register_clouds call at a time
         self._state_lock = threading.Lock()  # odometry state (worker, reset, reconfigure)
-        self._registrar = build_registrar(self._config)
-        self._odometry = LidarOdometry(self._registrar, self._config.node)
+        odometry_registrar, self._service_registrar = build_registrars(self._config)
+        self._odometry = LidarOdometry(odometry_registrar, self._config.node)
         self._pending: tuple[RelatoConfig, Registrar | None] | None = None
         self.stats = NodeStats()
         self._extrinsics: dict[str, np.ndarray] = {}
@@ -521,8 +525,8 @@ class RegistrationNode(Node):
                 if len(cloud) < 3:
                     response.message = f'{name} cloud has {len(cloud)} valid points'
                     return response
-            with self._registrar_lock:
-                registrar = self._registrar
+            with self._service_lock:
+                registrar = self._service_registrar
                 result = registrar.register(source.xyz, target.xyz, initial_guess=guess)
         except (RelatoError, ValueError, RuntimeError) as err:
             response.message = f'{type(err).__name__}: {err}'
@@ -572,7 +576,7 @@ class RegistrationNode(Node):
         registrar = None
         if sections & _REGISTRAR_SECTIONS:
             try:
-                registrar = build_registrar(new)
+                registrar, service_registrar = build_registrars(new)
             except (RelatoError, OSError, ValueError, RuntimeError) as err:
                 return SetParametersResult(
                     successful=False, reason=f'the pipeline cannot be built: {err}'
@@ -580,7 +584,7 @@ class RegistrationNode(Node):
         old = self._config
         self._config = new
         if registrar is not None:
-            self._registrar = registrar  # register_clouds uses it at once, odometry next scan
+            self._service_registrar = service_registrar  # at once; odometry's: next scan
         self._pending = (new, registrar)
         self._qos_changed = _qos(old) != _qos(new)
         self._period_changed = old.node.diagnostics_period != new.node.diagnostics_period
