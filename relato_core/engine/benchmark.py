@@ -209,11 +209,16 @@ class _PeakRss:
         return (self.peak - self.start) / 2**20
 
 
-Runner = Callable[[np.ndarray, np.ndarray], dict[str, np.ndarray | None]]
+Outputs = tuple[dict[str, np.ndarray | None], dict[str, Any]]
+Runner = Callable[[np.ndarray, np.ndarray], Outputs]
+STAGES = ('preprocess', 'network', 'refine', 'verify', 'fallback')
 
 
 def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Runner]:
-    """Method name -> ``f(source, target) -> {name or name:network/coarse: transform}``."""
+    """Method name -> ``f(source, target) -> ({name[:network|:coarse]: T}, info)``.
+
+    ``info``: ``trusted`` (the method's own success flag) and, for relato, ``ms_<stage>``.
+    """
     from relato_core.baselines import BASELINES, make_baseline
     from relato_core.registrar import Registrar
 
@@ -221,7 +226,12 @@ def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Ru
     for name in methods:
         if name in BASELINES:
             peer = make_baseline(name, inlier_distance=base.pipeline.inlier_distance)
-            runners[name] = lambda s, t, p=peer, n=name: {n: p.register(s, t).transform}
+
+            def peer_run(s: np.ndarray, t: np.ndarray, p: Any = peer, n: str = name) -> Outputs:
+                res = p.register(s, t)
+                return {n: res.transform}, {'trusted': res.success}
+
+            runners[name] = peer_run
         elif name == 'relato' or name in ABLATIONS:
             data = base.to_dict()
             for section, values in ABLATIONS.get(name, {}).items():
@@ -230,7 +240,7 @@ def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Ru
                 data['model'].update(RelatoConfig().model.paper_overrides())
             reg = Registrar(RelatoConfig.from_dict(data))
 
-            def relato(s: np.ndarray, t: np.ndarray, r: Registrar = reg, n: str = name) -> dict:
+            def relato(s: np.ndarray, t: np.ndarray, r: Registrar = reg, n: str = name) -> Outputs:
                 if not warm:
                     r.pipeline.clear_cache()  # cold: both scans prepared inside the call
                 res = r.register(s, t)
@@ -238,7 +248,9 @@ def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Ru
                 if r.config.pipeline.coarse == 'network':
                     out[f'{n}:network'] = res.network_transform
                     out[f'{n}:coarse'] = res.coarse_transform
-                return out
+                info = {'trusted': res.success, 'message': res.message}
+                info.update({f'ms_{k}': res.timings.get(k, 0.0) for k in STAGES})
+                return out, info
 
             runners[name] = relato
         else:
@@ -280,13 +292,14 @@ def benchmark(
                 bar.set_description(f'{pair.name} {pair.i}-{pair.j} {level:+.0f} {name}')
                 with _PeakRss() as mem:
                     c0, t0 = time.process_time(), time.perf_counter()
-                    outputs = runner(source, target)
+                    outputs, info = runner(source, target)
                     ms = (time.perf_counter() - t0) * 1e3
                     cpu_ms = (time.process_time() - c0) * 1e3
                 for method, T in outputs.items():
                     if T is None:
                         continue
                     re, te = (float(v) for v in transform_errors(np.asarray(T), gt))
+                    extra = info if ':' not in method else {}
                     rows.append(
                         {
                             'sequence': pair.name,
@@ -301,6 +314,7 @@ def benchmark(
                             'ms': ms,
                             'cpu_ms': cpu_ms,
                             'mem_mib': mem.mib,
+                            **extra,
                         }
                     )
                 bar.update(1)
@@ -328,7 +342,24 @@ def _stats(sel: list[dict[str, Any]]) -> dict[str, float]:
         'cpu_ms_median': float(np.median(cpu)),
         'mem_mib_median': float(np.median(mem)),
         'mem_mib_max': float(np.max(mem)),
+        **_own_verdict(sel),
     }
+
+
+def _own_verdict(sel: list[dict[str, Any]]) -> dict[str, float]:
+    """How the method's own success flag relates to the truth, and relato's stage times."""
+    flagged = [r for r in sel if 'trusted' in r]
+    if not flagged:
+        return {}
+    out = {
+        'trusted': float(np.mean([r['trusted'] for r in flagged])),
+        'trusted_but_wrong': float(np.mean([r['trusted'] and not r['success'] for r in flagged])),
+    }
+    if 'ms_network' in flagged[0]:
+        for k in STAGES:
+            out[f'ms_{k}_median'] = float(np.median([r[f'ms_{k}'] for r in flagged]))
+        out['fallback_rate'] = float(np.mean([r['ms_fallback'] > 0.0 for r in flagged]))
+    return out
 
 
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -348,15 +379,16 @@ def format_table(summary: list[dict[str, Any]]) -> str:
     """A Markdown table of the summary."""
     lines = [
         '| method | level | pairs | RE med (deg) | RE mean±std | TE med (m) | TE mean±std '
-        '| success | ms med | ms p95 | CPU ms med | mem MiB |',
-        '|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|',
+        '| success | trusted but wrong | ms med | ms p95 | CPU ms med | mem MiB |',
+        '|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|',
     ]
     for e in summary:
         level = e['level'] if e['level'] == 'all' else f'{e["level"]:+.0f}'
+        wrong = f'{100 * e["trusted_but_wrong"]:.1f} %' if 'trusted_but_wrong' in e else '-'
         lines.append(
             f'| {e["method"]} | {level} | {e["pairs"]} | {e["re_median"]:.2f} | '
             f'{e["re_mean"]:.2f}±{e["re_std"]:.2f} | {e["te_median"]:.3f} | '
-            f'{e["te_mean"]:.2f}±{e["te_std"]:.2f} | {100 * e["success"]:.1f} % | '
+            f'{e["te_mean"]:.2f}±{e["te_std"]:.2f} | {100 * e["success"]:.1f} % | {wrong} | '
             f'{e["ms_median"]:.0f} | {e["ms_p95"]:.0f} | {e["cpu_ms_median"]:.0f} | '
             f'{e["mem_mib_max"]:.0f} |'
         )
@@ -402,7 +434,8 @@ def write_outputs(
     )
     for name, table in (('summary.csv', summary), ('pairs.csv', rows)):
         with open(out / name, 'w', newline='') as fh:
-            writer = csv.DictWriter(fh, fieldnames=list(table[0]))
+            fields = list(dict.fromkeys(k for row in table for k in row))
+            writer = csv.DictWriter(fh, fieldnames=fields, restval='')
             writer.writeheader()
             writer.writerows(table)
     _figure(out / 'figure.png', summary)
