@@ -174,13 +174,14 @@ def test_malformed_clouds_between_good_scans(system, kitti, stream, bad):
     skipped = after_bad['skipped'] - before['skipped'] + after_bad['failed'] - before['failed']
     assert skipped + after_bad['dropped_busy'] - before['dropped_busy'] == len(bad)
     assert len(client.odom) == n_odom, 'odometry was published for a malformed cloud'
+    assert node.stats.last_error, 'no reason recorded for the diagnostics'
     assert node._worker.is_alive()  # noqa: SLF001
     # the good scan after them: registered onto the previous good one, correctly
     stream.frame += 1
     stream.stamp_ns += ns(0.1)
     msg = client.publish_and_wait_odom(scans[stream.frame], stream.stamp_ns, timeout=30.0)
     re, te = transform_errors(pose_matrix(msg.pose.pose), chain(ref, 0, stream.frame))
-    assert re < 1.5 and te < 0.3 * stream.frame + 0.2, (re, te, stream.frame)
+    assert re < 1.0 and te < 0.05 * stream.frame + 0.2, (re, te, stream.frame)
     counts = settle(node, after_bad['received'] + 1)  # (counted just after publishing)
     assert counts['processed'] == before['processed'] + 1
 
