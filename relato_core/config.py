@@ -81,6 +81,9 @@ class ModelConfig:
     corr_weight: float = 1.0  # weight of the correspondence terms
     corr_distance: float = 2.0  # m; a pooled point's gt neighbour counts within this
     refine_corr_distance: float = 3.0  # m; a selected pair's denoising target counts within this
+    consistency_sigma: float = 1.0  # m; inference: weight pairs by spatial consistency (0: off)
+    robust_iterations: int = 2  # inference: re-solves without pairs off by > robust_inlier
+    robust_inlier: float = 1.0  # m
     hypotheses: int = 2  # extra transforms from the next-best consensus clusters (inference)
     hypothesis_inlier: float = 1.5  # m; residual under which a pair is explained by a hypothesis
     lr: float = 1e-4  # paper; Adam
@@ -100,6 +103,8 @@ class ModelConfig:
             'temperature': 1.0,
             'corr_loss': False,
             'train_yaw_range': 45.0,
+            'consistency_sigma': 0.0,
+            'robust_iterations': 0,
         }
 
     def validate(self) -> None:
@@ -122,6 +127,9 @@ class ModelConfig:
         _check(self.corr_distance > 0.0, 'model.corr_distance must be > 0')
         _check(self.refine_corr_distance > 0.0, 'model.refine_corr_distance must be > 0')
         _check(self.hypotheses >= 0, 'model.hypotheses must be >= 0')
+        _check(self.consistency_sigma >= 0.0, 'model.consistency_sigma must be >= 0')
+        _check(self.robust_iterations >= 0, 'model.robust_iterations must be >= 0')
+        _check(self.robust_inlier > 0.0, 'model.robust_inlier must be > 0')
         _check(self.lr > 0.0, 'model.lr must be > 0')
         _check(len(self.adam_betas) == 2, 'model.adam_betas: [beta1, beta2]')
         _check(0.0 <= self.train_dropout < 1.0, 'model.train_dropout must be in [0, 1)')
@@ -151,7 +159,7 @@ class PipelineConfig:
     refine_neighbours: int = 10  # neighbours for GICP covariances / plane normals
     refine_source_points: int = 4000  # GICP's source side is strided down to this (0: all)
     prescore_distance: float = 1.0  # m; quick fitness that ranks hypotheses before refinement
-    prescore_keep: float = 0.5  # refine hypotheses whose quick fitness >= this x the best
+    prescore_keep: float = 0.65  # refine hypotheses whose quick fitness >= this x the best
     min_prescore: float = 0.1  # best quick fitness below this: no overlap, nothing refined
     distinct_rotation_deg: float = 5.0  # hypotheses closer than this (and distinct_translation)
     distinct_translation: float = 1.0  # m; are the same one

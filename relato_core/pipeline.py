@@ -275,6 +275,10 @@ class Pipeline:
     def refine(self, hyps: list[Hypothesis], src: Cloud, tgt: Cloud) -> list[Hypothesis]:
         """Ranks ``hyps`` by a quick fitness, refines the best few and scores them honestly.
 
+        A hypothesis is refined only while its quick fitness is at least ``prescore_keep`` times
+        the best quick fitness reached so far (before or after refinement): a rival that could
+        make the answer ambiguous is always refined, a hopeless one is not.
+
         Returns:
             The refined hypotheses, best quick-score first (at most ``max_hypotheses``).
         """
@@ -295,13 +299,28 @@ class Pipeline:
                 )
             return keep
         score_src = _stride(src.points, SCORE_POINTS)
+        done: list[Hypothesis] = []
+        bar = 0.0  # the best quick fitness reached after refinement so far
         for h in keep:
+            if h.prescore < self.p.prescore_keep * bar:
+                continue  # cannot rival what refinement already reached
+            if any(self._in_basin(h.init, d.transform) for d in done):
+                continue  # starts within the refiner's reach of a solution already found
             if self.p.refine == 'gicp' and src.gicp is not None:
                 self._gicp(h, src, tgt)
             elif self.p.refine == 'point_to_plane' and src.gicp is not None:
                 self._point_to_plane(h, src, tgt)
             h.fitness, h.rmse = _fitness(score_src, tgt.tree, h.transform, self.p.inlier_distance)
-        return keep
+            after = _fitness(sample, tgt.tree, h.transform, self.p.prescore_distance)[0]
+            bar = max(bar, after)
+            done.append(h)
+        return done
+
+    def _in_basin(self, start: np.ndarray, solution: np.ndarray) -> bool:
+        """Whether GICP started at ``start`` would land on ``solution`` (its capture range)."""
+        re, te = transform_errors(start, solution)
+        reach = self._schedule()[0]
+        return bool(re < 2.0 * self.p.distinct_rotation_deg and te < reach)
 
     def _schedule(self) -> list[float]:
         return [*self.p.refine_schedule, self.p.refine_max_correspondence]
