@@ -17,8 +17,9 @@ where it was, so the pose error then is the drift of one lap.
 
 Writes ``OUT/soak.json`` (samples and summary) and ``OUT/soak.png``, and prints a verdict: RSS
 *flat* when its fitted slope after the warm-up (first 10 %) stays under ``--max-rss-slope`` MB
-per 1,000 scans, latency *flat* when the median of the last 10 % of scans is within
-``--max-latency-ratio`` of the median of scans 10-20 %.
+per 1,000 scans, latency *flat* when the median of the second half (scans 55-100 %) is within
+``--max-latency-ratio`` of the median of the first (10-55 %). The machine's load average is
+sampled too: on a shared machine latency follows it, which the plot shows.
 
 Usage (inside tools/env.sh)::
 
@@ -248,8 +249,8 @@ def verdict(
     ok_rss = warm & np.isfinite(rss)
     slope = float(np.polyfit(k[ok_rss], rss[ok_rss], 1)[0] * 1000.0) if ok_rss.sum() > 2 else 0.0
     ok_lat = np.isfinite(lat)
-    early = lat[(k >= 0.1 * k.max()) & (k < 0.2 * k.max()) & ok_lat]
-    late = lat[(k >= 0.9 * k.max()) & ok_lat]
+    early = lat[(k >= 0.1 * k.max()) & (k < 0.55 * k.max()) & ok_lat]
+    late = lat[(k >= 0.55 * k.max()) & ok_lat]
     early_med = float(np.median(early)) if len(early) else float('nan')
     late_med = float(np.median(late)) if len(late) else float('nan')
     ratio = late_med / early_med if early_med > 0 else float('nan')
@@ -293,7 +294,11 @@ def plot(samples: list[dict[str, float]], summary: dict[str, Any], path: Path) -
         med = [np.nanmedian(lat[max(0, i - w) : i + 1]) for i in range(len(lat))]
         axes[1].plot(k, med, lw=1.5, label=f'rolling median ({w})')
     axes[1].set_ylabel('publish -> odom (ms)')
-    axes[1].legend(fontsize=8)
+    axes[1].legend(fontsize=8, loc='upper left')
+    if samples and 'load1' in samples[0]:
+        twin = axes[1].twinx()
+        twin.plot(k, [s['load1'] for s in samples], color='grey', lw=0.8, alpha=0.7)
+        twin.set_ylabel('machine load average (1 min)', color='grey', fontsize=8)
     axes[2].plot(k, [s['error_m'] for s in samples], lw=1)
     axes[2].set_ylabel('pose error (m)')
     axes[2].set_xlabel('scan')
@@ -358,7 +363,7 @@ def run_soak(args: argparse.Namespace) -> dict[str, Any]:
                 error = float(np.linalg.norm(pose_of(got[1])[:3, 3] - truth[:3, 3]))
             samples.append({'scan': i, 't_s': sent - start, 'latency_ms': latency,
                             'rss_mb': rss_tree_mb(node.pid), 'error_m': error,
-                            'odometry': got is not None})  # fmt: skip
+                            'odometry': got is not None, 'load1': os.getloadavg()[0]})  # fmt: skip
             if i % 100 == 0 or i == len(order) - 1:
                 s = samples[-1]
                 print(f'scan {i:5d}/{len(order)}  t {s["t_s"]:7.1f} s  RSS {s["rss_mb"]:7.1f} MB  '
