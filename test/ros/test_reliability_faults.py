@@ -139,11 +139,11 @@ def system():
 def settle(node: RegistrationNode, before: dict[str, int], n: int, timeout: float = 30.0):
     """Waits until ``n`` more scans than in ``before`` arrived and all were finished with."""
     deadline = time.monotonic() + timeout
-    done_before = sum(before.get(k, 0) for k in DONE)
     while True:
         c = node.stats.snapshot_counts()
-        received = c['received'] - before['received']
-        if received >= n and sum(c.get(k, 0) for k in DONE) - done_before == received:
+        if c['received'] - before['received'] >= n and sum(
+            c.get(k, 0) for k in DONE
+        ) == c['received']:  # fmt: skip
             return c
         if time.monotonic() > deadline:
             raise AssertionError(f'node never settled: {c} (before: {before}, {n} more)')
@@ -341,7 +341,16 @@ def _wait_node_up(client: Recorder, proc: subprocess.Popen, log: Path, timeout: 
 
 
 @pytest.fixture()
-def ros_client():
+def other_domain(monkeypatch) -> int:
+    """A ROS domain of its own: the module's in-process node (alive until the module ends)
+    must not see these scans."""
+    domain = (int(os.environ.get('ROS_DOMAIN_ID', '0')) + 37) % 100 + 101
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
+    return domain
+
+
+@pytest.fixture()
+def ros_client(other_domain):
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     client = Recorder(ctx)
@@ -384,7 +393,7 @@ def test_node_killed_and_restarted_mid_stream(kitti, tmp_path, ros_client):
 
 
 @pytest.mark.slow
-def test_faulty_bag_through_relato_replay(kitti, tmp_path):
+def test_faulty_bag_through_relato_replay(kitti, tmp_path, other_domain):
     from rosbags.rosbag2 import Reader
 
     from relato_core.data.kitti2bag import typestore
