@@ -117,10 +117,12 @@ def test_flat_plane_is_degenerate():
 
 @pytest.mark.data
 def test_unrelated_scans_are_refused(seq, raw22):
+    _need_weights()
     other = load_cloud(raw22 / 'velodyne' / '0000000010.bin')
-    res = Registrar(RelatoConfig.from_dict(FPFH)).register(other, seq.scan(0))
+    res = Registrar().register(other, seq.scan(0))  # network, hypotheses and FPFH fallback
     _check_result(res)
     assert not res.success and 'low fitness' in res.message
+    assert 'fallback' in res.timings
 
 
 @pytest.mark.data

@@ -11,6 +11,7 @@ import pytest
 from relato_core.cli import main
 from relato_core.data.kitti import KittiSequence
 from relato_core.geometry import rot_z, transform_errors
+from relato_core.model.inference import default_weights_path
 
 
 @pytest.fixture(scope='module')
@@ -29,7 +30,9 @@ def files(kitti00_seq, tmp_path_factory):
 def test_register_json_with_yaw_and_png(files, tmp_path, capsys):
     src, tgt, gt = files
     png = tmp_path / 'view.png'
-    argv = ['register', str(src), str(tgt), '--coarse', 'fpfh', '--yaw', '90', '--json']
+    if not default_weights_path('yaw').is_file():
+        pytest.skip('no shipped network weights yet')
+    argv = ['register', str(src), str(tgt), '--yaw', '90', '--json']
     rc = main([*argv, '--png', str(png)])
     out = json.loads(capsys.readouterr().out)
     assert rc == 0 and out['success'] and out['message'] == 'ok'
