@@ -87,6 +87,8 @@ class NodeStats:
         self._lock = threading.Lock()
         self.counts = dict.fromkeys(self.COUNTERS, 0)
         self.latencies_ms: collections.deque[float] = collections.deque(maxlen=_LATENCY_WINDOW)
+        # the registrar's own time for the same scans (latency minus it: the node's overhead)
+        self.registration_ms: collections.deque[float] = collections.deque(maxlen=_LATENCY_WINDOW)
         self.arrivals: collections.deque[float] = collections.deque(maxlen=_RATE_WINDOW)
         self.last_fitness = float('nan')
         self.last_error = ''
@@ -114,6 +116,8 @@ class NodeStats:
             self.consecutive_failures = update.consecutive_failures
             if update.result is not None:
                 self.last_fitness = float(getattr(update.result, 'fitness', float('nan')))
+                total = _timing(getattr(update.result, 'timings', None), 'total')
+                self.registration_ms.append(total)
             if update.reference_replaced:
                 self.counts['replaced_reference'] += 1
             if update.status in (Status.OK, Status.FIRST):
@@ -141,6 +145,7 @@ class NodeStats:
                 rate = (len(self.arrivals) - 1) / (self.arrivals[-1] - self.arrivals[0])
             last_arrival_age = now - self.arrivals[-1] if self.arrivals else float('inf')
             latencies = list(self.latencies_ms)
+            registration = list(self.registration_ms)
             out: dict[str, Any] = dict(self.counts)
             out.update({f'new_{k}': v - self._reported[k] for k, v in self.counts.items()})
             self._reported = dict(self.counts)
@@ -149,6 +154,9 @@ class NodeStats:
                 last_arrival_age_s=last_arrival_age,
                 latency_median_ms=float(np.median(latencies)) if latencies else float('nan'),
                 latency_max_ms=float(np.max(latencies)) if latencies else float('nan'),
+                registration_median_ms=(
+                    float(np.median(registration)) if registration else float('nan')
+                ),
                 last_fitness=self.last_fitness,
                 last_error=self.last_error,
                 last_status=self.last_status,
@@ -493,6 +501,7 @@ class RegistrationNode(Node):
             'input_rate_hz': f'{s["input_rate_hz"]:.2f}',
             'latency_median_ms': f'{s["latency_median_ms"]:.1f}',
             'latency_max_ms': f'{s["latency_max_ms"]:.1f}',
+            'registration_median_ms': f'{s["registration_median_ms"]:.1f}',
             'fitness': f'{s["last_fitness"]:.3f}',
             'last_status': s['last_status'],
             'last_error': s['last_error'],

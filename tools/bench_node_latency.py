@@ -179,8 +179,9 @@ def main() -> int:
     if diagnostics:
         d = diagnostics[-1]
         print(f"node's own arrival->publish (last 50): median {d['latency_median_ms']} ms, "
-              f"max {d['latency_max_ms']} ms; processed {d['processed']}, failed {d['failed']}, "
-              f"skipped {d['skipped']}")  # fmt: skip
+              f"max {d['latency_max_ms']} ms, of which the registrar (median) "
+              f"{d.get('registration_median_ms', '?')} ms; processed {d['processed']}, "
+              f"failed {d['failed']}, skipped {d['skipped']}")  # fmt: skip
 
     # 2. resident memory, free-running
     if args.rss_scans > 0:
