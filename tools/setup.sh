@@ -63,6 +63,7 @@ build_hash=$( { hash_of package.xml setup.py setup.cfg config/* launch/* resourc
 if [ "$(cat "$VENV/.relato-build" 2>/dev/null)" != "$build_hash" ] \
    || [ ! -x install/relato_ros/lib/relato_ros/registration_node ]; then
   say 'colcon build (relato_interfaces, relato_ros)'
+  mkdir -p log
   (
     export CMAKE_PREFIX_PATH="$VENV" AMENT_PREFIX_PATH="$VENV" PATH="$VENV/bin:$PATH"
     "$VENV/bin/colcon" --log-base log build --base-paths "$ROOT" "$ROOT/relato_interfaces" \
