@@ -11,7 +11,9 @@ What it does, in order:
 2. Waits until the node is up (its ``/diagnostics`` arrive and it subscribed to the clouds).
 3. Publishes the bag's PointCloud2 messages (the serialized bytes as recorded) over DDS:
    ``--rate recorded`` at the stamps' pace (``--speed`` times), never waiting: the node drops
-   what it cannot keep up with and the drops are reported; ``--rate fast``: the next scan
+   what it cannot keep up with and the drops are reported (the node's own counters, and
+   ``not_received_by_node``: scans its DDS reader replaced before it took them);
+   ``--rate fast``: the next scan
    goes out once the node answered the previous one (its odometry arrived, or its diagnostics
    counted the scan as skipped / failed / dropped), or after ``--timeout`` seconds, which is
    counted and reported. Nothing is dropped silently.
@@ -88,6 +90,7 @@ class ReplayResult:
     relative: int = 0
     timeouts: int = 0
     node_no_output: int = 0  # consumed by the node without odometry (its counters say so)
+    not_received: int = 0  # published but never counted as received by the node (DDS history)
     node_counters: dict[str, int] = field(default_factory=dict)
     latencies_ms: list[float] = field(default_factory=list)
     wall_s: float = 0.0
@@ -102,6 +105,7 @@ class ReplayResult:
             'relative_received': self.relative,
             'timeouts': self.timeouts,
             'node_no_output': self.node_no_output,
+            'not_received_by_node': self.not_received,
             'node_counters': self.node_counters,
             'wall_s': round(self.wall_s, 2),
             'rate': self.rate,
@@ -401,6 +405,7 @@ def replay(
                     )
                 rec.changed.wait(timeout=0.2)
         done_before = rec.node_done()
+        received_before = rec.counters.get('received', 0)
         bar = tqdm(total=len(scans), desc='replay', unit='scan', disable=not progress)
         stamp0 = scans[0][0]
         t0 = time.monotonic()
@@ -426,14 +431,17 @@ def replay(
                         check_alive()
             bar.update(1)
         bar.close()
-        # let the node finish: every scan answered, or nothing new for timeout_s
+        # let the node finish: every scan answered; or all it received answered and nothing
+        # new for a few diagnostics periods (the rest never reached it); or stuck for timeout_s
         last_change, last_state = time.monotonic(), None
         with rec.changed:
             while rec.node_done() - done_before < len(scans):
-                state = (len(rec.odom_arrival), rec.node_done())
+                state = (len(rec.odom_arrival), rec.node_done(), rec.counters.get('received'))
                 if state != last_state:
                     last_state, last_change = state, time.monotonic()
-                if time.monotonic() - last_change > timeout_s:
+                received = rec.counters.get('received', 0) - received_before
+                idle = time.monotonic() - last_change
+                if idle > timeout_s or (rec.node_done() - done_before >= received and idle > 2.0):
                     break
                 rec.changed.wait(timeout=0.5)
         time.sleep(0.5)  # the last diagnostics and relative transform
@@ -447,6 +455,8 @@ def replay(
             result.node_counters = dict(rec.counters)
             done = rec.node_done() - done_before
             result.node_no_output = max(0, min(done, result.published) - result.odometry)
+            received = rec.counters.get('received', 0) - received_before
+            result.not_received = max(0, result.published - received)
     finally:
         if proc is not None:
             _stop(proc)
@@ -629,6 +639,11 @@ def run(args: argparse.Namespace) -> int:
             f'node consumed {s["node_no_output"]} without odometry, {s["timeouts"]} timeouts, '
             f'{s["wall_s"]} s'
         )
+        if result.not_received:
+            print(
+                f'replay: {result.not_received} scan(s) never reached the node (its reader kept '
+                'only the newest while it was busy: DDS history depth node.queue_depth)'
+            )
         if args.compare_kiss:
             print('replay: running KISS-ICP on the same scans (in-process)')
             traj, times = run_kiss_icp(args.bag)

@@ -145,8 +145,10 @@ def test_recorded_rate_accounts_for_every_scan(
     counters = result.node_counters
     consumed = sum(counters.get(k, 0) for k in ('processed', 'skipped', 'failed',
                                                 'dropped_busy', 'dropped_stale'))  # fmt: skip
-    assert counters.get('received') == 5 and consumed == 5
-    assert result.odometry + result.node_no_output == 5
+    # what the node's DDS reader replaced while it was busy never reaches its counters
+    assert counters.get('received') + result.not_received == 5
+    assert consumed == counters.get('received')
+    assert result.odometry + result.node_no_output + result.not_received == 5
     assert s.num_pairs == 4 and s.num_estimated == result.odometry - 1
     assert s.success_rate == s.num_success / 4
 
