@@ -79,6 +79,7 @@ class ModelConfig:
     trans_loss_scale: float = 10.0  # m; L_trans = |t_gt - t| / this (metres / 10)
     corr_loss: bool = True  # ours: per-point correspondence terms from the gt pose (paper: off)
     corr_weight: float = 1.0  # weight of the correspondence terms
+    denoise_weight: float = 1.0  # weight of the denoising term (ours, with corr_loss)
     corr_distance: float = 2.0  # m; a pooled point's gt neighbour counts within this
     refine_corr_distance: float = 3.0  # m; a selected pair's denoising target counts within this
     consistency_sigma: float = 1.0  # m; inference: weight pairs by spatial consistency (0: off)

@@ -44,6 +44,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--variant', choices=('yaw', 'paper'), default='yaw')
     parser.add_argument('--weights', default='default', help="'default' or a .pt path")
     parser.add_argument('--top-k', type=int, help='softmax pooling K (ablation)')
+    parser.add_argument(
+        '--robust',
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help='spatial-consistency weights + re-solves (default: on for yaw, off for paper)',
+    )
     parser.add_argument('--levels', default=','.join(str(v) for v in LEVELS), help='degrees')
     parser.add_argument('--steps', default='1,5,10')
     parser.add_argument('--threads', type=int, default=1)
@@ -133,6 +139,9 @@ def run(args: argparse.Namespace) -> int:
     model = {'variant': args.variant, 'weights': args.weights}
     if args.top_k:
         model['top_k'] = args.top_k
+    robust = args.variant == 'yaw' if args.robust is None else args.robust
+    if not robust:
+        model.update(consistency_sigma=0.0, robust_iterations=0)
     try:
         cfg = RelatoConfig.from_dict({'model': model})
         est = NetworkEstimator(cfg)
@@ -144,7 +153,10 @@ def run(args: argparse.Namespace) -> int:
         print(f'relato evaluate: {err}')
         return 1
     summary = summarise(rows)
-    title = f'variant {args.variant}, weights {args.weights}, K {est.model_cfg.top_k}'
+    title = (
+        f'variant {args.variant}, weights {args.weights}, K {est.model_cfg.top_k}, '
+        f'robust solve {"on" if robust else "off"}'
+    )
     print(format_table(summary, title))
     if args.out:
         out = Path(args.out)

@@ -87,6 +87,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=None,
         help='per-point correspondence terms (default: on for yaw, off paper)',
     )
+    parser.add_argument('--denoise-weight', type=float, help='weight of the denoising term')
     parser.add_argument('--threads', type=int, default=1)
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--variants', type=int, default=4, help='pre-processings per frame')
@@ -111,6 +112,7 @@ def resolve_model_config(args: argparse.Namespace) -> tuple[ModelConfig, Preproc
         ('lr', args.lr),
         ('widths', args.widths),
         ('corr_loss', args.corr_loss),
+        ('denoise_weight', args.denoise_weight),
     ):
         if value is not None:
             model[key] = value
@@ -212,6 +214,14 @@ class Trainer:
             self.opt.load_state_dict(data['optimizer'])
             self.iteration = int(data['iteration'])
             self.best = float(data['meta'].get('best', math.inf))
+            if args.denoise_weight is not None:
+                self.model_cfg = dataclasses.replace(
+                    self.model_cfg, denoise_weight=args.denoise_weight
+                )
+            if args.lr is not None:  # e.g. a lower rate for the last stretch
+                self.model_cfg = dataclasses.replace(self.model_cfg, lr=args.lr)
+                for group in self.opt.param_groups:
+                    group['lr'] = args.lr
         steps = [int(s) for s in str(args.steps).split(',') if s]
         self.train_cache = self._cache(args.data, steps, args.cache, args.seed)
         self.structures = self._structures(self.train_cache)

@@ -26,7 +26,17 @@ __all__ = ['NetworkEstimate', 'NetworkEstimator', 'default_weights_path', 'load_
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / 'weights'
 # Fields of the model section that may differ from the training config at inference.
-RUNTIME_FIELDS = ('weights', 'device', 'threads', 'top_k', 'hypotheses', 'hypothesis_inlier')
+RUNTIME_FIELDS = (
+    'weights',
+    'device',
+    'threads',
+    'top_k',
+    'hypotheses',
+    'hypothesis_inlier',
+    'consistency_sigma',
+    'robust_iterations',
+    'robust_inlier',
+)
 
 
 @dataclass

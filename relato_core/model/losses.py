@@ -132,7 +132,7 @@ def total_loss(
             T_gt,
             cfg.refine_corr_distance,
         )
-        loss = loss + cfg.corr_weight * (ce + ref)
+        loss = loss + cfg.corr_weight * ce + cfg.denoise_weight * ref
         terms.update({'corr': ce, 'corr_share': share, 'denoise': ref})
     terms['loss'] = loss
     return loss, {k: float(v.detach()) for k, v in terms.items()}

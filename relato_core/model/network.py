@@ -22,6 +22,7 @@ from relato_core.model.encoder import Encoder, input_features, take
 from relato_core.model.pooling import (
     bilateral_consensus,
     next_hypotheses,
+    robust_solve,
     similarity,
     solve,
     top_k_pairs,
@@ -203,11 +204,19 @@ class ReLaTo(nn.Module):
         consensus = bilateral_consensus(logits)
         src_idx, tgt_idx, weights = top_k_pairs(consensus, top_k or cfg.top_k)
         x_sel, y_sel = take(px, src_idx), take(py, tgt_idx)  # (B, K, 3)
-        coarse = solve(x_sel, y_sel, weights)
+        robust = not self.training and (cfg.consistency_sigma > 0 or cfg.robust_iterations > 0)
+        sigma, inlier = cfg.consistency_sigma / self.scale, cfg.robust_inlier / self.scale
+        if robust:
+            coarse = robust_solve(x_sel, y_sel, weights, sigma, inlier, cfg.robust_iterations)
+        else:
+            coarse = solve(x_sel, y_sel, weights)
         # Refinement: decoder points are the input points; pooled points are a subset of them.
         tgt_dec_sel = take(dec[B:], take(pooled.idx[B:, :, None], tgt_idx).squeeze(-1))
         relocated, theta, _ = self.denoiser(x_sel, xs, dec[:B], tgt_dec_sel)
-        refined = solve(relocated, y_sel, weights)
+        if robust:
+            refined = robust_solve(relocated, y_sel, weights, sigma, inlier, cfg.robust_iterations)
+        else:
+            refined = solve(relocated, y_sel, weights)
         hyps = []
         if not self.training and cfg.hypotheses:
             inlier = cfg.hypothesis_inlier / self.scale

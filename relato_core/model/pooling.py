@@ -12,7 +12,15 @@ import torch.nn.functional as F
 
 from relato_core.geometry import weighted_procrustes
 
-__all__ = ['similarity', 'bilateral_consensus', 'top_k_pairs', 'solve', 'next_hypotheses']
+__all__ = [
+    'similarity',
+    'bilateral_consensus',
+    'top_k_pairs',
+    'solve',
+    'consistency_scores',
+    'robust_solve',
+    'next_hypotheses',
+]
 
 
 def similarity(
@@ -64,6 +72,68 @@ def solve(src: torch.Tensor, tgt: torch.Tensor, weights: torch.Tensor) -> torch.
     """Weighted Procrustes (float64 inside): ``(B, K, 3)`` x2, ``(B, K)`` -> ``(B, 4, 4)``."""
     T, _valid = weighted_procrustes(src, tgt, weights)
     return T.to(src.dtype)
+
+
+def consistency_scores(src: torch.Tensor, tgt: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Spatial consistency of the pairs: the leading eigenvector of their compatibility.
+
+    Two correct pairs preserve their distance (``|x_i - x_j| = |y_i - y_j|`` under any rigid
+    motion); ``M_ij = max(0, 1 - d_ij^2 / sigma^2)`` with ``d_ij`` the distance change, and the
+    pairs' scores are the leading eigenvector of ``M`` (power iteration).
+
+    Args:
+        src: ``(B, K, 3)``.
+        tgt: ``(B, K, 3)``.
+        sigma: tolerance (same units as the points).
+
+    Returns:
+        ``(B, K)`` scores in ``[0, 1]`` (1: the most consistent pair).
+    """
+    d = (torch.cdist(src, src) - torch.cdist(tgt, tgt)).abs()
+    M = (1.0 - (d / sigma) ** 2).clamp_min(0.0)
+    v = torch.ones_like(src[..., 0])
+    for _ in range(10):
+        v = (M @ v.unsqueeze(-1)).squeeze(-1)
+        v = v / v.amax(dim=1, keepdim=True).clamp_min(1e-12)
+    return v
+
+
+def robust_solve(
+    src: torch.Tensor,
+    tgt: torch.Tensor,
+    weights: torch.Tensor,
+    sigma: float,
+    inlier: float,
+    iterations: int,
+) -> torch.Tensor:
+    """Weighted Procrustes with outlier suppression (ours; the paper solves once).
+
+    The consensus weights are multiplied by the pairs' spatial-consistency scores (when
+    ``sigma > 0``), then ``iterations`` times the pairs whose residual exceeds ``inlier`` under
+    the current estimate are dropped and the solve repeated.
+
+    Args:
+        src: ``(B, K, 3)``.
+        tgt: ``(B, K, 3)``.
+        weights: ``(B, K)``.
+        sigma: consistency tolerance (0 disables that step).
+        inlier: residual threshold of the re-solves.
+        iterations: re-solves (0: none).
+
+    Returns:
+        ``(B, 4, 4)``.
+    """
+    w = weights
+    if sigma > 0.0:
+        w = w * consistency_scores(src, tgt, sigma)
+    T = solve(src, tgt, w)
+    for _ in range(iterations):
+        moved = src @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+        keep = (torch.linalg.norm(moved - tgt, dim=-1) < inlier).to(w.dtype)
+        enough = keep.sum(dim=1, keepdim=True) >= 8  # else keep the previous weights
+        w = torch.where(enough, w * keep, w)
+        T = solve(src, tgt, w)
+    return T
 
 
 def next_hypotheses(

@@ -198,7 +198,7 @@ class TestTraining:
         lam = cfg.loss_lambda
         start = time.monotonic()
         pose, total = [], []
-        while time.monotonic() - start < 25.0 and len(pose) < 300:
+        while len(pose) < 200:  # about 10 s on one free core; bounded by steps, not time
             loss, terms = total_loss(net(src, tgt), T, cfg)
             opt.zero_grad()
             loss.backward()
@@ -211,6 +211,7 @@ class TestTraining:
             if len(pose) > 20 and max(pose[-3:]) < pose[0] / 10 and min(total) < total[0] / 5:
                 break
         assert max(pose[-3:]) < pose[0] / 10, (pose[0], pose[-3:], len(pose))
+        assert time.monotonic() - start < 120.0  # 30 s budget x contention of the shared CPU
         assert min(total) < total[0] / 5, (total[0], min(total))
 
 

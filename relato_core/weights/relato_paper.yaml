@@ -1,0 +1,65 @@
+model:
+  variant: paper
+  weights: default
+  device: cpu
+  scale_to: 2.0
+  rescale_range: 60.0
+  fps_points:
+  - 512
+  - 256
+  radii:
+  - 0.1
+  - 0.2
+  - 0.4
+  max_neighbours: 16
+  widths:
+  - 32
+  - 48
+  - 64
+  attn_groups: 8
+  middle_points: 128
+  top_k: 128
+  denoise_neighbours: 15
+  similarity: dot
+  temperature: 1.0
+  loss_lambda: 0.6
+  threads: 0
+  middle_radius: 0.8
+  decoder_dim: 32
+  trans_loss_scale: 10.0
+  corr_loss: false
+  corr_weight: 1.0
+  corr_distance: 2.0
+  refine_corr_distance: 3.0
+  hypotheses: 2
+  hypothesis_inlier: 1.5
+  lr: 0.001
+  adam_betas:
+  - 0.9
+  - 0.98
+  adam_eps: 1.0e-09
+  train_yaw_range: 45.0
+  train_tilt: 2.0
+  train_noise: 0.02
+  train_dropout: 0.1
+preprocess:
+  min_range: 2.0
+  max_range: 60.0
+  voxel_size: 0.3
+  num_random: 7168
+  num_points: 1024
+  refine_voxel_size: 0.5
+  seed: 0
+iteration: 322
+meta:
+  best: 25.800539334556067
+  train_pairs: 666
+  data:
+  - runs/cache_train.npz
+  minutes_this_run: 28.51438093173333
+  threads: 1
+  batch: 4
+  val_re_coarse: 22.062399797226693
+  val_te_coarse: 3.7381395373293733
+  val_re_refined: 22.062399797226693
+  val_te_refined: 3.7381395373293733

@@ -1,0 +1,65 @@
+model:
+  variant: yaw
+  weights: default
+  device: cpu
+  scale_to: 2.0
+  rescale_range: 60.0
+  fps_points:
+  - 512
+  - 256
+  radii:
+  - 0.1
+  - 0.2
+  - 0.4
+  max_neighbours: 16
+  widths:
+  - 32
+  - 48
+  - 64
+  attn_groups: 8
+  middle_points: 128
+  top_k: 128
+  denoise_neighbours: 15
+  similarity: cosine
+  temperature: 0.05
+  loss_lambda: 0.6
+  threads: 0
+  middle_radius: 0.8
+  decoder_dim: 32
+  trans_loss_scale: 10.0
+  corr_loss: true
+  corr_weight: 1.0
+  corr_distance: 2.0
+  refine_corr_distance: 3.0
+  hypotheses: 2
+  hypothesis_inlier: 1.5
+  lr: 0.001
+  adam_betas:
+  - 0.9
+  - 0.98
+  adam_eps: 1.0e-09
+  train_yaw_range: 180.0
+  train_tilt: 2.0
+  train_noise: 0.02
+  train_dropout: 0.1
+preprocess:
+  min_range: 2.0
+  max_range: 60.0
+  voxel_size: 0.3
+  num_random: 7168
+  num_points: 1024
+  refine_voxel_size: 0.5
+  seed: 0
+iteration: 791
+meta:
+  best: 2.3576477788794987
+  train_pairs: 666
+  data:
+  - runs/cache_train.npz
+  minutes_this_run: 53.96611207335001
+  threads: 1
+  batch: 4
+  val_re_coarse: 0.9409666608800077
+  val_te_coarse: 1.6355742946312706
+  val_re_refined: 0.8036014282063648
+  val_te_refined: 1.5540463506731341
