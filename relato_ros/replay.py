@@ -65,7 +65,14 @@ __all__ = [
 NODE_PACKAGE = 'relato_ros'
 NODE_EXECUTABLE = 'registration_node'
 # /diagnostics counters of the node whose sum is the number of scans it has finished with
-DONE_COUNTERS = ('processed', 'skipped', 'failed', 'dropped_busy', 'dropped_stale')
+DONE_COUNTERS = (
+    'processed',
+    'skipped',
+    'failed',
+    'dropped_busy',
+    'dropped_stale',
+    'dropped_reset',
+)
 RECORDED_TOPICS = {
     '/odom': 'nav_msgs/msg/Odometry',
     '/relative_transform': 'geometry_msgs/msg/TransformStamped',
@@ -235,7 +242,7 @@ class _Recorder:
                     self.diagnostics += 1
                     for status in msg.status:
                         values = {kv.key: kv.value for kv in status.values}
-                        if all(k in values for k in DONE_COUNTERS):
+                        if all(k in values for k in ('received', 'processed', 'failed')):
                             self.counters = {
                                 k: int(v) for k, v in values.items() if v.lstrip('-').isdigit()
                             }

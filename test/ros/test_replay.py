@@ -25,7 +25,7 @@ from relato_core.cli import main as cli_main
 from relato_core.data.kitti import KittiSequence
 from relato_core.data.kitti2bag import convert, read_summary
 from relato_core.engine.scoring import read_odometry, score_bags
-from relato_ros.replay import find_node_executable, replay
+from relato_ros.replay import DONE_COUNTERS, find_node_executable, replay
 
 pytestmark = [pytest.mark.ros, pytest.mark.data]
 
@@ -143,8 +143,7 @@ def test_recorded_rate_accounts_for_every_scan(
     result, s = _replay_and_score(bag, tmp_path / 'run', node_params, rate='recorded')
     assert result.published == 5
     counters = result.node_counters
-    consumed = sum(counters.get(k, 0) for k in ('processed', 'skipped', 'failed',
-                                                'dropped_busy', 'dropped_stale'))  # fmt: skip
+    consumed = sum(counters.get(k, 0) for k in DONE_COUNTERS)
     # what the node's DDS reader replaced while it was busy never reaches its counters
     assert counters.get('received') + result.not_received == 5
     assert consumed == counters.get('received')
