@@ -152,7 +152,7 @@ class PipelineConfig:
     max_inlier_rmse: float = 0.25  # m; above: success = False
     min_points: int = 100  # fewer valid points after preprocessing: success = False
     min_hypothesis_margin: float = 0.05  # best fitness must beat a distinct rival by this
-    threads: int = 2
+    threads: int = 1  # small_gicp OpenMP threads; 2 is ~1.6x slower on a loaded 2-core host
     preprocess: bool = True  # False: only drop non-finite/zero points (no range crop, no grid)
     use_refined: bool = True  # False: the network's coarse estimate leads (ablation)
     verify: bool = True  # False: no fitness/RMSE/ambiguity/degeneracy checks (success = True)
