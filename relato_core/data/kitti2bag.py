@@ -433,7 +433,7 @@ def convert(
         QosTime(0, 0),
         False,
     )
-    from relato_ros.pointcloud import numpy_to_cloud
+    from relato_core.data.pointcloud2 import numpy_to_cloud
 
     try:
         writer = Writer(out, version=_BAG_VERSION, storage_plugin=plugin)

@@ -47,6 +47,7 @@ import numpy as np
 
 from relato_core.config import RelatoConfig, load_config
 from relato_core.data.kitti import KittiSequence
+from relato_core.engine.scoring import RE_THRESHOLD_DEG, TE_THRESHOLD_M
 from relato_core.errors import ConfigError, DataError, RelatoError
 from relato_core.geometry import rot_z, transform_errors
 
@@ -77,8 +78,6 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     'relato_paper': {'model': {'variant': 'paper'}},
     'relato_norefine': {'pipeline': {'refine': 'none'}},
 }
-SUCCESS_RE = 5.0  # deg
-SUCCESS_TE = 0.6  # m
 
 
 @dataclass
@@ -310,7 +309,7 @@ def benchmark(
                             'method': method,
                             're': re,
                             'te': te,
-                            'success': bool(re < SUCCESS_RE and te < SUCCESS_TE),
+                            'success': bool(re < RE_THRESHOLD_DEG and te < TE_THRESHOLD_M),
                             'ms': ms,
                             'cpu_ms': cpu_ms,
                             'mem_mib': mem.mib,
@@ -415,8 +414,8 @@ def _figure(path: Path, summary: list[dict[str, Any]]) -> None:
         ax.set_ylabel(name)
         ax.set_xticks(LEVELS)
         ax.grid(True, which='both', alpha=0.3)
-    axes[0].axhline(SUCCESS_RE, color='k', lw=0.8, ls='--')
-    axes[1].axhline(SUCCESS_TE, color='k', lw=0.8, ls='--')
+    axes[0].axhline(RE_THRESHOLD_DEG, color='k', lw=0.8, ls='--')
+    axes[1].axhline(TE_THRESHOLD_M, color='k', lw=0.8, ls='--')
     axes[1].legend(fontsize=7, loc='center left', bbox_to_anchor=(1.0, 0.5))
     fig.suptitle('Registration error against rotation level (dashed: success bounds)')
     fig.tight_layout()
@@ -475,7 +474,7 @@ def run(args: argparse.Namespace) -> int:
         'steps': steps,
         'pairs': [f'{p.name}:{p.i}-{p.j}' for p in pairs],
         'seed': args.seed,
-        'success': f'RE < {SUCCESS_RE} deg and TE < {SUCCESS_TE} m',
+        'success': f'RE < {RE_THRESHOLD_DEG} deg and TE < {TE_THRESHOLD_M} m',
         'cpu_time': 'process CPU time of the call (all threads), ms: its cost on an idle host',
         'time': 'wall clock around each call (preprocessing included), ms; '
         + ('warm: relato reuses the prepared target' if args.warm else 'cold pairs'),
