@@ -74,8 +74,12 @@ def test_recovers_a_large_yaw_on_a_real_pair(coarse, seq, refs):
 
 @pytest.mark.data
 def test_fallback_rescues_a_wrong_network(seq, refs):
-    """An untrained network answers nonsense; the FPFH fallback must find the real pose."""
-    cfg = RelatoConfig.from_dict({'model': {'weights': 'none'}})
+    """An untrained network answers nonsense; the FPFH fallback must find the real pose.
+
+    The untrained *paper* variant is used: an untrained yaw-invariant network with the robust
+    consistency solve was measured to land within ~3 deg here, which is no wrong network.
+    """
+    cfg = RelatoConfig.from_dict({'model': {'variant': 'paper', 'weights': 'none'}})
     source, R = _rotated(seq.scan(5), -135.0)
     res = Registrar(cfg).register(source, seq.scan(0))
     _check_result(res)
