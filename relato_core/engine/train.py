@@ -44,6 +44,7 @@ LOG_FIELDS = [
     'iter',
     'minutes',
     'lr',
+    'skipped',
     'loss',
     'rot_coarse',
     'trans_coarse',
@@ -198,6 +199,7 @@ class Trainer:
         torch.manual_seed(args.seed)
         self.rng = np.random.default_rng(args.seed)
         self.iteration = 0
+        self.skipped = 0  # steps with a non-finite loss or gradient
         self.best = math.inf
         if args.resume:
             data = load_checkpoint(self.out / 'last.pt')
@@ -330,14 +332,20 @@ class Trainer:
                 self.opt.zero_grad(set_to_none=True)
                 if torch.isfinite(loss):
                     loss.backward()
-                    torch.nn.utils.clip_grad_norm_(self.net.parameters(), args.clip)
-                    self.opt.step()
+                    norm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), args.clip)
+                    if torch.isfinite(norm):  # a degenerate solve can give NaN gradients
+                        self.opt.step()
+                    else:
+                        self.skipped += 1
+                else:
+                    self.skipped += 1
                 self.iteration += 1
                 now = time.monotonic()
                 row = {
                     'iter': self.iteration,
                     'minutes': f'{(now - started) / 60:.3f}',
                     'lr': cfg.lr,
+                    'skipped': self.skipped,
                     **{k: f'{v:.5f}' for k, v in terms.items()},
                 }
                 final = self.iteration >= end_iter or now - started >= budget_s

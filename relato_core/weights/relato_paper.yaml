@@ -29,8 +29,12 @@ model:
   trans_loss_scale: 10.0
   corr_loss: false
   corr_weight: 1.0
+  denoise_weight: 1.0
   corr_distance: 2.0
   refine_corr_distance: 3.0
+  consistency_sigma: 0.0
+  robust_iterations: 0
+  robust_inlier: 1.0
   hypotheses: 2
   hypothesis_inlier: 1.5
   lr: 0.001
@@ -50,16 +54,16 @@ preprocess:
   num_points: 1024
   refine_voxel_size: 0.5
   seed: 0
-iteration: 322
+iteration: 182
 meta:
-  best: 25.800539334556067
+  best: 28.726867723634296
   train_pairs: 666
   data:
   - runs/cache_train.npz
-  minutes_this_run: 28.51438093173333
+  minutes_this_run: 9.426780235083333
   threads: 1
   batch: 4
-  val_re_coarse: 22.062399797226693
-  val_te_coarse: 3.7381395373293733
-  val_re_refined: 22.062399797226693
-  val_te_refined: 3.7381395373293733
+  val_re_coarse: 24.8736617714911
+  val_te_coarse: 4.149744091421763
+  val_re_refined: 24.8736617714911
+  val_te_refined: 3.8532059521431945

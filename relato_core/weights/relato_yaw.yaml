@@ -29,11 +29,15 @@ model:
   trans_loss_scale: 10.0
   corr_loss: true
   corr_weight: 1.0
+  denoise_weight: 1.0
   corr_distance: 2.0
   refine_corr_distance: 3.0
+  consistency_sigma: 1.0
+  robust_iterations: 2
+  robust_inlier: 1.0
   hypotheses: 2
   hypothesis_inlier: 1.5
-  lr: 0.001
+  lr: 0.0005
   adam_betas:
   - 0.9
   - 0.98
@@ -50,16 +54,16 @@ preprocess:
   num_points: 1024
   refine_voxel_size: 0.5
   seed: 0
-iteration: 791
+iteration: 1083
 meta:
-  best: 2.3576477788794987
+  best: 1.7995529069342588
   train_pairs: 666
   data:
   - runs/cache_train.npz
-  minutes_this_run: 53.96611207335001
+  minutes_this_run: 9.829450914799994
   threads: 1
   batch: 4
-  val_re_coarse: 0.9409666608800077
-  val_te_coarse: 1.6355742946312706
-  val_re_refined: 0.8036014282063648
-  val_te_refined: 1.5540463506731341
+  val_re_coarse: 0.6049399812350278
+  val_te_coarse: 0.5139362819688051
+  val_re_refined: 0.5518616856348995
+  val_te_refined: 1.2476912212993594
