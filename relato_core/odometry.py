@@ -546,27 +546,15 @@ class LidarOdometry:
                 '(pose held at the constant-velocity prediction)'
             )
         if registration_failed and self._cfg.on_failure == 'constant_velocity':
-            return OdometryUpdate(
-                status=Status.HELD,
-                reason=reason,
-                pose=held_pose,
-                increment=predicted,
-                covariance=inflated,
-                twist=self._twist.copy(),
-                stamp_ns=stamp_ns,
-                frame_id=frame_id,
-                prev_stamp_ns=ref.stamp_ns,
-                prev_frame_id=ref.frame_id,
-                result=result,
-                consecutive_failures=failures,
-                reference_replaced=replaced,
-                dt=dt,
-            )
+            status, pose, increment = Status.HELD, held_pose, predicted
+        else:
+            status = Status.FAILED if registration_failed else Status.SKIPPED
+            pose, increment = ref.pose.copy(), np.eye(4)
         return OdometryUpdate(
-            status=Status.FAILED if registration_failed else Status.SKIPPED,
+            status=status,
             reason=reason,
-            pose=ref.pose.copy(),
-            increment=np.eye(4),
+            pose=pose,
+            increment=increment,
             covariance=inflated,
             twist=self._twist.copy(),
             stamp_ns=stamp_ns,
