@@ -54,6 +54,9 @@ PARAMS = {
     'node.diagnostics_period': 0.25,
     'node.reliable_qos': True,
     'node.queue_depth': 10,
+    # These tests are about stamps, silence, resets and kills, not about shedding load: in-process
+    # (publisher and node share the GIL) a lock-step scan can wait > 0.5 s on a quiet 2-core box.
+    'node.max_scan_age': 10.0,
 }
 DONE = ('processed', 'skipped', 'failed', 'dropped_busy', 'dropped_stale', 'dropped_reset')
 STEP = np.deg2rad(3.0)  # the turning sensor: 3 degrees per scan

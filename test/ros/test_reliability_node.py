@@ -242,6 +242,13 @@ def test_corrupted_real_scans(system, kitti):
 # --- load -----------------------------------------------------------------------------------
 
 
+@pytest.mark.skipif(
+    os.environ.get('RELATO_INPROCESS_LOAD') != '1',
+    reason='in-process 20 Hz publisher and node share one GIL: on a quiet 2-core host the '
+    'publishing thread starves the worker (GIL convoy, seen 2026-12-13), so this measures the '
+    'test, not the node; tools/load_test.py measures load across processes; '
+    'RELATO_INPROCESS_LOAD=1 runs it',
+)
 def test_overload_at_20_hz_stays_bounded(system, kitti):
     """Scans at 20 Hz for ~10 s; the node registers one in ~0.3-1 s here: it must shed load."""
     node, client = system
