@@ -9,6 +9,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,7 +20,7 @@ import torch
 from relato_core.config import ModelConfig, RelatoConfig
 from relato_core.data.preprocess import PreparedCloud, preprocess
 from relato_core.errors import DataError, WeightsError
-from relato_core.model.network import ReLaTo
+from relato_core.model.network import Encoded, ReLaTo
 from relato_core.model.serialization import configs_of, load_checkpoint
 
 __all__ = ['NetworkEstimate', 'NetworkEstimator', 'default_weights_path', 'load_network']
@@ -48,7 +49,8 @@ class NetworkEstimate:
         refined: ``(4, 4)`` float64 after target-guided denoising.
         candidates: extra ``(4, 4)`` hypotheses from the next-best consensus clusters.
         weights: ``(K,)`` consensus weights of the selected pairs.
-        timings: ms: ``preprocess``, ``network``, ``total``.
+        timings: ms: ``preprocess``, ``network`` (``encode`` of the clouds not cached, then
+            ``match``), ``total``; ``cached``: 0, 1 or 2 clouds whose encoding was reused.
         source: the prepared source cloud (its ``refine_points`` serve the refiner).
         target: the prepared target cloud.
     """
@@ -108,19 +110,56 @@ def load_network(model_cfg: ModelConfig) -> tuple[ReLaTo, ModelConfig]:
 class NetworkEstimator:
     """Loads the network once; estimates ``T_target_source`` for numpy clouds.
 
+    The encodings of the last ``cache_size`` prepared clouds are kept (keyed by the
+    :class:`PreparedCloud` object, which the pipeline itself caches per scan): in odometry
+    each scan is the source of one pair and the target of the next, so it is encoded once.
+    Thread-safe (one estimator may serve several pipelines).
+
     Args:
         cfg: the whole configuration (``model`` and ``preprocess`` sections are used).
+        cache_size: encodings kept (0 disables the cache).
 
     Raises:
         WeightsError: see :func:`load_network`.
     """
 
-    def __init__(self, cfg: RelatoConfig | None = None) -> None:
+    def __init__(self, cfg: RelatoConfig | None = None, cache_size: int = 4) -> None:
         self.cfg = (cfg or RelatoConfig()).validate()
         if self.cfg.model.threads > 0:
             torch.set_num_threads(self.cfg.model.threads)
         self.net, self.model_cfg = load_network(self.cfg.model)
         self.device = torch.device(self.model_cfg.device)
+        self.cache_size = cache_size
+        self._cache_lock = threading.Lock()
+        # id(prepared) -> (prepared, encoding); the cloud is held so that its id stays unique
+        self._cache: dict[int, tuple[PreparedCloud, Encoded]] = {}
+
+    def clear_cache(self) -> None:
+        """Forgets the cached encodings (cold timings)."""
+        with self._cache_lock:
+            self._cache.clear()
+
+    def encode(self, prepared: PreparedCloud) -> tuple[Encoded, bool]:
+        """The encoding of one prepared cloud, from the cache when it is there.
+
+        Returns:
+            ``(encoding, cached)``.
+        """
+        key = id(prepared)
+        with self._cache_lock:
+            hit = self._cache.pop(key, None)
+            if hit is not None and hit[0] is prepared:
+                self._cache[key] = hit  # most recently used last
+                return hit[1], True
+        with torch.inference_mode():
+            enc = self.net.encode(torch.from_numpy(prepared.net_points).to(self.device)[None])
+        if self.cache_size > 0:
+            with self._cache_lock:
+                self._cache.pop(key, None)
+                self._cache[key] = (prepared, enc)
+                while len(self._cache) > self.cache_size:
+                    self._cache.pop(next(iter(self._cache)))
+        return enc, False
 
     def prepare(self, points: np.ndarray | PreparedCloud) -> PreparedCloud:
         """Pre-processes a raw ``(N, 3+)`` cloud (a :class:`PreparedCloud` passes through)."""
@@ -150,11 +189,11 @@ class NetworkEstimator:
                 f'prepared clouds differ in size: {src.net_points.shape} vs {tgt.net_points.shape}'
             )
         t1 = time.perf_counter()
+        tgt_enc, tgt_hit = self.encode(tgt)  # first: in odometry the cached one
+        src_enc, src_hit = self.encode(src)
+        t_enc = time.perf_counter()
         with torch.inference_mode():
-            out = self.net(
-                torch.from_numpy(src.net_points).to(self.device)[None],
-                torch.from_numpy(tgt.net_points).to(self.device)[None],
-            )
+            out = self.net.match(src_enc, tgt_enc)
         coarse = out['coarse'][0].double().cpu().numpy()
         refined = out['refined'][0].double().cpu().numpy()
         candidates = [c.double().cpu().numpy() for c in out['candidates'][0]]
@@ -166,8 +205,11 @@ class NetworkEstimator:
             weights=out['weights'][0].double().cpu().numpy(),
             timings={
                 'preprocess': 1e3 * (t1 - t0),
+                'encode': 1e3 * (t_enc - t1),
+                'match': 1e3 * (t2 - t_enc),
                 'network': 1e3 * (t2 - t1),
                 'total': 1e3 * (t2 - t0),
+                'cached': float(src_hit + tgt_hit),
             },
             source=src,
             target=tgt,

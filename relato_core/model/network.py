@@ -29,7 +29,7 @@ from relato_core.model.pooling import (
 )
 from relato_core.model.refinement import Decoder, Denoiser
 
-__all__ = ['ReLaTo', 'Structure', 'canonical_order']
+__all__ = ['Encoded', 'ReLaTo', 'Structure', 'canonical_order']
 
 
 def canonical_order(points: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
@@ -97,6 +97,35 @@ class Structure:
             )
             for b in range(self.perm.shape[0])
         ]
+
+
+@dataclass
+class Encoded:
+    """Clouds through the siamese encoder-decoder, ready to be matched (batch first).
+
+    Each cloud's encoding depends on that cloud only (per-sample normalisation, its own
+    structure), so in odometry a scan is encoded once: as the source of one pair and the
+    target of the next (:meth:`ReLaTo.encode`, :meth:`ReLaTo.match`).
+
+    Attributes:
+        xy: ``(B, N, 3)`` rescaled points in canonical order.
+        centre: ``(B, 3)`` metres, the centre they were rescaled about.
+        levels: the encoder's levels (``levels[-2]`` is the pooled one).
+        dec: ``(B, N, C)`` decoder features of ``xy``.
+    """
+
+    xy: torch.Tensor
+    centre: torch.Tensor
+    levels: list
+    dec: torch.Tensor
+
+    def rows(self, start: int, stop: int) -> Encoded:
+        """The batch elements ``start:stop``."""
+        levels = [
+            type(lv)(lv.points[start:stop], lv.feats[start:stop], lv.idx[start:stop])
+            for lv in self.levels
+        ]
+        return Encoded(self.xy[start:stop], self.centre[start:stop], levels, self.dec[start:stop])
 
 
 class ReLaTo(nn.Module):
@@ -187,20 +216,29 @@ class ReLaTo(nn.Module):
             ``(B, M, 3)``, ``src_selected``, ``tgt_selected`` and ``relocated`` ``(B, K, 3)``
             in metres; ``candidates`` ``(B, H, 4, 4)`` next-best hypotheses (``H`` may be 0).
         """
-        cfg = self.cfg
         B = src.shape[0]
-        both = torch.cat([src, tgt], dim=0)
+        both = self.encode(torch.cat([src, tgt], dim=0), structure)
+        return self.match(both.rows(0, B), both.rows(B, 2 * B), top_k)
+
+    def encode(self, points: torch.Tensor, structure: Structure | None = None) -> Encoded:
+        """Encodes clouds ``(B, N, 3)`` in metres (``structure``: of ``points``, optional)."""
         if structure is None:
-            structure = self.structure(both)
-        xy, centre = self._frame(both)
+            structure = self.structure(points)
+        xy, centre = self._frame(points)
         xy = take(xy, structure.perm)
-        cs, ct = centre[:B], centre[B:]
-        # Siamese: one pass over source and target stacked on the batch.
         levels, dec = self.embed(xy, structure)
-        xs = xy[:B]
-        pooled = levels[-2]
-        px, py = pooled.points[:B], pooled.points[B:]
-        logits = similarity(pooled.feats[:B], pooled.feats[B:], cfg.similarity, cfg.temperature)
+        return Encoded(xy, centre, levels, dec)
+
+    def match(
+        self, src_enc: Encoded, tgt_enc: Encoded, top_k: int | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Registers encoded source clouds onto encoded target clouds (see :meth:`forward`)."""
+        cfg = self.cfg
+        xs, B = src_enc.xy, src_enc.xy.shape[0]
+        cs, ct = src_enc.centre, tgt_enc.centre
+        ps, pt = src_enc.levels[-2], tgt_enc.levels[-2]
+        px, py = ps.points, pt.points
+        logits = similarity(ps.feats, pt.feats, cfg.similarity, cfg.temperature)
         consensus = bilateral_consensus(logits)
         src_idx, tgt_idx, weights = top_k_pairs(consensus, top_k or cfg.top_k)
         x_sel, y_sel = take(px, src_idx), take(py, tgt_idx)  # (B, K, 3)
@@ -211,8 +249,8 @@ class ReLaTo(nn.Module):
         else:
             coarse = solve(x_sel, y_sel, weights)
         # Refinement: decoder points are the input points; pooled points are a subset of them.
-        tgt_dec_sel = take(dec[B:], take(pooled.idx[B:, :, None], tgt_idx).squeeze(-1))
-        relocated, theta, _ = self.denoiser(x_sel, xs, dec[:B], tgt_dec_sel)
+        tgt_dec_sel = take(tgt_enc.dec, take(pt.idx[:, :, None], tgt_idx).squeeze(-1))
+        relocated, theta, _ = self.denoiser(x_sel, xs, src_enc.dec, tgt_dec_sel)
         if robust:
             refined = robust_solve(relocated, y_sel, weights, sigma, inlier, cfg.robust_iterations)
         else:
@@ -224,7 +262,7 @@ class ReLaTo(nn.Module):
         candidates = (
             torch.stack([self._to_metres(T, cs, ct) for T in hyps], dim=1)
             if hyps
-            else src.new_zeros((B, 0, 4, 4))
+            else xs.new_zeros((B, 0, 4, 4))
         )
         s = self.scale
         return {

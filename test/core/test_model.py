@@ -241,9 +241,41 @@ class TestWeights:
         assert out.coarse.shape == out.refined.shape == (4, 4)
         assert out.refined.dtype == np.float64 and np.isfinite(out.refined).all()
         assert all(c.shape == (4, 4) for c in out.candidates)
-        assert set(out.timings) == {'preprocess', 'network', 'total'}
+        assert {'preprocess', 'network', 'encode', 'match', 'total'} <= set(out.timings)
+        assert out.timings['cached'] == 0.0
         again = est.estimate(out.source, out.target)  # prepared clouds pass through
         np.testing.assert_allclose(again.refined, out.refined, atol=1e-6)
+        assert again.timings['cached'] == 2.0  # both encodings reused
+
+    def test_encode_once_equals_the_siamese_pass(self) -> None:
+        """In odometry a scan is encoded once; matching cached encodings changes nothing."""
+        for variant in ('yaw', 'paper'):
+            net = ReLaTo(tiny(variant)).eval()
+            src, tgt, _ = pair()
+            with torch.inference_mode():
+                whole = net(src, tgt)
+                split = net.match(net.encode(src), net.encode(tgt))
+            for key, value in whole.items():
+                torch.testing.assert_close(split[key], value, msg=key)
+
+    def test_estimator_cache_follows_the_odometry_chain(self, tmp_path) -> None:
+        cfg = tiny('yaw')
+        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, RelatoConfig().preprocess)
+        full = RelatoConfig.from_dict(
+            {
+                'model': {**dataclasses.asdict(cfg), 'weights': str(path)},
+                'preprocess': {'num_random': 600, 'num_points': 256, 'voxel_size': 0.2},
+            }
+        )
+        est = NetworkEstimator(full, cache_size=2)
+        clouds = [est.prepare(scene(seed=s)) for s in range(3)]
+        first = est.estimate(clouds[1], clouds[0])
+        second = est.estimate(clouds[2], clouds[1])  # scan 1 was the source: now the target
+        assert first.timings['cached'] == 0.0 and second.timings['cached'] == 1.0
+        est.clear_cache()
+        cold = est.estimate(clouds[2], clouds[1])
+        assert cold.timings['cached'] == 0.0
+        np.testing.assert_allclose(cold.refined, second.refined, atol=1e-6)
 
     def test_missing_weights(self, tmp_path) -> None:
         cfg = dataclasses.replace(tiny('yaw'), weights=str(tmp_path / 'none.pt'))

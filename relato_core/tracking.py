@@ -1,0 +1,340 @@
+"""Scan-to-local-map tracking: refine a predicted pose against a voxel map of recent scans.
+
+The map is small_gicp's ``GaussianVoxelMap`` (one Gaussian per voxel, VGICP; least recently
+used voxels are dropped), chosen by measurement over KISS-ICP's ``VoxelHashMap`` on KITTI 00 and
+the raw drive (docs/notes/issue12.md): as accurate or better at the same voxel size and
+~1.5x faster than rebuilding a KD-tree over the hash map's points each scan. The correspondence
+distance adapts as in KISS-ICP (Vizzo et al., RA-L 2023, ``threshold.py``): ``3 sigma`` with
+``sigma`` the RMS of past model deviations (prediction vs. result) that exceeded ``min_motion``.
+
+Each result is verified before it is trusted: fitness and inlier RMSE against the previous
+trusted scan (the same honest score as the pair pipeline), degeneracy of the point-to-plane
+Hessian, and the size of the correction the refinement made to the prediction (a large
+correction means the prediction was outside the refiner's basin, where a wrong minimum is
+possible). The tracker takes plain scalars; :func:`tracker_from_config`-style factories build it.
+
+Example:
+    >>> tracker = LocalMapTracker()  # doctest: +SKIP
+    >>> scan = tracker.prepare(points)  # doctest: +SKIP
+    >>> result = tracker.track(scan, T_odom_predicted)  # doctest: +SKIP
+    >>> if result.success: tracker.integrate(scan, result.transform)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import small_gicp
+
+from relato_core import covariance as cov
+from relato_core.errors import DataError
+from relato_core.geometry import transform_errors
+
+__all__ = ['AdaptiveThreshold', 'LocalMapTracker', 'TrackScan', 'TrackResult']
+
+_SCORE_POINTS = 6000  # at most this many source points (evenly strided) enter the score
+
+
+class AdaptiveThreshold:
+    """KISS-ICP's adaptive correspondence threshold (``sigma``; use ``3 sigma`` as distance).
+
+    Args:
+        initial: sigma (m) before any motion has been seen.
+        min_motion: deviations whose model error (m) is at most this are not counted.
+        max_range: m; turns a rotation error into metres (``2 r sin(theta / 2)``).
+    """
+
+    def __init__(self, initial: float = 2.0, min_motion: float = 0.1, max_range: float = 100.0):
+        self.initial, self.min_motion, self.max_range = initial, min_motion, max_range
+        self.reset()
+
+    def reset(self) -> None:
+        self._sse, self._count = 0.0, 0
+
+    @property
+    def sigma(self) -> float:
+        return self.initial if self._count == 0 else float(np.sqrt(self._sse / self._count))
+
+    def update(self, deviation: np.ndarray) -> None:
+        """Counts one ``(4, 4)`` deviation ``inv(prediction) @ result``."""
+        cos = np.clip((np.trace(deviation[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        theta = float(np.arccos(cos))
+        error = float(np.linalg.norm(deviation[:3, 3])) + 2.0 * self.max_range * np.sin(theta / 2)
+        if error > self.min_motion:
+            self._sse += error * error
+            self._count += 1
+
+
+@dataclass
+class TrackScan:
+    """One scan prepared for tracking (sensor frame).
+
+    Attributes:
+        points: ``(M, 3)`` float64 on the ``source_voxel`` grid.
+        cloud: small_gicp cloud of ``points`` with covariances and normals.
+        tree: small_gicp KD-tree over ``points``.
+        length: RMS range (m) of ``points`` (radians -> metres for degeneracy).
+    """
+
+    points: np.ndarray
+    cloud: Any
+    tree: Any
+    length: float
+
+
+@dataclass
+class TrackResult:
+    """A refined pose and its verification.
+
+    Attributes:
+        transform: ``(4, 4)`` T_odom_sensor after refinement.
+        initial: ``(4, 4)`` the pose refinement started from.
+        fitness: share of points within ``inlier_distance`` of the previous trusted scan.
+        rmse: m, inlier RMSE.
+        degeneracy: weakest / strongest eigenvalue of the scaled Hessian (1: isotropic).
+        correction: ``(deg, m)`` between ``initial`` and ``transform``.
+        covariance: ``(6, 6)`` x, y, z, roll, pitch, yaw in the sensor frame.
+        success: every check passed.
+        reasons: the checks that failed (``low_fitness``, ``high_rmse``, ``degenerate``,
+            ``large_correction``, ``not_converged``, ``empty_map``).
+        margin: the smallest relative margin over the passed checks (0: at a limit).
+        message: ``'ok'`` or why not.
+        timings: ms: ``align``, ``verify``.
+    """
+
+    transform: np.ndarray
+    initial: np.ndarray
+    fitness: float = 0.0
+    rmse: float = float('inf')
+    degeneracy: float = 0.0
+    correction: tuple[float, float] = (0.0, 0.0)
+    covariance: np.ndarray = field(default_factory=lambda: np.eye(6) * cov.UNKNOWN_COVARIANCE)
+    success: bool = False
+    reasons: list[str] = field(default_factory=list)
+    margin: float = 0.0
+    message: str = ''
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class LocalMapTracker:
+    """Refines predicted poses against a local voxel map of recent trusted scans, in ``odom``.
+
+    Args:
+        voxel_size: m, the map's voxels.
+        source_voxel: m, the grid a new scan is downsampled to before refinement.
+        min_range: m, points nearer than this are dropped (the vehicle).
+        max_range: m, points farther are dropped; also the KISS-ICP threshold's lever arm.
+        neighbours: per point, for covariances and normals.
+        max_iterations: of VGICP.
+        initial_threshold: m, sigma before the motion model has been seen.
+        min_motion: m, see :class:`AdaptiveThreshold`.
+        min_correspondence: m, the correspondence distance is never below this.
+        map_horizon: insertions after which an unused voxel is dropped (LRU).
+        inlier_distance: m, fitness radius.
+        min_fitness: below: not trusted.
+        max_rmse: m, above: not trusted.
+        max_degeneracy: ratio below: degenerate, not trusted (0 disables).
+        max_correction: m, the refinement moved the prediction farther: not trusted.
+        max_correction_deg: deg, ... or turned it more.
+        threads: OpenMP threads of small_gicp.
+    """
+
+    def __init__(
+        self,
+        voxel_size: float = 1.0,
+        source_voxel: float = 0.5,
+        min_range: float = 2.0,
+        max_range: float = 100.0,
+        neighbours: int = 10,
+        max_iterations: int = 30,
+        initial_threshold: float = 2.0,
+        min_motion: float = 0.1,
+        min_correspondence: float = 0.5,
+        map_horizon: int = 100,
+        inlier_distance: float = 0.3,
+        min_fitness: float = 0.35,
+        max_rmse: float = 0.25,
+        max_degeneracy: float = 1e-2,
+        max_correction: float = 1.5,
+        max_correction_deg: float = 5.0,
+        threads: int = 1,
+    ) -> None:
+        if voxel_size <= 0.0 or source_voxel <= 0.0:
+            raise ValueError('voxel sizes must be > 0')
+        if max_range <= min_range:
+            raise ValueError('max_range must exceed min_range')
+        self.voxel_size, self.source_voxel = voxel_size, source_voxel
+        self.min_range, self.max_range = min_range, max_range
+        self.neighbours, self.max_iterations = neighbours, max_iterations
+        self.min_correspondence, self.map_horizon = min_correspondence, map_horizon
+        self.inlier_distance = inlier_distance
+        self.min_fitness, self.max_rmse = min_fitness, max_rmse
+        self.max_degeneracy = max_degeneracy
+        self.max_correction, self.max_correction_deg = max_correction, max_correction_deg
+        self.threads = threads
+        self.threshold = AdaptiveThreshold(initial_threshold, min_motion, max_range)
+        self.reset()
+
+    # -- state ------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Empties the map and forgets the motion statistics."""
+        self._map = small_gicp.GaussianVoxelMap(self.voxel_size)
+        self._map.set_lru(horizon=self.map_horizon, clear_cycle=10)
+        self._last: tuple[TrackScan, np.ndarray] | None = None  # previous trusted scan, pose
+        self.threshold.reset()
+        self.insertions = 0
+
+    @property
+    def empty(self) -> bool:
+        return self._last is None
+
+    @property
+    def map_size(self) -> int:
+        """Voxels in the map."""
+        return int(self._map.size())
+
+    def re_anchor(self, scans: list[tuple[TrackScan, np.ndarray]]) -> None:
+        """Rebuilds the map from ``(scan, T_odom_sensor)`` pairs (oldest first); keeps sigma."""
+        self._map = small_gicp.GaussianVoxelMap(self.voxel_size)
+        self._map.set_lru(horizon=self.map_horizon, clear_cycle=10)
+        self._last = None
+        for scan, pose in scans:
+            self._insert(scan, pose)
+
+    # -- one scan ---------------------------------------------------------------------------
+
+    def prepare(self, points: np.ndarray) -> TrackScan:
+        """Crops and downsamples a raw scan, with covariances, normals and a KD-tree.
+
+        Args:
+            points: ``(N, 3+)`` sensor frame, metres (non-finite rows are dropped).
+
+        Raises:
+            DataError: fewer than ``neighbours`` points are left.
+        """
+        xyz = np.asarray(points)[:, :3]
+        r2 = np.einsum('ij,ij->i', xyz, xyz)
+        keep = np.isfinite(r2) & (r2 >= self.min_range**2) & (r2 <= self.max_range**2)
+        xyz = np.ascontiguousarray(xyz[keep], dtype=np.float64)
+        if len(xyz) < self.neighbours:
+            raise DataError(f'too few points for tracking: {len(xyz)} in range')
+        cloud = small_gicp.voxelgrid_sampling(xyz, self.source_voxel, num_threads=self.threads)
+        if cloud.size() < self.neighbours:
+            raise DataError(f'too few points for tracking: {cloud.size()} voxels')
+        tree = small_gicp.KdTree(cloud, num_threads=self.threads)
+        small_gicp.estimate_normals_covariances(
+            cloud, tree, self.neighbours, num_threads=self.threads
+        )
+        pts = np.ascontiguousarray(cloud.points()[:, :3])
+        length = float(np.sqrt(np.mean(np.einsum('ij,ij->i', pts, pts)))) or 1.0
+        return TrackScan(pts, cloud, tree, length)
+
+    def track(self, scan: TrackScan, initial: np.ndarray) -> TrackResult:
+        """Refines ``initial`` (T_odom_sensor, e.g. the constant-velocity prediction).
+
+        The correspondence distance is ``3 sigma`` (adaptive). Nothing is changed: call
+        :meth:`integrate` with the pose to keep.
+        """
+        return self._refine(scan, initial, 3.0 * self.threshold.sigma, check_correction=True)
+
+    def refine(self, scan: TrackScan, initial: np.ndarray, distance: float = 1.0) -> TrackResult:
+        """Refines a pose from elsewhere (the global path) without the correction check."""
+        return self._refine(scan, initial, distance, check_correction=False)
+
+    def integrate(self, scan: TrackScan, pose: np.ndarray, prediction: np.ndarray | None = None):
+        """Inserts a trusted scan at ``pose`` and counts ``inv(prediction) @ pose`` for sigma."""
+        if prediction is not None:
+            self.threshold.update(_inverse(prediction) @ pose)
+        self._insert(scan, pose)
+
+    # -- internals --------------------------------------------------------------------------
+
+    def _insert(self, scan: TrackScan, pose: np.ndarray) -> None:
+        self._map.insert(scan.cloud, np.asarray(pose, np.float64))
+        self._last = (scan, np.asarray(pose, np.float64).copy())
+        self.insertions += 1
+
+    def _refine(
+        self, scan: TrackScan, initial: np.ndarray, distance: float, check_correction: bool
+    ) -> TrackResult:
+        initial = np.asarray(initial, np.float64)
+        if self._last is None:
+            return TrackResult(initial.copy(), initial.copy(), reasons=['empty_map'],
+                               message='no map yet')  # fmt: skip
+        t0 = time.perf_counter()
+        res = small_gicp.align(
+            self._map,
+            scan.cloud,
+            initial,
+            max_correspondence_distance=max(distance, self.min_correspondence),
+            num_threads=self.threads,
+            max_iterations=self.max_iterations,
+        )
+        T = np.asarray(res.T_target_source, np.float64)
+        t1 = time.perf_counter()
+        out = self._verify(scan, T, initial, check_correction, bool(res.converged))
+        out.timings = {'align': 1e3 * (t1 - t0), 'verify': 1e3 * (time.perf_counter() - t1)}
+        return out
+
+    def _verify(
+        self, scan: TrackScan, T: np.ndarray, initial: np.ndarray, check_correction: bool,
+        converged: bool,
+    ) -> TrackResult:  # fmt: skip
+        """Scores ``T`` against the previous trusted scan (its plane normals and KD-tree)."""
+        assert self._last is not None
+        ref, ref_pose = self._last
+        T_ref = _inverse(ref_pose) @ T  # this scan in the reference scan's frame
+        pts = scan.points[:: max(1, int(np.ceil(len(scan.points) / _SCORE_POINTS)))]
+        moved = pts @ T_ref[:3, :3].T + T_ref[:3, 3]
+        idx, sq = ref.tree.batch_knn_search(moved, 1, num_threads=self.threads)
+        d2 = sq[:, 0]
+        inl = d2 <= self.inlier_distance**2
+        out = TrackResult(T.copy(), initial.copy())
+        out.correction = transform_errors(T, initial)
+        reasons: dict[str, str] = {}
+        margins: list[float] = []
+        if inl.sum() > 6:
+            out.fitness = float(inl.mean())
+            out.rmse = float(np.sqrt(d2[inl].mean()))
+            j = idx[inl, 0].astype(np.int64)
+            normals = ref.cloud.normals()[j, :3]
+            r = np.einsum('ij,ij->i', moved[inl] - ref.points[j], normals)
+            H = cov.point_to_plane_hessian(pts[inl], normals, T_ref)
+            out.covariance = cov.covariance_from_hessian(H, float(np.sum(r**2) / (len(r) - 6)))
+            out.degeneracy = cov.degeneracy(H, scan.length)[0]
+        if out.fitness < self.min_fitness:
+            reasons['low_fitness'] = f'low fitness {out.fitness:.3f} < {self.min_fitness}'
+        margins.append(out.fitness / self.min_fitness - 1.0 if self.min_fitness > 0 else 1.0)
+        if out.rmse > self.max_rmse:
+            reasons['high_rmse'] = f'high inlier RMSE {out.rmse:.3f} m > {self.max_rmse}'
+        margins.append(1.0 - out.rmse / self.max_rmse)
+        if self.max_degeneracy > 0.0:
+            if out.degeneracy < self.max_degeneracy:
+                reasons['degenerate'] = f'degenerate geometry ({out.degeneracy:.1e})'
+            margins.append(out.degeneracy / self.max_degeneracy - 1.0)
+        if check_correction:
+            re, te = out.correction
+            if re > self.max_correction_deg or te > self.max_correction:
+                reasons['large_correction'] = (
+                    f'refinement moved the prediction {te:.2f} m / {re:.1f} deg '
+                    f'(> {self.max_correction} m / {self.max_correction_deg} deg)'
+                )
+            margins.append(min(1.0 - te / self.max_correction, 1.0 - re / self.max_correction_deg))
+        if not converged:
+            reasons['not_converged'] = 'refinement did not converge'
+        out.reasons = list(reasons)
+        out.success = not reasons
+        out.margin = float(min(margins))
+        out.message = '; '.join(reasons.values()) or 'ok'
+        return out
+
+
+def _inverse(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out

@@ -1,0 +1,118 @@
+"""Scan-to-local-map tracking on real KITTI scans: accuracy, verification, the map's state."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from relato_core.data.kitti import KittiSequence, read_reference_pairs
+from relato_core.errors import DataError
+from relato_core.geometry import rot_z, transform_errors
+from relato_core.tracking import AdaptiveThreshold, LocalMapTracker
+
+
+@pytest.fixture(scope='module')
+def seq00(kitti00_seq):
+    seq = KittiSequence(kitti00_seq)
+    pairs = {(i, j): T for i, j, T, _, _ in read_reference_pairs(seq.reference_pairs_path())}
+    return seq, pairs
+
+
+def _track(seq, pairs, frames, start_delta=None):
+    """Tracks ``frames`` with constant velocity; returns per-scan results and increments."""
+    tracker = LocalMapTracker()
+    pose, delta = np.eye(4), np.eye(4) if start_delta is None else start_delta
+    results, increments = [], []
+    for k, f in enumerate(frames):
+        scan = tracker.prepare(seq.scan(f))
+        if k == 0:
+            tracker.integrate(scan, pose)
+            continue
+        prediction = pose @ delta
+        res = tracker.track(scan, prediction)
+        results.append(res)
+        assert res.success, res.message
+        tracker.integrate(scan, res.transform, prediction)
+        delta = np.linalg.inv(pose) @ res.transform
+        increments.append(delta)
+        pose = res.transform
+    return tracker, results, increments
+
+
+def test_tracks_ten_hz_within_centimetres(seq00) -> None:
+    seq, pairs = seq00
+    tracker, results, increments = _track(seq, pairs, list(range(11)))
+    for k, inc in enumerate(increments):
+        re, te = transform_errors(inc, pairs[(k, k + 1)])
+        assert re < 0.3 and te < 0.05, (k, re, te)
+    assert all(r.fitness > 0.6 and r.degeneracy > 0.01 for r in results)
+    assert tracker.map_size > 0 and tracker.insertions == 11
+    # the adaptive threshold has learnt the model error: far below its 2 m start
+    assert tracker.threshold.sigma < 1.0
+
+
+def test_two_hz_tracks_once_the_motion_is_known(seq00) -> None:
+    seq, pairs = seq00
+    # the first increment comes from elsewhere (the global path); then constant velocity
+    _, _, increments = _track(seq, pairs, [0, 5, 10, 15], start_delta=pairs[(0, 5)])
+    for (i, j), inc in zip([(0, 5), (5, 10), (10, 15)], increments, strict=True):
+        re, te = transform_errors(inc, pairs[(i, j)])
+        assert re < 0.5 and te < 0.1, (i, j, re, te)
+
+
+def test_a_wrong_prediction_is_not_trusted(seq00) -> None:
+    """Tracking from 90 degrees off lands somewhere, and verification says it is not right."""
+    seq, pairs = seq00
+    tracker = LocalMapTracker()
+    tracker.integrate(tracker.prepare(seq.scan(0)), np.eye(4))
+    scan = tracker.prepare(seq.scan(1))
+    res = tracker.track(scan, pairs[(0, 1)] @ rot_z(np.pi / 2))
+    assert not res.success
+    assert set(res.reasons) & {'low_fitness', 'large_correction', 'high_rmse'}
+    good = tracker.track(scan, pairs[(0, 1)])
+    assert good.success and good.margin > 0.0
+
+
+def test_a_corrupted_map_is_not_trusted(seq00) -> None:
+    """A map built at a wrong pose (a confidently wrong past) makes tracking fail its checks."""
+    seq, pairs = seq00
+    tracker = LocalMapTracker()
+    first = tracker.prepare(seq.scan(0))
+    wrong = rot_z(np.radians(40.0))
+    wrong[:3, 3] = [3.0, -2.0, 0.0]
+    tracker.re_anchor([(first, wrong)])
+    res = tracker.track(tracker.prepare(seq.scan(1)), pairs[(0, 1)])
+    assert not res.success
+
+
+def test_empty_map_and_bad_scans() -> None:
+    tracker = LocalMapTracker()
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-30, 30, (5000, 3))
+    scan = tracker.prepare(pts)
+    res = tracker.track(scan, np.eye(4))
+    assert not res.success and res.reasons == ['empty_map']
+    with pytest.raises(DataError, match='too few points'):
+        tracker.prepare(np.zeros((3, 3)))
+    with pytest.raises(DataError, match='too few points'):
+        tracker.prepare(np.full((100, 3), np.nan))
+    with pytest.raises(ValueError, match='max_range'):
+        LocalMapTracker(min_range=10.0, max_range=5.0)
+
+
+def test_adaptive_threshold_as_kiss_icp() -> None:
+    th = AdaptiveThreshold(initial=2.0, min_motion=0.1, max_range=100.0)
+    assert th.sigma == 2.0
+    small = np.eye(4)
+    small[0, 3] = 0.05  # below min_motion: not counted
+    th.update(small)
+    assert th.sigma == 2.0
+    for dx in (0.3, 0.4):
+        T = np.eye(4)
+        T[0, 3] = dx
+        th.update(T)
+    assert th.sigma == pytest.approx(np.sqrt((0.3**2 + 0.4**2) / 2))
+    turn = rot_z(np.radians(1.0))  # 1 degree at 100 m: 2 * 100 * sin(0.5 deg) = 1.745 m
+    th.reset()
+    th.update(turn)
+    assert th.sigma == pytest.approx(200.0 * np.sin(np.radians(0.5)))
