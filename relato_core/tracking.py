@@ -217,14 +217,20 @@ class LocalMapTracker:
             DataError: fewer than ``neighbours`` points are left.
         """
         xyz = np.asarray(points)[:, :3]
-        r2 = np.einsum('ij,ij->i', xyz, xyz)
-        keep = np.isfinite(r2) & (r2 >= self.min_range**2) & (r2 <= self.max_range**2)
-        xyz = np.ascontiguousarray(xyz[keep], dtype=np.float64)
+        if not np.isfinite(xyz.sum()):
+            xyz = xyz[np.isfinite(xyz).all(axis=1)]
+        xyz = np.ascontiguousarray(xyz, dtype=np.float64)
         if len(xyz) < self.neighbours:
-            raise DataError(f'too few points for tracking: {len(xyz)} in range')
+            raise DataError(f'too few points for tracking: {len(xyz)} finite')
+        # the grid first, the range band on its (~10x fewer) points
         cloud = small_gicp.voxelgrid_sampling(xyz, self.source_voxel, num_threads=self.threads)
+        pts = cloud.points()[:, :3]
+        r2 = np.einsum('ij,ij->i', pts, pts)
+        keep = (r2 >= self.min_range**2) & (r2 <= self.max_range**2)
+        if not keep.all():
+            cloud = small_gicp.PointCloud(np.ascontiguousarray(pts[keep]))
         if cloud.size() < self.neighbours:
-            raise DataError(f'too few points for tracking: {cloud.size()} voxels')
+            raise DataError(f'too few points for tracking: {cloud.size()} voxels in range')
         tree = small_gicp.KdTree(cloud, num_threads=self.threads)
         small_gicp.estimate_normals_covariances(
             cloud, tree, self.neighbours, num_threads=self.threads
