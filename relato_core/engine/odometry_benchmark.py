@@ -1,0 +1,295 @@
+"""``relato benchmark-odometry``: the live node vs KISS-ICP and GenZ-ICP, per scan rate.
+
+For every case (a real KITTI sequence or raw drive in ../shared/data, every N-th frame, an
+optional added yaw per scan):
+
+1. the scans are written as a bag (:func:`relato_core.data.kitti2bag.convert`, dense-ICP
+   reference ground truth);
+2. the bag is replayed at its recorded pace through a freshly started ``registration_node``
+   (:func:`relato_ros.replay.replay`, default parameters plus ``--param``): the node drops
+   what it cannot keep up with, so "scans with odometry" is what a robot would get;
+3. KISS-ICP 1.3 and GenZ-ICP run in this process on the same scans (no deskew, 100 m range;
+   their latency is their compute time per scan, they never drop a scan);
+4. all three are scored alike (:mod:`relato_core.engine.scoring`: success = RE < 5 deg and
+   TE < 0.6 m per scan pair, ATE after SE(3) alignment, RE/TE medians), and the node's own
+   counters say which path produced each pose (tracking / global / fallback / cross-check).
+
+Writes ``OUT/odometry.json``, ``OUT/odometry.md`` (the table) and ``OUT/odometry.png``.
+
+Example:
+    relato benchmark-odometry --out /tmp/odo           # every case (~4 min on 2 cores)
+    relato benchmark-odometry --cases kitti00@1,kitti00@5+90
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from relato_core.errors import DataError
+
+__all__ = ['Case', 'DEFAULT_CASES', 'PATH_COUNTERS', 'configure', 'parse_cases', 'run', 'run_case']
+
+# name -> folder under the data root
+DATASETS = {
+    'kitti00': 'kitti_odometry_00/sequences/00',
+    'raw': 'kitti_raw_drive_22frames',
+}
+# every N-th frame of 10 Hz recordings: 10, 5, 2 and 1 Hz; then 2 Hz with +90 deg per scan
+DEFAULT_CASES = (
+    'kitti00@1,kitti00@2,kitti00@5,kitti00@10,kitti00@5+90,raw@1,raw@2,raw@5,raw@10,raw@5+90'
+)
+# the node's /diagnostics counters of the paths (see relato_ros.node.NodeStats)
+PATH_COUNTERS = ('path_tracking', 'path_global', 'path_fallback', 'crosscheck_runs',
+                 'crosscheck_disagreed', 'relocalised')  # fmt: skip
+PEERS = ('kiss-icp', 'genz-icp')
+
+
+@dataclass(frozen=True)
+class Case:
+    """One benchmark case: ``dataset@every[+yaw]``."""
+
+    dataset: str
+    every: int
+    yaw_deg: float = 0.0
+
+    @property
+    def name(self) -> str:
+        yaw = f'+{self.yaw_deg:g}' if self.yaw_deg else ''
+        return f'{self.dataset}@{self.every}{yaw}'
+
+    @property
+    def hz(self) -> float:
+        return 10.0 / self.every
+
+
+def parse_cases(text: str) -> list[Case]:
+    """``'kitti00@1,raw@5+90'`` -> cases.
+
+    Raises:
+        DataError: an unknown dataset or a malformed entry.
+    """
+    cases = []
+    for item in filter(None, (t.strip() for t in text.split(','))):
+        try:
+            dataset, rest = item.split('@')
+            every, _, yaw = rest.partition('+')
+            case = Case(dataset, int(every), float(yaw) if yaw else 0.0)
+        except ValueError as err:
+            raise DataError(f'case {item!r}: expected dataset@every[+yaw_deg]') from err
+        if case.dataset not in DATASETS:
+            raise DataError(f'case {item!r}: dataset must be one of {sorted(DATASETS)}')
+        if case.every < 1:
+            raise DataError(f'case {item!r}: every must be >= 1')
+        cases.append(case)
+    return cases
+
+
+def _peer(name: str) -> Any:
+    if name == 'kiss-icp':
+        from kiss_icp.config import KISSConfig
+        from kiss_icp.kiss_icp import KissICP
+
+        config = KISSConfig()
+        config.data.deskew = False
+        config.data.max_range = 100.0
+        config.mapping.voxel_size = config.data.max_range / 100.0  # kiss_icp's own rule
+        return KissICP(config)
+    if name == 'genz-icp':
+        from genz_icp.config import GenZConfig
+        from genz_icp.genz_icp import GenZICP
+
+        config = GenZConfig()
+        config.data.deskew = False
+        config.data.max_range = 100.0
+        return GenZICP(config)
+    raise DataError(f'unknown peer {name!r}')
+
+
+def run_peer(name: str, bag: str | Path) -> tuple[Any, list[float]]:
+    """A peer over the bag's scans in this process: ``(Trajectory, compute ms per scan)``."""
+    from rosbags.rosbag2 import Reader
+
+    from relato_core.data.kitti2bag import typestore
+    from relato_core.data.pointcloud2 import cloud_to_numpy
+    from relato_core.engine.scoring import Trajectory
+
+    method = _peer(name)
+    store = typestore()
+    stamps, poses, times = [], [], []
+    with Reader(Path(bag)) as reader:
+        conns = [c for c in reader.connections if c.msgtype == 'sensor_msgs/msg/PointCloud2']
+        for conn, _t, raw in reader.messages(connections=conns):
+            msg = store.deserialize_cdr(raw, conn.msgtype)
+            cloud = cloud_to_numpy(msg)
+            t = time.perf_counter()
+            # empty timestamps: zero per-point stamps make KISS-ICP abort the process
+            xyz = np.ascontiguousarray(cloud.xyz, np.float64)
+            method.register_frame(xyz, timestamps=np.array([]))
+            times.append(1e3 * (time.perf_counter() - t))
+            stamps.append(cloud.stamp_ns)
+            poses.append(np.asarray(method.last_pose, np.float64).copy())
+    return Trajectory.from_poses(stamps, np.stack(poses), 'odom', 'velodyne'), times
+
+
+def _node_counters(out_bag: Path) -> dict[str, int]:
+    """The node's counters in its last ``/diagnostics`` message of the replay."""
+    from relato_core.engine.scoring import _messages
+
+    last: dict[str, int] = {}
+    for msg in _messages(out_bag, '/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray'):
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
+            if 'received' in values:
+                last = {k: int(v) for k, v in values.items() if v.lstrip('-').isdigit()}
+    return last
+
+
+def run_case(case: Case, data_root: Path, out: Path, params: list[str], progress: bool) -> dict:
+    """Converts, replays and scores one case; returns its row (all methods)."""
+    from relato_core.data.kitti2bag import convert
+    from relato_core.engine.scoring import score_bags, score_trajectory, write_report
+    from relato_ros.replay import replay
+
+    seq_dir = data_root / DATASETS[case.dataset]
+    if not seq_dir.is_dir():
+        raise DataError(f'{seq_dir} not found (the real KITTI data of ../shared/data)')
+    folder = out / case.name.replace('@', '_at_').replace('+', '_yaw')
+    bag = folder / 'input'
+    if not bag.exists():
+        convert(seq_dir, bag, every=case.every, yaw_per_scan_deg=case.yaw_deg,
+                ground_truth='reference', progress=False)  # fmt: skip
+    result = replay(bag, folder / 'run', rate='recorded', params=params, progress=progress)
+    scores, gt, trajs = score_bags(result.out_bag, bag, estimates=(
+        ('relato', '/odom', '/relative_transform'),))  # fmt: skip
+    counters = _node_counters(result.out_bag)
+    methods: dict[str, dict[str, Any]] = {}
+    rel = scores[0]
+    methods['relato'] = _row(rel, result.odometry, result.published, counters)
+    for peer in PEERS:
+        traj, times = run_peer(peer, bag)
+        s = score_trajectory(peer, traj, gt, latencies_ms=times)
+        trajs[peer] = traj
+        methods[peer] = _row(s, len(traj), len(traj), {})
+        scores.append(s)
+    write_report(scores, gt, trajs, folder / 'score.json', folder / 'trajectory.png', case.name)
+    return {'case': case.name, 'hz': case.hz, 'yaw_deg': case.yaw_deg, 'scans': len(gt),
+            'methods': methods, 'node_counters': counters}  # fmt: skip
+
+
+def _row(score: Any, with_odometry: int, scans: int, counters: dict[str, int]) -> dict:
+    row = {
+        'scans_with_odometry': with_odometry,
+        'scans': scans,
+        'success': score.num_success,
+        'pairs': score.num_pairs,
+        'ate_m': score.ate_rmse_m,
+        're_median_deg': score.re_median_deg,
+        'te_median_m': score.te_median_m,
+        'latency_median_ms': score.latency_median_ms,
+        'latency_p95_ms': score.latency_p95_ms,
+    }
+    posed = sum(counters.get(k, 0) for k in ('path_tracking', 'path_global', 'path_fallback'))
+    for key in PATH_COUNTERS:
+        row[key] = counters.get(key)
+    row['posed_by_a_path'] = posed
+    return row
+
+
+def _fmt(v: Any, digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return 'n/a'
+    return f'{v:.{digits}f}' if isinstance(v, float) else str(v)
+
+
+def format_markdown(rows: list[dict]) -> str:
+    """The README table: one line per case and method."""
+    head = ('| case | method | scans with odometry | success | ATE (m) | RE / TE median '
+            '(deg / m) | latency median / p95 (ms) | paths: tracking / global / fallback; '
+            'cross-checks (disagreed) |')  # fmt: skip
+    lines = [head, '|' + '---|' * 8]
+    for row in rows:
+        for name, m in row['methods'].items():
+            paths = ''
+            if name == 'relato' and m.get('path_tracking') is not None:
+                paths = (
+                    f'{m["path_tracking"]} / {m["path_global"]} / {m["path_fallback"]}; '
+                    f'{m["crosscheck_runs"]} ({m["crosscheck_disagreed"]})'
+                )
+            label = f'{row["case"]} ({row["hz"]:g} Hz' + (
+                f', +{row["yaw_deg"]:g} deg/scan)' if row['yaw_deg'] else ')'
+            )
+            lines.append(
+                f'| {label if name == "relato" else ""} | {name} | '
+                f'{m["scans_with_odometry"]}/{m["scans"]} | {m["success"]}/{m["pairs"]} | '
+                f'{_fmt(m["ate_m"])} | {_fmt(m["re_median_deg"])} / {_fmt(m["te_median_m"])} | '
+                f'{_fmt(m["latency_median_ms"], 0)} / {_fmt(m["latency_p95_ms"], 0)} | {paths} |'
+            )
+    return '\n'.join(lines)
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    """Success, ATE and latency p95 per case and method (bars)."""
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    names = ['relato', *PEERS]
+    labels = [r['case'] for r in rows]
+    x = np.arange(len(rows))
+    w = 0.8 / len(names)
+    fig, axes = plt.subplots(3, 1, figsize=(max(8, 0.9 * len(rows)), 9), sharex=True)
+    panels = (
+        ('success (%)', lambda m: 100.0 * m['success'] / max(m['pairs'], 1)),
+        ('ATE (m, log)', lambda m: m['ate_m']),
+        ('latency p95 (ms)', lambda m: m['latency_p95_ms'] or 0.0),
+    )
+    for ax, (title, get) in zip(axes, panels, strict=True):
+        for k, name in enumerate(names):
+            vals = [get(r['methods'][name]) for r in rows]
+            ax.bar(x + (k - 1) * w, vals, w, label=name)
+        ax.set_ylabel(title)
+        ax.grid(True, axis='y', alpha=0.3)
+    axes[1].set_yscale('log')
+    axes[2].axhline(100.0, color='k', lw=0.8, ls='--')
+    axes[0].legend(ncol=3, fontsize=8)
+    axes[-1].set_xticks(x, labels, rotation=30, ha='right', fontsize=8)
+    axes[0].set_title('odometry: the live node (recorded pace) vs KISS-ICP and GenZ-ICP',
+                      fontsize=10)  # fmt: skip
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('--data', type=Path, default=None, help='root of the real data '
+                        '(default ../shared/data)')  # fmt: skip
+    parser.add_argument('--cases', default=DEFAULT_CASES, help='dataset@every[+yaw], ...')
+    parser.add_argument('--out', type=Path, default=Path('odometry_benchmark'))
+    parser.add_argument('--param', action='append', default=[], metavar='SECTION.FIELD:=VALUE',
+                        help='node parameter (repeatable)')  # fmt: skip
+    parser.add_argument('--no-progress', action='store_true')
+
+
+def run(args: argparse.Namespace) -> int:
+    root = args.data or Path(__file__).resolve().parents[3] / 'shared' / 'data'
+    rows = []
+    for case in parse_cases(args.cases):
+        print(f'benchmark-odometry: {case.name}', flush=True)
+        rows.append(run_case(case, Path(root), args.out, args.param, not args.no_progress))
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / 'odometry.json').write_text(json.dumps(rows, indent=1, default=float))
+    table = format_markdown(rows)
+    (args.out / 'odometry.md').write_text(table + '\n')
+    plot(rows, args.out / 'odometry.png')
+    print(table)
+    return 0
