@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import collections
 import enum
+import os
 import threading
 from dataclasses import dataclass, field
 from typing import Any
@@ -144,10 +145,14 @@ class CrossChecker:
         registrar: its own registrar (pipelines cache clouds; the network may be shared).
         rotation_deg: disagreement threshold (deg).
         translation: disagreement threshold (m).
+        nice: niceness of the worker thread (Linux; 0 leaves it).
     """
 
-    def __init__(self, registrar: RegistrarLike, rotation_deg: float, translation: float):
+    def __init__(
+        self, registrar: RegistrarLike, rotation_deg: float, translation: float, nice: int = 10
+    ) -> None:
         self.registrar = registrar
+        self.nice = nice
         self.rotation_deg, self.translation = rotation_deg, translation
         self._cond = threading.Condition()
         self._job: _Job | None = None
@@ -187,6 +192,11 @@ class CrossChecker:
             self._thread.join(timeout=10.0)
 
     def _work(self) -> None:
+        if self.nice > 0:
+            try:  # Linux: a thread is a task; the publication path keeps the CPU first
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
+            except (AttributeError, OSError):
+                pass
         while True:
             with self._cond:
                 self._cond.wait_for(lambda: self._stop or self._job is not None)
