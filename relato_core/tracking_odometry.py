@@ -238,6 +238,13 @@ class _Trusted:
     covariance: np.ndarray = field(default_factory=lambda: np.diag(_FALLBACK_VARIANCE))
 
 
+def _orthonormal(T: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = T.copy()
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return out
+
+
 class TrackingOdometry:
     """Tracking-first odometry over a local map, with a global registrar and a cross-check.
 
@@ -484,7 +491,10 @@ class TrackingOdometry:
         ref = self._reference
         assert ref is not None
         dt = (stamp_ns - ref.stamp_ns) * _NS
-        pose = ref.pose @ increment
+        # projected back onto SE(3): the increment is taken with a rigid inverse, and rounding
+        # in a non-orthonormal pose would compound through it (x3 per scan, measured)
+        pose = _orthonormal(ref.pose @ increment)
+        increment = _rigid_inverse(ref.pose) @ pose
         covariance = _clean_covariance(covariance)
         self._twist = se3_log(increment) / dt
         self._has_motion = True
@@ -545,7 +555,7 @@ class TrackingOdometry:
             prev, checked = history[idx - 1], history[idx]
             correction = (prev.pose @ check.answer) @ _rigid_inverse(checked.pose)
             for t in history[idx:]:
-                t.pose = correction @ t.pose
+                t.pose = _orthonormal(correction @ t.pose)
         self._relocalise = f'cross-check disagreed ({check.message})'
         ref = self._reference
         if ref is not None and ref.scan is not None:

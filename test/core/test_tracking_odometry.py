@@ -141,3 +141,22 @@ def test_bad_input_and_reset(seq, registrars) -> None:
         assert odo.tracker.insertions == 1
     finally:
         odo.close()
+
+
+def test_simulated_drive_every_scan_gets_odometry(registrars) -> None:
+    """A simulated 10 Hz drive with turns: every scan is posed, by tracking after the start."""
+    from relato_core.data.synth import SceneSimulator
+
+    sim = SceneSimulator(seed=4, trajectory='drive', frames=30, hz=10.0, speed=10.0)
+    odo = _odometry(registrars)
+    try:
+        updates = [odo.process(sim.scan(k), _stamp(k), 'velodyne') for k in range(len(sim))]
+        assert all(u.status in (Status.FIRST, Status.OK) for u in updates)
+        paths = [u.path for u in updates]
+        assert paths[0] is Path.FIRST and paths.count(Path.TRACKING) >= len(sim) - 3
+        assert sum(odo.counts[k] for k in ('tracking', 'global', 'fallback')) == len(sim) - 1
+        errors = [transform_errors(u.increment, sim.relative(k - 1, k))
+                  for k, u in enumerate(updates) if k]  # fmt: skip
+        assert max(e[0] for e in errors) < 0.5 and max(e[1] for e in errors) < 0.1
+    finally:
+        odo.close()
