@@ -1,4 +1,4 @@
-"""ament_python package `relato_ros`: installs both relato_core and relato_ros."""
+"""ament_python package `relato_ros`: installs relato_core (runtime), relato_ros and relato_lab."""
 
 from glob import glob
 
@@ -9,7 +9,9 @@ PACKAGE = 'relato_ros'
 setup(
     name=PACKAGE,
     version='0.1.0',
-    packages=find_packages(include=['relato_core', 'relato_core.*', 'relato_ros', 'relato_ros.*']),
+    packages=find_packages(
+        include=['relato_core', 'relato_core.*', 'relato_ros', 'relato_ros.*', 'relato_lab', 'relato_lab.*']
+    ),
     package_data={'relato_core': ['weights/*.pt', 'weights/*.yaml']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
@@ -26,7 +28,7 @@ setup(
     entry_points={
         'console_scripts': [
             'registration_node = relato_ros.node:main',
-            'relato = relato_core.cli:main',
+            'relato = relato_lab.cli:main',
         ],
     },
 )

@@ -22,6 +22,7 @@ import yaml
 from relato_core.errors import ConfigError
 
 __all__ = [
+    'PRESETS',
     'PreprocessConfig',
     'ModelConfig',
     'PipelineConfig',
@@ -30,6 +31,23 @@ __all__ = [
     'flatten',
     'load_config',
 ]
+
+
+# Named presets: config overlays by section (data, applied with RelatoConfig.from_dict).
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    # the paper as written (training included)
+    'paper': {
+        'model': {
+            'variant': 'paper',
+            'similarity': 'dot',
+            'temperature': 1.0,
+            'corr_loss': False,
+            'train_yaw_range': 45.0,
+            'consistency_sigma': 0.0,
+            'robust_iterations': 0,
+        }
+    },
+}
 
 
 @dataclass
@@ -98,15 +116,7 @@ class ModelConfig:
     @staticmethod
     def paper_overrides() -> dict[str, Any]:
         """The values that make ``variant='paper'`` the paper as written (training included)."""
-        return {
-            'variant': 'paper',
-            'similarity': 'dot',
-            'temperature': 1.0,
-            'corr_loss': False,
-            'train_yaw_range': 45.0,
-            'consistency_sigma': 0.0,
-            'robust_iterations': 0,
-        }
+        return dict(PRESETS['paper']['model'])
 
     def validate(self) -> None:
         _check(self.variant in ('paper', 'yaw'), "model.variant must be 'paper' or 'yaw'")
@@ -174,10 +184,12 @@ class PipelineConfig:
     max_correction_deg: float = 10.0  # ...or turned by more than this
 
     def validate(self) -> None:
-        _check(self.coarse in ('network', 'fpfh', 'none'), 'pipeline.coarse: network|fpfh|none')
+        from relato_core.stages import COARSE, FALLBACKS, REFINERS  # the registries name them
+
+        _check(self.coarse in COARSE, f'pipeline.coarse: {"|".join(COARSE)}')
         _check(
-            self.refine in ('gicp', 'point_to_plane', 'none'),
-            "pipeline.refine: 'gicp', 'point_to_plane' or 'none'",
+            self.refine in REFINERS,
+            'pipeline.refine: ' + ', '.join(repr(n) for n in REFINERS),
         )
         _check(self.max_hypotheses >= 1, 'pipeline.max_hypotheses must be >= 1')
         _check(self.refine_max_correspondence > 0, 'pipeline.refine_max_correspondence > 0')
@@ -196,7 +208,10 @@ class PipelineConfig:
         _check(self.distinct_translation > 0.0, 'pipeline.distinct_translation must be > 0')
         _check(self.max_degeneracy >= 0.0, 'pipeline.max_degeneracy must be >= 0')
         _check(self.ransac_max_iterations >= 1, 'pipeline.ransac_max_iterations must be >= 1')
-        _check(self.fallback in ('fpfh', 'none'), "pipeline.fallback: 'fpfh' or 'none'")
+        _check(
+            self.fallback in FALLBACKS,
+            'pipeline.fallback: ' + ', '.join(repr(n) for n in FALLBACKS),
+        )
         _check(self.fpfh_voxel > 0.0, 'pipeline.fpfh_voxel must be > 0')
         _check(0.0 <= self.confident_fitness <= 1.0, 'pipeline.confident_fitness in [0, 1]')
         _check(self.max_correction > 0.0, 'pipeline.max_correction must be > 0')

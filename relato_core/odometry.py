@@ -313,7 +313,7 @@ class LidarOdometry:
             (``relato_core.registrar.Registrar``).
         node_cfg: ``on_failure``, ``failure_covariance_scale``, ``max_consecutive_failures``.
         min_points: scans with fewer finite points are skipped without registration (default:
-            the registrar's ``config.pipeline.min_points`` when it has one, else 3).
+            the registrar's ``min_points`` when it has one, else 3).
     """
 
     def __init__(
@@ -328,8 +328,7 @@ class LidarOdometry:
     def _resolve_min_points(registrar: Any, min_points: int | None) -> int:
         if min_points is not None:
             return max(int(min_points), 3)
-        pipeline = getattr(getattr(registrar, 'config', None), 'pipeline', None)
-        return max(int(getattr(pipeline, 'min_points', 3)), 3)
+        return max(int(getattr(registrar, 'min_points', 3)), 3)
 
     # -- state ------------------------------------------------------------------------------
 

@@ -1,5 +1,8 @@
 """The inference facade: ``Registrar().register(source, target)`` -> a transform you can trust.
 
+It composes the stages of :mod:`relato_core.stages`, each built by its factory from the config,
+and owns the network (loaded on first use, shareable with another registrar).
+
 Example:
     >>> from relato_core.registrar import Registrar
     >>> res = Registrar().register(source, target)  # doctest: +SKIP
@@ -8,63 +11,78 @@ Example:
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from relato_core.config import RelatoConfig
-from relato_core.covariance import UNKNOWN_COVARIANCE
-from relato_core.pipeline import Pipeline, ensure_points
+from relato_core.protocol import RegistrationResult, failure
+from relato_core.stages import (
+    get_coarse,
+    get_covariance,
+    get_fallback,
+    get_hypotheses,
+    get_preparer,
+    get_refine,
+    get_verify,
+)
 
-__all__ = ['Registrar', 'RegistrationResult']
+__all__ = ['Network', 'Registrar', 'RegistrationResult']
 
 
-@dataclass
-class RegistrationResult:
-    """The answer for one pair (transforms are ``(4, 4)`` float64 ``T_target_source``).
+class Network:
+    """The network estimator of one config, built once on first use (thread-safe).
 
-    Attributes:
-        transform: the pipeline's answer.
-        network_transform: the network's refined estimate before classical refinement
-            (``None`` unless ``pipeline.coarse == 'network'``).
-        coarse_transform: the global stage's coarse estimate (``None`` when there is none).
-        fitness: share of source points within ``pipeline.inlier_distance`` of the target.
-        inlier_rmse: RMSE (m) of those inliers.
-        covariance: ``(6, 6)`` in ``x, y, z, roll, pitch, yaw`` (source frame, m and rad).
-        success: whether the answer can be trusted.
-        message: ``'ok'``, or why not.
-        timings: milliseconds: ``preprocess, network, refine, verify, total`` (and
-            ``fallback`` when the classical global stage had to step in).
-        hypotheses: ``(T, fitness, rmse)`` of every refined hypothesis, best first.
+    Args:
+        config: the ``model`` and ``preprocess`` sections are used.
+        estimator: an already built estimator (tests, or one loaded elsewhere).
     """
 
-    transform: np.ndarray
-    network_transform: np.ndarray | None
-    coarse_transform: np.ndarray | None
-    fitness: float
-    inlier_rmse: float
-    covariance: np.ndarray
-    success: bool
-    message: str
-    timings: dict[str, float] = field(default_factory=dict)
-    hypotheses: list[tuple[np.ndarray, float, float]] = field(default_factory=list)
+    def __init__(self, config: RelatoConfig, estimator: Any = None) -> None:
+        self.config = config
+        self._estimator = estimator
+        self._lock = threading.Lock()
+
+    def __call__(self) -> Any:
+        """The loaded :class:`~relato_core.model.inference.NetworkEstimator`.
+
+        Raises:
+            WeightsError: the weights cannot be loaded.
+        """
+        with self._lock:
+            if self._estimator is None:
+                from relato_core.model.inference import NetworkEstimator
+
+                self._estimator = NetworkEstimator(self.config)
+            return self._estimator
 
 
 class Registrar:
-    """Registers pairs of LiDAR scans with the configured pipeline.
+    """Registers pairs of LiDAR scans with the configured stages.
 
     Args:
         config: the configuration (default: the shipped defaults).
-        estimator: an already built network estimator to share (optional).
+        network: a :class:`Network` to share (or a ready estimator); default: its own.
     """
 
-    def __init__(self, config: RelatoConfig | None = None, estimator: Any = None) -> None:
+    def __init__(self, config: RelatoConfig | None = None, network: Any = None) -> None:
         self.config = (config or RelatoConfig()).validate()
-        self.pipeline = Pipeline(self.config, estimator)
+        self.network = network if isinstance(network, Network) else Network(self.config, network)
+        self.prepare = get_preparer(self.config)
+        self.coarse = get_coarse(self.config, self.network)
+        self.hypotheses = get_hypotheses(self.config)
+        self.refine = get_refine(self.config)
+        self.verify = get_verify(self.config, get_covariance(self.config))
+        self.fallback = get_fallback(self.config)
+
+    @property
+    def min_points(self) -> int:
+        """Scans with fewer valid points are not registered."""
+        return self.config.pipeline.min_points
 
     def register(
         self, source: np.ndarray, target: np.ndarray, initial_guess: np.ndarray | None = None
@@ -86,29 +104,29 @@ class Registrar:
         ms: dict[str, float] = {}
         start = time.perf_counter()
         with _timed(ms, 'preprocess'):
-            src = self.pipeline.prepare(ensure_points(source))
-            tgt = self.pipeline.prepare(ensure_points(target))
-        reason = self.pipeline.too_few(src, tgt)
+            src, tgt = self.prepare(source), self.prepare(target)
+        reason = self.verify.too_few(src, tgt)
         if reason is not None:
             guess = np.eye(4) if initial_guess is None else np.asarray(initial_guess, float)
-            return _failure(guess, reason, ms, start)
+            for key in ('network', 'refine', 'verify'):
+                ms.setdefault(key, 0.0)
+            ms['total'] = (time.perf_counter() - start) * 1e3
+            return failure(guess, reason, ms)
         with _timed(ms, 'network'):
-            coarse = self.pipeline.coarse(src, tgt)
+            coarse = self.coarse(src, tgt)
         with _timed(ms, 'refine'):
-            hyps = self.pipeline.hypotheses(coarse, initial_guess)
-            refined = self.pipeline.refine(hyps, src, tgt)
+            refined = self.refine(self.hypotheses(coarse, initial_guess), src, tgt)
         with _timed(ms, 'verify'):
-            verdict = self.pipeline.verify(refined, src, tgt)
-        if self.pipeline.wants_fallback(verdict):
+            verdict = self.verify(refined, src, tgt)
+        if self.fallback is not None and self.fallback.wanted(verdict):
             with _timed(ms, 'fallback'):
-                refined += self.pipeline.refine(self.pipeline.fallback(src, tgt), src, tgt)
-                verdict = self.pipeline.verify(refined, src, tgt)
+                refined += self.refine(self.fallback(src, tgt), src, tgt)
+                verdict = self.verify(refined, src, tgt)
         ms['total'] = (time.perf_counter() - start) * 1e3
         ranked = sorted(refined, key=lambda h: (-h.fitness, h.rmse))
-        network = coarse.refined if self.config.pipeline.coarse == 'network' else None
         return RegistrationResult(
             transform=verdict.best.transform.copy(),
-            network_transform=network,
+            network_transform=coarse.refined if self.config.pipeline.coarse == 'network' else None,
             coarse_transform=coarse.coarse,
             fitness=verdict.best.fitness,
             inlier_rmse=verdict.best.rmse,
@@ -119,6 +137,10 @@ class Registrar:
             hypotheses=[(h.transform.copy(), h.fitness, h.rmse) for h in ranked],
         )
 
+    def clear_cache(self) -> None:
+        """Forgets the prepared clouds (cold timings)."""
+        self.prepare.clear()
+
 
 @contextmanager
 def _timed(ms: dict[str, float], key: str) -> Iterator[None]:
@@ -127,22 +149,3 @@ def _timed(ms: dict[str, float], key: str) -> Iterator[None]:
         yield
     finally:
         ms[key] = (time.perf_counter() - t0) * 1e3
-
-
-def _failure(
-    transform: np.ndarray, reason: str, ms: dict[str, float], start: float
-) -> RegistrationResult:
-    for key in ('network', 'refine', 'verify'):
-        ms.setdefault(key, 0.0)
-    ms['total'] = (time.perf_counter() - start) * 1e3
-    return RegistrationResult(
-        transform=transform.reshape(4, 4).copy(),
-        network_transform=None,
-        coarse_transform=None,
-        fitness=0.0,
-        inlier_rmse=float('inf'),
-        covariance=np.eye(6) * UNKNOWN_COVARIANCE,
-        success=False,
-        message=reason,
-        timings=ms,
-    )

@@ -1,5 +1,5 @@
 import sys
 
-from relato_core.cli import main
+from relato_lab.cli import main
 
 sys.exit(main())

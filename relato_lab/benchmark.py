@@ -12,7 +12,7 @@ included; also the process CPU time, which a loaded host does not inflate) and p
 (the rise of the process's resident set during the call, sampled by psutil every 2 ms;
 ``ru_maxrss`` only grows, so it is reported once per run).
 
-Methods: ``relato`` (the pipeline), the peers of :mod:`relato_core.baselines`, and the
+Methods: ``relato`` (the pipeline), the peers of :mod:`relato_lab.peers`, and the
 ablations (``--ablations``): ``relato_k32/k64/k256`` (model.top_k), ``relato_paper``
 (model.variant='paper'), ``relato_norefine`` (pipeline.refine='none'). Each relato run also
 yields ``<name>:network`` (the network's refined estimate, before classical refinement) and
@@ -45,11 +45,12 @@ from typing import Any
 
 import numpy as np
 
-from relato_core.config import RelatoConfig, load_config
-from relato_core.data.kitti import KittiSequence
-from relato_core.engine.scoring import RE_THRESHOLD_DEG, TE_THRESHOLD_M
+from relato_core.config import PRESETS, RelatoConfig, load_config
 from relato_core.errors import ConfigError, DataError, RelatoError
 from relato_core.geometry import rot_z, transform_errors
+from relato_lab.data.kitti import KittiSequence
+from relato_lab.methods import PEERS
+from relato_lab.scoring import RE_THRESHOLD_DEG, TE_THRESHOLD_M
 
 __all__ = [
     'LEVELS',
@@ -65,12 +66,8 @@ __all__ = [
     'write_outputs',
 ]
 
-ROOT = Path(__file__).resolve().parents[2]
-SHARED = ROOT.parent / 'shared' / 'data'
-DEFAULT_DATA = [SHARED / 'kitti_odometry_00', SHARED / 'kitti_raw_drive_22frames']
 LEVELS = [-180, -135, -90, -45, 0, 45, 90, 135, 180]
 STEPS = [1, 5, 10]
-PEERS = ['icp', 'gicp', 'fpfh_ransac', 'fgr', 'kiss_icp']
 ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     'relato_k32': {'model': {'top_k': 32}},
     'relato_k64': {'model': {'top_k': 64}},
@@ -100,8 +97,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--data',
         nargs='+',
-        default=[str(p) for p in DEFAULT_DATA],
-        help='KITTI-format sequence folders or roots (default: the real ones in ../shared/data)',
+        default=[],
+        help='KITTI-format sequence folders or roots (e.g. ../shared/data/kitti_odometry_00 '
+        '../shared/data/kitti_raw_drive_22frames); required unless --synth',
     )
     parser.add_argument(
         '--synth', type=int, default=0, help='also simulate a sequence of this many scans'
@@ -216,46 +214,40 @@ STAGES = ('preprocess', 'network', 'refine', 'verify', 'fallback')
 def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Runner]:
     """Method name -> ``f(source, target) -> ({name[:network|:coarse]: T}, info)``.
 
-    ``info``: ``trusted`` (the method's own success flag) and, for relato, ``ms_<stage>``.
+    Every method is built from :data:`~relato_lab.methods.METHODS` (an ablation is ``relato``
+    with its config overlay) and called the same way. ``info``: ``trusted`` (the method's own
+    success flag) and, for relato, ``message`` and ``ms_<stage>``.
     """
-    from relato_core.baselines import BASELINES, make_baseline
-    from relato_core.registrar import Registrar
+    from relato_lab.methods import METHODS, make_method
 
     runners: dict[str, Runner] = {}
     for name in methods:
-        if name in BASELINES:
-            peer = make_baseline(name, inlier_distance=base.pipeline.inlier_distance)
-
-            def peer_run(s: np.ndarray, t: np.ndarray, p: Any = peer, n: str = name) -> Outputs:
-                res = p.register(s, t)
-                return {n: res.transform}, {'trusted': res.success}
-
-            runners[name] = peer_run
-        elif name == 'relato' or name in ABLATIONS:
-            data = base.to_dict()
-            for section, values in ABLATIONS.get(name, {}).items():
-                data[section].update(values)
-            if name == 'relato_paper':
-                data['model'].update(RelatoConfig().model.paper_overrides())
-            reg = Registrar(RelatoConfig.from_dict(data))
-
-            def relato(s: np.ndarray, t: np.ndarray, r: Registrar = reg, n: str = name) -> Outputs:
-                if not warm:
-                    r.pipeline.clear_cache()  # cold: both scans prepared inside the call
-                res = r.register(s, t)
-                out = {n: res.transform}
-                if r.config.pipeline.coarse == 'network':
-                    out[f'{n}:network'] = res.network_transform
-                    out[f'{n}:coarse'] = res.coarse_transform
-                info = {'trusted': res.success, 'message': res.message}
-                info.update({f'ms_{k}': res.timings.get(k, 0.0) for k in STAGES})
-                return out, info
-
-            runners[name] = relato
-        else:
+        if name not in METHODS and name not in ABLATIONS:
             raise ConfigError(
-                f'unknown method {name!r}; choose from relato, {PEERS}, {list(ABLATIONS)}'
+                f'unknown method {name!r}; choose from {list(METHODS)}, {list(ABLATIONS)}'
             )
+        data = base.to_dict()
+        for section, values in ABLATIONS.get(name, {}).items():
+            data[section].update(values)
+        if name == 'relato_paper':
+            data['model'].update(PRESETS['paper']['model'])
+        if not warm:  # cold: both scans prepared inside the call
+            data['pipeline']['cache_clouds'] = False
+        method = make_method('relato' if name in ABLATIONS else name, RelatoConfig.from_dict(data))
+
+        def run(s: np.ndarray, t: np.ndarray, m: Any = method, n: str = name) -> Outputs:
+            res = m.register(s, t)
+            out = {n: res.transform}
+            if res.network_transform is not None:
+                out[f'{n}:network'] = res.network_transform
+                out[f'{n}:coarse'] = res.coarse_transform
+            info: dict[str, Any] = {'trusted': res.success}
+            if 'preprocess' in res.timings:  # the staged pipeline
+                info['message'] = res.message
+                info.update({f'ms_{k}': res.timings.get(k, 0.0) for k in STAGES})
+            return out, info
+
+        runners[name] = run
     return runners
 
 
@@ -450,8 +442,13 @@ def run(args: argparse.Namespace) -> int:
         levels = [float(v) for v in args.levels.split(',') if v]
         steps = [int(s) for s in args.steps.split(',') if s]
         data = [Path(p) for p in args.data]
+        if not data and not args.synth:
+            raise DataError('no data: give --data FOLDER [FOLDER ...] (KITTI-format) or --synth N')
+        for path in data:
+            if not path.exists():
+                raise DataError(f'--data {path}: no such folder')
         if args.synth:
-            from relato_core.data.synth import simulate_sequence
+            from relato_lab.data.synth import simulate_sequence
 
             synth_root = args.out / 'synth'
             if not (synth_root / 'sequences' / '00' / 'poses.txt').is_file():

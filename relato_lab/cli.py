@@ -15,14 +15,14 @@ __all__ = ['COMMANDS', 'main']
 
 # command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    'synth': ('relato_core.data.synth_cli', 'simulate a KITTI-format HDL-64E sequence'),
-    'train': ('relato_core.engine.train', 'train the ReLaTo network'),
-    'evaluate': ('relato_core.engine.evaluate', 'network-only RE/TE per rotation level'),
-    'register': ('relato_core.register_cli', 'register two clouds (.bin .pcd .ply .npy)'),
-    'benchmark': ('relato_core.engine.benchmark', 'relato against peers, per rotation level'),
-    'kitti2bag': ('relato_core.data.kitti2bag', 'convert a KITTI sequence to a ROS 2 bag'),
+    'synth': ('relato_lab.data.synth_cli', 'simulate a KITTI-format HDL-64E sequence'),
+    'train': ('relato_lab.train', 'train the ReLaTo network'),
+    'evaluate': ('relato_lab.evaluate', 'network-only RE/TE per rotation level'),
+    'register': ('relato_lab.register_cli', 'register two clouds (.bin .pcd .ply .npy)'),
+    'benchmark': ('relato_lab.benchmark', 'relato against peers, per rotation level'),
+    'kitti2bag': ('relato_lab.data.kitti2bag', 'convert a KITTI sequence to a ROS 2 bag'),
     'replay': ('relato_ros.replay', 'replay a bag through the live node and score it'),
-    'score': ('relato_core.engine.scoring', 'score an output bag against ground truth'),
+    'score': ('relato_lab.scoring', 'score an output bag against ground truth'),
 }
 
 

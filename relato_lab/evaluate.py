@@ -21,15 +21,13 @@ import numpy as np
 import torch
 
 from relato_core.config import RelatoConfig
-from relato_core.data.kitti import KittiSequence
 from relato_core.errors import RelatoError
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.model.inference import NetworkEstimator
+from relato_lab.data.kitti import KittiSequence
 
 __all__ = ['LEVELS', 'configure', 'run', 'evaluate', 'summarise', 'format_table']
 
-ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_DATA = ROOT.parent / 'shared' / 'data' / 'kitti_odometry_00'
 LEVELS = [-180, -135, -90, -45, 0, 45, 90, 135, 180]
 
 
@@ -37,8 +35,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``relato evaluate`` arguments."""
     parser.add_argument(
         '--data',
-        default=str(DEFAULT_DATA),
-        help='KITTI odometry root (or a sequence folder) with reference pairs',
+        required=True,
+        help='KITTI odometry root (or a sequence folder) with reference pairs, '
+        'e.g. ../shared/data/kitti_odometry_00',
     )
     parser.add_argument('--sequence', default='00')
     parser.add_argument('--variant', choices=('yaw', 'paper'), default='yaw')

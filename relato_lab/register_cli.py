@@ -19,24 +19,22 @@ from typing import Any
 import numpy as np
 
 from relato_core.config import load_config
-from relato_core.data.kitti import load_cloud
 from relato_core.errors import RelatoError
 from relato_core.geometry import rot_z
+from relato_core.stages.coarse import COARSE
+from relato_lab.data.kitti import load_cloud
+from relato_lab.methods import METHODS, make_method
 
 __all__ = ['configure', 'run', 'register_pair', 'write_png', 'METHODS']
-
-METHODS = ('relato', 'icp', 'gicp', 'fpfh_ransac', 'fgr', 'kiss_icp')
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the command's arguments."""
     parser.add_argument('source', type=Path, help='source cloud (.bin .pcd .ply .npy)')
     parser.add_argument('target', type=Path, help='target cloud (.bin .pcd .ply .npy)')
-    parser.add_argument('--method', choices=METHODS, default='relato', help='default: relato')
+    parser.add_argument('--method', choices=list(METHODS), default='relato', help='default relato')
     parser.add_argument('--config', type=Path, help='YAML config (sections as config.py)')
-    parser.add_argument(
-        '--coarse', choices=('network', 'fpfh', 'none'), help='override pipeline.coarse'
-    )
+    parser.add_argument('--coarse', choices=list(COARSE), help='override pipeline.coarse')
     parser.add_argument('--yaw', type=float, default=0.0, help='rotate the source first (deg)')
     parser.add_argument('--json', action='store_true', help='print one JSON object')
     parser.add_argument('--png', type=Path, help='write a before/after top view here')
@@ -45,7 +43,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def register_pair(
     source: np.ndarray, target: np.ndarray, method: str, config: Any
 ) -> dict[str, Any]:
-    """Runs one method on one pair.
+    """Runs one method of :data:`~relato_lab.methods.METHODS` on one pair.
 
     Args:
         source: ``(N, 3+)`` cloud (m).
@@ -54,38 +52,22 @@ def register_pair(
         config: the :class:`~relato_core.config.RelatoConfig`.
 
     Returns:
-        A JSON-able dict: ``method, transform (4x4 list), fitness, inlier_rmse, success,
-        message, timings`` (ms) and, for relato, ``network_transform`` and ``covariance``.
+        A JSON-able dict: ``method, transform (4x4 list), network_transform, fitness,
+        inlier_rmse, success, message, covariance, timings`` (ms).
     """
-    if method == 'relato':
-        from relato_core.registrar import Registrar
-
-        res = Registrar(config).register(source, target)
-        return {
-            'method': method,
-            'transform': res.transform.tolist(),
-            'network_transform': None
-            if res.network_transform is None
-            else res.network_transform.tolist(),
-            'fitness': res.fitness,
-            'inlier_rmse': res.inlier_rmse,
-            'success': res.success,
-            'message': res.message,
-            'covariance': res.covariance.tolist(),
-            'timings': res.timings,
-        }
-    from relato_core.baselines import make_baseline
-
-    peer = make_baseline(method, inlier_distance=config.pipeline.inlier_distance)
-    out = peer.register(source, target)
+    res = make_method(method, config).register(source, target)
     return {
         'method': method,
-        'transform': out.transform.tolist(),
-        'fitness': out.fitness,
-        'inlier_rmse': out.inlier_rmse,
-        'success': out.success,
-        'message': 'ok' if out.success else 'low fitness, high RMSE or not converged',
-        'timings': {'total': out.time_ms},
+        'transform': res.transform.tolist(),
+        'network_transform': None
+        if res.network_transform is None
+        else res.network_transform.tolist(),
+        'fitness': res.fitness,
+        'inlier_rmse': res.inlier_rmse,
+        'success': res.success,
+        'message': res.message,
+        'covariance': res.covariance.tolist(),
+        'timings': res.timings,
     }
 
 

@@ -9,7 +9,7 @@ runs on held-out simulated pairs. A run folder gets ``config.yaml`` (resolved), 
 
 Example:
     relato train --data ../shared/data/kitti_raw_drive_22frames synth:600 --minutes 60 \\
-        --threads 1 --out runs/yaw
+        --trajectories ../shared/data/kitti_odometry_00/poses --threads 1 --out runs/yaw
 """
 
 from __future__ import annotations
@@ -28,18 +28,16 @@ import torch
 import yaml
 
 from relato_core.config import ModelConfig, PreprocessConfig, RelatoConfig, load_config
-from relato_core.data.pairs import PairCache, build_cache, sample_batch
-from relato_core.engine.checkpoints import load_checkpoint, save_checkpoint
-from relato_core.errors import ConfigError, RelatoError
+from relato_core.errors import ConfigError, DataError, RelatoError
 from relato_core.geometry import transform_errors
-from relato_core.model.losses import total_loss
 from relato_core.model.network import ReLaTo, Structure
 from relato_core.model.serialization import configs_of
+from relato_lab.checkpoints import load_checkpoint, save_checkpoint
+from relato_lab.data.pairs import PairCache, build_cache, sample_batch
+from relato_lab.losses import total_loss
 
 __all__ = ['configure', 'run', 'resolve_model_config', 'validate', 'Trainer']
 
-ROOT = Path(__file__).resolve().parents[2]
-POSE_FILES = ROOT.parent / 'shared' / 'data' / 'kitti_odometry_00' / 'poses'
 LOG_FIELDS = [
     'iter',
     'minutes',
@@ -67,6 +65,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         nargs='+',
         required=True,
         help='sequence folders, synth:N and/or .npz pair caches',
+    )
+    parser.add_argument(
+        '--trajectories',
+        type=Path,
+        help='folder of KITTI poses files the simulated drives follow (synth:N), e.g. '
+        '../shared/data/kitti_odometry_00/poses (00.txt is skipped: the evaluation sequence)',
     )
     parser.add_argument(
         '--val-data',
@@ -243,7 +247,10 @@ class Trainer:
     def _cache(self, specs: list[str], steps: list[int], path: str | None, seed: int) -> PairCache:
         if path and Path(path).is_file():
             return PairCache.load(path)
-        poses = sorted(POSE_FILES.glob('*.txt'))
+        folder = getattr(self.args, 'trajectories', None)
+        if folder is not None and not Path(folder).is_dir():
+            raise DataError(f'--trajectories {folder}: no such folder')
+        poses = sorted(Path(folder).glob('*.txt')) if folder is not None else []
         poses = [p for p in poses if p.stem != '00']  # 00 is the evaluation sequence
         cache = build_cache(
             specs,

@@ -198,12 +198,10 @@ def build_registrars(cfg: RelatoConfig) -> tuple[Registrar, Registrar]:
     Raises:
         WeightsError: ``pipeline.coarse == 'network'`` and the weights cannot be loaded.
     """
-    estimator = None
+    odometry = Registrar(cfg)
     if cfg.pipeline.coarse == 'network':
-        from relato_core.model.inference import NetworkEstimator
-
-        estimator = NetworkEstimator(cfg)
-    return Registrar(cfg, estimator), Registrar(cfg, estimator)
+        odometry.network()  # load now: a bad checkpoint fails the parameter change, not a scan
+    return odometry, Registrar(cfg, network=odometry.network)
 
 
 class RegistrationNode(Node):

@@ -21,7 +21,7 @@ What it does, in order:
    into ``OUT/bag`` (rosbags, sqlite3), with copies of the input's ``/ground_truth`` and
    ``/tf_static`` and, with ``--compare-kiss``, KISS-ICP's odometry on ``/kiss_icp/odom``,
    so that ``relato score OUT/bag`` re-scores it alone.
-5. Scores (``relato_core.engine.scoring``): prints a table, writes ``OUT/score.json`` and the
+5. Scores (``relato_lab.scoring``): prints a table, writes ``OUT/score.json`` and the
    top view ``OUT/trajectory.png``.
 
 The latency reported is publish -> odometry arrival in this process (DDS transport of the
@@ -146,7 +146,7 @@ def _read_scans(bag: Path, topic: str | None) -> tuple[str, list[tuple[int, byte
     """(topic, [(header stamp ns, serialized PointCloud2)]) of the bag's cloud topic."""
     from rosbags.rosbag2 import Reader
 
-    from relato_core.data.kitti2bag import typestore
+    from relato_lab.data.kitti2bag import typestore
 
     store = typestore()
     try:
@@ -260,7 +260,7 @@ class _Recorder:
 
 def _bag_mount(bag: Path) -> list[float] | None:
     """The ``base_link -> velodyne`` mount a kitti2bag bag declares, when not the identity."""
-    from relato_core.data.kitti2bag import read_summary
+    from relato_lab.data.kitti2bag import read_summary
 
     try:
         summary = read_summary(bag)
@@ -345,7 +345,7 @@ def replay(
     from rosbags.rosbag2 import Writer
     from tqdm import tqdm
 
-    from relato_core.data.kitti2bag import typestore
+    from relato_lab.data.kitti2bag import typestore
 
     if rate not in ('fast', 'recorded'):
         raise ReplayError(f"--rate must be 'fast' or 'recorded', got {rate!r}")
@@ -493,8 +493,8 @@ def _write_recorded(writer: Any, store: Any, recorded: list[tuple[str, int, byte
 
 
 def _write_replay_metadata(writer: Any, result: ReplayResult, bag: Path) -> None:
-    from relato_core.data.kitti2bag import read_summary
-    from relato_core.engine.scoring import REPLAY_METADATA_KEY
+    from relato_lab.data.kitti2bag import read_summary
+    from relato_lab.scoring import REPLAY_METADATA_KEY
 
     info: dict[str, Any] = {'relato': {**result.summary(), 'latencies_ms': result.latencies_ms}}
     try:
@@ -527,8 +527,8 @@ def run_kiss_icp(bag: str | Path, writer_bag: Path | None = None) -> tuple[Any, 
     from kiss_icp.kiss_icp import KissICP
     from rosbags.rosbag2 import Reader
 
-    from relato_core.data.kitti2bag import typestore
-    from relato_core.engine.scoring import Trajectory
+    from relato_lab.data.kitti2bag import typestore
+    from relato_lab.scoring import Trajectory
     from relato_ros.pointcloud import cloud_to_numpy
 
     config = KISSConfig()
@@ -556,8 +556,8 @@ def _append_kiss(out_bag: Path, traj: Any, times_ms: list[float]) -> None:
     """Rewrites ``out_bag`` with ``/kiss_icp/odom`` added (rosbags writers cannot append)."""
     from rosbags.rosbag2 import Reader, Writer
 
-    from relato_core.data.kitti2bag import _odometry_msg, typestore
-    from relato_core.engine.scoring import REPLAY_METADATA_KEY, read_custom_data
+    from relato_lab.data.kitti2bag import _odometry_msg, typestore
+    from relato_lab.scoring import REPLAY_METADATA_KEY, read_custom_data
 
     store = typestore()
     tmp = out_bag.with_name(out_bag.name + '.tmp')
@@ -616,7 +616,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Replays, scores, prints the table and where the files are."""
-    from relato_core.engine.scoring import format_table, read_odometry, score_bags, write_report
+    from relato_lab.scoring import format_table, read_odometry, score_bags, write_report
 
     out = args.out or args.bag.with_name(args.bag.name + '_replay')
     if args.overwrite:

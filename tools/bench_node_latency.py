@@ -74,8 +74,8 @@ def main() -> int:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
 
-    from relato_core.data.kitti import KittiSequence
     from relato_core.geometry.transforms import rot_z
+    from relato_lab.data.kitti import KittiSequence
     from relato_ros.pointcloud import numpy_to_cloud
 
     seq = KittiSequence(DATA / 'kitti_odometry_00' / 'sequences' / '00')

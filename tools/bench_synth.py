@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from relato_core.data.synth import HDL64E, SceneSimulator
+from relato_lab.data.synth import HDL64E, SceneSimulator
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL_SCAN = ROOT.parent / 'shared/data/kitti_odometry_00/sequences/00/velodyne/000000.bin'

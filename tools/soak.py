@@ -78,7 +78,7 @@ def simulated_scans(
     if path.exists():
         data = np.load(path)
         return [data[f'scan{k}'] for k in range(n)], data['poses']
-    from relato_core.data.synth import SceneSimulator
+    from relato_lab.data.synth import SceneSimulator
 
     t0 = time.monotonic()
     sim = SceneSimulator(seed=seed, trajectory=trajectory, frames=n, hz=hz)

@@ -1,7 +1,6 @@
-"""relato_core.model: the ReLaTo network, its losses and the numpy estimator."""
+"""relato_core.model: the ReLaTo network and the numpy estimator (losses: relato_lab.losses)."""
 
 from relato_core.model.inference import NetworkEstimate, NetworkEstimator, load_network
-from relato_core.model.losses import total_loss
 from relato_core.model.network import ReLaTo
 
-__all__ = ['ReLaTo', 'total_loss', 'NetworkEstimate', 'NetworkEstimator', 'load_network']
+__all__ = ['ReLaTo', 'NetworkEstimate', 'NetworkEstimator', 'load_network']

@@ -17,10 +17,10 @@ import numpy as np
 import torch
 
 from relato_core.config import ModelConfig, RelatoConfig
-from relato_core.data.preprocess import PreparedCloud, preprocess
 from relato_core.errors import DataError, WeightsError
 from relato_core.model.network import ReLaTo
 from relato_core.model.serialization import configs_of, load_checkpoint
+from relato_core.preprocess import PreparedCloud, preprocess
 
 __all__ = ['NetworkEstimate', 'NetworkEstimator', 'default_weights_path', 'load_network']
 

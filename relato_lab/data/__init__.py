@@ -1,1 +1,3 @@
-"""relato_core.data."""
+"""relato_lab.data: KITTI readers, training pairs, augmentation, the simulator, kitti2bag."""
+
+__all__: list[str] = []

@@ -53,8 +53,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from relato_core.data.kitti import KittiSequence
 from relato_core.errors import DataError
+from relato_lab.data.kitti import KittiSequence
 
 __all__ = [
     'BASE_FRAME',
@@ -433,7 +433,7 @@ def convert(
         QosTime(0, 0),
         False,
     )
-    from relato_core.data.pointcloud2 import numpy_to_cloud
+    from relato_core.pointcloud2 import numpy_to_cloud
 
     try:
         writer = Writer(out, version=_BAG_VERSION, storage_plugin=plugin)

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from relato_core.config import PreprocessConfig
-from relato_core.data.augment import augment_pair, dropout, swap
-from relato_core.data.kitti import KittiSequence
-from relato_core.data.preprocess import preprocess
 from relato_core.errors import DataError
+from relato_core.preprocess import preprocess
+from relato_lab.data.augment import augment_pair, dropout, swap
+from relato_lab.data.kitti import KittiSequence
 
 __all__ = [
     'PairCache',
@@ -161,7 +161,7 @@ def cache_synth(
     Scenes alternate between generated trajectories (``drive``, ``turns``, ``straight``) and
     the given KITTI pose files, each with ``frames_per_scene`` scans.
     """
-    from relato_core.data.synth import SceneSimulator  # heavy; only when asked for
+    from relato_lab.data.synth import SceneSimulator  # heavy; only when asked for
 
     steps = sorted(set(int(s) for s in steps))
     per_scene = sum(max(0, frames_per_scene - s) for s in steps)

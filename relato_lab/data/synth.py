@@ -4,7 +4,7 @@ One ``Scene`` is built along a trajectory (a street that follows the path: groun
 slope, curbs and sidewalks, facades with recesses, parked cars, poles, signs, trees, bushes,
 hedges, fences, open areas), then any number of scans are ray cast through it with Open3D's
 ``RaycastingScene`` (Embree; all rays of a scan in one batched call). ``simulate_sequence`` writes
-KITTI's odometry layout, which ``relato_core.data.kitti.KittiSequence`` reads unchanged.
+KITTI's odometry layout, which ``relato_lab.data.kitti.KittiSequence`` reads unchanged.
 
 Frames: the simulator works in a world frame with z up; sensor poses ``T_w_velo`` map velodyne
 coordinates (x forward, y left, z up) into it. ``poses.txt`` holds camera-0 poses written with
@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from relato_core.data.kitti import read_poses, write_poses
 from relato_core.errors import DataError
+from relato_lab.data.kitti import read_poses, write_poses
 
 __all__ = [
     'HDL64E',

@@ -43,7 +43,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Simulate and write the sequence; prints where it went and the scan rate."""
-    from relato_core.data.synth import HDL64E, TRAJECTORIES, simulate_sequence
+    from relato_lab.data.synth import HDL64E, TRAJECTORIES, simulate_sequence
 
     trajectory = args.trajectory
     if trajectory not in TRAJECTORIES and not Path(trajectory).is_file():

@@ -1,12 +1,13 @@
-"""The interface every pair registrar (peer) implements, and the score they all share.
+"""What every peer shares: input cleaning, timing and the one honest score.
 
-A peer takes two raw clouds ``(N, 3+)`` in metres and returns ``T_target_source``. The base class
-cleans the input (non-finite and all-zero points), times the method's own work, and scores the
-answer with the same honest measure the pipeline uses: the share of source points with a target
-point within ``inlier_distance`` after the transform (fitness) and the RMSE of those inliers.
+A peer takes two raw clouds ``(N, 3+)`` in metres and answers like the pipeline does, with a
+:class:`~relato_core.protocol.RegistrationResult`. The base class cleans the input (non-finite
+and all-zero points), times the method's own work, and scores the answer with the pipeline's
+fitness (:func:`relato_core.fitness.inlier_fitness`) on 0.5 m voxel grids of both clouds, with
+the pipeline's thresholds, so that ``success`` means the same thing for every method.
 
 Example:
-    >>> reg = BASELINES['icp']()  # doctest: +SKIP
+    >>> reg = make_method('icp')  # doctest: +SKIP
     >>> res = reg.register(source, target)  # doctest: +SKIP
     >>> res.transform.shape, res.success  # doctest: +SKIP
 """
@@ -15,16 +16,16 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
+from relato_core.covariance import UNKNOWN_COVARIANCE
 from relato_core.errors import DataError
+from relato_core.fitness import inlier_fitness, kd_tree
 from relato_core.geometry import voxel_downsample
+from relato_core.protocol import RegistrationResult
 
 __all__ = [
-    'BaselineResult',
     'PairRegistrar',
     'as_xyz',
     'inlier_score',
@@ -38,26 +39,6 @@ SCORE_VOXEL = 0.5  # m; both clouds are voxelised before scoring (same as the pi
 INLIER_DISTANCE = 0.3  # m; the pipeline's default inlier distance
 MIN_FITNESS = 0.3  # the pipeline's default thresholds, so that success means the same thing
 MAX_RMSE = 0.25
-
-
-@dataclass
-class BaselineResult:
-    """What a peer answers.
-
-    Attributes:
-        transform: ``(4, 4)`` float64 ``T_target_source``.
-        fitness: share of (voxelised) source points with a target point within the inlier
-            distance after ``transform``.
-        inlier_rmse: RMSE (m) of those inlier distances (``inf`` without inliers).
-        time_ms: wall time of the method itself (input cleaning and scoring excluded).
-        success: the method's own convergence flag and the score's thresholds together.
-    """
-
-    transform: np.ndarray
-    fitness: float
-    inlier_rmse: float
-    time_ms: float
-    success: bool
 
 
 def as_xyz(points: np.ndarray, min_points: int = 3) -> np.ndarray:
@@ -85,32 +66,18 @@ def as_xyz(points: np.ndarray, min_points: int = 3) -> np.ndarray:
 
 
 def inlier_score(
-    source: np.ndarray,
-    target: np.ndarray | cKDTree,
-    transform: np.ndarray,
-    distance: float,
+    source: np.ndarray, target: np.ndarray, transform: np.ndarray, distance: float
 ) -> tuple[float, float]:
-    """Fitness and inlier RMSE of ``source`` mapped by ``transform`` against ``target``.
-
-    Args:
-        source: ``(N, 3)`` source points.
-        target: ``(M, 3)`` target points, or a ``cKDTree`` already built on them.
-        transform: ``(4, 4)`` ``T_target_source``.
-        distance: inlier distance (m).
+    """Fitness and inlier RMSE of ``source (N, 3)`` mapped by ``transform`` onto ``target``.
 
     Returns:
         ``(fitness, rmse)``: the share of source points within ``distance`` of a target point,
         and the RMSE of those distances (``inf`` when there is none).
     """
-    tree = target if isinstance(target, cKDTree) else cKDTree(np.asarray(target)[:, :3])
     if len(source) == 0:
         return 0.0, float('inf')
-    moved = source[:, :3] @ transform[:3, :3].T + transform[:3, 3]
-    dist, _ = tree.query(moved, k=1, distance_upper_bound=distance, workers=2)
-    inl = np.isfinite(dist)
-    if not inl.any():
-        return 0.0, float('inf')
-    return float(inl.mean()), float(np.sqrt(np.mean(dist[inl] ** 2)))
+    target = np.asarray(target)[:, :3]
+    return inlier_fitness(np.asarray(source)[:, :3], kd_tree(target), transform, distance)
 
 
 class PairRegistrar(ABC):
@@ -129,16 +96,21 @@ class PairRegistrar(ABC):
     def _align(self, source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, bool]:
         """``(T_target_source (4, 4), converged)`` for clean ``(N, 3)`` clouds."""
 
-    def register(self, source: np.ndarray, target: np.ndarray) -> BaselineResult:
-        """Registers ``source`` onto ``target``.
+    def register(
+        self, source: np.ndarray, target: np.ndarray, initial_guess: np.ndarray | None = None
+    ) -> RegistrationResult:
+        """Registers ``source`` onto ``target`` (peers start from their own prior).
 
         Args:
             source: ``(N, 3+)`` cloud (m).
             target: ``(M, 3+)`` cloud (m).
+            initial_guess: accepted for the protocol; the peers run from no prior, as in the
+                benchmark.
 
         Returns:
-            The :class:`BaselineResult`; ``success`` is ``False`` when the method did not
-            converge or the score is below the shared thresholds.
+            The result; ``success`` is ``False`` when the method did not converge or the score
+            is below the shared thresholds. ``timings['total']``: the method's own wall time
+            (input cleaning and scoring excluded).
 
         Raises:
             DataError: a cloud is malformed or has fewer than 3 valid points.
@@ -158,4 +130,14 @@ class PairRegistrar(ABC):
             self.inlier_distance,
         )
         ok = bool(converged and fitness >= MIN_FITNESS and rmse <= MAX_RMSE)
-        return BaselineResult(T, fitness, rmse, elapsed, ok)
+        return RegistrationResult(
+            transform=T,
+            network_transform=None,
+            coarse_transform=None,
+            fitness=fitness,
+            inlier_rmse=rmse,
+            covariance=np.eye(6) * UNKNOWN_COVARIANCE,
+            success=ok,
+            message='ok' if ok else 'low fitness, high RMSE or not converged',
+            timings={'total': elapsed},
+        )

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-from relato_core.baselines.base import PairRegistrar
-from relato_core.baselines.fpfh_ransac import fpfh_cloud
+from relato_core.classical import fpfh_cloud
+from relato_lab.peers.base import PairRegistrar
 
 __all__ = ['FastGlobalRegistration']
 

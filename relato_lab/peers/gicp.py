@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import small_gicp
 
-from relato_core.baselines.base import PairRegistrar
+from relato_lab.peers.base import PairRegistrar
 
 __all__ = ['SmallGICP']
 

@@ -10,17 +10,12 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-from relato_core.baselines.base import PairRegistrar
+from relato_core.classical import to_o3d
+from relato_lab.peers.base import PairRegistrar
 
-__all__ = ['PointToPlaneICP', 'to_o3d']
+__all__ = ['PointToPlaneICP']
 
 _reg = o3d.pipelines.registration
-
-
-def to_o3d(points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
-    """An open3d cloud of ``(N, 3)`` points, voxelised when ``voxel > 0``."""
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[:, :3]))
-    return cloud.voxel_down_sample(voxel) if voxel > 0 else cloud
 
 
 class PointToPlaneICP(PairRegistrar):

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from relato_core.baselines.base import PairRegistrar
+from relato_lab.peers.base import PairRegistrar
 
 __all__ = ['KissICPPair']
 

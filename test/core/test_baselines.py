@@ -5,10 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relato_core.baselines import BASELINES, BaselineResult, inlier_score, make_baseline
-from relato_core.data.kitti import KittiSequence
 from relato_core.errors import ConfigError, DataError
 from relato_core.geometry import rot_z, transform_errors, voxel_downsample
+from relato_core.protocol import RegistrationResult
+from relato_lab.data.kitti import KittiSequence
+from relato_lab.methods import PEERS, make_method
+from relato_lab.peers import inlier_score
 
 
 @pytest.fixture(scope='module')
@@ -25,16 +27,16 @@ def pair(kitti00_seq):
 
 
 @pytest.mark.data
-@pytest.mark.parametrize('name', sorted(BASELINES))
+@pytest.mark.parametrize('name', PEERS)
 def test_peer_registers_a_real_pair(name, pair):
     source, target, gt = pair
-    res = make_baseline(name).register(source, target)
-    assert isinstance(res, BaselineResult)
+    res = make_method(name).register(source, target)
+    assert isinstance(res, RegistrationResult)
     assert res.transform.shape == (4, 4) and res.transform.dtype == np.float64
     re, te = transform_errors(res.transform, gt)
     assert re < 1.0 and te < 0.3, (name, re, te)
     assert res.success and res.fitness > 0.5 and res.inlier_rmse < 0.25
-    assert res.time_ms > 0.0
+    assert res.timings['total'] > 0.0
 
 
 @pytest.mark.data
@@ -43,7 +45,7 @@ def test_global_peer_survives_a_large_yaw(name, pair):
     source, target, gt = pair
     R = rot_z(np.deg2rad(135.0))
     rotated = source @ R[:3, :3].T
-    res = make_baseline(name).register(rotated, target)
+    res = make_method(name).register(rotated, target)
     re, te = transform_errors(res.transform, gt @ np.linalg.inv(R))
     assert re < 1.0 and te < 0.3
 
@@ -57,9 +59,9 @@ def test_inlier_score_counts_within_distance():
 
 
 def test_unknown_peer_and_bad_clouds_raise():
-    with pytest.raises(ConfigError, match='unknown baseline'):
-        make_baseline('teaser')
+    with pytest.raises(ConfigError, match='unknown method'):
+        make_method('teaser')
     with pytest.raises(DataError, match=r'\(N, 3\+\)'):
-        make_baseline('icp').register(np.zeros((5, 2)), np.zeros((5, 3)))
+        make_method('icp').register(np.zeros((5, 2)), np.zeros((5, 3)))
     with pytest.raises(DataError, match='at least 3 valid points'):
-        make_baseline('icp').register(np.full((5, 3), np.nan), np.ones((5, 3)))
+        make_method('icp').register(np.full((5, 3), np.nan), np.ones((5, 3)))

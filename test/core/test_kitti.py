@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from relato_core.data.kitti import (
+from relato_core.errors import DataError
+from relato_lab.data.kitti import (
     KittiSequence,
     load_cloud,
     read_calib,
@@ -15,7 +16,6 @@ from relato_core.data.kitti import (
     read_reference_pairs,
     write_poses,
 )
-from relato_core.errors import DataError
 
 
 def _errors(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader
 
-from relato_core.cli import main as cli_main
-from relato_core.data.kitti import KittiSequence, write_poses
-from relato_core.data.kitti2bag import (
+from relato_core.errors import DataError
+from relato_lab.cli import main as cli_main
+from relato_lab.data.kitti import KittiSequence, write_poses
+from relato_lab.data.kitti2bag import (
     GT_TOPIC,
     TF_STATIC_TOPIC,
     convert,
@@ -22,8 +23,7 @@ from relato_core.data.kitti2bag import (
     select_frames,
     typestore,
 )
-from relato_core.engine.scoring import read_odometry
-from relato_core.errors import DataError
+from relato_lab.scoring import read_odometry
 from relato_ros.pointcloud import cloud_to_numpy
 
 
@@ -130,7 +130,7 @@ def test_round_trip_handmade_sequence(tmp_path: Path) -> None:
 
 
 def test_round_trip_simulated_sequence(tmp_path: Path) -> None:
-    from relato_core.data.synth import make_trajectory, simulate_sequence
+    from relato_lab.data.synth import make_trajectory, simulate_sequence
 
     seq_dir = simulate_sequence(tmp_path / 'sim', 3, seed=2, trajectory='turns', hz=1.0,
                                 progress=False)  # fmt: skip

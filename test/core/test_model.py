@@ -14,9 +14,9 @@ from relato_core.config import ModelConfig, RelatoConfig
 from relato_core.errors import WeightsError
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.model.inference import NetworkEstimator, load_network
-from relato_core.model.losses import total_loss
 from relato_core.model.network import ReLaTo, Structure
 from relato_core.model.serialization import save_checkpoint
+from relato_lab.losses import total_loss
 
 N = 256
 

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from relato_core.config import NodeConfig, RelatoConfig
-from relato_core.data.kitti import KittiSequence
 from relato_core.geometry.metrics import transform_errors
 from relato_core.geometry.transforms import rot_z, xyzrpy_to_transform
 from relato_core.odometry import (
@@ -18,6 +17,7 @@ from relato_core.odometry import (
     to_base_frame,
 )
 from relato_core.registrar import Registrar
+from relato_lab.data.kitti import KittiSequence
 
 # FPFH + RANSAC as the global stage: no network weights needed, still any yaw.
 FAST = {

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from relato_core.config import RelatoConfig
-from relato_core.data.kitti import KittiSequence, load_cloud
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.model.inference import default_weights_path
 from relato_core.registrar import Registrar, RegistrationResult
+from relato_lab.data.kitti import KittiSequence, load_cloud
 
 FPFH = {'pipeline': {'coarse': 'fpfh', 'ransac_max_iterations': 30_000}}
 

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from relato_core.config import PreprocessConfig
-from relato_core.data.augment import augment_pair, random_rotation
-from relato_core.data.kitti import KittiSequence
-from relato_core.data.pairs import PairCache, cache_sequence, sample_batch
-from relato_core.data.preprocess import PreparedCloud, preprocess, valid_points
 from relato_core.errors import DataError
+from relato_core.preprocess import PreparedCloud, preprocess, valid_points
+from relato_lab.data.augment import augment_pair, random_rotation
+from relato_lab.data.kitti import KittiSequence
+from relato_lab.data.pairs import PairCache, cache_sequence, sample_batch
 
 
 def cloud(n: int = 20000, seed: int = 0) -> np.ndarray:

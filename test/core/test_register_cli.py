@@ -8,10 +8,10 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from relato_core.cli import main
-from relato_core.data.kitti import KittiSequence
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.model.inference import default_weights_path
+from relato_lab.cli import main
+from relato_lab.data.kitti import KittiSequence
 
 
 @pytest.fixture(scope='module')

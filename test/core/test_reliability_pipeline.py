@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from relato_core.config import RelatoConfig
-from relato_core.data.kitti import KittiSequence
 from relato_core.geometry.metrics import transform_errors
 from relato_core.geometry.transforms import apply_transform, inverse_transform, rot_z
 from relato_core.odometry import LidarOdometry, Status
 from relato_core.registrar import Registrar
+from relato_lab.data.kitti import KittiSequence
 
 # A pose error above these, reported with success=True, is a wrong pose published as good.
 MAX_RE_DEG = 2.0
@@ -262,7 +262,7 @@ def test_local_odometry_after_a_long_silence_never_publishes_a_wrong_ok_pose(kit
 @pytest.fixture(scope='module')
 def street():
     """Scans 6 and 7 of ``relato synth --seed 0 --trajectory drive`` and their relative pose."""
-    from relato_core.data.synth import SceneSimulator
+    from relato_lab.data.synth import SceneSimulator
 
     sim = SceneSimulator(seed=0, trajectory='drive', frames=12, hz=10.0)
     return sim.scan(7)[:, :3].astype(np.float64), sim.scan(6)[:, :3].astype(np.float64), (

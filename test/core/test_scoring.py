@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import Writer
 
-from relato_core.cli import main as cli_main
-from relato_core.data.kitti2bag import convert, rot_z_deg, typestore
-from relato_core.engine.scoring import (
+from relato_core.errors import DataError
+from relato_lab.cli import main as cli_main
+from relato_lab.data.kitti2bag import convert, rot_z_deg, typestore
+from relato_lab.scoring import (
     RE_THRESHOLD_DEG,
     REPLAY_METADATA_KEY,
     TE_THRESHOLD_M,
@@ -24,7 +25,6 @@ from relato_core.engine.scoring import (
     score_bags,
     score_trajectory,
 )
-from relato_core.errors import DataError
 
 _NS = 10**9
 

@@ -7,15 +7,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from relato_core.cli import main as relato_main
-from relato_core.data.kitti import KittiSequence
-from relato_core.data.synth import (
+from relato_core.errors import DataError
+from relato_lab.cli import main as relato_main
+from relato_lab.data.kitti import KittiSequence
+from relato_lab.data.synth import (
     HDL64E,
     SceneSimulator,
     make_trajectory,
     simulate_sequence,
 )
-from relato_core.errors import DataError
 
 
 def _errors(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:

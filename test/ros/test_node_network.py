@@ -17,10 +17,10 @@ from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
 from relato_core.config import RelatoConfig  # noqa: E402
-from relato_core.data.kitti import KittiSequence  # noqa: E402
 from relato_core.geometry.metrics import transform_errors  # noqa: E402
 from relato_core.geometry.transforms import rot_z  # noqa: E402
 from relato_core.model.inference import default_weights_path  # noqa: E402
+from relato_lab.data.kitti import KittiSequence  # noqa: E402
 from relato_ros.node import RegistrationNode  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.data]

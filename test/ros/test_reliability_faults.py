@@ -39,9 +39,9 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from relato_core.data.kitti import KittiSequence  # noqa: E402
 from relato_core.geometry.metrics import transform_errors  # noqa: E402
 from relato_core.geometry.transforms import rot_z  # noqa: E402
+from relato_lab.data.kitti import KittiSequence  # noqa: E402
 from relato_ros.node import RegistrationNode  # noqa: E402
 from relato_ros.pointcloud import numpy_to_cloud  # noqa: E402
 
@@ -102,7 +102,7 @@ def write_bag(path: Path, scans: list[np.ndarray], plan: list[tuple[int, float]]
     """
     from rosbags.rosbag2 import Writer
 
-    from relato_core.data.kitti2bag import typestore
+    from relato_lab.data.kitti2bag import typestore
 
     store = typestore()
     with Writer(path, version=8) as writer:
@@ -399,7 +399,7 @@ def test_node_killed_and_restarted_mid_stream(kitti, tmp_path, ros_client):
 def test_faulty_bag_through_relato_replay(kitti, tmp_path, other_domain):
     from rosbags.rosbag2 import Reader
 
-    from relato_core.data.kitti2bag import typestore
+    from relato_lab.data.kitti2bag import typestore
     from relato_ros.replay import replay
 
     scans, ref = kitti

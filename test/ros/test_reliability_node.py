@@ -36,9 +36,9 @@ from sensor_msgs.msg import PointCloud2  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 from test_pointcloud_fuzz import layouts, rclpy_messages, to_bag  # noqa: E402
 
-from relato_core.data.kitti import KittiSequence  # noqa: E402
 from relato_core.geometry.metrics import transform_errors  # noqa: E402
 from relato_core.geometry.transforms import rot_z  # noqa: E402
+from relato_lab.data.kitti import KittiSequence  # noqa: E402
 from relato_ros.node import RegistrationNode  # noqa: E402
 from relato_ros.pointcloud import numpy_to_cloud  # noqa: E402
 

@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from relato_core.cli import main as cli_main
-from relato_core.data.kitti import KittiSequence
-from relato_core.data.kitti2bag import convert, read_summary
-from relato_core.engine.scoring import read_odometry, score_bags
+from relato_lab.cli import main as cli_main
+from relato_lab.data.kitti import KittiSequence
+from relato_lab.data.kitti2bag import convert, read_summary
+from relato_lab.scoring import read_odometry, score_bags
 from relato_ros.replay import DONE_COUNTERS, find_node_executable, replay
 
 pytestmark = [pytest.mark.ros, pytest.mark.data]
@@ -116,7 +116,7 @@ def test_real_scans_with_90_deg_per_scan_through_the_cli(
 
 @pytest.mark.slow
 def test_simulated_hard_turn_at_1hz(tmp_path: Path, node_params: list[str]) -> None:
-    from relato_core.data.synth import simulate_sequence
+    from relato_lab.data.synth import simulate_sequence
 
     seq_dir = simulate_sequence(tmp_path / 'sim', 9, seed=5, trajectory='turns', hz=1.0,
                                 progress=False)  # fmt: skip

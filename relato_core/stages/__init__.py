@@ -1,0 +1,34 @@
+"""relato_core.stages: one file per registration stage, each built by ``get_X(config)``.
+
+``prepare -> coarse -> hypotheses -> refine -> verify (covariance) -> fallback``; the
+:class:`~relato_core.registrar.Registrar` composes them. The switchable ones are chosen by name
+from a registry dict (:data:`COARSE`, :data:`REFINERS`, :data:`FALLBACKS`), and config
+validation takes the allowed names from those registries.
+"""
+
+from relato_core.stages.coarse import COARSE, Coarse, get_coarse
+from relato_core.stages.covariance import get_covariance
+from relato_core.stages.fallback import FALLBACKS, get_fallback
+from relato_core.stages.hypotheses import Hypothesis, get_hypotheses
+from relato_core.stages.prepare import Cloud, ensure_points, get_preparer
+from relato_core.stages.refine import REFINERS, SCORE_POINTS, get_refine
+from relato_core.stages.verify import Verdict, get_verify
+
+__all__ = [
+    'COARSE',
+    'FALLBACKS',
+    'REFINERS',
+    'SCORE_POINTS',
+    'Cloud',
+    'Coarse',
+    'Hypothesis',
+    'Verdict',
+    'ensure_points',
+    'get_coarse',
+    'get_covariance',
+    'get_fallback',
+    'get_hypotheses',
+    'get_preparer',
+    'get_refine',
+    'get_verify',
+]
