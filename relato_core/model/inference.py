@@ -16,13 +16,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from relato_core.config import ModelConfig, RelatoConfig
+from relato_core.config import ModelConfig, PreprocessConfig, RelatoConfig
 from relato_core.errors import DataError, WeightsError
 from relato_core.model.network import ReLaTo
 from relato_core.model.serialization import configs_of, load_checkpoint
 from relato_core.preprocess import PreparedCloud, preprocess
 
-__all__ = ['NetworkEstimate', 'NetworkEstimator', 'default_weights_path', 'load_network']
+__all__ = [
+    'NETWORK_PREPROCESS',
+    'NetworkEstimate',
+    'NetworkEstimator',
+    'check_preprocess',
+    'default_weights_path',
+    'load_network',
+]
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / 'weights'
 # Fields of the model section that may differ from the training config at inference.
@@ -37,6 +44,8 @@ RUNTIME_FIELDS = (
     'robust_iterations',
     'robust_inlier',
 )
+# Preprocess fields that shape the network's input: they must match the checkpoint's.
+NETWORK_PREPROCESS = ('min_range', 'max_range', 'voxel_size', 'num_random', 'num_points')
 
 
 @dataclass
@@ -67,14 +76,36 @@ def default_weights_path(variant: str) -> Path:
     return WEIGHTS_DIR / f'relato_{variant}.pt'
 
 
-def load_network(model_cfg: ModelConfig) -> tuple[ReLaTo, ModelConfig]:
+def check_preprocess(trained: PreprocessConfig, runtime: PreprocessConfig, path: Path) -> None:
+    """Refuses a preprocessing that feeds the network other clouds than it was trained on.
+
+    Raises:
+        WeightsError: one of :data:`NETWORK_PREPROCESS` differs from the checkpoint's.
+    """
+    diff = [
+        f'preprocess.{name} = {getattr(runtime, name)!r} (trained with {getattr(trained, name)!r})'
+        for name in NETWORK_PREPROCESS
+        if getattr(runtime, name) != getattr(trained, name)
+    ]
+    if diff:
+        raise WeightsError(
+            f'{path} was trained on other input clouds: {"; ".join(diff)}. Use the '
+            "checkpoint's preprocessing, or weights trained with yours"
+        )
+
+
+def load_network(
+    model_cfg: ModelConfig, pre_cfg: PreprocessConfig | None = None
+) -> tuple[ReLaTo, ModelConfig]:
     """The network for ``model_cfg`` with its weights (``default``, ``none`` or a path).
 
     The architecture comes from the checkpoint's own training config; the runtime fields
-    (device, threads, top_k, hypotheses) come from ``model_cfg``.
+    (device, threads, top_k, hypotheses) come from ``model_cfg``. With ``pre_cfg``, the
+    checkpoint's preprocessing must agree with it (:func:`check_preprocess`).
 
     Raises:
-        WeightsError: missing file, a checkpoint of another variant, or weights that do not fit.
+        WeightsError: missing file, a checkpoint of another variant, weights that do not fit,
+            or a preprocessing the network was not trained for.
     """
     if model_cfg.weights == 'none':
         net = ReLaTo(model_cfg)
@@ -90,7 +121,9 @@ def load_network(model_cfg: ModelConfig) -> tuple[ReLaTo, ModelConfig]:
             "(train them with `relato train`, or set model.weights: 'none')"
         )
     data = load_checkpoint(path)
-    trained, _pre = configs_of(data)
+    trained, trained_pre = configs_of(data)
+    if pre_cfg is not None:
+        check_preprocess(trained_pre, pre_cfg, path)
     if trained.variant != model_cfg.variant:
         raise WeightsError(
             f'{path} holds a {trained.variant!r} network, model.variant is {model_cfg.variant!r}'
@@ -119,7 +152,7 @@ class NetworkEstimator:
         self.cfg = (cfg or RelatoConfig()).validate()
         if self.cfg.model.threads > 0:
             torch.set_num_threads(self.cfg.model.threads)
-        self.net, self.model_cfg = load_network(self.cfg.model)
+        self.net, self.model_cfg = load_network(self.cfg.model, self.cfg.preprocess)
         self.device = torch.device(self.model_cfg.device)
 
     def prepare(self, points: np.ndarray | PreparedCloud) -> PreparedCloud:

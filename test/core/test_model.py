@@ -228,12 +228,11 @@ class TestWeights:
 
     def test_estimator_numpy_in_numpy_out(self, tmp_path) -> None:
         cfg = tiny('yaw')
-        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, RelatoConfig().preprocess)
+        pre = {'num_random': 600, 'num_points': 256, 'voxel_size': 0.2}
+        trained_pre = RelatoConfig.from_dict({'preprocess': pre}).preprocess
+        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, trained_pre)
         full = RelatoConfig.from_dict(
-            {
-                'model': {**dataclasses.asdict(cfg), 'weights': str(path)},
-                'preprocess': {'num_random': 600, 'num_points': 256, 'voxel_size': 0.2},
-            }
+            {'model': {**dataclasses.asdict(cfg), 'weights': str(path)}, 'preprocess': pre}
         )
         est = NetworkEstimator(full)
         src, tgt, _ = pair()
@@ -255,6 +254,18 @@ class TestWeights:
         path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, RelatoConfig().preprocess)
         with pytest.raises(WeightsError, match="holds a 'yaw' network"):
             load_network(dataclasses.replace(tiny('paper'), weights=str(path)))
+
+    def test_preprocess_other_than_the_checkpoints_is_refused(self, tmp_path) -> None:
+        cfg = tiny('yaw')
+        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, RelatoConfig().preprocess)
+        full = RelatoConfig.from_dict(
+            {
+                'model': {**dataclasses.asdict(cfg), 'weights': str(path)},
+                'preprocess': {'num_points': 512},
+            }
+        )
+        with pytest.raises(WeightsError, match=r'preprocess.num_points = 512 \(trained with 1024'):
+            NetworkEstimator(full)
 
     def test_not_a_checkpoint(self, tmp_path) -> None:
         bad = tmp_path / 'bad.pt'
