@@ -24,7 +24,6 @@ worker picks it up is dropped too. Services and parameter changes stay responsiv
 
 from __future__ import annotations
 
-import collections
 import threading
 import time
 from dataclasses import dataclass
@@ -32,7 +31,7 @@ from typing import Any
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TransformStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
@@ -49,11 +48,12 @@ from relato_core.geometry.transforms import xyzrpy_to_transform
 from relato_core.odometry import LidarOdometry, OdometryUpdate, Status, to_base_frame
 from relato_core.registrar import Registrar
 from relato_interfaces.srv import RegisterClouds
+from relato_ros.diagnostics import NodeStats, diagnostics_msg
+from relato_ros.messages import fill_register_response, odometry_msgs
 from relato_ros.parameters import apply_changes, changed_sections, declare_config_parameters
 from relato_ros.pointcloud import CloudFormatError, cloud_to_numpy, ns_to_stamp
 from relato_ros.transforms_msg import (
     make_transform_stamped,
-    matrix_to_pose_msg,
     matrix_to_transform_msg,
     transform_msg_to_matrix,
 )
@@ -61,8 +61,6 @@ from relato_ros.transforms_msg import (
 __all__ = ['RegistrationNode', 'NodeStats', 'build_registrars', 'main']
 
 _REGISTRAR_SECTIONS = {'preprocess', 'model', 'pipeline'}
-_LATENCY_WINDOW = 50  # scans, for the median/max latency in diagnostics
-_RATE_WINDOW = 20  # arrivals, for the input rate
 _THROTTLE_S = 2.0
 
 
@@ -75,96 +73,6 @@ class _Scan:
     num_raw: int
 
 
-class NodeStats:
-    """Counters and windows behind ``/diagnostics`` (thread-safe)."""
-
-    # received = processed + skipped + failed + dropped_busy + dropped_stale + dropped_reset
-    # (held counts the failed scans published as a constant-velocity guess)
-    COUNTERS = ('received', 'processed', 'skipped', 'dropped_busy', 'dropped_stale',
-                'dropped_reset', 'failed', 'held', 'replaced_reference')  # fmt: skip
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self.counts = dict.fromkeys(self.COUNTERS, 0)
-        self.latencies_ms: collections.deque[float] = collections.deque(maxlen=_LATENCY_WINDOW)
-        # the registrar's own time for the same scans (latency minus it: the node's overhead)
-        self.registration_ms: collections.deque[float] = collections.deque(maxlen=_LATENCY_WINDOW)
-        self.arrivals: collections.deque[float] = collections.deque(maxlen=_RATE_WINDOW)
-        self.last_fitness = float('nan')
-        self.last_error = ''
-        self.last_status = ''
-        self.consecutive_failures = 0
-        self._reported = dict(self.counts)
-
-    def add(self, counter: str, n: int = 1) -> None:
-        with self._lock:
-            self.counts[counter] += n
-
-    def arrival(self, t: float) -> None:
-        with self._lock:
-            self.counts['received'] += 1
-            self.arrivals.append(t)
-
-    def error(self, message: str) -> None:
-        with self._lock:
-            self.last_error = message
-
-    def finished(self, update: OdometryUpdate, latency_ms: float) -> None:
-        with self._lock:
-            self.latencies_ms.append(latency_ms)
-            self.last_status = update.status.value
-            self.consecutive_failures = update.consecutive_failures
-            if update.result is not None:
-                self.last_fitness = float(getattr(update.result, 'fitness', float('nan')))
-                total = _timing(getattr(update.result, 'timings', None), 'total')
-                self.registration_ms.append(total)
-            if update.reference_replaced:
-                self.counts['replaced_reference'] += 1
-            if update.status in (Status.OK, Status.FIRST):
-                self.counts['processed'] += 1
-            elif update.status is Status.SKIPPED:
-                self.counts['skipped'] += 1
-            else:
-                self.counts['failed'] += 1
-                if update.status is Status.HELD:
-                    self.counts['held'] += 1
-            if update.status not in (Status.OK, Status.FIRST):
-                self.last_error = update.reason
-
-    def snapshot_counts(self) -> dict[str, int]:
-        """A copy of the counters (does not reset the ``new_*`` counts of :meth:`snapshot`)."""
-        with self._lock:
-            return dict(self.counts)
-
-    def snapshot(self) -> dict[str, Any]:
-        """A consistent copy, plus ``new_*`` counts since the previous snapshot."""
-        with self._lock:
-            now = time.monotonic()
-            rate = 0.0
-            if len(self.arrivals) >= 2 and self.arrivals[-1] > self.arrivals[0]:
-                rate = (len(self.arrivals) - 1) / (self.arrivals[-1] - self.arrivals[0])
-            last_arrival_age = now - self.arrivals[-1] if self.arrivals else float('inf')
-            latencies = list(self.latencies_ms)
-            registration = list(self.registration_ms)
-            out: dict[str, Any] = dict(self.counts)
-            out.update({f'new_{k}': v - self._reported[k] for k, v in self.counts.items()})
-            self._reported = dict(self.counts)
-            out.update(
-                input_rate_hz=rate,
-                last_arrival_age_s=last_arrival_age,
-                latency_median_ms=float(np.median(latencies)) if latencies else float('nan'),
-                latency_max_ms=float(np.max(latencies)) if latencies else float('nan'),
-                registration_median_ms=(
-                    float(np.median(registration)) if registration else float('nan')
-                ),
-                last_fitness=self.last_fitness,
-                last_error=self.last_error,
-                last_status=self.last_status,
-                consecutive_failures=self.consecutive_failures,
-            )
-            return out
-
-
 def _qos(cfg: RelatoConfig) -> QoSProfile:
     reliability = ReliabilityPolicy.RELIABLE if cfg.node.reliable_qos else (
         ReliabilityPolicy.BEST_EFFORT)  # fmt: skip
@@ -174,19 +82,6 @@ def _qos(cfg: RelatoConfig) -> QoSProfile:
         reliability=reliability,
         durability=DurabilityPolicy.VOLATILE,
     )
-
-
-def _timing(timings: Any, *keys: str) -> float:
-    if not isinstance(timings, dict):
-        return 0.0
-    for key in keys:
-        for name in (key, f'{key}_ms'):
-            if name in timings:
-                try:
-                    return float(timings[name])
-                except (TypeError, ValueError):
-                    return 0.0
-    return 0.0
 
 
 def build_registrars(cfg: RelatoConfig) -> tuple[Registrar, Registrar]:
@@ -217,16 +112,13 @@ class RegistrationNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('registration_node', **kwargs)
         self._config = declare_config_parameters(self)
-        self._registrar_lock = threading.Lock()  # the worker's registration
-        self._service_lock = threading.Lock()  # one register_clouds call at a time
-        self._state_lock = threading.Lock()  # odometry state (worker, reset, reconfigure)
         odometry_registrar, self._service_registrar = build_registrars(self._config)
         self._odometry = LidarOdometry(odometry_registrar, self._config.node)
-        self._pending: tuple[RelatoConfig, Registrar | None] | None = None
+        # accepted by on_set, applied by post_set (config, service registrar) and the worker
+        self._accepted: tuple[RelatoConfig, Registrar | None, Registrar | None] | None = None
+        self._pending: tuple[RelatoConfig, Registrar | None] | None = None  # for the worker
         self.stats = NodeStats()
         self._extrinsics: dict[str, np.ndarray] = {}
-        self._qos_changed = False
-        self._period_changed = False
         self._reset_requests = 0  # incremented by the reset service
         self._resets_done = 0  # applied by the worker
 
@@ -361,19 +253,19 @@ class RegistrationNode(Node):
                 )
 
     def _process(self, scan: _Scan) -> None:
-        with self._state_lock:
-            self._apply_pending()
+        # Only this thread touches the odometry state: parameter changes and resets are
+        # handed over (self._pending, self._reset_requests) and applied here, between scans.
+        self._apply_pending()
+        self._apply_reset()
+        epoch = self._reset_requests
+        update = self._odometry.process(scan.xyz, scan.stamp_ns, scan.frame_id)
+        if self._reset_requests != epoch:  # reset while this scan was registered: drop it
             self._apply_reset()
-            epoch = self._reset_requests
-            with self._registrar_lock:
-                update = self._odometry.process(scan.xyz, scan.stamp_ns, scan.frame_id)
-            if self._reset_requests != epoch:  # reset while this scan was registered: drop it
-                self._apply_reset()
-                self.stats.add('dropped_reset')
-                return
-            cfg = self._config
-            if update.publishable:
-                self._publish(update, cfg)
+            self.stats.add('dropped_reset')
+            return
+        cfg = self._config
+        if update.publishable:
+            self._publish(update, cfg)
         latency_ms = (time.monotonic() - scan.arrival) * 1e3
         self.stats.finished(update, latency_ms)
         self._log_update(update)
@@ -436,28 +328,13 @@ class RegistrationNode(Node):
         return T
 
     def _publish(self, update: OdometryUpdate, cfg: RelatoConfig) -> None:
-        E = self._extrinsic(update.frame_id, cfg)
-        base = to_base_frame(update, E)
+        base = to_base_frame(update, self._extrinsic(update.frame_id, cfg))
         stamp = ns_to_stamp(update.stamp_ns)
-        odom = Odometry()
-        odom.header.stamp = stamp
-        odom.header.frame_id = cfg.node.odom_frame
-        odom.child_frame_id = cfg.node.base_frame
-        odom.pose.pose = matrix_to_pose_msg(base.pose)
-        odom.pose.covariance = base.covariance.reshape(-1).tolist()
-        tw = base.twist
-        odom.twist.twist.linear.x, odom.twist.twist.linear.y, odom.twist.twist.linear.z = (
-            float(tw[0]), float(tw[1]), float(tw[2]))  # fmt: skip
-        odom.twist.twist.angular.x, odom.twist.twist.angular.y, odom.twist.twist.angular.z = (
-            float(tw[3]), float(tw[4]), float(tw[5]))  # fmt: skip
-        odom.twist.covariance = base.twist_covariance.reshape(-1).tolist()
+        odom, pose = odometry_msgs(base, stamp, cfg.node)
         self._odom_pub.publish(odom)
-        pose_msg = make_transform_stamped(
-            base.pose, stamp, cfg.node.odom_frame, cfg.node.base_frame
-        )
-        self._transform_pub.publish(pose_msg)
+        self._transform_pub.publish(pose)
         if self._tf_broadcaster is not None and cfg.node.publish_tf:
-            self._tf_broadcaster.sendTransform(pose_msg)
+            self._tf_broadcaster.sendTransform(pose)
         if update.status is Status.OK and update.prev_frame_id is not None:
             self._relative_pub.publish(
                 make_transform_stamped(
@@ -472,44 +349,12 @@ class RegistrationNode(Node):
             self.get_logger().error(f'diagnostics failed: {err}', throttle_duration_sec=10.0)
 
     def _publish_diagnostics_once(self) -> None:
-        s = self.stats.snapshot()
-        cfg = self._config
-        level, message = DiagnosticStatus.OK, 'ok'
-        if s['received'] == 0:
-            level, message = DiagnosticStatus.WARN, "no scans received on 'points' yet"
-        elif s['last_arrival_age_s'] > max(5.0 * cfg.node.diagnostics_period, 2.0):
-            level, message = DiagnosticStatus.WARN, f'no scan for {s["last_arrival_age_s"]:.1f} s'
-        if s['new_skipped'] or s['new_dropped_stale'] or s['new_dropped_busy'] or s['new_failed']:
-            level = DiagnosticStatus.WARN
-            message = (
-                f'skipped {s["new_skipped"]}, failed {s["new_failed"]}, dropped '
-                f'{s["new_dropped_busy"] + s["new_dropped_stale"]} since last report'
+        self._diag_pub.publish(
+            diagnostics_msg(
+                self.stats.snapshot(), self._config.node, self.get_name(),
+                self.get_fully_qualified_name(), self.get_clock().now().to_msg(),
             )
-        if s['new_replaced_reference'] or (
-            s['consecutive_failures'] >= cfg.node.max_consecutive_failures
-        ):
-            level, message = DiagnosticStatus.ERROR, 'registration keeps failing'
-        status = DiagnosticStatus(
-            level=level,
-            name=f'{self.get_name()}: lidar odometry',
-            message=message,
-            hardware_id=self.get_fully_qualified_name(),
-        )
-        values = {
-            'input_rate_hz': f'{s["input_rate_hz"]:.2f}',
-            'latency_median_ms': f'{s["latency_median_ms"]:.1f}',
-            'latency_max_ms': f'{s["latency_max_ms"]:.1f}',
-            'registration_median_ms': f'{s["registration_median_ms"]:.1f}',
-            'fitness': f'{s["last_fitness"]:.3f}',
-            'last_status': s['last_status'],
-            'last_error': s['last_error'],
-            'consecutive_failures': str(s['consecutive_failures']),
-        }
-        values.update({k: str(s[k]) for k in NodeStats.COUNTERS})
-        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self._diag_pub.publish(msg)
+        )  # fmt: skip
 
     # -- services ---------------------------------------------------------------------------
 
@@ -532,31 +377,15 @@ class RegistrationNode(Node):
                 if len(cloud) < 3:
                     response.message = f'{name} cloud has {len(cloud)} valid points'
                     return response
-            with self._service_lock:
-                registrar = self._service_registrar
-                result = registrar.register(source.xyz, target.xyz, initial_guess=guess)
+            # (one call at a time: the service's callback group is mutually exclusive)
+            result = self._service_registrar.register(source.xyz, target.xyz, initial_guess=guess)
         except (RelatoError, ValueError, RuntimeError) as err:
             response.message = f'{type(err).__name__}: {err}'
             return response
         except Exception as err:  # noqa: BLE001 - a service callback must never raise
             response.message = f'unexpected {type(err).__name__}: {err}'
             return response
-        T = np.asarray(result.transform, dtype=np.float64)
-        response.success = bool(result.success) and bool(np.all(np.isfinite(T)))
-        response.message = 'ok' if response.success else str(result.message or 'failed')
-        if np.all(np.isfinite(T)):
-            response.transform.transform = matrix_to_transform_msg(T)
-        response.fitness = float(result.fitness)
-        response.inlier_rmse = float(result.inlier_rmse)
-        cov = np.asarray(result.covariance, dtype=np.float64).reshape(-1)
-        if cov.size == 36 and np.all(np.isfinite(cov)):
-            response.covariance = cov.tolist()
-        timings = getattr(result, 'timings', {})
-        response.preprocess_ms = _timing(timings, 'preprocess')
-        response.network_ms = _timing(timings, 'network', 'coarse')
-        response.refine_ms = _timing(timings, 'refine')
-        response.total_ms = _timing(timings, 'total')
-        return response
+        return fill_register_response(response, result)
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Any:
         # Answered at once: the worker applies the reset before its next scan, and a scan being
@@ -574,41 +403,41 @@ class RegistrationNode(Node):
     # -- parameters -------------------------------------------------------------------------
 
     def _on_set_parameters(self, params: list[Any]) -> SetParametersResult:
-        changes = {p.name: p.value for p in params}
+        """Validates a change (the whole config, and the pipeline it needs); applies nothing."""
         try:
-            new = apply_changes(self._config, changes)
+            new = apply_changes(self._config, {p.name: p.value for p in params})
         except ConfigError as err:
             return SetParametersResult(successful=False, reason=str(err))
-        sections = changed_sections(self._config, new)
-        registrar = None
-        if sections & _REGISTRAR_SECTIONS:
-            try:
+        registrar = service_registrar = None
+        if changed_sections(self._config, new) & _REGISTRAR_SECTIONS:
+            try:  # built here: weights that cannot be loaded refuse the change
                 registrar, service_registrar = build_registrars(new)
             except (RelatoError, OSError, ValueError, RuntimeError) as err:
                 return SetParametersResult(
                     successful=False, reason=f'the pipeline cannot be built: {err}'
                 )
-        old = self._config
-        self._config = new
-        if registrar is not None:
-            self._service_registrar = service_registrar  # at once; odometry's: next scan
-        self._pending = (new, registrar)
-        self._qos_changed = _qos(old) != _qos(new)
-        self._period_changed = old.node.diagnostics_period != new.node.diagnostics_period
+        self._accepted = (new, registrar, service_registrar)
         return SetParametersResult(successful=True)
 
     def _after_set_parameters(self, params: list[Any]) -> None:
-        if self._qos_changed:
-            self._qos_changed = False
+        """Applies the change :meth:`_on_set_parameters` accepted."""
+        if self._accepted is None:
+            return
+        new, registrar, service_registrar = self._accepted
+        self._accepted = None
+        old, self._config = self._config, new
+        if service_registrar is not None:
+            self._service_registrar = service_registrar  # at once; the odometry's: next scan
+        self._pending = (new, registrar)
+        if _qos(old) != _qos(new):
             self.destroy_subscription(self._points_sub)
             self._points_sub = self._subscribe()
             self.get_logger().info("'points' subscription re-created with the new QoS")
-        if self._period_changed:
-            self._period_changed = False
+        if old.node.diagnostics_period != new.node.diagnostics_period:
             self._diag_timer.cancel()
             self.destroy_timer(self._diag_timer)
             self._diag_timer = self.create_timer(
-                self._config.node.diagnostics_period, self._publish_diagnostics
+                new.node.diagnostics_period, self._publish_diagnostics
             )
 
 
