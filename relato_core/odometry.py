@@ -34,6 +34,7 @@ import numpy as np
 
 from relato_core.config import NodeConfig
 from relato_core.errors import DataError, RelatoError
+from relato_core.geometry import inverse_transform
 
 __all__ = [
     'Status',
@@ -236,13 +237,6 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     return A
 
 
-def _rigid_inverse(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
-
-
 def to_base_frame(update: OdometryUpdate, T_base_sensor: np.ndarray) -> BaseOdometry:
     """Expresses a sensor-frame update for the base the sensor is mounted on.
 
@@ -258,7 +252,7 @@ def to_base_frame(update: OdometryUpdate, T_base_sensor: np.ndarray) -> BaseOdom
         The base-frame pose, increment, twist and covariances.
     """
     E = np.asarray(T_base_sensor, dtype=np.float64)
-    E_inv = _rigid_inverse(E)
+    E_inv = inverse_transform(E)
     A = adjoint(E)
     cov = A @ update.covariance @ A.T
     twist = A @ update.twist

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from relato_core.errors import DataError
+from relato_core.geometry import rot_z
 from relato_lab.data.kitti import read_poses, write_poses
 
 __all__ = [
@@ -152,11 +153,6 @@ class HDL64E:
 
 # ---------------------------------------------------------------------------------------------
 # Trajectories: (K, 4, 4) velodyne poses T_w_velo at times k / hz.
-
-
-def _rot_z(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0, 0, 0, 1.0]])
 
 
 def _planar_path(
@@ -310,7 +306,7 @@ def make_trajectory(
         vehicle[:, :3, 1] = left
         vehicle[:, :3, 2] = np.cross(fwd, left)
         vehicle[:, :3, 3] = np.stack([x, y, z], axis=1)
-    extra = np.stack([_rot_z(np.radians(yaw_per_scan) * k) for k in range(frames)])
+    extra = np.stack([rot_z(np.radians(yaw_per_scan) * k) for k in range(frames)])
     return vehicle @ extra, vehicle
 
 
@@ -977,7 +973,7 @@ class SceneSimulator:
         Returns:
             ``(scan_i (N, 4), scan_j (M, 4), T_i_j (4, 4))``.
         """
-        pose_j = self.poses[j] @ _rot_z(np.radians(yaw_deg))
+        pose_j = self.poses[j] @ rot_z(np.radians(yaw_deg))
         key_j = int(j) if yaw_deg == 0.0 else (int(j), round((yaw_deg % 360.0) * 1e4))
         scan_j = self.scan_at(pose_j, key=key_j)
         return self.scan(i), scan_j, np.linalg.inv(self.poses[i]) @ pose_j
@@ -1004,7 +1000,7 @@ class SceneSimulator:
             if j == i:
                 continue
             yaw = rng.uniform(-max_yaw_deg, max_yaw_deg) if max_yaw_deg > 0 else 0.0
-            pose_j = self.poses[j] @ _rot_z(np.radians(yaw))
+            pose_j = self.poses[j] @ rot_z(np.radians(yaw))
             scan_i = self.scene.scan(self.poses[i], self.sensor, rng)
             scan_j = self.scene.scan(pose_j, self.sensor, rng)
             yield scan_i, scan_j, np.linalg.inv(self.poses[i]) @ pose_j
