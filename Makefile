@@ -13,4 +13,4 @@ test: setup
 	@tools/run_tests.sh
 
 lint: setup
-	@.venv/bin/ruff check relato_core relato_ros test tools
+	@.venv/bin/ruff check relato_core relato_ros relato_lab test tools
