@@ -22,6 +22,8 @@ import yaml
 from relato_core.errors import ConfigError
 
 __all__ = [
+    'ARCHITECTURE_FIELDS',
+    'TRAINING_FIELDS',
     'PRESETS',
     'PreprocessConfig',
     'ModelConfig',
@@ -29,6 +31,7 @@ __all__ = [
     'NodeConfig',
     'RelatoConfig',
     'flatten',
+    'lifetime',
     'load_config',
 ]
 
@@ -48,6 +51,31 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         }
     },
 }
+
+
+# Lifetimes of the model section's fields. Architecture: saved in the checkpoint with the
+# weights; at load the checkpoint's values are used (ModelConfig's serve an untrained network).
+# Training: read only by relato_lab's training. Both are offline: not node parameters (see
+# flatten). Every other field is a run-time setting of the network (a node parameter).
+ARCHITECTURE_FIELDS = frozenset(
+    {'scale_to', 'rescale_range', 'fps_points', 'radii', 'max_neighbours', 'widths',
+     'attn_groups', 'middle_points', 'denoise_neighbours', 'similarity', 'temperature',
+     'middle_radius', 'decoder_dim'}
+)  # fmt: skip
+TRAINING_FIELDS = frozenset(
+    {'loss_lambda', 'trans_loss_scale', 'corr_loss', 'corr_weight', 'denoise_weight',
+     'corr_distance', 'refine_corr_distance', 'lr', 'adam_betas', 'adam_eps',
+     'train_yaw_range', 'train_tilt', 'train_noise', 'train_dropout'}
+)  # fmt: skip
+
+
+def lifetime(section: str, name: str) -> str:
+    """``'architecture'``, ``'training'`` or ``'runtime'`` for the field ``section.name``."""
+    if section == 'model' and name in ARCHITECTURE_FIELDS:
+        return 'architecture'
+    if section == 'model' and name in TRAINING_FIELDS:
+        return 'training'
+    return 'runtime'
 
 
 @dataclass
@@ -305,14 +333,23 @@ def load_config(path: str | Path | None = None) -> RelatoConfig:
     return RelatoConfig.from_dict(raw)
 
 
-def flatten(cfg: RelatoConfig, sections: tuple[str, ...] | None = None) -> dict[str, Any]:
-    """``{'section.field': value}`` for the given sections (default: all)."""
+def flatten(
+    cfg: RelatoConfig, sections: tuple[str, ...] | None = None, offline: bool = False
+) -> dict[str, Any]:
+    """``{'section.field': value}`` of the run-time fields: the node's parameters.
+
+    Args:
+        cfg: the config.
+        sections: only these sections (default: all).
+        offline: also the model's architecture and training fields (see :func:`lifetime`).
+    """
     out: dict[str, Any] = {}
     for name, values in cfg.to_dict().items():
         if sections is not None and name not in sections:
             continue
         for key, value in values.items():
-            out[f'{name}.{key}'] = value
+            if offline or lifetime(name, key) == 'runtime':
+                out[f'{name}.{key}'] = value
     return out
 
 

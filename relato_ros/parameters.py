@@ -1,9 +1,12 @@
 """ROS parameters derived from the core's typed config (``section.field``), validated on set.
 
-There is no list of parameters here: every field of :class:`relato_core.config.RelatoConfig`
-becomes one parameter named ``section.field`` (``node.odom_frame``, ``pipeline.min_fitness``,
-``model.variant``), its default is the dataclass default, its description is the comment next to
-the field in ``relato_core/config.py``. A params file uses the same names, nested::
+There is no list of parameters here: every run-time field of
+:class:`relato_core.config.RelatoConfig` becomes one parameter named ``section.field``
+(``node.odom_frame``, ``pipeline.min_fitness``, ``model.variant``), its default is the
+dataclass default, its description is the comment next to the field in
+``relato_core/config.py``. The model's architecture (stored in the checkpoint) and
+training fields (relato_lab) are offline settings, not parameters (``config.lifetime``). A
+params file uses the same names, nested::
 
     registration_node:
       ros__parameters:
@@ -26,7 +29,7 @@ from dataclasses import fields
 from functools import lru_cache
 from typing import Any, get_type_hints
 
-from relato_core.config import RelatoConfig, flatten
+from relato_core.config import RelatoConfig, flatten, lifetime
 from relato_core.errors import ConfigError
 
 __all__ = [
@@ -104,6 +107,8 @@ def parameter_specs() -> tuple[ParameterSpec, ...]:
         hints = get_type_hints(cls)
         comments = _field_comments(cls)
         for f in fields(cls):
+            if lifetime(section, f.name) != 'runtime':
+                continue  # architecture (checkpoint) and training (relato_lab): offline only
             name = f'{section}.{f.name}'
             type_name = _type_name(hints[f.name]).replace('typing.', '')
             specs.append(ParameterSpec(name, defaults[name], type_name, comments.get(f.name, '')))
@@ -145,10 +150,16 @@ def apply_changes(current: RelatoConfig, changes: dict[str, Any]) -> RelatoConfi
     Raises:
         ConfigError: the changed config is invalid (the message says why).
     """
-    values = flatten(current)
+    values = flatten(current, offline=True)
+    runtime = flatten(current)
     for name, value in changes.items():
-        if name.partition('.')[0] not in SECTIONS:
+        section, _, key = name.partition('.')
+        if section not in SECTIONS:
             continue
+        if name in values and name not in runtime:
+            kind = lifetime(section, key)
+            where = 'it comes with the weights' if kind == 'architecture' else 'relato train'
+            raise ConfigError(f'{name} is not a node parameter ({kind} setting: {where})')
         if name not in values:
             raise ConfigError(f'unknown parameter {name!r}')
         if value is None:

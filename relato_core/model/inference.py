@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from relato_core.config import ModelConfig, PreprocessConfig, RelatoConfig
+from relato_core.config import ModelConfig, PreprocessConfig, RelatoConfig, lifetime
 from relato_core.errors import DataError, WeightsError
 from relato_core.model.network import ReLaTo
 from relato_core.model.serialization import configs_of, load_checkpoint
@@ -33,16 +33,8 @@ __all__ = [
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / 'weights'
 # Fields of the model section that may differ from the training config at inference.
-RUNTIME_FIELDS = (
-    'weights',
-    'device',
-    'threads',
-    'top_k',
-    'hypotheses',
-    'hypothesis_inlier',
-    'consistency_sigma',
-    'robust_iterations',
-    'robust_inlier',
+RUNTIME_FIELDS = tuple(
+    f.name for f in dataclasses.fields(ModelConfig) if lifetime('model', f.name) == 'runtime'
 )
 # Preprocess fields that shape the network's input: they must match the checkpoint's.
 NETWORK_PREPROCESS = ('min_range', 'max_range', 'voxel_size', 'num_random', 'num_points')

@@ -37,6 +37,17 @@ def test_specs_are_exactly_the_config_fields():
             assert spec.description, spec.name
 
 
+def test_architecture_and_training_settings_are_not_node_parameters():
+    names = {s.name for s in parameter_specs()}
+    assert 'model.top_k' in names and 'model.weights' in names
+    assert not {'model.widths', 'model.temperature', 'model.lr', 'model.train_noise'} & names
+    cfg = RelatoConfig().validate()
+    with pytest.raises(ConfigError, match=r'model.lr is not a node parameter \(training'):
+        apply_changes(cfg, {'model.lr': 1e-3})
+    with pytest.raises(ConfigError, match=r'model.widths is not a node parameter \(architecture'):
+        apply_changes(cfg, {'model.widths': [16, 16, 16]})
+
+
 def test_parameter_table_lists_every_parameter():
     table = parameter_table()
     for name in flatten(RelatoConfig()):
