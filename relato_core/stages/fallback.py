@@ -26,9 +26,12 @@ class FpfhFallback:
     """FPFH + RANSAC (the coarse stage's own implementation) as one more hypothesis."""
 
     def __init__(
-        self, fpfh: FpfhCoarse, confident_fitness: float, max_correction: float,
+        self,
+        fpfh: FpfhCoarse,
+        confident_fitness: float,
+        max_correction: float,
         max_correction_deg: float,
-    ) -> None:  # fmt: skip
+    ) -> None:
         self.fpfh = fpfh
         self.confident_fitness = confident_fitness
         self.max_correction = max_correction
@@ -53,8 +56,8 @@ def _fpfh(config: RelatoConfig) -> FpfhFallback | None:
     p = config.pipeline
     if p.coarse != 'network':  # only the network's answer is checked
         return None
-    return FpfhFallback(get_fpfh(config), p.confident_fitness, p.max_correction,
-                        p.max_correction_deg)  # fmt: skip
+    fpfh = get_fpfh(config)
+    return FpfhFallback(fpfh, p.confident_fitness, p.max_correction, p.max_correction_deg)
 
 
 def _none(config: RelatoConfig) -> None:

@@ -30,9 +30,13 @@ class Gicp:
     """small_gicp GICP; the source side strided down to ``source_points`` (0: all)."""
 
     def __init__(
-        self, schedule: list[float], iterations: int, source_points: int, neighbours: int,
+        self,
+        schedule: list[float],
+        iterations: int,
+        source_points: int,
+        neighbours: int,
         threads: int,
-    ) -> None:  # fmt: skip
+    ) -> None:
         self.schedule = schedule
         self.iterations = iterations
         self.source_points = source_points
@@ -89,9 +93,12 @@ class PointToPlane:
 def _gicp(config: RelatoConfig) -> Gicp:
     p = config.pipeline
     return Gicp(
-        _schedule(config), p.refine_max_iterations, p.refine_source_points,
-        p.refine_neighbours, p.threads,
-    )  # fmt: skip
+        _schedule(config),
+        p.refine_max_iterations,
+        p.refine_source_points,
+        p.refine_neighbours,
+        p.threads,
+    )
 
 
 def _point_to_plane(config: RelatoConfig) -> PointToPlane:
