@@ -52,7 +52,6 @@ from relato_core.odometry import (
     RegistrarLike,
     Status,
     _clean_covariance,
-    _rigid_inverse,
     _valid_transform,
     se3_exp,
     se3_log,
@@ -236,6 +235,13 @@ class _Trusted:
     frame_id: str
     pose: np.ndarray  # (4, 4) T_odom_sensor
     covariance: np.ndarray = field(default_factory=lambda: np.diag(_FALLBACK_VARIANCE))
+
+
+def _rigid_inverse(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
 
 
 def _orthonormal(T: np.ndarray) -> np.ndarray:

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relato_core.data.kitti import KittiSequence, read_reference_pairs
 from relato_core.errors import DataError
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.tracking import AdaptiveThreshold, LocalMapTracker
+from relato_lab.data.kitti import KittiSequence, read_reference_pairs
 
 
 @pytest.fixture(scope='module')

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from relato_core.config import NodeConfig, RelatoConfig
-from relato_core.data.kitti import KittiSequence
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.model.inference import NetworkEstimator
 from relato_core.odometry import Status
 from relato_core.registrar import Registrar
 from relato_core.tracking_odometry import Path, TrackingOdometry, TrackingSettings
+from relato_lab.data.kitti import KittiSequence
 
 _WAIT_S = 120.0  # generous: the cross-check runs on a loaded 2-core host
 
@@ -30,7 +30,7 @@ def refs(seq) -> dict[tuple[int, int], np.ndarray]:
 def registrars() -> tuple[Registrar, Registrar]:
     cfg = RelatoConfig()
     est = NetworkEstimator(cfg)
-    return Registrar(cfg, est), Registrar(cfg, est)
+    return Registrar(cfg, network=est), Registrar(cfg, network=est)
 
 
 def _odometry(registrars, **settings) -> TrackingOdometry:
@@ -145,7 +145,7 @@ def test_bad_input_and_reset(seq, registrars) -> None:
 
 def test_simulated_drive_every_scan_gets_odometry(registrars) -> None:
     """A simulated 10 Hz drive with turns: every scan is posed, by tracking after the start."""
-    from relato_core.data.synth import SceneSimulator
+    from relato_lab.data.synth import SceneSimulator
 
     sim = SceneSimulator(seed=4, trajectory='drive', frames=30, hz=10.0, speed=10.0)
     odo = _odometry(registrars)

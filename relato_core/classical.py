@@ -1,28 +1,33 @@
-"""FPFH features + RANSAC + point-to-plane ICP (open3d), the classical global method.
+"""The classical building blocks on open3d, one implementation each, shared by the pipeline's
+FPFH coarse and fallback stages, its point-to-plane refiner and the lab's peers.
 
-Settings (open3d's global-registration tutorial, scaled to KITTI): 0.5 m voxel grid; normals
-from radius 2 x voxel (30 neighbours); FPFH radius 5 x voxel (100 neighbours); mutual-filtered
-feature correspondences; RANSAC on 3 points with the edge-length (0.9) and distance
-(1.5 x voxel) checkers, point-to-point estimation, at most 100,000 iterations at 0.999
-confidence; then point-to-plane ICP at 2 x voxel and 1 x voxel (30 iterations each).
+FPFH settings (open3d's global-registration tutorial, scaled to KITTI): normals from radius
+2 x voxel (30 neighbours); FPFH radius 5 x voxel (100 neighbours); mutual-filtered feature
+correspondences; RANSAC on 3 points with the edge-length (0.9) and distance (1.5 x voxel)
+checkers, point-to-point estimation.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import open3d as o3d
 
-from relato_core.baselines.base import PairRegistrar
-from relato_core.baselines.icp import to_o3d
-
-__all__ = ['FpfhRansac', 'fpfh_cloud', 'ransac_fpfh', 'refine_point_to_plane']
+__all__ = ['to_o3d', 'fpfh_cloud', 'ransac_fpfh', 'refine_point_to_plane']
 
 _reg = o3d.pipelines.registration
 
 
+def to_o3d(points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
+    """An open3d cloud of ``(N, 3)`` points, voxelised when ``voxel > 0``."""
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[:, :3]))
+    return cloud.voxel_down_sample(voxel) if voxel > 0 else cloud
+
+
 def fpfh_cloud(
     points: np.ndarray, voxel: float, downsample: bool = True
-) -> tuple[o3d.geometry.PointCloud, o3d.pipelines.registration.Feature]:
+) -> tuple[o3d.geometry.PointCloud, Any]:
     """Voxelised cloud with normals and its FPFH features.
 
     Args:
@@ -43,9 +48,9 @@ def fpfh_cloud(
 
 def ransac_fpfh(
     src: o3d.geometry.PointCloud,
-    src_feat: o3d.pipelines.registration.Feature,
+    src_feat: Any,
     tgt: o3d.geometry.PointCloud,
-    tgt_feat: o3d.pipelines.registration.Feature,
+    tgt_feat: Any,
     voxel: float,
     max_iterations: int = 100_000,
     confidence: float = 0.999,
@@ -95,35 +100,3 @@ def refine_point_to_plane(
         )
         T = np.asarray(res.transformation)
     return T
-
-
-class FpfhRansac(PairRegistrar):
-    """FPFH + RANSAC, then point-to-plane ICP."""
-
-    name = 'fpfh_ransac'
-
-    def __init__(
-        self,
-        voxel: float = 0.5,
-        max_iterations: int = 100_000,
-        confidence: float = 0.999,
-        refine: bool = True,
-        seed: int = 0,
-        **kwargs: float,
-    ) -> None:
-        super().__init__(**kwargs)
-        self.voxel = voxel
-        self.max_iterations = max_iterations
-        self.confidence = confidence
-        self.refine = refine
-        self.seed = seed
-
-    def _align(self, source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, bool]:
-        src, src_f = fpfh_cloud(source, self.voxel)
-        tgt, tgt_f = fpfh_cloud(target, self.voxel)
-        T, fit = ransac_fpfh(
-            src, src_f, tgt, tgt_f, self.voxel, self.max_iterations, self.confidence, self.seed
-        )
-        if self.refine and fit > 0.0:
-            T = refine_point_to_plane(src, tgt, T, (2.0 * self.voxel, self.voxel))
-        return T, fit > 0.0

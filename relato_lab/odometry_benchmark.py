@@ -3,14 +3,14 @@
 For every case (a real KITTI sequence or raw drive in ../shared/data, every N-th frame, an
 optional added yaw per scan):
 
-1. the scans are written as a bag (:func:`relato_core.data.kitti2bag.convert`, dense-ICP
+1. the scans are written as a bag (:func:`relato_lab.data.kitti2bag.convert`, dense-ICP
    reference ground truth);
 2. the bag is replayed at its recorded pace through a freshly started ``registration_node``
    (:func:`relato_ros.replay.replay`, default parameters plus ``--param``): the node drops
    what it cannot keep up with, so "scans with odometry" is what a robot would get;
 3. KISS-ICP 1.3 and GenZ-ICP run in this process on the same scans (no deskew, 100 m range;
    their latency is their compute time per scan, they never drop a scan);
-4. all three are scored alike (:mod:`relato_core.engine.scoring`: success = RE < 5 deg and
+4. all three are scored alike (:mod:`relato_lab.scoring`: success = RE < 5 deg and
    TE < 0.6 m per scan pair, ATE after SE(3) alignment, RE/TE medians), and the node's own
    counters say which path produced each pose (tracking / global / fallback / cross-check).
 
@@ -117,9 +117,9 @@ def run_peer(name: str, bag: str | Path) -> tuple[Any, list[float]]:
     """A peer over the bag's scans in this process: ``(Trajectory, compute ms per scan)``."""
     from rosbags.rosbag2 import Reader
 
-    from relato_core.data.kitti2bag import typestore
-    from relato_core.data.pointcloud2 import cloud_to_numpy
-    from relato_core.engine.scoring import Trajectory
+    from relato_core.pointcloud2 import cloud_to_numpy
+    from relato_lab.data.kitti2bag import typestore
+    from relato_lab.scoring import Trajectory
 
     method = _peer(name)
     store = typestore()
@@ -141,7 +141,7 @@ def run_peer(name: str, bag: str | Path) -> tuple[Any, list[float]]:
 
 def _node_counters(out_bag: Path) -> dict[str, int]:
     """The node's counters in its last ``/diagnostics`` message of the replay."""
-    from relato_core.engine.scoring import _messages
+    from relato_lab.scoring import _messages
 
     last: dict[str, int] = {}
     for msg in _messages(out_bag, '/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray'):
@@ -154,8 +154,8 @@ def _node_counters(out_bag: Path) -> dict[str, int]:
 
 def run_case(case: Case, data_root: Path, out: Path, params: list[str], progress: bool) -> dict:
     """Converts, replays and scores one case; returns its row (all methods)."""
-    from relato_core.data.kitti2bag import convert
-    from relato_core.engine.scoring import score_bags, score_trajectory, write_report
+    from relato_lab.data.kitti2bag import convert
+    from relato_lab.scoring import score_bags, score_trajectory, write_report
     from relato_ros.replay import replay
 
     seq_dir = data_root / DATASETS[case.dataset]
@@ -281,7 +281,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    root = args.data or Path(__file__).resolve().parents[3] / 'shared' / 'data'
+    root = args.data or Path(__file__).resolve().parents[2] / 'shared' / 'data'
     rows = []
     for case in parse_cases(args.cases):
         print(f'benchmark-odometry: {case.name}', flush=True)

@@ -1,0 +1,5 @@
+import sys
+
+from relato_lab.cli import main
+
+sys.exit(main())
