@@ -1,6 +1,7 @@
 """Typed configuration: the one place where relato's defaults live.
 
-Sections mirror the stages of the system (``preprocess``, ``model``, ``pipeline``, ``node``).
+Sections mirror the stages of the system (``preprocess``, ``model``, ``pipeline``,
+``tracking``, ``node``).
 The ROS node declares its parameters from these dataclasses (``section.field``), the YAML
 files in ``config/`` use the same names, and nothing else repeats a default.
 
@@ -28,6 +29,7 @@ __all__ = [
     'PreprocessConfig',
     'ModelConfig',
     'PipelineConfig',
+    'TrackingConfig',
     'NodeConfig',
     'RelatoConfig',
     'flatten',
@@ -119,7 +121,7 @@ class ModelConfig:
     similarity: str = 'cosine'  # 'dot' (paper) | 'cosine'
     temperature: float = 0.05  # similarity / temperature before the softmaxes (paper: 1, dot)
     loss_lambda: float = 0.6  # paper lambda
-    threads: int = 0  # torch intra-op threads at inference (0: leave torch's default)
+    threads: int = 1  # torch intra-op threads at inference (0: torch's; 2: 5x slower here)
     middle_radius: float = 0.8  # rescaled units; the middle Ge-Latto layer on 128 points
     decoder_dim: int = 32  # width of the decoder features used by the denoising
     trans_loss_scale: float = 10.0  # m; L_trans = |t_gt - t| / this (metres / 10)
@@ -281,12 +283,49 @@ class NodeConfig:
 
 
 @dataclass
+class TrackingConfig:
+    """Odometry by scan-to-local-map tracking; the pipeline is the global path (issue 12)."""
+
+    enabled: bool = True  # False: every scan goes through the global registration
+    voxel_size: float = 1.0  # m; voxels of the local map (small_gicp GaussianVoxelMap, VGICP)
+    source_voxel: float = 0.5  # m; grid of a new scan before it is refined against the map
+    max_range: float = 100.0  # m; tracking uses points up to this range
+    map_horizon: int = 100  # scans inserted after which an unused voxel is dropped
+    min_fitness: float = 0.35  # a tracked pose with less overlap with the last scan: global
+    max_rmse: float = 0.25  # m; ... or a larger inlier RMSE
+    max_correction: float = 1.5  # m; ... or a refinement that moved the prediction farther
+    max_correction_deg: float = 5.0  # ... or turned it more
+    max_predicted_translation: float = 5.0  # m per scan; a larger predicted motion: global
+    max_predicted_rotation_deg: float = 30.0  # deg per scan; likewise
+    crosscheck_every: int = 10  # the network re-checks every N-th tracked scan (0: thin only)
+    crosscheck_margin: float = 0.1  # ... and any tracked scan verified with a thinner margin
+    crosscheck_rotation_deg: float = 2.0  # a disagreement larger than this re-localises
+    crosscheck_translation: float = 0.5  # m; ... or than this
+
+    def validate(self) -> None:
+        _check(self.voxel_size > 0.0, 'tracking.voxel_size must be > 0')
+        _check(self.source_voxel > 0.0, 'tracking.source_voxel must be > 0')
+        _check(self.max_range > 2.0, 'tracking.max_range must be > 2 m')
+        _check(self.map_horizon >= 1, 'tracking.map_horizon must be >= 1')
+        _check(0.0 <= self.min_fitness <= 1.0, 'tracking.min_fitness must be in [0, 1]')
+        _check(self.max_rmse > 0.0, 'tracking.max_rmse must be > 0')
+        _check(self.max_correction > 0.0, 'tracking.max_correction must be > 0')
+        _check(self.max_correction_deg > 0.0, 'tracking.max_correction_deg must be > 0')
+        _check(self.max_predicted_translation > 0.0, 'tracking.max_predicted_translation > 0')
+        _check(self.max_predicted_rotation_deg > 0.0, 'tracking.max_predicted_rotation_deg > 0')
+        _check(self.crosscheck_every >= 0, 'tracking.crosscheck_every must be >= 0')
+        _check(self.crosscheck_rotation_deg > 0.0, 'tracking.crosscheck_rotation_deg > 0')
+        _check(self.crosscheck_translation > 0.0, 'tracking.crosscheck_translation > 0')
+
+
+@dataclass
 class RelatoConfig:
     """All sections together."""
 
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
     node: NodeConfig = field(default_factory=NodeConfig)
 
     def validate(self) -> RelatoConfig:

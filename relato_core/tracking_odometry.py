@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from relato_core.config import NodeConfig
+from relato_core.config import NodeConfig, RelatoConfig
 from relato_core.errors import DataError, RelatoError
 from relato_core.geometry import transform_errors
 from relato_core.odometry import (
@@ -56,10 +56,10 @@ from relato_core.odometry import (
     se3_exp,
     se3_log,
 )
-from relato_core.tracking import LocalMapTracker, TrackResult, TrackScan
+from relato_core.stages.tracking import LocalMapTracker, TrackResult, TrackScan, get_tracking
 
 __all__ = ['CrossCheck', 'CrossChecker', 'Path', 'TrackedUpdate', 'TrackingOdometry',
-           'TrackingSettings']  # fmt: skip
+           'TrackingSettings', 'crosscheck_config', 'get_odometry']  # fmt: skip
 
 
 class Path(enum.StrEnum):
@@ -312,8 +312,16 @@ class TrackingOdometry:
         self._relocalise = ''  # why the next scan must take the global path
         self.tracker.reset()
 
-    def reconfigure(self, registrar: RegistrarLike | None, node_cfg: NodeConfig) -> None:
-        """Swaps the global registrar and/or the node settings, keeping the map and the pose."""
+    def reconfigure(
+        self,
+        registrar: RegistrarLike | None,
+        node_cfg: NodeConfig,
+        crosscheck: RegistrarLike | None = None,
+    ) -> None:
+        """Swaps the global registrar (and the cross-check's) and/or the node settings, keeping
+        the map and the pose."""
+        if crosscheck is not None and self.checker is not None:
+            self.checker.registrar = crosscheck  # read once per job
         if registrar is not None:
             self._registrar = registrar
             self._min_points = LidarOdometry._resolve_min_points(registrar, None)
@@ -645,3 +653,26 @@ class TrackingOdometry:
             dt=dt,
             track=track,
         )
+
+
+def crosscheck_config(config: RelatoConfig) -> RelatoConfig:
+    """The cross-check's registrar config: the global path without the classical fallback
+    (an answer the network is not sure of is inconclusive, not a second opinion worth 1 s)."""
+    return config.replace('pipeline', fallback='none')
+
+
+def get_odometry(
+    config: RelatoConfig, registrar: RegistrarLike, crosscheck: RegistrarLike | None
+) -> TrackingOdometry:
+    """The odometry of ``config`` (``tracking`` and ``node`` sections) over ``registrar``."""
+    t = config.tracking
+    settings = TrackingSettings(
+        enabled=t.enabled,
+        max_predicted_translation=t.max_predicted_translation,
+        max_predicted_rotation_deg=t.max_predicted_rotation_deg,
+        crosscheck_every=t.crosscheck_every,
+        crosscheck_margin=t.crosscheck_margin,
+        crosscheck_rotation_deg=t.crosscheck_rotation_deg,
+        crosscheck_translation=t.crosscheck_translation,
+    )
+    return TrackingOdometry(registrar, config.node, get_tracking(config), settings, crosscheck)

@@ -28,8 +28,16 @@ class NodeStats:
 
     # received = processed + skipped + failed + dropped_busy + dropped_stale + dropped_reset
     # (held counts the failed scans published as a constant-velocity guess)
+    # processed = path_tracking + path_global + path_fallback + the first scans (issue 12);
+    # crosscheck_runs = crosscheck_agreed + crosscheck_disagreed + crosscheck_inconclusive
     COUNTERS = ('received', 'processed', 'skipped', 'dropped_busy', 'dropped_stale',
-                'dropped_reset', 'failed', 'held', 'replaced_reference')  # fmt: skip
+                'dropped_reset', 'failed', 'held', 'replaced_reference', 'path_tracking',
+                'path_global', 'path_fallback', 'tracking_rejected', 'crosscheck_runs',
+                'crosscheck_agreed', 'crosscheck_disagreed', 'crosscheck_inconclusive',
+                'relocalised')  # fmt: skip
+    # counted by the odometry itself (its cross-check thread), copied in by set_counts
+    EXTERNAL = ('tracking_rejected', 'crosscheck_runs', 'crosscheck_agreed',
+                'crosscheck_disagreed', 'crosscheck_inconclusive')  # fmt: skip
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -68,6 +76,11 @@ class NodeStats:
                 self.registration_ms.append(total)
             if update.reference_replaced:
                 self.counts['replaced_reference'] += 1
+            path = str(getattr(update, 'path', '') or '')
+            if update.status is Status.OK and f'path_{path}' in self.counts:
+                self.counts[f'path_{path}'] += 1
+            if getattr(update, 'relocalised', False):
+                self.counts['relocalised'] += 1
             if update.status in (Status.OK, Status.FIRST):
                 self.counts['processed'] += 1
             elif update.status is Status.SKIPPED:
@@ -78,6 +91,13 @@ class NodeStats:
                     self.counts['held'] += 1
             if update.status not in (Status.OK, Status.FIRST):
                 self.last_error = update.reason
+
+    def set_counts(self, counts: dict[str, int]) -> None:
+        """Copies counters kept elsewhere (see :attr:`EXTERNAL`)."""
+        with self._lock:
+            for key in self.EXTERNAL:
+                if key in counts:
+                    self.counts[key] = int(counts[key])
 
     def snapshot_counts(self) -> dict[str, int]:
         """A copy of the counters (does not reset the ``new_*`` counts of :meth:`snapshot`)."""
@@ -125,7 +145,6 @@ def timing(timings: Any, *keys: str) -> float:
                 except (TypeError, ValueError):
                     return 0.0
     return 0.0
-
 
 
 def diagnostics_msg(

@@ -16,8 +16,10 @@ Services: ``register_clouds`` (relato_interfaces/srv/RegisterClouds) and ``reset
 (std_srvs/srv/Trigger).
 
 Threads: the executor (a MultiThreadedExecutor) only converts each cloud and puts it into a
-one-scan slot; a worker thread takes the newest scan, registers it (``LidarOdometry.process``)
-and publishes. A scan still waiting when a newer one arrives is dropped (counted), and a scan
+one-scan slot; a worker thread takes the newest scan, tracks it against the local map or, when
+tracking cannot be trusted, registers it globally (``TrackingOdometry.process``), and publishes;
+a cross-check thread re-registers some tracked scans globally meanwhile (issue 12). A scan
+still waiting when a newer one arrives is dropped (counted), and a scan
 older than ``node.max_scan_age`` (by arrival time, so bag replays with old stamps work) when the
 worker picks it up is dropped too. Services and parameter changes stay responsive meanwhile.
 """
@@ -45,8 +47,9 @@ from std_srvs.srv import Trigger
 from relato_core.config import RelatoConfig
 from relato_core.errors import ConfigError, RelatoError
 from relato_core.geometry.transforms import xyzrpy_to_transform
-from relato_core.odometry import LidarOdometry, OdometryUpdate, Status, to_base_frame
+from relato_core.odometry import OdometryUpdate, Status, to_base_frame
 from relato_core.registrar import Registrar
+from relato_core.tracking_odometry import TrackingOdometry, crosscheck_config, get_odometry
 from relato_interfaces.srv import RegisterClouds
 from relato_ros.diagnostics import NodeStats, diagnostics_msg
 from relato_ros.messages import fill_register_response, odometry_msgs
@@ -58,7 +61,7 @@ from relato_ros.transforms_msg import (
     transform_msg_to_matrix,
 )
 
-__all__ = ['RegistrationNode', 'NodeStats', 'build_registrars', 'main']
+__all__ = ['RegistrationNode', 'NodeStats', 'build_odometry', 'build_registrars', 'main']
 
 _REGISTRAR_SECTIONS = {'preprocess', 'model', 'pipeline'}
 _THROTTLE_S = 2.0
@@ -99,6 +102,17 @@ def build_registrars(cfg: RelatoConfig) -> tuple[Registrar, Registrar]:
     return odometry, Registrar(cfg, network=odometry.network)
 
 
+def build_odometry(cfg: RelatoConfig, registrar: Registrar) -> TrackingOdometry:
+    """The tracking odometry over ``registrar``, with a cross-check sharing its network.
+
+    No cross-check without a global stage (``pipeline.coarse: none``) or without tracking.
+    """
+    crosscheck = None
+    if cfg.tracking.enabled and cfg.pipeline.coarse != 'none':
+        crosscheck = Registrar(crosscheck_config(cfg), network=registrar.network)
+    return get_odometry(cfg, registrar, crosscheck)
+
+
 class RegistrationNode(Node):
     """Scan-to-scan LiDAR odometry (``odom``, ``transform``, TF) and ``register_clouds``.
 
@@ -113,10 +127,11 @@ class RegistrationNode(Node):
         super().__init__('registration_node', **kwargs)
         self._config = declare_config_parameters(self)
         odometry_registrar, self._service_registrar = build_registrars(self._config)
-        self._odometry = LidarOdometry(odometry_registrar, self._config.node)
+        self._odometry = build_odometry(self._config, odometry_registrar)
         # accepted by on_set, applied by post_set (config, service registrar) and the worker
-        self._accepted: tuple[RelatoConfig, Registrar | None, Registrar | None] | None = None
-        self._pending: tuple[RelatoConfig, Registrar | None] | None = None  # for the worker
+        self._accepted: tuple[RelatoConfig, Registrar | None, Registrar | None, bool] | None = None
+        # for the worker: (config, new registrar or None, rebuild the odometry)
+        self._pending: tuple[RelatoConfig, Registrar | None, bool] | None = None
         self.stats = NodeStats()
         self._extrinsics: dict[str, np.ndarray] = {}
         self._reset_requests = 0  # incremented by the reset service
@@ -191,6 +206,7 @@ class RegistrationNode(Node):
             self._slot_cond.notify_all()
         if self._worker.is_alive() and threading.current_thread() is not self._worker:
             self._worker.join(timeout=10.0)
+        self._odometry.close()
         super().destroy_node()
 
     # -- input ------------------------------------------------------------------------------
@@ -268,7 +284,15 @@ class RegistrationNode(Node):
             self._publish(update, cfg)
         latency_ms = (time.monotonic() - scan.arrival) * 1e3
         self.stats.finished(update, latency_ms)
+        self.stats.set_counts(self._odometry_counts())
         self._log_update(update)
+
+    def _odometry_counts(self) -> dict[str, int]:
+        counts = {'tracking_rejected': self._odometry.counts['tracking_rejected']}
+        checker = self._odometry.checker
+        if checker is not None:
+            counts.update({f'crosscheck_{k}': v for k, v in checker.counts.items()})
+        return counts
 
     def _apply_reset(self) -> None:
         requests = self._reset_requests
@@ -279,9 +303,18 @@ class RegistrationNode(Node):
     def _apply_pending(self) -> None:
         if self._pending is None:
             return
-        cfg, registrar = self._pending
+        cfg, registrar, rebuild = self._pending
         self._pending = None
-        self._odometry.reconfigure(registrar, cfg.node)
+        if rebuild:  # tracking changed: a new map; the pose goes on from where it was
+            old = self._odometry
+            self._odometry = build_odometry(cfg, registrar or old.registrar)
+            self._odometry.reset(pose=old.pose)
+            old.close()
+        else:
+            crosscheck = None
+            if registrar is not None and cfg.pipeline.coarse != 'none':
+                crosscheck = Registrar(crosscheck_config(cfg), network=registrar.network)
+            self._odometry.reconfigure(registrar, cfg.node, crosscheck)
         self._extrinsics.clear()
         self.get_logger().info('parameters applied')
 
@@ -409,26 +442,27 @@ class RegistrationNode(Node):
         except ConfigError as err:
             return SetParametersResult(successful=False, reason=str(err))
         registrar = service_registrar = None
-        if changed_sections(self._config, new) & _REGISTRAR_SECTIONS:
+        changed = changed_sections(self._config, new)
+        if changed & _REGISTRAR_SECTIONS:
             try:  # built here: weights that cannot be loaded refuse the change
                 registrar, service_registrar = build_registrars(new)
             except (RelatoError, OSError, ValueError, RuntimeError) as err:
                 return SetParametersResult(
                     successful=False, reason=f'the pipeline cannot be built: {err}'
                 )
-        self._accepted = (new, registrar, service_registrar)
+        self._accepted = (new, registrar, service_registrar, 'tracking' in changed)
         return SetParametersResult(successful=True)
 
     def _after_set_parameters(self, params: list[Any]) -> None:
         """Applies the change :meth:`_on_set_parameters` accepted."""
         if self._accepted is None:
             return
-        new, registrar, service_registrar = self._accepted
+        new, registrar, service_registrar, rebuild = self._accepted
         self._accepted = None
         old, self._config = self._config, new
         if service_registrar is not None:
             self._service_registrar = service_registrar  # at once; the odometry's: next scan
-        self._pending = (new, registrar)
+        self._pending = (new, registrar, rebuild)
         if _qos(old) != _qos(new):
             self.destroy_subscription(self._points_sub)
             self._points_sub = self._subscribe()

@@ -1,6 +1,7 @@
 """relato_core.stages: one file per registration stage, each built by ``get_X(config)``.
 
-``prepare -> coarse -> hypotheses -> refine -> verify (covariance) -> fallback``; the
+``prepare -> coarse -> hypotheses -> refine -> verify (covariance) -> fallback``, and
+``tracking`` (scan-to-local-map, for odometry: it runs before all of them); the
 :class:`~relato_core.registrar.Registrar` composes them. The switchable ones are chosen by name
 from a registry dict (:data:`COARSE`, :data:`REFINERS`, :data:`FALLBACKS`), and config
 validation takes the allowed names from those registries.
@@ -12,6 +13,7 @@ from relato_core.stages.fallback import FALLBACKS, get_fallback
 from relato_core.stages.hypotheses import Hypothesis, get_hypotheses
 from relato_core.stages.prepare import Cloud, ensure_points, get_preparer
 from relato_core.stages.refine import REFINERS, SCORE_POINTS, get_refine
+from relato_core.stages.tracking import LocalMapTracker, get_tracking
 from relato_core.stages.verify import Verdict, get_verify
 
 __all__ = [
@@ -22,6 +24,7 @@ __all__ = [
     'Cloud',
     'Coarse',
     'Hypothesis',
+    'LocalMapTracker',
     'Verdict',
     'ensure_points',
     'get_coarse',
@@ -30,5 +33,6 @@ __all__ = [
     'get_hypotheses',
     'get_preparer',
     'get_refine',
+    'get_tracking',
     'get_verify',
 ]

@@ -7,7 +7,7 @@ import pytest
 
 from relato_core.errors import DataError
 from relato_core.geometry import rot_z, transform_errors
-from relato_core.tracking import AdaptiveThreshold, LocalMapTracker
+from relato_core.stages.tracking import AdaptiveThreshold, LocalMapTracker
 from relato_lab.data.kitti import KittiSequence, read_reference_pairs
 
 

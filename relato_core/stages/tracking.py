@@ -11,7 +11,7 @@ Each result is verified before it is trusted: fitness and inlier RMSE against th
 trusted scan (the same honest score as the pair pipeline), degeneracy of the point-to-plane
 Hessian, and the size of the correction the refinement made to the prediction (a large
 correction means the prediction was outside the refiner's basin, where a wrong minimum is
-possible). The tracker takes plain scalars; :func:`tracker_from_config`-style factories build it.
+possible). The tracker takes plain scalars; :func:`get_tracking` builds it from the config.
 
 Example:
     >>> tracker = LocalMapTracker()  # doctest: +SKIP
@@ -30,10 +30,11 @@ import numpy as np
 import small_gicp
 
 from relato_core import covariance as cov
+from relato_core.config import RelatoConfig
 from relato_core.errors import DataError
 from relato_core.geometry import transform_errors
 
-__all__ = ['AdaptiveThreshold', 'LocalMapTracker', 'TrackScan', 'TrackResult']
+__all__ = ['AdaptiveThreshold', 'LocalMapTracker', 'TrackScan', 'TrackResult', 'get_tracking']
 
 _SCORE_POINTS = 6000  # at most this many source points (evenly strided) enter the score
 
@@ -344,3 +345,23 @@ def _inverse(T: np.ndarray) -> np.ndarray:
     out[:3, :3] = T[:3, :3].T
     out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
     return out
+
+
+def get_tracking(config: RelatoConfig) -> LocalMapTracker:
+    """The tracker of ``config.tracking`` (range floor and threads from the other sections)."""
+    t = config.tracking
+    return LocalMapTracker(
+        voxel_size=t.voxel_size,
+        source_voxel=t.source_voxel,
+        min_range=config.preprocess.min_range,
+        max_range=t.max_range,
+        neighbours=config.pipeline.refine_neighbours,
+        map_horizon=t.map_horizon,
+        inlier_distance=config.pipeline.inlier_distance,
+        min_fitness=t.min_fitness,
+        max_rmse=t.max_rmse,
+        max_degeneracy=config.pipeline.max_degeneracy,
+        max_correction=t.max_correction,
+        max_correction_deg=t.max_correction_deg,
+        threads=config.pipeline.threads,
+    )
