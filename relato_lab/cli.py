@@ -20,6 +20,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'evaluate': ('relato_lab.evaluate', 'network-only RE/TE per rotation level'),
     'register': ('relato_lab.register_cli', 'register two clouds (.bin .pcd .ply .npy)'),
     'benchmark': ('relato_lab.benchmark', 'relato against peers, per rotation level'),
+    'benchmark-odometry': (
+        'relato_lab.odometry_benchmark',
+        'the live node vs KISS-ICP and GenZ-ICP per scan rate (issue 12)',
+    ),
     'kitti2bag': ('relato_lab.data.kitti2bag', 'convert a KITTI sequence to a ROS 2 bag'),
     'replay': ('relato_ros.replay', 'replay a bag through the live node and score it'),
     'score': ('relato_lab.scoring', 'score an output bag against ground truth'),

@@ -213,8 +213,9 @@ def ground_truth_poses(
         yaw_per_scan_deg: extra yaw of the k-th written scan is ``k * yaw_per_scan_deg``.
         source: ``'poses'``: KITTI's ``poses.txt`` (``T_first_k``, rotation projected onto
             SO(3)); ``'reference'``: the dense-ICP pairs of ``reference_pairs_icp.txt`` chained
-            along the written frames (``T_0_k = T_0_1 @ ... @ T_(k-1)_k``; accurate to cm where
-            the official poses are not, e.g. sequence 00 frames 0-13).
+            along the written frames (``T_0_k = T_0_1 @ ... @ T_(k-1)_k``, a missing pair made of
+            the single-step pairs between; accurate to cm where the official poses are not,
+            e.g. sequence 00 frames 0-13).
 
     Returns:
         ``(F, 4, 4)`` float64: ``T_first_k @ Rz(-k * yaw)``.
@@ -237,6 +238,11 @@ def ground_truth_poses(
                 step = pairs[(i, j)]
             elif (j, i) in pairs:
                 step = np.linalg.inv(pairs[(j, i)])
+            elif i < j and all((k, k + 1) in pairs for k in range(i, j)):
+                # e.g. every 2nd frame: the single-step pairs chained across the skipped ones
+                step = np.eye(4)
+                for k in range(i, j):
+                    step = step @ pairs[(k, k + 1)]
             else:
                 raise DataError(f'{seq.path}: no reference pair ({i}, {j}) for the written frames')
             chain.append(chain[-1] @ orthonormalize(step))

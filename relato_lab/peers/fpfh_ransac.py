@@ -17,6 +17,7 @@ from relato_lab.peers.base import PairRegistrar
 
 __all__ = ['FpfhRansac']
 
+
 class FpfhRansac(PairRegistrar):
     """FPFH + RANSAC, then point-to-plane ICP."""
 

@@ -158,7 +158,11 @@ def test_reference_ground_truth(kitti00_seq: Path, tmp_path: Path) -> None:
     # 0 -> 5 by dense ICP is 3.57 m; KITTI's poses say 4.3 m there
     assert np.linalg.norm(gt.poses[1][:3, 3]) == pytest.approx(3.57, abs=0.01)
     with pytest.raises(DataError, match=r'no reference pair \(10, 12\)'):
-        ground_truth_poses(seq, [10, 12], source='reference')
+        ground_truth_poses(seq, [10, 12], source='reference')  # 11 absent: nothing to chain
+    every2 = ground_truth_poses(seq, [0, 2], source='reference')  # 5 Hz: 0-1 and 1-2 chained
+    np.testing.assert_allclose(
+        every2[1], orthonormalize(orthonormalize(pairs[(0, 1)]) @ pairs[(1, 2)]), atol=1e-3
+    )
     with pytest.raises(DataError, match='--ground-truth'):
         ground_truth_poses(seq, [0, 1], source='gps')
 
