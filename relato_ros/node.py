@@ -462,6 +462,10 @@ class RegistrationNode(Node):
         old, self._config = self._config, new
         if service_registrar is not None:
             self._service_registrar = service_registrar  # at once; the odometry's: next scan
+        if self._pending is not None:  # not applied yet: keep what the earlier change needs
+            _, earlier_registrar, earlier_rebuild = self._pending
+            registrar = registrar or earlier_registrar
+            rebuild = rebuild or earlier_rebuild
         self._pending = (new, registrar, rebuild)
         if _qos(old) != _qos(new):
             self.destroy_subscription(self._points_sub)

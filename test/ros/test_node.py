@@ -219,8 +219,9 @@ def test_stale_scans_are_dropped(system, seq):
 
 def test_busy_worker_keeps_only_the_newest_scan(system, seq):
     node, client = system
-    # FPFH makes each registration take seconds here: long enough for scans to pile up
+    # FPFH on every scan (tracking off) makes each take seconds here: scans pile up
     node.set_parameters([Parameter('node.max_scan_age', value=60.0),
+                         Parameter('tracking.enabled', value=False),
                          Parameter('pipeline.coarse', value='fpfh')])  # fmt: skip
     try:
         client.call(client.reset, Trigger.Request())
@@ -240,6 +241,7 @@ def test_busy_worker_keeps_only_the_newest_scan(system, seq):
         assert len(client.diagnostics) - n_diag >= 3
     finally:
         node.set_parameters([Parameter('node.max_scan_age', value=0.5),
+                             Parameter('tracking.enabled', value=True),
                              Parameter('pipeline.coarse', value='none')])  # fmt: skip
 
 
