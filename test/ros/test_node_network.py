@@ -55,3 +55,59 @@ def test_default_network_pipeline_on_a_half_turn(kitti00_seq):
         executor.shutdown(timeout_sec=2.0)
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
+
+
+def test_simulated_drive_is_tracked_and_the_paths_are_counted(kitti00_seq):
+    """The live node with its defaults on a simulated 10 Hz drive, then a +90 degree jump:
+    every scan gets odometry; tracking answers the drive, the global path the jump, and the
+    node's counters (and /diagnostics) say so."""
+    from node_testing import diagnostics_values
+
+    from relato_lab.data.synth import SceneSimulator
+
+    weights = default_weights_path(RelatoConfig().model.variant)
+    if not weights.is_file():
+        pytest.skip(f'no shipped weights at {weights}')
+    sim = SceneSimulator(seed=4, trajectory='drive', frames=12, hz=10.0, speed=10.0)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = RegistrationNode(context=ctx, parameter_overrides=[
+        Parameter('node.reliable_qos', value=True),
+        Parameter('node.diagnostics_period', value=0.2),
+    ])  # fmt: skip
+    executor = MultiThreadedExecutor(num_threads=3, context=ctx)
+    executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    client = Recorder(ctx)
+    try:
+        client.wait_for_subscriber()
+        poses = []
+        for k in range(len(sim)):  # lock-step: each scan waits for its odometry
+            msg = client.publish_and_wait_odom(sim.scan(k)[:, :3], ns(0.1 * k), timeout=60.0)
+            poses.append(pose_matrix(msg.pose.pose))
+        for k in range(1, len(sim)):
+            re, te = transform_errors(
+                np.linalg.inv(poses[k - 1]) @ poses[k], sim.relative(k - 1, k)
+            )
+            assert re < 0.5 and te < 0.1, (k, re, te)
+        jump = sim.scan(len(sim) - 1)[:, :3] @ rot_z(np.pi / 2)[:3, :3].T  # the sensor turns
+        client.publish_and_wait_odom(jump, ns(0.1 * len(sim)), timeout=60.0)
+        # counted right after publication: wait for the count, not for time
+        assert client.wait_for(
+            lambda: node.stats.snapshot_counts()['processed'] == len(sim) + 1, timeout=10.0
+        )
+        counts = node.stats.snapshot_counts()
+        assert counts['path_tracking'] >= len(sim) - 2
+        assert counts['path_global'] + counts['path_fallback'] >= 1
+        assert counts['path_tracking'] + counts['path_global'] + counts['path_fallback'] == len(
+            sim
+        )
+        assert client.wait_for(lambda: any(
+            diagnostics_values(m).get('path_tracking') == str(counts['path_tracking'])
+            for m in client.diagnostics), timeout=10.0)  # fmt: skip
+    finally:
+        client.close()
+        executor.shutdown(timeout_sec=2.0)
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
