@@ -297,6 +297,8 @@ class TrackingConfig:
     max_correction_deg: float = 5.0  # ... or turned it more
     max_predicted_translation: float = 5.0  # m per scan; a larger predicted motion: global
     max_predicted_rotation_deg: float = 30.0  # deg per scan; likewise
+    start_correction: float = 3.0  # m; at start (no motion yet) tracking may correct this far
+    confident_fitness: float = 0.35  # the global path's answer is checked by the fallback below
     crosscheck_every: int = 10  # the network re-checks every N-th tracked scan (0: thin only)
     crosscheck_margin: float = 0.1  # ... and any tracked scan verified with a thinner margin
     crosscheck_rotation_deg: float = 2.0  # a disagreement larger than this re-localises
@@ -313,6 +315,8 @@ class TrackingConfig:
         _check(self.max_correction_deg > 0.0, 'tracking.max_correction_deg must be > 0')
         _check(self.max_predicted_translation > 0.0, 'tracking.max_predicted_translation > 0')
         _check(self.max_predicted_rotation_deg > 0.0, 'tracking.max_predicted_rotation_deg > 0')
+        _check(self.start_correction > 0.0, 'tracking.start_correction must be > 0')
+        _check(0.0 <= self.confident_fitness <= 1.0, 'tracking.confident_fitness in [0, 1]')
         _check(self.crosscheck_every >= 0, 'tracking.crosscheck_every must be >= 0')
         _check(self.crosscheck_rotation_deg > 0.0, 'tracking.crosscheck_rotation_deg > 0')
         _check(self.crosscheck_translation > 0.0, 'tracking.crosscheck_translation > 0')

@@ -59,7 +59,7 @@ from relato_core.odometry import (
 from relato_core.stages.tracking import LocalMapTracker, TrackResult, TrackScan, get_tracking
 
 __all__ = ['CrossCheck', 'CrossChecker', 'Path', 'TrackedUpdate', 'TrackingOdometry',
-           'TrackingSettings', 'crosscheck_config', 'get_odometry']  # fmt: skip
+           'TrackingSettings', 'crosscheck_config', 'get_odometry', 'global_config']  # fmt: skip
 
 
 class Path(enum.StrEnum):
@@ -85,6 +85,7 @@ class TrackingSettings:
         crosscheck_rotation_deg: a trusted global answer farther than this ...
         crosscheck_translation: ... or this (m) from the tracked increment disagrees.
         history: trusted scans remembered for re-anchoring and cross-check corrections.
+        start_correction: m; tracking's correction bound while there is no motion model.
     """
 
     enabled: bool = True
@@ -95,6 +96,7 @@ class TrackingSettings:
     crosscheck_rotation_deg: float = 2.0
     crosscheck_translation: float = 0.5
     history: int = 8
+    start_correction: float = 3.0
 
 
 @dataclass
@@ -391,7 +393,8 @@ class TrackingOdometry:
         reason = self._global_reason(predicted)
         track = None
         if not reason and scan is not None:
-            track = self.tracker.track(scan, ref.pose @ predicted)
+            bound = None if self._has_motion else self.settings.start_correction
+            track = self.tracker.track(scan, ref.pose @ predicted, bound)
             if track.success:
                 check = (
                     gap or not self._has_motion or track.margin < self.settings.crosscheck_margin
@@ -655,6 +658,13 @@ class TrackingOdometry:
         )
 
 
+def global_config(config: RelatoConfig) -> RelatoConfig:
+    """The odometry's global-path registrar config: the fallback checks a passing answer only
+    below ``tracking.confident_fitness`` (the answer is verified again against the local map
+    and the previous scan; ``pipeline.confident_fitness`` stays the pair service's)."""
+    return config.replace('pipeline', confident_fitness=config.tracking.confident_fitness)
+
+
 def crosscheck_config(config: RelatoConfig) -> RelatoConfig:
     """The cross-check's registrar config: the global path without the classical fallback
     (an answer the network is not sure of is inconclusive, not a second opinion worth 1 s)."""
@@ -674,5 +684,6 @@ def get_odometry(
         crosscheck_margin=t.crosscheck_margin,
         crosscheck_rotation_deg=t.crosscheck_rotation_deg,
         crosscheck_translation=t.crosscheck_translation,
+        start_correction=t.start_correction,
     )
     return TrackingOdometry(registrar, config.node, get_tracking(config), settings, crosscheck)

@@ -49,7 +49,12 @@ from relato_core.errors import ConfigError, RelatoError
 from relato_core.geometry.transforms import xyzrpy_to_transform
 from relato_core.odometry import OdometryUpdate, Status, to_base_frame
 from relato_core.registrar import Registrar
-from relato_core.tracking_odometry import TrackingOdometry, crosscheck_config, get_odometry
+from relato_core.tracking_odometry import (
+    TrackingOdometry,
+    crosscheck_config,
+    get_odometry,
+    global_config,
+)
 from relato_interfaces.srv import RegisterClouds
 from relato_ros.diagnostics import NodeStats, diagnostics_msg
 from relato_ros.messages import fill_register_response, odometry_msgs
@@ -63,7 +68,7 @@ from relato_ros.transforms_msg import (
 
 __all__ = ['RegistrationNode', 'NodeStats', 'build_odometry', 'build_registrars', 'main']
 
-_REGISTRAR_SECTIONS = {'preprocess', 'model', 'pipeline'}
+_REGISTRAR_SECTIONS = {'preprocess', 'model', 'pipeline', 'tracking'}
 _THROTTLE_S = 2.0
 
 
@@ -96,7 +101,7 @@ def build_registrars(cfg: RelatoConfig) -> tuple[Registrar, Registrar]:
     Raises:
         WeightsError: ``pipeline.coarse == 'network'`` and the weights cannot be loaded.
     """
-    odometry = Registrar(cfg)
+    odometry = Registrar(global_config(cfg))
     if cfg.pipeline.coarse == 'network':
         odometry.network()  # load now: a bad checkpoint fails the parameter change, not a scan
     return odometry, Registrar(cfg, network=odometry.network)

@@ -240,13 +240,17 @@ class LocalMapTracker:
         length = float(np.sqrt(np.mean(np.einsum('ij,ij->i', pts, pts)))) or 1.0
         return TrackScan(pts, cloud, tree, length)
 
-    def track(self, scan: TrackScan, initial: np.ndarray) -> TrackResult:
+    def track(
+        self, scan: TrackScan, initial: np.ndarray, max_correction: float | None = None
+    ) -> TrackResult:
         """Refines ``initial`` (T_odom_sensor, e.g. the constant-velocity prediction).
 
         The correspondence distance is ``3 sigma`` (adaptive). Nothing is changed: call
-        :meth:`integrate` with the pose to keep.
+        :meth:`integrate` with the pose to keep. ``max_correction`` (m) overrides the
+        translation bound once (the first scans, when there is no motion model yet).
         """
-        return self._refine(scan, initial, 3.0 * self.threshold.sigma, check_correction=True)
+        distance = 3.0 * self.threshold.sigma
+        return self._refine(scan, initial, distance, True, max_correction)
 
     def refine(self, scan: TrackScan, initial: np.ndarray, distance: float = 1.0) -> TrackResult:
         """Refines a pose from elsewhere (the global path) without the correction check."""
@@ -266,7 +270,12 @@ class LocalMapTracker:
         self.insertions += 1
 
     def _refine(
-        self, scan: TrackScan, initial: np.ndarray, distance: float, check_correction: bool
+        self,
+        scan: TrackScan,
+        initial: np.ndarray,
+        distance: float,
+        check_correction: bool,
+        max_correction: float | None = None,
     ) -> TrackResult:
         initial = np.asarray(initial, np.float64)
         if self._last is None:
@@ -283,13 +292,14 @@ class LocalMapTracker:
         )
         T = np.asarray(res.T_target_source, np.float64)
         t1 = time.perf_counter()
-        out = self._verify(scan, T, initial, check_correction, bool(res.converged))
+        bound = self.max_correction if max_correction is None else max_correction
+        out = self._verify(scan, T, initial, check_correction, bool(res.converged), bound)
         out.timings = {'align': 1e3 * (t1 - t0), 'verify': 1e3 * (time.perf_counter() - t1)}
         return out
 
     def _verify(
         self, scan: TrackScan, T: np.ndarray, initial: np.ndarray, check_correction: bool,
-        converged: bool,
+        converged: bool, bound: float,
     ) -> TrackResult:  # fmt: skip
         """Scores ``T`` against the previous trusted scan (its plane normals and KD-tree)."""
         assert self._last is not None
@@ -325,12 +335,12 @@ class LocalMapTracker:
             margins.append(out.degeneracy / self.max_degeneracy - 1.0)
         if check_correction:
             re, te = out.correction
-            if re > self.max_correction_deg or te > self.max_correction:
+            if re > self.max_correction_deg or te > bound:
                 reasons['large_correction'] = (
                     f'refinement moved the prediction {te:.2f} m / {re:.1f} deg '
-                    f'(> {self.max_correction} m / {self.max_correction_deg} deg)'
+                    f'(> {bound} m / {self.max_correction_deg} deg)'
                 )
-            margins.append(min(1.0 - te / self.max_correction, 1.0 - re / self.max_correction_deg))
+            margins.append(min(1.0 - te / bound, 1.0 - re / self.max_correction_deg))
         if not converged:
             reasons['not_converged'] = 'refinement did not converge'
         out.reasons = list(reasons)
