@@ -297,7 +297,7 @@ class TrackingConfig:
     max_correction_deg: float = 5.0  # ... or turned it more
     max_predicted_translation: float = 5.0  # m per scan; a larger predicted motion: global
     max_predicted_rotation_deg: float = 30.0  # deg per scan; likewise
-    start_correction: float = 3.0  # m; at start (no motion yet) tracking may correct this far
+    start_correction: float = 5.0  # m; at start (no motion yet) tracking may correct this far
     confident_fitness: float = 0.35  # the global path's answer is checked by the fallback below
     crosscheck_every: int = 10  # the network re-checks every N-th tracked scan (0: thin only)
     crosscheck_margin: float = 0.1  # ... and any tracked scan verified with a thinner margin

@@ -96,7 +96,7 @@ class TrackingSettings:
     crosscheck_rotation_deg: float = 2.0
     crosscheck_translation: float = 0.5
     history: int = 8
-    start_correction: float = 3.0
+    start_correction: float = 5.0
 
 
 @dataclass

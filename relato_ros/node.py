@@ -325,6 +325,9 @@ class RegistrationNode(Node):
 
     def _log_update(self, update: OdometryUpdate) -> None:
         log = self.get_logger()
+        if getattr(update, 'global_reason', ''):
+            log.info(f'global path ({update.path}): {update.global_reason}',
+                     throttle_duration_sec=_THROTTLE_S)  # fmt: skip
         if update.reference_replaced:
             log.warning(f'reference replaced: {update.reason}')
         elif update.status is Status.HELD:
@@ -387,6 +390,7 @@ class RegistrationNode(Node):
             self.get_logger().error(f'diagnostics failed: {err}', throttle_duration_sec=10.0)
 
     def _publish_diagnostics_once(self) -> None:
+        self.stats.set_counts(self._odometry_counts())  # cross-checks that ended meanwhile
         self._diag_pub.publish(
             diagnostics_msg(
                 self.stats.snapshot(), self._config.node, self.get_name(),
