@@ -209,12 +209,13 @@ class NodeConfig:
 
     odom_frame: str = 'odom'  # frame of the published pose (the base at the first scan)
     base_frame: str = 'base_link'  # child frame of the published pose (the vehicle)
-    publish_tf: bool = True  # broadcast TF odom_frame -> base_frame (when tf2_ros is installed)
+    publish_tf: bool = True  # TF odom_frame -> base_frame on /tf with each odometry (REP 105)
+    invert_tf: bool = False  # publish base_frame -> odom_frame instead (map -> odom owner)
     reliable_qos: bool = False  # False: SensorDataQoS (drivers); True: reliable (bag replay)
     queue_depth: int = 1  # depth of the 'points' subscription
     # base_frame <- sensor extrinsic [x, y, z, roll, pitch, yaw] (m, rad); used when TF has none
     sensor_extrinsic: list[float] = field(default_factory=lambda: [0.0] * 6)
-    use_tf_extrinsic: bool = True  # look the mounting up in TF when tf2_ros is available
+    use_tf_extrinsic: bool = True  # look the mounting up in TF (/tf_static) first
     on_failure: str = 'skip'  # 'skip' (keep previous reference) | 'constant_velocity'
     failure_covariance_scale: float = 100.0  # inflation of the covariance for a held guess
     max_scan_age: float = 0.5  # s; a scan older than this when picked up is dropped

@@ -10,7 +10,8 @@ Topics (relative names, remap as usual):
 * out ``relative_transform`` (geometry_msgs/TransformStamped): the current scan in the previous
   scan's frame, stamped with the current scan.
 * out ``/diagnostics`` (diagnostic_msgs/DiagnosticArray) every ``node.diagnostics_period``.
-* TF ``odom_frame -> base_frame`` when tf2_ros is installed and ``node.publish_tf``.
+* TF ``odom_frame -> base_frame`` on ``/tf`` with each odometry (``node.publish_tf``; the inverse
+  with ``node.invert_tf``); the mounting from TF (``/tf_static``): see ``relato_ros.tf``.
 
 Services: ``register_clouds`` (relato_interfaces/srv/RegisterClouds) and ``reset``
 (std_srvs/srv/Trigger).
@@ -51,6 +52,7 @@ from relato_core.registrar import Registrar
 from relato_interfaces.srv import RegisterClouds
 from relato_ros.parameters import apply_changes, changed_sections, declare_config_parameters
 from relato_ros.pointcloud import CloudFormatError, cloud_to_numpy, ns_to_stamp
+from relato_ros.tf import TfLookupError, make_node_tf
 from relato_ros.transforms_msg import (
     make_transform_stamped,
     matrix_to_pose_msg,
@@ -236,7 +238,7 @@ class RegistrationNode(Node):
         self._transform_pub = self.create_publisher(TransformStamped, 'transform', 10)
         self._relative_pub = self.create_publisher(TransformStamped, 'relative_transform', 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self._tf_broadcaster, self._tf_buffer, self._tf_listener = self._make_tf()
+        self._tf = make_node_tf(self)
 
         self._input_group = MutuallyExclusiveCallbackGroup()
         self._service_group = MutuallyExclusiveCallbackGroup()
@@ -278,22 +280,6 @@ class RegistrationNode(Node):
             PointCloud2, 'points', self._on_points, _qos(self._config),
             callback_group=self._input_group,
         )  # fmt: skip
-
-    def _make_tf(self) -> tuple[Any, Any, Any]:
-        try:
-            import tf2_ros
-        except ImportError:
-            if self._config.node.publish_tf:
-                self.get_logger().info(
-                    'tf2_ros is not installed: no TF odom -> base is broadcast and the mounting '
-                    "comes from 'node.sensor_extrinsic' (the pose is still on 'odom' and "
-                    "'transform'); install ros-jazzy-tf2-ros to get TF"
-                )
-            return None, None, None
-        broadcaster = tf2_ros.TransformBroadcaster(self)
-        buffer = tf2_ros.Buffer()
-        listener = tf2_ros.TransformListener(buffer, self)
-        return broadcaster, buffer, listener
 
     def destroy_node(self) -> None:
         self._stop.set()
@@ -419,14 +405,11 @@ class RegistrationNode(Node):
             return cached
         T = np.asarray(xyzrpy_to_transform(np.asarray(cfg.node.sensor_extrinsic)), np.float64)
         source = 'node.sensor_extrinsic'
-        if self._tf_buffer is not None and cfg.node.use_tf_extrinsic:
+        if self._tf.can_lookup and cfg.node.use_tf_extrinsic:
             try:
-                tf = self._tf_buffer.lookup_transform(
-                    cfg.node.base_frame, frame_id, rclpy.time.Time()
-                )
-                T = transform_msg_to_matrix(tf.transform)
+                T = self._tf.lookup(cfg.node.base_frame, frame_id)
                 source = 'TF'
-            except Exception as err:  # noqa: BLE001 - tf2 raises several unrelated types
+            except TfLookupError as err:
                 self.get_logger().warning(
                     f'no TF {cfg.node.base_frame} <- {frame_id} ({err}); using '
                     'node.sensor_extrinsic',
@@ -458,8 +441,7 @@ class RegistrationNode(Node):
             base.pose, stamp, cfg.node.odom_frame, cfg.node.base_frame
         )
         self._transform_pub.publish(pose_msg)
-        if self._tf_broadcaster is not None and cfg.node.publish_tf:
-            self._tf_broadcaster.sendTransform(pose_msg)
+        self._tf.publish_odometry(base.pose, stamp, cfg.node)
         if update.status is Status.OK and update.prev_frame_id is not None:
             self._relative_pub.publish(
                 make_transform_stamped(

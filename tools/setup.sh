@@ -57,16 +57,28 @@ if [ "$(cat "$VENV/.relato-editable" 2>/dev/null)" != "$(hash_of setup.py setup.
   hash_of setup.py setup.cfg > "$VENV/.relato-editable"
 fi
 
-# 6. colcon build of both packages (the root package is not crawled into: name both).
+# 6. tf2_msgs (TFMessage for /tf, /tf_static): the system's where there is one (a full ROS 2
+#    install), else third_party/tf2_msgs, built with the rest (the PyPI wheels have none).
+#    Our own install/ does not count: PYTHONPATH is taken without it.
+own_pp=$(printf '%s' "${PYTHONPATH:-}" | tr ':' '\n' | grep -v "^$ROOT/install" | paste -sd: - || true)
+packages=(--base-paths "$ROOT" "$ROOT/relato_interfaces")
+tf2_note=''
+if ! PYTHONPATH="$own_pp" "$PY" -c 'import tf2_msgs.msg' >/dev/null 2>&1; then
+  packages+=("$ROOT/third_party/tf2_msgs")
+  tf2_note=', tf2_msgs'
+fi
+
+# 7. colcon build (the root package is not crawled into: name each).
 build_hash=$( { hash_of package.xml setup.py setup.cfg config/* launch/* resource/*; \
-  find relato_interfaces -type f | sort | xargs cat; ls relato_core/weights 2>/dev/null || true; } | sha256sum)
+  echo "${packages[*]}"; find relato_interfaces third_party -type f | sort | xargs cat; \
+  ls relato_core/weights 2>/dev/null || true; } | sha256sum)
 if [ "$(cat "$VENV/.relato-build" 2>/dev/null)" != "$build_hash" ] \
    || [ ! -x install/relato_ros/lib/relato_ros/registration_node ]; then
-  say 'colcon build (relato_interfaces, relato_ros)'
+  say "colcon build (relato_interfaces, relato_ros$tf2_note)"
   mkdir -p log
   (
     export CMAKE_PREFIX_PATH="$VENV" AMENT_PREFIX_PATH="$VENV" PATH="$VENV/bin:$PATH"
-    "$VENV/bin/colcon" --log-base log build --base-paths "$ROOT" "$ROOT/relato_interfaces" \
+    "$VENV/bin/colcon" --log-base log build "${packages[@]}" \
       --symlink-install \
       --cmake-args -DPython3_EXECUTABLE="$PY" -DBUILD_TESTING=OFF > log/colcon-last.txt 2>&1 \
       || { mkdir -p log; cat log/colcon-last.txt; exit 1; }
