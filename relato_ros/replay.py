@@ -17,11 +17,19 @@ What it does, in order:
    goes out once the node answered the previous one (its odometry arrived, or its diagnostics
    counted the scan as skipped / failed / dropped), or after ``--timeout`` seconds, which is
    counted and reported. Nothing is dropped silently.
-4. Records what the node publishes (``/odom``, ``/relative_transform``, ``/diagnostics``)
-   into ``OUT/bag`` (rosbags, sqlite3), with copies of the input's ``/ground_truth`` and
-   ``/tf_static`` and, with ``--compare-kiss``, KISS-ICP's odometry on ``/kiss_icp/odom``,
-   so that ``relato score OUT/bag`` re-scores it alone.
-5. Scores (``relato_core.engine.scoring``): prints a table, writes ``OUT/score.json`` and the
+   The input's ``/tf_static`` (the mounting) is published to the node first, latched
+   (transient local), as a robot's ``robot_state_publisher`` would.
+4. Records what the node publishes (``/odom``, ``/tf``, ``/relative_transform``,
+   ``/diagnostics``) into ``OUT/bag`` (rosbags; ``--storage sqlite3`` or ``mcap``), with copies
+   of the input's ``/ground_truth`` and ``/tf_static`` and, with ``--compare-kiss``, KISS-ICP's
+   odometry on ``/kiss_icp/odom``, so that ``relato score OUT/bag`` re-scores it alone. MCAP
+   also records the clouds (``/points`` as published, in the sensor frame): Foxglove opens
+   ``OUT/bag/bag.mcap`` as is (ros2msg schemas, cdr) and shows the clouds in ``odom``
+   through ``/tf`` + ``/tf_static``. One timeline: each message at its header stamp (the
+   scans'), ``/diagnostics`` at its arrival mapped onto the scans' stamps.
+5. Writes the map: the registered scans accumulated into one voxel-downsampled cloud,
+   ``OUT/map.ply`` and the top view ``OUT/map.png`` (``relato_ros.replay_map``).
+6. Scores (``relato_core.engine.scoring``): prints a table, writes ``OUT/score.json`` and the
    top view ``OUT/trajectory.png``.
 
 The latency reported is publish -> odometry arrival in this process (DDS transport of the
@@ -50,11 +58,13 @@ from typing import Any
 import numpy as np
 
 from relato_core.errors import DataError, RelatoError
+from relato_ros.replay_map import DEFAULT_VOXEL_M
 
 __all__ = [
     'DONE_COUNTERS',
     'ReplayError',
     'ReplayResult',
+    'STORAGES',
     'configure',
     'find_node_executable',
     'replay',
@@ -75,10 +85,13 @@ DONE_COUNTERS = (
 )
 RECORDED_TOPICS = {
     '/odom': 'nav_msgs/msg/Odometry',
+    '/tf': 'tf2_msgs/msg/TFMessage',
     '/relative_transform': 'geometry_msgs/msg/TransformStamped',
     '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
 }
 COPIED_TOPICS = ('/ground_truth', '/tf_static')
+STORAGES = ('sqlite3', 'mcap')
+OUTPUT_FILES = ('bag', 'bag.tmp', 'score.json', 'trajectory.png', 'node.log', 'map.ply', 'map.png')
 _NS = 1_000_000_000
 
 
@@ -104,6 +117,9 @@ class ReplayResult:
     node_command: list[str] = field(default_factory=list)
     rate: str = 'fast'
     mount: list[float] | None = None  # base_link -> sensor given to the node, when not identity
+    storage: str = 'sqlite3'
+    map: Any = None  # replay_map.MapResult, when the map was written
+    map_error: str = ''  # why not, otherwise
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -116,6 +132,8 @@ class ReplayResult:
             'node_counters': self.node_counters,
             'wall_s': round(self.wall_s, 2),
             'rate': self.rate,
+            'storage': self.storage,
+            'map': self.map.summary() if self.map is not None else self.map_error,
             'node_command': ' '.join(self.node_command),
             'note': 'scan published -> its odometry received, over DDS',
         }
@@ -169,25 +187,6 @@ def _read_scans(bag: Path, topic: str | None) -> tuple[str, list[tuple[int, byte
     return clouds[0].topic, scans
 
 
-def _copy_topics(src: Path, writer: Any, store: Any, topics: tuple[str, ...]) -> None:
-    from rosbags.rosbag2 import Reader
-
-    with Reader(src) as reader:
-        conns = [c for c in reader.connections if c.topic in topics]
-        if not conns:  # rosbags reads every connection when given none
-            return
-        out = {}
-        for c in conns:
-            out[c.id] = writer.add_connection(
-                c.topic,
-                c.msgtype,
-                typestore=store,
-                offered_qos_profiles=c.ext.offered_qos_profiles,
-            )
-        for conn, t, raw in reader.messages(connections=conns):
-            writer.write(out[conn.id], t, raw)
-
-
 class _Recorder:
     """The replay's own rclpy node: publisher of clouds, raw subscriptions written to the bag."""
 
@@ -207,6 +206,24 @@ class _Recorder:
             durability=DurabilityPolicy.VOLATILE,
         )
         self.publisher = self.node.create_publisher(PointCloud2, topic, reliable)
+        self.tf_static = None
+        classes: dict[str, Any] = {'/odom': Odometry, '/relative_transform': TransformStamped}
+        classes['/diagnostics'] = DiagnosticArray
+        try:
+            from tf2_msgs.msg import TFMessage
+
+            from relato_ros.tf import TF_STATIC_TOPIC, tf_broadcaster_qos
+
+            latched = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST,
+                depth=1,
+                reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL,
+            )
+            self.tf_static = self.node.create_publisher(TFMessage, TF_STATIC_TOPIC, latched)
+            classes['/tf'] = TFMessage
+        except ImportError:  # no tf2_msgs (tools/setup.sh builds it): no /tf to record
+            pass
         self.store = store
         self.lock = threading.Lock()
         self.changed = threading.Condition(self.lock)
@@ -214,15 +231,19 @@ class _Recorder:
         self.relative_stamps: set[int] = set()
         self.counters: dict[str, int] = {}
         self.diagnostics = 0
-        # sqlite3 objects stay in the thread that made them: the bag is written at the end
-        self.recorded: list[tuple[str, int, bytes]] = []
-        classes = {'/odom': Odometry, '/relative_transform': TransformStamped}
-        classes['/diagnostics'] = DiagnosticArray
+        # sqlite3 objects stay in the thread that made them: the bag is written at the end;
+        # (topic, monotonic arrival, header stamp ns or None, serialized message)
+        self.recorded: list[tuple[str, float, int | None, bytes]] = []
         self.subscriptions = [
             self.node.create_subscription(
-                classes[name], name, self._callback(name), reliable, raw=True
-            )
+                classes[name],
+                name,
+                self._callback(name),
+                tf_broadcaster_qos() if name == '/tf' else reliable,
+                raw=True,
+            )  # fmt: skip
             for name in RECORDED_TOPICS
+            if name in classes
         ]
 
     def _callback(self, name: str):
@@ -231,14 +252,19 @@ class _Recorder:
         def on_message(raw: bytes) -> None:
             now = time.monotonic()
             msg = self.store.deserialize_cdr(raw, msgtype)
+            header = getattr(msg, 'header', None)
+            if name == '/tf' and msg.transforms:
+                header = msg.transforms[0].header
+            stamp = None
+            if header is not None and name != '/diagnostics':
+                stamp = header.stamp.sec * _NS + header.stamp.nanosec
             with self.changed:
-                self.recorded.append((name, time.time_ns(), raw))
+                self.recorded.append((name, now, stamp, raw))
                 if name == '/odom':
-                    stamp = msg.header.stamp.sec * _NS + msg.header.stamp.nanosec
                     self.odom_arrival.setdefault(stamp, now)
                 elif name == '/relative_transform':
-                    self.relative_stamps.add(msg.header.stamp.sec * _NS + msg.header.stamp.nanosec)
-                else:
+                    self.relative_stamps.add(stamp)
+                elif name == '/diagnostics':
                     self.diagnostics += 1
                     for status in msg.status:
                         values = {kv.key: kv.value for kv in status.values}
@@ -319,6 +345,8 @@ def replay(
     params_file: str | Path | None = None,
     topic: str | None = None,
     progress: bool = True,
+    storage: str = 'sqlite3',
+    map_voxel: float = DEFAULT_VOXEL_M,
 ) -> ReplayResult:
     """Replays a bag's clouds through a freshly started registration node and records it.
 
@@ -333,9 +361,12 @@ def replay(
         params_file: a ROS params YAML for the node.
         topic: the bag's cloud topic (default: its only PointCloud2 topic).
         progress: tqdm bar.
+        storage: of the output bag, ``'sqlite3'`` or ``'mcap'`` (which also records the clouds).
+        map_voxel: voxel of ``map.ply`` / ``map.png`` (m).
 
     Returns:
-        The replay's counts and latencies (the output bag is closed).
+        The replay's counts and latencies (the output bag is closed; ``map`` written, or
+        ``map_error`` says why not).
 
     Raises:
         DataError: unreadable bag. ReplayError: the node cannot be started or died.
@@ -349,6 +380,8 @@ def replay(
 
     if rate not in ('fast', 'recorded'):
         raise ReplayError(f"--rate must be 'fast' or 'recorded', got {rate!r}")
+    if storage not in STORAGES:
+        raise ReplayError(f'--storage must be one of {STORAGES}, got {storage!r}')
     bag, out_dir = Path(bag), Path(out_dir)
     domain = os.environ.get('ROS_DOMAIN_ID', '0') or '0'
     if not domain.isdigit() or int(domain) > 232:  # Fast DDS aborts the process beyond 232
@@ -366,11 +399,13 @@ def replay(
     cmd = _node_command(exe, topic, params, Path(params_file) if params_file else None)
     result = ReplayResult(out_dir=out_dir, out_bag=out_bag, node_command=cmd, rate=rate)
     result.mount = extrinsic
+    result.storage = storage
     store = typestore()
+    tf_static = _read_topic(bag, '/tf_static')
     log_path = out_dir / 'node.log'
     context = rclpy.Context()
     rclpy.init(context=context)
-    writer = Writer(out_bag, version=8)
+    writer = Writer(out_bag, version=8, storage_plugin=_plugin(storage))
     writer.open()
     proc = None
     rec = None
@@ -383,6 +418,9 @@ def replay(
             rec = _Recorder(context, topic, store)
         except Exception as err:  # noqa: BLE001 - rclpy raises RCLError and others
             raise ReplayError(f'cannot create the replay node: {err}') from err
+        if rec.tf_static is not None:  # the mounting, latched, before the node starts
+            for _t, raw in tf_static:
+                rec.tf_static.publish(raw)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(rec.node)
         spin_thread = threading.Thread(target=executor.spin, daemon=True)
@@ -473,23 +511,177 @@ def replay(
         if spin_thread is not None:
             spin_thread.join(timeout=5.0)
         result.wall_s = time.monotonic() - t_start
+        recorded = list(rec.recorded) if rec is not None else []
+        clock = _ScanClock(publish_time)
         try:
-            if rec is not None:
-                _write_recorded(writer, store, rec.recorded)
-            _copy_topics(bag, writer, store, COPIED_TOPICS)
+            entries = _recorded_entries(writer, store, recorded, clock)
+            if storage == 'mcap':
+                conn = writer.add_connection(topic, 'sensor_msgs/msg/PointCloud2', typestore=store)
+                entries += [(stamp, conn, raw) for stamp, raw in scans if stamp in publish_time]
+            entries += _copied_entries(bag, writer, store, COPIED_TOPICS)
+            entries.sort(key=lambda e: e[0])  # one timeline, in order
+            for t, conn, raw in entries:
+                writer.write(conn, t, raw)
         finally:
             _write_replay_metadata(writer, result, bag)
             writer.close()
+    _write_map_of_run(result, bag, scans, recorded, tf_static, store, map_voxel)
     return result
 
 
-def _write_recorded(writer: Any, store: Any, recorded: list[tuple[str, int, bytes]]) -> None:
+def _plugin(storage: str) -> Any:
+    from rosbags.rosbag2 import StoragePlugin
+
+    return StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+
+
+class _ScanClock:
+    """Maps this process's ``time.monotonic()`` onto the scans' stamps (ns).
+
+    Between two published scans linearly (their publish times -> their stamps), before the
+    first and after the last at the wall clock's pace.
+    """
+
+    def __init__(self, publish_time: dict[int, float]) -> None:
+        pairs = sorted((t, stamp) for stamp, t in publish_time.items())
+        self.walls = np.array([t for t, _ in pairs], dtype=np.float64)
+        self.stamps = np.array([s for _, s in pairs], dtype=np.float64)
+
+    def __call__(self, t: float) -> int:
+        if len(self.walls) == 0:
+            return time.time_ns()
+        if t <= self.walls[0]:
+            return int(self.stamps[0] - (self.walls[0] - t) * _NS)
+        if t >= self.walls[-1]:
+            return int(self.stamps[-1] + (t - self.walls[-1]) * _NS)
+        return int(np.interp(t, self.walls, self.stamps))
+
+
+def _recorded_entries(
+    writer: Any, store: Any, recorded: list[tuple[str, float, int | None, bytes]], clock: Any
+) -> list[tuple[int, Any, bytes]]:
+    """(log time, connection, message) of what was recorded: its header stamp where it has one."""
     conns = {
         name: writer.add_connection(name, msgtype, typestore=store)
         for name, msgtype in RECORDED_TOPICS.items()
     }
-    for name, t, raw in recorded:
-        writer.write(conns[name], t, raw)
+    return [
+        (stamp if stamp is not None else clock(arrival), conns[name], raw)
+        for name, arrival, stamp, raw in recorded
+    ]
+
+
+def _read_topic(bag: Path, topic: str) -> list[tuple[int, bytes]]:
+    """``[(log time, serialized message)]`` of one topic of a bag (empty when absent)."""
+    from rosbags.rosbag2 import Reader
+
+    with Reader(bag) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:
+            return []
+        return [(t, bytes(raw)) for _c, t, raw in reader.messages(connections=conns)]
+
+
+def _copied_entries(
+    src: Path, writer: Any, store: Any, topics: tuple[str, ...]
+) -> list[tuple[int, Any, bytes]]:
+    from rosbags.rosbag2 import Reader
+
+    entries = []
+    with Reader(src) as reader:
+        conns = [c for c in reader.connections if c.topic in topics]
+        if not conns:  # rosbags reads every connection when given none
+            return []
+        out = {}
+        for c in conns:
+            out[c.id] = writer.add_connection(
+                c.topic,
+                c.msgtype,
+                typestore=store,
+                offered_qos_profiles=c.ext.offered_qos_profiles,
+            )
+        for conn, t, raw in reader.messages(connections=conns):
+            entries.append((t, out[conn.id], bytes(raw)))
+    return entries
+
+
+def _write_map_of_run(
+    result: ReplayResult,
+    bag: Path,
+    scans: list[tuple[int, bytes]],
+    recorded: list[tuple[str, float, int | None, bytes]],
+    tf_static: list[tuple[int, bytes]],
+    store: Any,
+    voxel: float,
+) -> None:
+    """``map.ply`` + ``map.png`` of the run into ``result`` (or why not into ``map_error``).
+
+    The scans with an odometry, ``T_odom_sensor = T_odom_base @ T_base_sensor``; the mounting
+    from the input's ``/tf_static`` (as the node takes it), else the one given to the node.
+    """
+    from relato_core.engine.scoring import read_odometry
+    from relato_core.geometry.transforms import xyzrpy_to_transform
+    from relato_ros.pointcloud import CloudFormatError, cloud_to_numpy
+    from relato_ros.replay_map import write_map
+    from relato_ros.tf import StaticTfBuffer, TfLookupError
+
+    poses, base = {}, 'base_link'
+    for name, _arrival, stamp, raw in recorded:
+        if name == '/odom' and stamp is not None:
+            msg = store.deserialize_cdr(raw, RECORDED_TOPICS[name])
+            poses.setdefault(stamp, _pose(msg.pose.pose.position, msg.pose.pose.orientation))
+            base = msg.child_frame_id or base
+    registered = [(stamp, raw) for stamp, raw in scans if stamp in poses]
+    if not registered:
+        result.map_error = 'no odometry: no map'
+        return
+    static = StaticTfBuffer()
+    for _t, raw in tf_static:
+        static.add_message(store.deserialize_cdr(raw, 'tf2_msgs/msg/TFMessage'))
+    mount = np.eye(4)
+    if result.mount is not None:
+        mount = np.asarray(xyzrpy_to_transform(np.asarray(result.mount)), np.float64)
+    frame = store.deserialize_cdr(registered[0][1], 'sensor_msgs/msg/PointCloud2').header.frame_id
+    if frame == base:
+        mount = np.eye(4)
+    else:
+        try:
+            mount = static.lookup(base, frame)
+        except TfLookupError:
+            pass
+    sensor = {stamp: poses[stamp] @ mount for stamp, _raw in registered}  # T_odom_sensor
+
+    def clouds():  # one at a time: a long drive never sits in memory
+        for stamp, raw in registered:
+            try:
+                cloud = cloud_to_numpy(store.deserialize_cdr(raw, 'sensor_msgs/msg/PointCloud2'))
+            except CloudFormatError:
+                continue
+            yield cloud.xyz, sensor[stamp]
+
+    try:
+        path_xy = np.array([T[:2, 3] for T in sensor.values()])
+        gt = read_odometry(bag, '/ground_truth')
+        gt_by_stamp = dict(zip(gt.stamps_ns.tolist(), gt.poses, strict=True))
+        first = next((s for s in sensor if s in gt_by_stamp), None)
+        gt_xy = None
+        if first is not None:  # the ground truth anchored at the first registered scan
+            anchor = sensor[first] @ np.linalg.inv(gt_by_stamp[first])
+            gt_xy = np.array([(anchor @ T)[:2, 3] for T in gt.poses])
+        name = f'{bag.parent.name}/{bag.name}' if bag.parent.name else bag.name
+        title = f'{name}: {len(registered)} registered scans, map voxel {voxel:g} m'
+        result.map = write_map(result.out_dir, clouds(), path_xy, gt_xy, voxel=voxel, title=title)
+    except (DataError, ValueError, OSError) as err:
+        result.map_error = f'no map: {err}'
+
+
+def _pose(p: Any, q: Any) -> np.ndarray:
+    from relato_core.geometry.transforms import matrix_from_quaternion
+
+    T = np.eye(4)
+    T[:3, :3] = matrix_from_quaternion(np.array([q.x, q.y, q.z, q.w], dtype=np.float64))
+    T[:3, 3] = [p.x, p.y, p.z]
+    return T
 
 
 def _write_replay_metadata(writer: Any, result: ReplayResult, bag: Path) -> None:
@@ -563,7 +755,11 @@ def _append_kiss(out_bag: Path, traj: Any, times_ms: list[float]) -> None:
     tmp = out_bag.with_name(out_bag.name + '.tmp')
     info = read_custom_data(out_bag, REPLAY_METADATA_KEY) or {}
     info['kiss-icp'] = {'latencies_ms': times_ms, 'note': 'in-process compute time per scan'}
-    with Reader(out_bag) as reader, Writer(tmp, version=8) as writer:
+    storage = 'mcap' if any(out_bag.glob('*.mcap')) else 'sqlite3'
+    with (
+        Reader(out_bag) as reader,
+        Writer(tmp, version=8, storage_plugin=_plugin(storage)) as writer,
+    ):
         conns = {}
         for c in reader.connections:
             conns[c.id] = writer.add_connection(
@@ -611,7 +807,27 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument('--params-file', type=Path, default=None, help='ROS params YAML')
     parser.add_argument('--compare-kiss', action='store_true', help='also score KISS-ICP')
+    parser.add_argument(
+        '--storage',
+        choices=STORAGES,
+        default='sqlite3',
+        help='output bag format; mcap also records the clouds (Foxglove opens it as is)',
+    )
+    parser.add_argument(
+        '--map-voxel', type=float, default=DEFAULT_VOXEL_M, help='voxel of map.ply/png (m)'
+    )
     parser.add_argument('--no-progress', action='store_true')
+
+
+def _print_outputs(result: ReplayResult) -> None:
+    if result.map is not None:
+        m = result.map
+        print(f'replay: map of {m.num_scans} scans, {m.num_points} points ({m.voxel_m:g} m '
+              f'voxels): {m.ply}, {m.png}')  # fmt: skip
+    else:
+        print(f'replay: {result.map_error}')
+    for mcap in sorted(result.out_bag.glob('*.mcap')):
+        print(f'replay: MCAP for Foxglove (clouds, /tf, /odom, ground truth): {mcap}')
 
 
 def run(args: argparse.Namespace) -> int:
@@ -620,7 +836,7 @@ def run(args: argparse.Namespace) -> int:
 
     out = args.out or args.bag.with_name(args.bag.name + '_replay')
     if args.overwrite:
-        for name in ('bag', 'bag.tmp', 'score.json', 'trajectory.png', 'node.log'):
+        for name in OUTPUT_FILES:
             target = out / name
             if target.is_dir():
                 shutil.rmtree(target)
@@ -639,6 +855,8 @@ def run(args: argparse.Namespace) -> int:
             params_file=args.params_file,
             topic=args.topic,
             progress=not args.no_progress,
+            storage=args.storage,
+            map_voxel=args.map_voxel,
         )
         s = result.summary()
         print(
@@ -651,6 +869,7 @@ def run(args: argparse.Namespace) -> int:
                 f'replay: {result.not_received} scan(s) never reached the node (its reader kept '
                 'only the newest while it was busy: DDS history depth node.queue_depth)'
             )
+        _print_outputs(result)
         if args.compare_kiss:
             print('replay: running KISS-ICP on the same scans (in-process)')
             traj, times = run_kiss_icp(args.bag)
