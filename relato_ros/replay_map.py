@@ -235,8 +235,7 @@ def render_top_view(
     width = 9.0
     fig, ax = plt.subplots(figsize=(width, float(np.clip(width * aspect, 4.0, 14.0)) + 0.6))
     ax.set_facecolor('#101014')
-    cmap = colormaps[_CMAP].copy()
-    cmap.set_bad('#101014')
+    cmap = colormaps[_CMAP].with_extremes(bad='#101014')
     shown = ax.imshow(np.ma.masked_invalid(image), origin='lower', extent=extent, cmap=cmap,
                       norm=norm, interpolation='nearest')  # fmt: skip
     if ground_truth_xy is not None and len(tracks[1]):

@@ -20,6 +20,7 @@
 #                                    frames, else poses]
 #   PARAMS="k:=v k2:=v2"             node parameters (e.g. pipeline.coarse:=fpfh)
 #   RATE=fast|recorded               replay pace                            [fast]
+#   STORAGE=sqlite3|mcap             recorded bag (mcap: with the clouds, for Foxglove) [sqlite3]
 #   KISS=0                           skip the KISS-ICP comparison
 #   OUT=DIR                          where everything goes                  [out/demo]
 set -euo pipefail
@@ -94,13 +95,17 @@ kiss_args=(--compare-kiss)
 
 say "3/4  Replaying the bag through the live node (install/relato_ros/lib/relato_ros/registration_node)"
 note "ROS_DOMAIN_ID=$ROS_DOMAIN_ID, rate=$RATE: each scan is published over DDS to 'points';"
-note "the node's odom, relative_transform and /diagnostics are recorded into $RUN/bag"
+note "the node's odom, /tf, relative_transform and /diagnostics are recorded into $RUN/bag"
+note '(STORAGE=mcap: an MCAP with the clouds too, which Foxglove opens as is)'
 say '4/4  Scoring against the ground truth (RE/TE per scan, success rate, ATE, KITTI metrics)'
-relato replay "$BAG" --out "$RUN" --rate "$RATE" "${param_args[@]}" "${kiss_args[@]}" --no-progress
+relato replay "$BAG" --out "$RUN" --rate "$RATE" --storage "${STORAGE:-sqlite3}" \
+  "${param_args[@]}" "${kiss_args[@]}" --no-progress
 
 say "Done in $(( $(date +%s) - t0 )) s. Files:"
 note "scores (JSON)          $RUN/score.json"
 note "top view (PNG)         $RUN/trajectory.png"
+note "map (PNG, top view)    $RUN/map.png    (the registered scans, coloured by height)"
+note "map (PLY)              $RUN/map.ply    (open3d, CloudCompare, MeshLab)"
 note "recorded bag           $RUN/bag    (re-score with: relato score $RUN/bag)"
 note "node log               $RUN/node.log"
 note 'Try a real KITTI sequence at 2 Hz with a spinning sensor:'

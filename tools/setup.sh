@@ -66,6 +66,9 @@ tf2_note=''
 if ! PYTHONPATH="$own_pp" "$PY" -c 'import tf2_msgs.msg' >/dev/null 2>&1; then
   packages+=("$ROOT/third_party/tf2_msgs")
   tf2_note=', tf2_msgs'
+elif [ -d install/tf2_msgs ]; then  # the system has one now: ours must not shadow it
+  say 'tf2_msgs is installed on the system: removing the one built here'
+  rm -rf install/tf2_msgs build/tf2_msgs
 fi
 
 # 7. colcon build (the root package is not crawled into: name each).
