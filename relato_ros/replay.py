@@ -44,6 +44,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import heapq
 import json
 import os
 import shutil
@@ -768,14 +769,17 @@ def _append_kiss(out_bag: Path, traj: Any, times_ms: list[float]) -> None:
                 typestore=store,
                 offered_qos_profiles=c.ext.offered_qos_profiles,
             )
-        for conn, t, raw in reader.messages():
-            writer.write(conns[conn.id], t, raw)
         kconn = writer.add_connection('/kiss_icp/odom', 'nav_msgs/msg/Odometry', typestore=store)
         zero = (np.zeros(3), np.zeros(3))
+        kiss = []
         for stamp, T in zip(traj.stamps_ns, traj.poses, strict=True):
             msg = _odometry_msg(store.types, int(stamp), T, zero)
             msg.header.frame_id, msg.child_frame_id = 'kiss_odom', 'velodyne'
-            writer.write(kconn, int(stamp), store.serialize_cdr(msg, 'nav_msgs/msg/Odometry'))
+            kiss.append((int(stamp), kconn, store.serialize_cdr(msg, 'nav_msgs/msg/Odometry')))
+        # both streams are in time order: merged, the bag stays one ordered timeline
+        recorded = ((t, conns[conn.id], raw) for conn, t, raw in reader.messages())
+        for t, conn, raw in heapq.merge(recorded, kiss, key=lambda e: e[0]):
+            writer.write(conn, t, raw)
         writer.set_custom_data(REPLAY_METADATA_KEY, json.dumps(info))
     shutil.rmtree(out_bag)
     tmp.rename(out_bag)
@@ -869,11 +873,11 @@ def run(args: argparse.Namespace) -> int:
                 f'replay: {result.not_received} scan(s) never reached the node (its reader kept '
                 'only the newest while it was busy: DDS history depth node.queue_depth)'
             )
-        _print_outputs(result)
         if args.compare_kiss:
             print('replay: running KISS-ICP on the same scans (in-process)')
             traj, times = run_kiss_icp(args.bag)
             _append_kiss(result.out_bag, traj, times)
+        _print_outputs(result)  # after the rewrite: the MCAP's final name
         if len(read_odometry(result.out_bag, '/ground_truth')) < 2:
             print(f'replay: {args.bag} has no /ground_truth: recorded, not scored')
             print(f'replay: recorded bag {result.out_bag}, node log {out / "node.log"}')

@@ -71,6 +71,7 @@ def test_replay_records_an_mcap_that_foxglove_reads(
     convert(kitti00_seq, bag, end=5, ground_truth='reference', mount=MOUNT, progress=False)
     out = tmp_path / 'run'
     argv = ['replay', str(bag), '--out', str(out), '--storage', 'mcap', '--no-progress']
+    argv += ['--compare-kiss']  # the output bag is rewritten with /kiss_icp/odom: still MCAP
     argv += ['--param', 'pipeline.coarse:=none', '--param', 'preprocess.refine_voxel_size:=0.8']
     assert cli_main(argv) == 0
     printed = capsys.readouterr().out
@@ -101,6 +102,7 @@ def test_replay_records_an_mcap_that_foxglove_reads(
         '/points': 6, '/odom': 6, '/tf': 6, '/ground_truth': 6
     }  # fmt: skip
     assert len(messages['/tf_static']) == 1 and len(messages['/diagnostics']) >= 1
+    assert len(messages['/kiss_icp/odom']) == 6
     # the clouds as published: the sensor frame, full scans
     assert {m.header.frame_id for m in messages['/points']} == {'velodyne'}
     assert all(m.width * m.height > 50_000 for m in messages['/points'])
