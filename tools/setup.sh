@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One idempotent set-up step for relato: venv, pinned dependencies, CMake path patch,
-# colcon build of relato_interfaces + relato_ros into install/. Re-running when nothing
-# changed takes a few seconds. Usage: tools/setup.sh   (or: make setup)
+# colcon build of relato_interfaces + relato_ros (+ tf2_msgs where the system has none) into
+# install/. Re-running when nothing changed takes a few seconds. Usage: tools/setup.sh
+# (or: make setup)
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
