@@ -22,14 +22,60 @@ import yaml
 from relato_core.errors import ConfigError
 
 __all__ = [
+    'ARCHITECTURE_FIELDS',
+    'TRAINING_FIELDS',
+    'PRESETS',
     'PreprocessConfig',
     'ModelConfig',
     'PipelineConfig',
     'NodeConfig',
     'RelatoConfig',
     'flatten',
+    'lifetime',
     'load_config',
 ]
+
+
+# Named presets: config overlays by section (data, applied with RelatoConfig.from_dict).
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    # the paper as written (training included)
+    'paper': {
+        'model': {
+            'variant': 'paper',
+            'similarity': 'dot',
+            'temperature': 1.0,
+            'corr_loss': False,
+            'train_yaw_range': 45.0,
+            'consistency_sigma': 0.0,
+            'robust_iterations': 0,
+        }
+    },
+}
+
+
+# Lifetimes of the model section's fields. Architecture: saved in the checkpoint with the
+# weights; at load the checkpoint's values are used (ModelConfig's serve an untrained network).
+# Training: read only by relato_lab's training. Both are offline: not node parameters (see
+# flatten). Every other field is a run-time setting of the network (a node parameter).
+ARCHITECTURE_FIELDS = frozenset(
+    {'scale_to', 'rescale_range', 'fps_points', 'radii', 'max_neighbours', 'widths',
+     'attn_groups', 'middle_points', 'denoise_neighbours', 'similarity', 'temperature',
+     'middle_radius', 'decoder_dim'}
+)  # fmt: skip
+TRAINING_FIELDS = frozenset(
+    {'loss_lambda', 'trans_loss_scale', 'corr_loss', 'corr_weight', 'denoise_weight',
+     'corr_distance', 'refine_corr_distance', 'lr', 'adam_betas', 'adam_eps',
+     'train_yaw_range', 'train_tilt', 'train_noise', 'train_dropout'}
+)  # fmt: skip
+
+
+def lifetime(section: str, name: str) -> str:
+    """``'architecture'``, ``'training'`` or ``'runtime'`` for the field ``section.name``."""
+    if section == 'model' and name in ARCHITECTURE_FIELDS:
+        return 'architecture'
+    if section == 'model' and name in TRAINING_FIELDS:
+        return 'training'
+    return 'runtime'
 
 
 @dataclass
@@ -98,15 +144,7 @@ class ModelConfig:
     @staticmethod
     def paper_overrides() -> dict[str, Any]:
         """The values that make ``variant='paper'`` the paper as written (training included)."""
-        return {
-            'variant': 'paper',
-            'similarity': 'dot',
-            'temperature': 1.0,
-            'corr_loss': False,
-            'train_yaw_range': 45.0,
-            'consistency_sigma': 0.0,
-            'robust_iterations': 0,
-        }
+        return dict(PRESETS['paper']['model'])
 
     def validate(self) -> None:
         _check(self.variant in ('paper', 'yaw'), "model.variant must be 'paper' or 'yaw'")
@@ -174,10 +212,12 @@ class PipelineConfig:
     max_correction_deg: float = 10.0  # ...or turned by more than this
 
     def validate(self) -> None:
-        _check(self.coarse in ('network', 'fpfh', 'none'), 'pipeline.coarse: network|fpfh|none')
+        from relato_core.stages import COARSE, FALLBACKS, REFINERS  # the registries name them
+
+        _check(self.coarse in COARSE, f'pipeline.coarse: {"|".join(COARSE)}')
         _check(
-            self.refine in ('gicp', 'point_to_plane', 'none'),
-            "pipeline.refine: 'gicp', 'point_to_plane' or 'none'",
+            self.refine in REFINERS,
+            'pipeline.refine: ' + ', '.join(repr(n) for n in REFINERS),
         )
         _check(self.max_hypotheses >= 1, 'pipeline.max_hypotheses must be >= 1')
         _check(self.refine_max_correspondence > 0, 'pipeline.refine_max_correspondence > 0')
@@ -196,7 +236,10 @@ class PipelineConfig:
         _check(self.distinct_translation > 0.0, 'pipeline.distinct_translation must be > 0')
         _check(self.max_degeneracy >= 0.0, 'pipeline.max_degeneracy must be >= 0')
         _check(self.ransac_max_iterations >= 1, 'pipeline.ransac_max_iterations must be >= 1')
-        _check(self.fallback in ('fpfh', 'none'), "pipeline.fallback: 'fpfh' or 'none'")
+        _check(
+            self.fallback in FALLBACKS,
+            'pipeline.fallback: ' + ', '.join(repr(n) for n in FALLBACKS),
+        )
         _check(self.fpfh_voxel > 0.0, 'pipeline.fpfh_voxel must be > 0')
         _check(0.0 <= self.confident_fitness <= 1.0, 'pipeline.confident_fitness in [0, 1]')
         _check(self.max_correction > 0.0, 'pipeline.max_correction must be > 0')
@@ -291,14 +334,23 @@ def load_config(path: str | Path | None = None) -> RelatoConfig:
     return RelatoConfig.from_dict(raw)
 
 
-def flatten(cfg: RelatoConfig, sections: tuple[str, ...] | None = None) -> dict[str, Any]:
-    """``{'section.field': value}`` for the given sections (default: all)."""
+def flatten(
+    cfg: RelatoConfig, sections: tuple[str, ...] | None = None, offline: bool = False
+) -> dict[str, Any]:
+    """``{'section.field': value}`` of the run-time fields: the node's parameters.
+
+    Args:
+        cfg: the config.
+        sections: only these sections (default: all).
+        offline: also the model's architecture and training fields (see :func:`lifetime`).
+    """
     out: dict[str, Any] = {}
     for name, values in cfg.to_dict().items():
         if sections is not None and name not in sections:
             continue
         for key, value in values.items():
-            out[f'{name}.{key}'] = value
+            if offline or lifetime(name, key) == 'runtime':
+                out[f'{name}.{key}'] = value
     return out
 
 

@@ -29,7 +29,7 @@ What it does, in order:
    scans'), ``/diagnostics`` at its arrival mapped onto the scans' stamps.
 5. Writes the map: the registered scans accumulated into one voxel-downsampled cloud,
    ``OUT/map.ply`` and the top view ``OUT/map.png`` (``relato_ros.replay_map``).
-6. Scores (``relato_core.engine.scoring``): prints a table, writes ``OUT/score.json`` and the
+6. Scores (``relato_lab.scoring``): prints a table, writes ``OUT/score.json`` and the
    top view ``OUT/trajectory.png``.
 
 The latency reported is publish -> odometry arrival in this process (DDS transport of the
@@ -165,7 +165,7 @@ def _read_scans(bag: Path, topic: str | None) -> tuple[str, list[tuple[int, byte
     """(topic, [(header stamp ns, serialized PointCloud2)]) of the bag's cloud topic."""
     from rosbags.rosbag2 import Reader
 
-    from relato_core.data.kitti2bag import typestore
+    from relato_lab.data.kitti2bag import typestore
 
     store = typestore()
     try:
@@ -287,7 +287,7 @@ class _Recorder:
 
 def _bag_mount(bag: Path) -> list[float] | None:
     """The ``base_link -> velodyne`` mount a kitti2bag bag declares, when not the identity."""
-    from relato_core.data.kitti2bag import read_summary
+    from relato_lab.data.kitti2bag import read_summary
 
     try:
         summary = read_summary(bag)
@@ -377,7 +377,7 @@ def replay(
     from rosbags.rosbag2 import Writer
     from tqdm import tqdm
 
-    from relato_core.data.kitti2bag import typestore
+    from relato_lab.data.kitti2bag import typestore
 
     if rate not in ('fast', 'recorded'):
         raise ReplayError(f"--rate must be 'fast' or 'recorded', got {rate!r}")
@@ -620,8 +620,8 @@ def _write_map_of_run(
     The scans with an odometry, ``T_odom_sensor = T_odom_base @ T_base_sensor``; the mounting
     from the input's ``/tf_static`` (as the node takes it), else the one given to the node.
     """
-    from relato_core.engine.scoring import read_odometry
     from relato_core.geometry.transforms import xyzrpy_to_transform
+    from relato_lab.scoring import read_odometry
     from relato_ros.pointcloud import CloudFormatError, cloud_to_numpy
     from relato_ros.replay_map import write_map
     from relato_ros.tf import StaticTfBuffer, TfLookupError
@@ -686,8 +686,8 @@ def _pose(p: Any, q: Any) -> np.ndarray:
 
 
 def _write_replay_metadata(writer: Any, result: ReplayResult, bag: Path) -> None:
-    from relato_core.data.kitti2bag import read_summary
-    from relato_core.engine.scoring import REPLAY_METADATA_KEY
+    from relato_lab.data.kitti2bag import read_summary
+    from relato_lab.scoring import REPLAY_METADATA_KEY
 
     info: dict[str, Any] = {'relato': {**result.summary(), 'latencies_ms': result.latencies_ms}}
     try:
@@ -720,8 +720,8 @@ def run_kiss_icp(bag: str | Path, writer_bag: Path | None = None) -> tuple[Any, 
     from kiss_icp.kiss_icp import KissICP
     from rosbags.rosbag2 import Reader
 
-    from relato_core.data.kitti2bag import typestore
-    from relato_core.engine.scoring import Trajectory
+    from relato_lab.data.kitti2bag import typestore
+    from relato_lab.scoring import Trajectory
     from relato_ros.pointcloud import cloud_to_numpy
 
     config = KISSConfig()
@@ -749,8 +749,8 @@ def _append_kiss(out_bag: Path, traj: Any, times_ms: list[float]) -> None:
     """Rewrites ``out_bag`` with ``/kiss_icp/odom`` added (rosbags writers cannot append)."""
     from rosbags.rosbag2 import Reader, Writer
 
-    from relato_core.data.kitti2bag import _odometry_msg, typestore
-    from relato_core.engine.scoring import REPLAY_METADATA_KEY, read_custom_data
+    from relato_lab.data.kitti2bag import _odometry_msg, typestore
+    from relato_lab.scoring import REPLAY_METADATA_KEY, read_custom_data
 
     store = typestore()
     tmp = out_bag.with_name(out_bag.name + '.tmp')
@@ -836,7 +836,7 @@ def _print_outputs(result: ReplayResult) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Replays, scores, prints the table and where the files are."""
-    from relato_core.engine.scoring import format_table, read_odometry, score_bags, write_report
+    from relato_lab.scoring import format_table, read_odometry, score_bags, write_report
 
     out = args.out or args.bag.with_name(args.bag.name + '_replay')
     if args.overwrite:

@@ -90,7 +90,7 @@ def test_scan_clock_maps_arrival_onto_the_stamps():
 @pytest.mark.data
 def test_a_drifting_odometry_gives_a_smeared_map(kitti00_seq: Path):
     """The crisp map of the reference poses has fewer occupied voxels than a drifting one."""
-    from relato_core.data.kitti import KittiSequence
+    from relato_lab.data.kitti import KittiSequence
 
     seq = KittiSequence(kitti00_seq)
     pairs = {(i, j): T for i, j, T, _f, _r in seq.reference_pairs()}

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from relato_core.cli import main as cli_main
-from relato_core.data.kitti2bag import convert
-from relato_core.engine.scoring import score_bags
+from relato_lab.cli import main as cli_main
+from relato_lab.data.kitti2bag import convert
+from relato_lab.scoring import score_bags
 from relato_ros.replay import find_node_executable
 from relato_ros.replay_map import read_ply
 

@@ -37,8 +37,8 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E
 from sensor_msgs.msg import PointCloud2  # noqa: E402
 
 from relato_core.config import NodeConfig  # noqa: E402
-from relato_core.data.kitti import KittiSequence  # noqa: E402
 from relato_core.geometry.transforms import rot_z, xyzrpy_to_transform  # noqa: E402
+from relato_lab.data.kitti import KittiSequence  # noqa: E402
 from relato_ros.pointcloud import ns_to_stamp, numpy_to_cloud  # noqa: E402
 from relato_ros.tf import (  # noqa: E402
     StaticTfBuffer,
