@@ -1,8 +1,14 @@
-"""What the registration_node tests share: DDS env, a client node that records, KITTI scans.
+"""What the registration_node tests share: DDS env, a client node that records, KITTI scans,
+an in-process node on its own context, waits on the node's counters, and a gate that makes the
+node's worker busy by construction.
 
 Not a test module. Every process that moves KITTI-sized clouds must load the big shared-memory
 Fast DDS profile, and the tests run on a private ROS domain: both are set here (at import, i.e.
 before any rclpy context exists) when the environment does not set them already.
+
+Nothing here waits on a sleep for something to happen: waits are on messages (``Recorder``),
+on the node's counters (``wait_counts``, ``settle``) or on events (``WorkerGate``), each with a
+generous timeout that only bounds a failure.
 """
 
 from __future__ import annotations
@@ -11,7 +17,9 @@ import os
 import random
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +38,13 @@ FAST_PARAMS = {
     'pipeline.ransac_max_iterations': 20000,
     'preprocess.refine_voxel_size': 0.8,
 }
+
+
+# The counters that say the node is done with a received scan, one way or another.
+DONE = ('processed', 'skipped', 'failed', 'dropped_busy', 'dropped_stale', 'dropped_reset')
+# Bounds for waits that normally end in well under a second: long enough for a loaded machine,
+# short enough that a hang fails the test instead of the run.
+WAIT_S = 60.0
 
 
 def ns(seconds: float) -> int:
@@ -169,3 +184,188 @@ class Recorder:
 def diagnostics_values(msg: Any) -> dict[str, str]:
     (status,) = msg.status
     return {kv.key: kv.value for kv in status.values}
+
+
+def stamp_of(msg: Any) -> int:
+    """The header stamp of ``msg`` in ns."""
+    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+
+def odom_at(client: Recorder, stamp_ns: int) -> list[Any]:
+    """The odometry messages ``client`` received for the scan stamped ``stamp_ns``."""
+    with client.lock:
+        return [m for m in client.odom if stamp_of(m) == stamp_ns]
+
+
+def chain(ref: dict, i: int, j: int) -> np.ndarray:
+    """``T_i_j`` from consecutive reference pairs ``ref[(k, k + 1)]``."""
+    T = np.eye(4)
+    for k in range(i, j):
+        T = T @ ref[(k, k + 1)]
+    return T
+
+
+def kitti_scans(seq_dir: Path, frames: int = 11) -> tuple[list[np.ndarray], dict]:
+    """KITTI 00 frames ``0..frames-1`` (every second point, float64 xyz) and reference pairs."""
+    from relato_core.data.kitti import KittiSequence
+
+    seq = KittiSequence(seq_dir)
+    scans = [seq.scan(i)[::2, :3].astype(np.float64) for i in range(frames)]
+    ref = {(i, j): T for i, j, T, _, _ in seq.reference_pairs()}
+    return scans, ref
+
+
+def bag_to_rclpy(layout: Any) -> Any:
+    """A fuzzing layout (``test_pointcloud_fuzz``) as an rclpy PointCloud2, through CDR."""
+    from rclpy.serialization import deserialize_message
+    from rosbags.typesys import Stores, get_typestore
+    from sensor_msgs.msg import PointCloud2
+    from test_pointcloud_fuzz import to_bag
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    raw = store.serialize_cdr(to_bag(layout, 'numpy'), 'sensor_msgs/msg/PointCloud2')
+    return deserialize_message(bytes(raw), PointCloud2)
+
+
+@dataclass
+class NodeSystem:
+    """A registration_node and a ``Recorder`` on one private rclpy context."""
+
+    node: Any
+    client: Recorder
+    context: Any
+
+
+@contextmanager
+def running_node(params: dict[str, Any]) -> Iterator[NodeSystem]:
+    """A ``RegistrationNode`` with ``params`` spinning in this process, and a client for it."""
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from relato_ros.node import RegistrationNode
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    overrides = [Parameter(k, value=v) for k, v in params.items()]
+    node = RegistrationNode(context=ctx, parameter_overrides=overrides)
+    executor = MultiThreadedExecutor(num_threads=3, context=ctx)
+    executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    client = Recorder(ctx)
+    try:
+        client.wait_for_subscriber()
+        yield NodeSystem(node, client, ctx)
+    finally:
+        client.close()
+        executor.shutdown(timeout_sec=2.0)
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
+def finished(counts: dict[str, int]) -> int:
+    """How many received scans the node is done with."""
+    return sum(counts.get(k, 0) for k in DONE)
+
+
+def _poll(check: Callable[[], dict[str, int] | None], timeout: float, what: str) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        result = check()
+        if result is not None:
+            return result
+        if time.monotonic() > deadline:
+            raise AssertionError(what)
+        time.sleep(0.02)  # polling period of a counter, not a wait for something to happen
+
+
+def wait_counts(node: Any, timeout: float = WAIT_S, **at_least: int) -> dict[str, int]:
+    """Waits until every named counter of ``node.stats`` reaches its value; returns them all."""
+    last: dict[str, int] = {}
+
+    def check() -> dict[str, int] | None:
+        last.update(node.stats.snapshot_counts())
+        return dict(last) if all(last[k] >= v for k, v in at_least.items()) else None
+
+    return _poll(check, timeout, f'counts never reached {at_least}: {last}')
+
+
+def settle(
+    node: Any, before: dict[str, int] | None = None, n: int = 0, timeout: float = WAIT_S
+) -> dict[str, int]:
+    """Waits until ``n`` more scans than in ``before`` arrived and the node is done with all.
+
+    ``settle(node)`` waits until the node is idle (every received scan finished with).
+    """
+    base = 0 if before is None else before['received']
+    last: dict[str, int] = {}
+
+    def check() -> dict[str, int] | None:
+        last.update(node.stats.snapshot_counts())
+        ok = last['received'] - base >= n and finished(last) == last['received']
+        return dict(last) if ok else None
+
+    return _poll(check, timeout, f'node never settled: {last} (before: {before}, {n} more)')
+
+
+class WorkerGate:
+    """A real registrar wrapped so that each ``register`` call waits for the test to let it.
+
+    ``entered`` is set when the worker is inside ``register`` (blocked); ``open()`` lets every
+    call through from then on, ``allow(k)`` lets ``k`` more calls through. ``calls`` counts
+    the calls that started. Everything else is the wrapped registrar's.
+    """
+
+    def __init__(self, inner: Any, timeout: float = WAIT_S) -> None:
+        self.inner = inner
+        self.timeout = timeout
+        self.entered = threading.Event()
+        self.calls = 0
+        self._tokens = threading.Semaphore(0)
+        self._open = threading.Event()
+        self._lock = threading.Lock()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+    def allow(self, k: int = 1) -> None:
+        for _ in range(k):
+            self._tokens.release()
+
+    def open(self) -> None:
+        self._open.set()
+        self.allow(1)  # wakes a call waiting now
+
+    def register(self, source: Any, target: Any, initial_guess: Any = None) -> Any:
+        with self._lock:
+            self.calls += 1
+        self.entered.set()
+        deadline = time.monotonic() + self.timeout
+        while not self._open.is_set():
+            if self._tokens.acquire(timeout=0.1):
+                break
+            if time.monotonic() > deadline:
+                raise TimeoutError('WorkerGate: the test never let this registration through')
+        return self.inner.register(source, target, initial_guess=initial_guess)
+
+
+@contextmanager
+def gated_worker(node: Any) -> Iterator[WorkerGate]:
+    """Puts a closed ``WorkerGate`` around the node's odometry registrar for the block.
+
+    The one place that reaches into the node's internals: the odometry object's registrar is
+    swapped under the node's state lock (between scans), and swapped back afterwards.
+    """
+    with node._state_lock:  # noqa: SLF001 - the seam for a test double around a real part
+        odometry = node._odometry  # noqa: SLF001
+        inner = odometry.registrar
+        gate = WorkerGate(inner)
+        odometry.reconfigure(gate, node.config.node)
+    try:
+        yield gate
+    finally:
+        gate.open()
+        with node._state_lock:  # noqa: SLF001
+            if odometry.registrar is gate:
+                odometry.reconfigure(inner, node.config.node)

@@ -2,17 +2,24 @@
 
 from __future__ import annotations
 
-import os
-import threading
-import time
-
 import numpy as np
 import pytest
-from node_testing import FAST_PARAMS, Recorder, diagnostics_values, ns, pose_matrix, yawed
+from node_testing import (
+    FAST_PARAMS,
+    diagnostics_values,
+    gated_worker,
+    ns,
+    odom_at,
+    pose_matrix,
+    running_node,
+    settle,
+    stamp_of,
+    wait_counts,
+    yawed,
+)
 
 rclpy = pytest.importorskip('rclpy')
 
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
@@ -21,11 +28,19 @@ from relato_core.data.kitti import KittiSequence  # noqa: E402
 from relato_core.geometry.metrics import transform_errors  # noqa: E402
 from relato_core.geometry.transforms import rot_z  # noqa: E402
 from relato_interfaces.srv import RegisterClouds  # noqa: E402
-from relato_ros.node import RegistrationNode  # noqa: E402
 from relato_ros.pointcloud import numpy_to_cloud  # noqa: E402
 from relato_ros.transforms_msg import transform_msg_to_matrix  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.data]
+
+# No global stage for the odometry here (consecutive scans, no added yaw: GICP from the
+# constant-velocity guess); the large-rotation cases switch FPFH on where they need it.
+PARAMS = {
+    **FAST_PARAMS,
+    'pipeline.coarse': 'none',
+    'node.diagnostics_period': 0.3,
+    'node.reliable_qos': True,  # the e2e test: best effort
+}
 
 
 @pytest.fixture(scope='module')
@@ -35,37 +50,8 @@ def seq(kitti00_seq) -> KittiSequence:
 
 @pytest.fixture(scope='module')
 def system():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    # No global stage for the odometry here (consecutive scans, no added yaw: GICP from the
-    # constant-velocity guess); the large-rotation cases switch FPFH on where they need it.
-    overrides = [Parameter(k, value=v) for k, v in FAST_PARAMS.items()]
-    overrides.append(Parameter('pipeline.coarse', value='none'))
-    overrides.append(Parameter('node.diagnostics_period', value=0.3))
-    overrides.append(Parameter('node.reliable_qos', value=True))  # the e2e test: best effort
-    node = RegistrationNode(context=ctx, parameter_overrides=overrides)
-    executor = MultiThreadedExecutor(num_threads=3, context=ctx)
-    executor.add_node(node)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
-    client = Recorder(ctx)
-    client.wait_for_subscriber()
-    yield node, client
-    client.close()
-    executor.shutdown(timeout_sec=2.0)
-    node.destroy_node()
-    rclpy.try_shutdown(context=ctx)
-
-
-def _wait_counts(node: RegistrationNode, timeout: float = 15.0, **at_least: int) -> None:
-    deadline = time.monotonic() + timeout
-    while True:
-        counts = node.stats.snapshot_counts()
-        if all(counts[k] >= v for k, v in at_least.items()):
-            return
-        if time.monotonic() > deadline:
-            raise AssertionError(f'counts {counts} never reached {at_least}')
-        time.sleep(0.02)
+    with running_node(PARAMS) as sys_:
+        yield sys_.node, sys_.client
 
 
 def _raw_cloud(width: int, data: bytes, fields=('x', 'y', 'z'), height: int = 1) -> PointCloud2:
@@ -80,12 +66,6 @@ def _raw_cloud(width: int, data: bytes, fields=('x', 'y', 'z'), height: int = 1)
     return msg
 
 
-@pytest.mark.skipif(
-    os.environ.get('RELATO_INPROCESS_LOAD') != '1',
-    reason='flaky on a quiet 2-core host: the in-process publisher shares the GIL with the '
-    "node's worker (docs/reliability.md, GIL convoy); bad clouds into the live node are also "
-    'covered by test_reliability_node::test_malformed*; RELATO_INPROCESS_LOAD=1 runs it',
-)
 def test_bad_clouds_are_counted_and_the_node_keeps_publishing(system, seq):
     node, client = system
     t0 = ns(seq.times[0])
@@ -104,16 +84,17 @@ def test_bad_clouds_are_counted_and_the_node_keeps_publishing(system, seq):
         _raw_cloud(1000, good[:5000]),  # truncated data
         _raw_cloud(100_000, good, height=100_000),  # absurd size
     ]
-    for msg in bad:
-        client.points.publish(msg)
-        time.sleep(0.05)
     # bad stamps and a frame change: valid clouds the odometry refuses to integrate
-    client.publish(scan0, t0)  # duplicate stamp
-    time.sleep(0.5)  # each must reach the worker on its own (the slot keeps only the newest)
-    client.publish(scan0, t0 - 10**8)  # backwards
-    time.sleep(0.5)
-    client.publish(scan0, t0 + 10**7, frame_id='other_lidar')
-    _wait_counts(node, skipped=before['skipped'] + len(bad) + 3)
+    refused = [
+        numpy_to_cloud(scan0, frame_id='velodyne', stamp_ns=t0),  # duplicate stamp
+        numpy_to_cloud(scan0, frame_id='velodyne', stamp_ns=t0 - 10**8),  # backwards
+        numpy_to_cloud(scan0, frame_id='other_lidar', stamp_ns=t0 + 10**7),
+    ]
+    for k, msg in enumerate(bad + refused):  # one at a time: the slot keeps only the newest
+        client.points.publish(msg)
+        settle(node, before, k + 1)
+    counts = wait_counts(node, skipped=before['skipped'] + len(bad) + 3)
+    assert counts['dropped_busy'] == before['dropped_busy']
     assert len(client.odom) == 1  # nothing published for any of them
     # the node is alive and still registers good scans (onto scan 0: the reference was kept)
     update = client.publish_and_wait_odom(scan1, ns(seq.times[1]))
@@ -121,13 +102,13 @@ def test_bad_clouds_are_counted_and_the_node_keeps_publishing(system, seq):
     re, te = transform_errors(pose_matrix(update.pose.pose), ref[(0, 1)])
     assert re < 1.0 and te < 0.2
     # /diagnostics carries the counts and a last error
-    assert client.wait_for(lambda: len(client.diagnostics) > 0, 5.0)
+    assert client.wait_for(lambda: len(client.diagnostics) > 0, 30.0)
     values = diagnostics_values(client.diagnostics[-1])
     assert int(values['skipped']) >= len(bad) + 3
     warn = b'\x01'  # diagnostic_msgs/DiagnosticStatus.WARN
     assert client.wait_for(
         lambda: any(m.status[0].level == warn and 'skipped' in m.status[0].message
-                    for m in client.diagnostics), 5.0
+                    for m in client.diagnostics), 30.0
     )  # fmt: skip
     assert {'input_rate_hz', 'latency_median_ms', 'latency_max_ms', 'fitness', 'failed',
             'dropped_stale', 'dropped_busy', 'received', 'processed'} <= set(values)  # fmt: skip
@@ -212,35 +193,49 @@ def test_stale_scans_are_dropped(system, seq):
     assert node.set_parameters([Parameter('node.max_scan_age', value=1e-9)])[0].successful
     try:
         client.publish(yawed(seq, 4, 0.0), ns(seq.times[4]))
-        _wait_counts(node, dropped_stale=before['dropped_stale'] + 1)
+        wait_counts(node, dropped_stale=before['dropped_stale'] + 1)
     finally:
         node.set_parameters([Parameter('node.max_scan_age', value=0.5)])
 
 
 def test_busy_worker_keeps_only_the_newest_scan(system, seq):
+    """While the worker registers scan 6, scan 7 waits in the slot and scan 8 replaces it.
+
+    Busy by construction: the odometry's registrar is gated and the test lets it go.
+    """
     node, client = system
-    # FPFH makes each registration take seconds here: long enough for scans to pile up
-    node.set_parameters([Parameter('node.max_scan_age', value=60.0),
-                         Parameter('pipeline.coarse', value='fpfh')])  # fmt: skip
+    node.set_parameters([Parameter('node.max_scan_age', value=600.0)])
     try:
         client.call(client.reset, Trigger.Request())
         client.publish_and_wait_odom(yawed(seq, 5, 0.0), ns(seq.times[5]))
-        before = node.stats.snapshot_counts()
+        before = settle(node)
         n_diag = len(client.diagnostics)
-        for frame in (6, 7, 8):  # 6 is being registered while 7 waits and 8 replaces it
-            client.publish(yawed(seq, frame, 0.0), ns(seq.times[frame]))
-            time.sleep(0.15)
+        with gated_worker(node) as gate:
+            client.publish(yawed(seq, 6, 0.0), ns(seq.times[6]))
+            assert gate.entered.wait(60.0), 'the worker never started on scan 6'
+            client.publish(yawed(seq, 7, 0.0), ns(seq.times[7]))  # waits in the slot
+            wait_counts(node, received=before['received'] + 2)
+            client.publish(yawed(seq, 8, 0.0), ns(seq.times[8]))  # replaces it
+            wait_counts(node, received=before['received'] + 3)
+            counts = node.stats.snapshot_counts()
+            assert counts['dropped_busy'] - before['dropped_busy'] == 1
+            assert counts['processed'] == before['processed']  # 6 is still being registered
+            # the executor keeps serving timers while the worker is busy
+            assert client.wait_for(lambda: len(client.diagnostics) - n_diag >= 3, 60.0)
+            gate.open()
+            # 8 is taken from the slot only after 6 is done: wait for it before sending 9
+            assert client.wait_for(lambda: odom_at(client, ns(seq.times[8])), 60.0)
         last = client.publish_and_wait_odom(yawed(seq, 9, 0.0), ns(seq.times[9]), timeout=60.0)
-        counts = node.stats.snapshot_counts()
-        assert counts['dropped_busy'] - before['dropped_busy'] >= 1
-        stamps = {(m.header.stamp.sec, m.header.stamp.nanosec) for m in client.odom}
-        assert divmod(ns(seq.times[7]), 10**9) not in stamps  # waited and was replaced
+        counts = settle(node, before, 4)
+        assert counts['processed'] - before['processed'] == 3  # 6, 8 and 9
+        assert counts['dropped_busy'] - before['dropped_busy'] == 1
+        assert gate.calls >= 2  # 6 and 8 went through the gate
+        stamps = {stamp_of(m) for m in client.odom}
+        assert ns(seq.times[7]) not in stamps  # waited and was replaced
+        assert {ns(seq.times[k]) for k in (6, 8, 9)} <= stamps
         assert last.child_frame_id == 'base_link'
-        # the executor kept serving timers while the worker registered
-        assert len(client.diagnostics) - n_diag >= 3
     finally:
-        node.set_parameters([Parameter('node.max_scan_age', value=0.5),
-                             Parameter('pipeline.coarse', value='none')])  # fmt: skip
+        node.set_parameters([Parameter('node.max_scan_age', value=0.5)])
 
 
 def test_constant_velocity_hold_is_published_with_inflated_covariance(system, seq):
@@ -261,6 +256,6 @@ def test_constant_velocity_hold_is_published_with_inflated_covariance(system, se
         assert np.allclose(cov_held, cov_ok * node.config.node.failure_covariance_scale)
         p_ok, p_held = pose_matrix(ok.pose.pose), pose_matrix(held.pose.pose)
         assert 0.3 < np.linalg.norm(p_held[:3, 3] - p_ok[:3, 3]) < 1.5  # moved on at ~7 m/s
-        _wait_counts(node, held=before['held'] + 1, failed=before['failed'] + 1)
+        wait_counts(node, held=before['held'] + 1, failed=before['failed'] + 1)
     finally:
         node.set_parameters([Parameter('node.on_failure', value='skip')])
