@@ -41,6 +41,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -272,6 +273,40 @@ def _bag_mount(bag: Path) -> list[float] | None:
     return [float(v) for v in mount]
 
 
+def check_node_params(params: list[str], params_file: Path | None = None) -> None:
+    """Refuses node overrides the node would refuse or ignore, before anything starts.
+
+    ``section.field:=value`` is parsed as ROS parses it (YAML) and applied to the default
+    config: an unknown name (rclpy would silently ignore it) or an invalid value (the node would
+    die at start) is an error here, with the reason.
+
+    Raises:
+        ReplayError: a malformed override or a missing ``params_file``.
+        ConfigError: an unknown parameter or an invalid value.
+    """
+    import yaml
+
+    from relato_core.config import RelatoConfig
+    from relato_core.errors import ConfigError
+    from relato_ros.parameters import apply_changes
+
+    changes = {}
+    for p in params:
+        name, sep, text = p.partition(':=')
+        if not sep or not name:
+            raise ReplayError(f'--param takes section.field:=value, got {p!r}')
+        try:
+            changes[name] = yaml.safe_load(text) if text else ''
+        except yaml.YAMLError as err:
+            raise ReplayError(f'--param {p!r}: the value is not valid YAML ({err})') from err
+    try:
+        apply_changes(RelatoConfig(), changes)
+    except ConfigError as err:
+        raise ConfigError(f'--param: {err}') from err
+    if params_file is not None and not Path(params_file).is_file():
+        raise ReplayError(f'--params-file {params_file}: no such file')
+
+
 def _node_command(exe: Path, topic: str, params: list[str], params_file: Path | None) -> list:
     cmd = [str(exe), '--ros-args', '-r', f'points:={topic}', '-p', 'node.reliable_qos:=true']
     if not any(p.startswith('node.diagnostics_period:=') for p in params):
@@ -353,6 +388,7 @@ def replay(
     domain = os.environ.get('ROS_DOMAIN_ID', '0') or '0'
     if not domain.isdigit() or int(domain) > 232:  # Fast DDS aborts the process beyond 232
         raise ReplayError(f'ROS_DOMAIN_ID={domain!r}: must be an integer in 0..232')
+    check_node_params(list(params or []), params_file)
     topic, scans = _read_scans(bag, topic)
     exe = find_node_executable()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -661,7 +697,7 @@ def run(args: argparse.Namespace) -> int:
             return 0
         scores, gt, trajs = score_bags(result.out_bag, result.out_bag)
     except (RelatoError, DataError) as err:
-        print(f'replay: error: {err}')
+        print(f'relato replay: error: {err}', file=sys.stderr)
         return 1
     print(format_table(scores))
     print(f'node parameters: {" ".join(args.param) or "(the defaults)"}')

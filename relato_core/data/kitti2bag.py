@@ -46,6 +46,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -553,7 +554,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
         )
     except DataError as err:
-        print(f'kitti2bag: error: {err}')
+        print(f'relato kitti2bag: error: {err}', file=sys.stderr)
         return 1
     span = (summary.stamps_ns[-1] - summary.stamps_ns[0]) / _NS
     print(

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -579,7 +580,7 @@ def run(args: argparse.Namespace) -> int:
             args.out_bag, args.gt or args.out_bag, gt_topic=args.gt_topic
         )
     except DataError as err:
-        print(f'score: error: {err}')
+        print(f'relato score: error: {err}', file=sys.stderr)
         return 1
     print(format_table(scores))
     write_report(scores, gt, trajs, args.json, args.png)

@@ -40,6 +40,15 @@ FAST_PARAMS = {
 }
 
 
+# GICP from the constant-velocity guess as the only stage: no network weights, ~0.1-0.5 s a scan.
+# Reliable QoS: nothing lost in transport, so every message sent can be accounted for.
+GICP_PARAMS = {
+    'pipeline.coarse': 'none',
+    'pipeline.threads': 1,
+    'preprocess.refine_voxel_size': 0.8,
+    'node.reliable_qos': True,
+}
+
 # The counters that say the node is done with a received scan, one way or another.
 DONE = ('processed', 'skipped', 'failed', 'dropped_busy', 'dropped_stale', 'dropped_reset')
 # Bounds for waits that normally end in well under a second: long enough for a loaded machine,

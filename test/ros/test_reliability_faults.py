@@ -29,36 +29,44 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from node_testing import Recorder, diagnostics_values, ns, pose_matrix
+from node_testing import (
+    GICP_PARAMS,
+    WAIT_S,
+    Recorder,
+    chain,
+    diagnostics_values,
+    gated_worker,
+    kitti_scans,
+    ns,
+    odom_at,
+    pose_matrix,
+    running_node,
+    settle,
+    stamp_of,
+    wait_counts,
+)
 
 rclpy = pytest.importorskip('rclpy')
 
 from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from relato_core.data.kitti import KittiSequence  # noqa: E402
 from relato_core.geometry.metrics import transform_errors  # noqa: E402
 from relato_core.geometry.transforms import rot_z  # noqa: E402
-from relato_ros.node import RegistrationNode  # noqa: E402
 from relato_ros.pointcloud import numpy_to_cloud  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.data]
 
 PARAMS = {
-    'pipeline.coarse': 'none',
-    'pipeline.threads': 1,
-    'preprocess.refine_voxel_size': 0.8,
+    **GICP_PARAMS,
     'node.diagnostics_period': 0.25,
-    'node.reliable_qos': True,
     'node.queue_depth': 10,
-    # These tests are about stamps, silence, resets and kills, not about shedding load: in-process
-    # (publisher and node share the GIL) a lock-step scan can wait > 0.5 s on a quiet 2-core box.
-    'node.max_scan_age': 10.0,
+    # These tests are about stamps, silence, resets and kills, not about shedding load (a scan
+    # that waits behind a slow registration on a loaded machine must not be dropped as stale).
+    'node.max_scan_age': 60.0,
 }
-DONE = ('processed', 'skipped', 'failed', 'dropped_busy', 'dropped_stale', 'dropped_reset')
 STEP = np.deg2rad(3.0)  # the turning sensor: 3 degrees per scan
 # (frame, stamp s): a gap (3, 4 missing), a duplicate (6), an out-of-order stamp (8 before 7)
 FAULTY = [(0, 0.0), (1, 0.1), (2, 0.2), (5, 0.5), (6, 0.6), (6, 0.6), (7, 0.7), (8, 0.65),
@@ -69,17 +77,7 @@ T0 = 1_700_000_000 * 10**9  # ns
 
 @pytest.fixture(scope='module')
 def kitti(kitti00_seq):
-    seq = KittiSequence(kitti00_seq)
-    scans = [seq.scan(i)[::2, :3].astype(np.float64) for i in range(11)]
-    ref = {(i, j): T for i, j, T, _, _ in seq.reference_pairs()}
-    return scans, ref
-
-
-def chain(ref: dict, i: int, j: int) -> np.ndarray:
-    T = np.eye(4)
-    for k in range(i, j):
-        T = T @ ref[(k, k + 1)]
-    return T
+    return kitti_scans(kitti00_seq, 11)
 
 
 def tunnel(rng: np.random.Generator, n: int = 20000, radius: float = 5.0) -> np.ndarray:
@@ -122,50 +120,8 @@ def read_bag(path: Path) -> list[bytes]:
 
 @pytest.fixture(scope='module')
 def system():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    overrides = [Parameter(k, value=v) for k, v in PARAMS.items()]
-    node = RegistrationNode(context=ctx, parameter_overrides=overrides)
-    executor = MultiThreadedExecutor(num_threads=3, context=ctx)
-    executor.add_node(node)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
-    client = Recorder(ctx)
-    client.wait_for_subscriber()
-    yield node, client
-    client.close()
-    executor.shutdown(timeout_sec=2.0)
-    node.destroy_node()
-    rclpy.try_shutdown(context=ctx)
-
-
-def settle(node: RegistrationNode, before: dict[str, int], n: int, timeout: float = 30.0):
-    """Waits until ``n`` more scans than in ``before`` arrived and all were finished with."""
-    deadline = time.monotonic() + timeout
-    while True:
-        c = node.stats.snapshot_counts()
-        if c['received'] - before['received'] >= n and sum(
-            c.get(k, 0) for k in DONE
-        ) == c['received']:  # fmt: skip
-            return c
-        if time.monotonic() > deadline:
-            raise AssertionError(f'node never settled: {c} (before: {before}, {n} more)')
-        time.sleep(0.02)
-
-
-def counts(node: RegistrationNode) -> dict[str, int]:
-    """The counters, once the node is idle (nothing waiting or being registered)."""
-    time.sleep(0.3)
-    return node.stats.snapshot_counts()
-
-
-def held_at(client: Recorder, stamp: int) -> list:
-    with client.lock:
-        return [m for m in client.odom if stamp_of(m) == stamp]
-
-
-def stamp_of(msg) -> int:
-    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+    with running_node(PARAMS) as sys_:
+        yield sys_.node, sys_.client
 
 
 def check_faulty_replay(odoms: dict[int, np.ndarray], ref: dict) -> None:
@@ -183,11 +139,12 @@ def test_bag_with_gap_duplicate_and_out_of_order_stamps(system, kitti, tmp_path)
     bag = write_bag(tmp_path / 'faulty', scans, FAULTY)
     client.call(client.reset, Trigger.Request())
     client.odom.clear()
-    before = counts(node)
+    before = settle(node)
     for k, raw in enumerate(read_bag(bag)):  # lock-step, as `relato replay --rate fast`
         client.points.publish(raw)
         after = settle(node, before, k + 1)
-    time.sleep(0.2)
+    last_good = T0 + ns(FAULTY[FAULTY_GOOD[-1]][1])
+    assert client.wait_for(lambda: odom_at(client, last_good), WAIT_S)
     with client.lock:
         odoms = {stamp_of(m): pose_matrix(m.pose.pose) for m in client.odom}
     check_faulty_replay(odoms, ref)
@@ -209,20 +166,24 @@ def test_silent_sensor_comes_back(system, kitti):
     for k in range(5):
         client.publish_and_wait_odom(_turning(scans, k), t0 + k * ns(0.1))
     n_diag = len(client.diagnostics)
-    time.sleep(3.0)  # silence; the sensor keeps turning meanwhile
+
+    def silence_reported() -> bool:
+        return any(
+            'no scan for' in m.status[0].message and m.status[0].level == DiagnosticStatus.WARN
+            for m in client.diagnostics[n_diag:]
+        )
+
+    # silence (the sensor keeps turning meanwhile) until the diagnostics say so
+    assert client.wait_for(silence_reported, WAIT_S), 'silence never reported'
     with client.lock:
         during = [diagnostics_values(m) for m in client.diagnostics[n_diag:]]
-        messages = [m.status[0] for m in client.diagnostics[n_diag:]]
-    assert any(
-        'no scan for' in s.message and s.level == DiagnosticStatus.WARN for s in messages
-    ), [s.message for s in messages]
     assert float(during[-1]['input_rate_hz']) >= 0.0
     for k in range(35, 40):  # back, 3 s later in sensor time too
         msg = client.publish_and_wait_odom(_turning(scans, k), t0 + k * ns(0.1))
         re, te = transform_errors(pose_matrix(msg.pose.pose), rot_z(-k * STEP))
         assert re < 0.5 and te < 0.2, (k, re, te)
     n_diag = len(client.diagnostics)
-    assert client.wait_for(lambda: len(client.diagnostics) > n_diag + 1, 5.0)
+    assert client.wait_for(lambda: len(client.diagnostics) > n_diag + 1, WAIT_S)
     assert 'no scan' not in client.diagnostics[-1].status[0].message
 
 
@@ -235,9 +196,9 @@ def test_reset_mid_stream(system, kitti):
     stop = threading.Event()
     sent: dict[int, int] = {}
 
-    def stream() -> None:
+    def stream() -> None:  # 10 Hz until the test has seen what it needs
         k = 0
-        while not stop.is_set() and k < 60:
+        while not stop.is_set():
             sent[t0 + k * ns(0.1)] = k
             client.publish(_turning(scans, k), t0 + k * ns(0.1))
             k += 1
@@ -246,11 +207,11 @@ def test_reset_mid_stream(system, kitti):
     thread = threading.Thread(target=stream, daemon=True)
     thread.start()
     try:
-        assert client.wait_for(lambda: len(client.odom) >= 3, 20.0)
+        assert client.wait_for(lambda: len(client.odom) >= 3, WAIT_S)
         n_before = len(client.odom)
         response = client.call(client.reset, Trigger.Request())
         assert response.success
-        assert client.wait_for(lambda: len(client.odom) >= n_before + 4, 20.0)
+        assert client.wait_for(lambda: len(client.odom) >= n_before + 4, WAIT_S)
     finally:
         stop.set()
         thread.join(timeout=10.0)
@@ -269,17 +230,29 @@ def test_reset_mid_stream(system, kitti):
 
 def test_reset_mid_stream_accounts_for_every_scan(system, kitti):
     """Found here (fixed in 1f6560b, counter dropped_reset): a reset dropped the waiting scan
-    and the one being registered without counting either."""
+    and the one being registered without counting either.
+
+    By construction: scan 1 is held inside the (gated) registrar while scan 2 waits in the slot,
+    then the reset comes.
+    """
     node, client = system
     scans, _ = kitti
-    before = counts(node)
+    client.call(client.reset, Trigger.Request())
     t0 = T0 + ns(250.0)
-    for k in range(12):  # 20 Hz: one scan waits in the slot while another is registered
-        client.publish(_turning(scans, k), t0 + k * ns(0.05))
-        if k in (4, 8):
-            client.call(client.reset, Trigger.Request())
-        time.sleep(0.05)
-    settle(node, before, 12, timeout=4.0)
+    client.publish_and_wait_odom(_turning(scans, 0), t0)
+    before = settle(node)
+    with gated_worker(node) as gate:
+        client.publish(_turning(scans, 1), t0 + ns(0.05))
+        assert gate.entered.wait(WAIT_S), 'the worker never started on scan 1'
+        client.publish(_turning(scans, 2), t0 + ns(0.1))  # waits in the slot
+        wait_counts(node, received=before['received'] + 2)
+        assert client.call(client.reset, Trigger.Request()).success
+    counts = settle(node, before, 2)
+    assert counts['dropped_reset'] - before['dropped_reset'] == 2, counts  # both counted
+    assert counts['processed'] == before['processed']
+    # and the next scan is the origin of a fresh odometry
+    first = client.publish_and_wait_odom(_turning(scans, 3), t0 + ns(0.15))
+    assert np.allclose(pose_matrix(first.pose.pose), np.eye(4))
 
 
 @pytest.mark.parametrize('policy', ['skip', 'constant_velocity'])
@@ -293,25 +266,24 @@ def test_tunnel_mid_drive_is_never_integrated(system, kitti, policy):
         t0 = T0 + ns(300.0)
         for k in range(3):
             ok = client.publish_and_wait_odom(scans[k], t0 + k * ns(0.1))
-        before = counts(node)
+        before = settle(node)
         rng = np.random.default_rng(5)
         for k in range(3, 6):  # 0.3 s in a featureless tube
             stamp = t0 + k * ns(0.1)
             client.publish(tunnel(rng), stamp)
             after = settle(node, before, k - 2)
             if policy == 'constant_velocity':
-                assert client.wait_for(lambda s=stamp: held_at(client, s), 5.0)
-                (held,) = held_at(client, stamp)
+                assert client.wait_for(lambda s=stamp: odom_at(client, s), WAIT_S)
+                (held,) = odom_at(client, stamp)
                 cov_ok = np.diag(np.array(ok.pose.covariance).reshape(6, 6))
                 cov = np.diag(np.array(held.pose.covariance).reshape(6, 6))
                 assert np.all(cov >= 0.99 * node.config.node.failure_covariance_scale * cov_ok)
         assert after['failed'] - before['failed'] == 3
         assert after['processed'] == before['processed']
-        if policy == 'skip':
-            time.sleep(0.3)
-            assert not [m for m in client.odom if t0 + ns(0.25) < stamp_of(m) < t0 + ns(0.55)]
         # out of the tunnel: registered onto the last trusted scan (frame 2)
         msg = client.publish_and_wait_odom(scans[6], t0 + 6 * ns(0.1))
+        if policy == 'skip':  # (DDS keeps the order: anything for the tunnel came before)
+            assert not [m for m in client.odom if t0 + ns(0.25) < stamp_of(m) < t0 + ns(0.55)]
         re, te = transform_errors(pose_matrix(msg.pose.pose), chain(ref, 0, 6))
         assert re < 1.0 and te < 0.4, (re, te)
         assert settle(node, before, 4)['processed'] == before['processed'] + 1

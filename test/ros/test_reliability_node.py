@@ -25,6 +25,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from node_testing import (
+    GICP_PARAMS,
     bag_to_rclpy,
     chain,
     gated_worker,
@@ -50,11 +51,8 @@ from relato_ros.pointcloud import numpy_to_cloud  # noqa: E402
 pytestmark = [pytest.mark.ros, pytest.mark.data]
 
 PARAMS = {
-    'pipeline.coarse': 'none',
-    'pipeline.threads': 1,
-    'preprocess.refine_voxel_size': 0.8,
+    **GICP_PARAMS,
     'node.diagnostics_period': 0.3,
-    'node.reliable_qos': True,  # nothing lost in transport: every message must be accounted for
     'node.queue_depth': 10,
 }
 FRAMES = 11  # KITTI 00 frames 0..10

@@ -17,62 +17,48 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from node_testing import Recorder, ns, pose_matrix
+from node_testing import (
+    GICP_PARAMS,
+    WAIT_S,
+    bag_to_rclpy,
+    kitti_scans,
+    ns,
+    pose_matrix,
+    running_node,
+    stamp_of,
+)
 
 rclpy = pytest.importorskip('rclpy')
 
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
-from rclpy.serialization import deserialize_message  # noqa: E402
 from sensor_msgs.msg import PointCloud2  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
-from test_pointcloud_fuzz import layouts, rclpy_messages, to_bag  # noqa: E402
+from test_pointcloud_fuzz import layouts, rclpy_messages  # noqa: E402
 
-from relato_core.data.kitti import KittiSequence  # noqa: E402
 from relato_core.geometry.metrics import transform_errors  # noqa: E402
 from relato_core.geometry.transforms import rot_z  # noqa: E402
 from relato_interfaces.srv import RegisterClouds  # noqa: E402
-from relato_ros.node import RegistrationNode  # noqa: E402
 from relato_ros.pointcloud import numpy_to_cloud  # noqa: E402
 from relato_ros.transforms_msg import matrix_to_transform_msg, transform_msg_to_matrix  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.data]
 
 PARAMS = {
-    'pipeline.coarse': 'none',
-    'pipeline.threads': 1,
-    'preprocess.refine_voxel_size': 0.8,
+    **GICP_PARAMS,
     'node.diagnostics_period': 0.5,
-    'node.reliable_qos': True,
 }
 
 
 @pytest.fixture(scope='module')
 def kitti(kitti00_seq):
-    seq = KittiSequence(kitti00_seq)
-    scans = [seq.scan(i)[::2, :3].astype(np.float64) for i in range(11)]
-    ref = {(i, j): T for i, j, T, _, _ in seq.reference_pairs()}
-    return scans, ref
+    return kitti_scans(kitti00_seq, 11)
 
 
 @pytest.fixture(scope='module')
 def system():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    overrides = [Parameter(k, value=v) for k, v in PARAMS.items()]
-    node = RegistrationNode(context=ctx, parameter_overrides=overrides)
-    executor = MultiThreadedExecutor(num_threads=3, context=ctx)
-    executor.add_node(node)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
-    client = Recorder(ctx)
-    client.wait_for_subscriber()
-    yield node, client, ctx
-    client.close()
-    executor.shutdown(timeout_sec=2.0)
-    node.destroy_node()
-    rclpy.try_shutdown(context=ctx)
+    with running_node(PARAMS) as sys_:
+        yield sys_.node, sys_.client, sys_.context
 
 
 def request(source, target, guess=None) -> RegisterClouds.Request:
@@ -112,15 +98,7 @@ def assert_correct(response, T_true: np.ndarray, re_max: float = 1.0, te_max: fl
 # --- malformed requests -----------------------------------------------------------------------
 
 
-def _bag_to_rclpy(layout) -> PointCloud2:
-    from rosbags.typesys import Stores, get_typestore
-
-    store = get_typestore(Stores.ROS2_JAZZY)
-    raw = store.serialize_cdr(to_bag(layout, 'numpy'), 'sensor_msgs/msg/PointCloud2')
-    return deserialize_message(bytes(raw), PointCloud2)
-
-
-malformed = st.one_of(rclpy_messages(), layouts().map(_bag_to_rclpy))
+malformed = st.one_of(rclpy_messages(), layouts().map(bag_to_rclpy))
 
 
 @settings(
@@ -274,10 +252,14 @@ def test_concurrent_clients_while_streaming(system, kitti):
                 )
                 jobs.append((service.call_async(req), T_true, time.monotonic()))
             time.sleep(0.2)
-        deadline = time.monotonic() + 90.0
+        deadline = time.monotonic() + 3 * WAIT_S
         while not all(f.done() for f, _, _ in jobs):
             assert time.monotonic() < deadline, 'a register_clouds call was never answered'
-            time.sleep(0.05)
+            time.sleep(0.05)  # polling the futures
+        # the odometry keeps running beside the service: three poses of the stream at least
+        assert client.wait_for(
+            lambda: sum(stamp_of(m) in published for m in client.odom) >= 3, WAIT_S
+        ), f'{len(client.odom)} odometry messages'
     finally:
         stop.set()
         streamer.join(timeout=5.0)
@@ -286,13 +268,10 @@ def test_concurrent_clients_while_streaming(system, kitti):
             n.destroy_node()
     for future, T_true, _ in jobs:
         assert_correct(future.result(), T_true)
-    # the odometry kept running meanwhile, and every pose it published is right
-    assert client.wait_for(lambda: len(client.odom) >= 1, 5.0)
+    # every pose the odometry published meanwhile is right
     with client.lock:
-        odoms = [m for m in client.odom
-                 if m.header.stamp.sec * 10**9 + m.header.stamp.nanosec in published]  # fmt: skip
-    assert len(odoms) >= 3, f'{len(odoms)} odometry messages during the calls'
+        odoms = [m for m in client.odom if stamp_of(m) in published]
     for m in odoms:
-        k = published[m.header.stamp.sec * 10**9 + m.header.stamp.nanosec]
+        k = published[stamp_of(m)]
         re, te = transform_errors(pose_matrix(m.pose.pose), rot_z(-k * step))
         assert re < 0.5 and te < 0.2, (k, re, te)
