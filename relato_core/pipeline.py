@@ -10,7 +10,8 @@
    point-to-plane ICP (open3d) over a coarse-to-fine correspondence schedule.
 5. :meth:`Pipeline.verify`: the honest score (inlier fitness and RMSE at ``inlier_distance``
    against the target's KD-tree), the choice, the 6x6 covariance, and the reasons not to trust
-   it: too few points, low fitness, high RMSE, an equally good distinct rival, degeneracy.
+   it: too few points, low fitness, high RMSE, an equally good distinct rival, degeneracy, a
+   guess that refinement moved out of its capture range to an unconvincing fit.
 """
 
 from __future__ import annotations
@@ -198,7 +199,9 @@ class Pipeline:
         if self.p.fallback != 'fpfh' or self.p.coarse != 'network':
             return False
         if not verdict.success:
-            return bool({'low_fitness', 'high_rmse', 'ambiguous'} & set(verdict.reasons))
+            return bool(
+                {'low_fitness', 'high_rmse', 'ambiguous', 'unconfirmed'} & set(verdict.reasons)
+            )
         best = verdict.best
         if best.fitness < self.p.confident_fitness:
             return True
@@ -399,6 +402,9 @@ class Pipeline:
                     f'{best.label} {best.fitness:.3f}'
                 )
                 break
+        unbacked = self._unbacked_correction(best)
+        if unbacked:
+            reasons['unconfirmed'] = unbacked
         if best.hessian is not None and self.p.max_degeneracy > 0.0:
             ratio, weak = cov.degeneracy(best.hessian, src.length)
             if ratio < self.p.max_degeneracy:
@@ -408,6 +414,26 @@ class Pipeline:
                 )
         message = '; '.join(reasons.values()) or 'ok'
         return Verdict(best, covariance, not reasons, message, list(reasons))
+
+    def _unbacked_correction(self, best: Hypothesis) -> str | None:
+        """Why a local start's answer is not trusted, or ``None``.
+
+        A start that no global stage produced (the caller's guess, or identity) is refined by
+        GICP alone; when refinement had to move it farther than ``max_correction`` /
+        ``max_correction_deg`` it left the refiner's capture range and may have slid into
+        another local minimum (along a street: the ground and the facades fit any shift), so
+        only a confident fitness (``confident_fitness``) lets it pass. The network's answer
+        gets the same test in :meth:`wants_fallback`.
+        """
+        if best.label not in ('guess', 'identity') or best.fitness >= self.p.confident_fitness:
+            return None
+        re, te = transform_errors(best.transform, best.init)
+        if re <= self.p.max_correction_deg and te <= self.p.max_correction:
+            return None
+        return (
+            f'unconfirmed: refinement moved the {best.label} {te:.1f} m, {re:.1f} deg (beyond '
+            f'max_correction) to a fitness of only {best.fitness:.3f} < {self.p.confident_fitness}'
+        )
 
     def _information(self, h: Hypothesis, src: Cloud, tgt: Cloud) -> None:
         """Point-to-plane Hessian and residual variance of ``h`` over its inliers.

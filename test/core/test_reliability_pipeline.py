@@ -270,16 +270,22 @@ def street():
 
 
 @pytest.mark.slow  # ~10 s: builds a simulated street
-@pytest.mark.xfail(
-    strict=True,
-    reason='bug (reported): with pipeline.coarse=none, GICP from a guess 12 m off along a '
-    'simulated street lands 4.1 m off with fitness 0.33 (> min_fitness 0.3) and success=True; '
-    'seen in tools/load_test.py at 20 Hz, where dropped scans make the guesses this far off',
-)
-def test_local_registration_from_a_far_guess_is_never_confidently_wrong(street):
+@pytest.mark.parametrize('offset', [12.0, -12.0])
+def test_local_registration_from_a_far_guess_is_never_confidently_wrong(street, offset):
+    """Was a bug: with pipeline.coarse=none, GICP from a guess 12 m off along a simulated
+    street slid 7 m to a wrong minimum 4.1 m off (fitness 0.33 > min_fitness) and said
+    success=True. A guess refinement moves beyond max_correction now needs confident_fitness.
+    """
     source, target, T_true = street
     guess = T_true.copy()
-    guess[0, 3] += 12.0
+    guess[0, 3] += offset
     cfg = RelatoConfig().replace('pipeline', coarse='none', threads=1)  # preprocess defaults
-    result = Registrar(cfg).register(source, target, initial_guess=guess)
+    registrar = Registrar(cfg)
+    result = registrar.register(source, target, initial_guess=guess)
     never_confidently_wrong(result, T_true)
+    assert not result.success and 'unconfirmed' in result.message
+    # a guess 8 m off that refinement brings home (fitness 0.69) is still trusted
+    guess[0, 3] = T_true[0, 3] + 8.0
+    result = registrar.register(source, target, initial_guess=guess)
+    re, te = transform_errors(result.transform, T_true)
+    assert result.success and re < 1.0 and te < 0.2, (re, te, result.message)
