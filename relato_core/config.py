@@ -172,6 +172,7 @@ class PipelineConfig:
     confident_fitness: float = 0.45  # a passing answer below this is checked by the fallback
     max_correction: float = 3.0  # m; ...and so is one refinement moved farther than this
     max_correction_deg: float = 10.0  # ...or turned by more than this
+    covariance_scale: float = 5.42  # x s^2 H^-1, NEES-calibrated: tools/calibrate_covariance.py
 
     def validate(self) -> None:
         _check(self.coarse in ('network', 'fpfh', 'none'), 'pipeline.coarse: network|fpfh|none')
@@ -201,6 +202,7 @@ class PipelineConfig:
         _check(0.0 <= self.confident_fitness <= 1.0, 'pipeline.confident_fitness in [0, 1]')
         _check(self.max_correction > 0.0, 'pipeline.max_correction must be > 0')
         _check(self.max_correction_deg > 0.0, 'pipeline.max_correction_deg must be > 0')
+        _check(self.covariance_scale > 0.0, 'pipeline.covariance_scale must be > 0')
 
 
 @dataclass

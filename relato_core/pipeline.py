@@ -385,7 +385,9 @@ class Pipeline:
         if tgt.gicp is not None:
             self._information(best, src, tgt)
         if best.hessian is not None:
-            covariance = cov.covariance_from_hessian(best.hessian, best.residual_variance)
+            covariance = cov.covariance_from_hessian(
+                best.hessian, best.residual_variance * self.p.covariance_scale
+            )
         if not self.p.verify:
             return Verdict(best, covariance, True, 'ok (verification off)')
         reasons: dict[str, str] = {}

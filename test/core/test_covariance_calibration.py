@@ -1,0 +1,54 @@
+"""The published covariance is consistent on a simulated drive (exact ground truth).
+
+NEES ``e^T C^-1 e`` of the relative poses (``e = log(T_true^-1 T_est)``, the source-frame
+perturbation the covariance is for) has mean 6 for a consistent 6-DOF estimate. The factor
+``pipeline.covariance_scale`` comes from ``tools/calibrate_covariance.py`` on the seed-0 and -1
+drives; this checks it at 10 Hz (the most over-confident rate) on another scene (seed 2), with a
+generous band: the raw ``s^2 H^-1`` (over-confident ~5-10x) fails it.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from relato_core.config import RelatoConfig
+from relato_core.registrar import Registrar
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / 'tools'))
+from calibrate_covariance import CHI2_6_BAND, nees  # noqa: E402
+
+
+@pytest.fixture(scope='module')
+def drive() -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    from relato_core.data.synth import SceneSimulator
+
+    sim = SceneSimulator(seed=2, trajectory='drive', frames=12, hz=10.0)
+    scans = [sim.scan(k)[:, :3].astype(np.float64) for k in range(12)]
+    return [(scans[k + 1], scans[k], sim.relative(k, k + 1)) for k in range(11)]
+
+
+def _nees(drive, scale: float | None) -> np.ndarray:
+    cfg = RelatoConfig().replace('pipeline', coarse='none', threads=1)  # GICP from identity
+    if scale is not None:
+        cfg = cfg.replace('pipeline', covariance_scale=scale)
+    registrar = Registrar(cfg)
+    values = []
+    for source, target, T_true in drive:
+        result = registrar.register(source, target)
+        assert result.success, result.message
+        values.append(nees(result.transform, T_true, result.covariance))
+    return np.array(values)
+
+
+@pytest.mark.slow  # ~15 s: a simulated street and 11 registrations
+def test_nees_on_a_simulated_drive_is_consistent(drive):
+    shipped = _nees(drive, None)
+    assert 6.0 / 3.0 < shipped.mean() < 6.0 * 3.0, np.round(shipped, 1)
+    inside = (shipped >= CHI2_6_BAND[0]) & (shipped <= CHI2_6_BAND[1])
+    assert inside.mean() >= 0.6, np.round(shipped, 1)
+    raw = shipped * RelatoConfig().pipeline.covariance_scale  # NEES scales with 1/factor
+    assert raw.mean() > 6.0 * 3.0, 'the raw covariance passes too: the check has no teeth'
