@@ -49,7 +49,7 @@ def overlay() -> None:
 
 @pytest.fixture(scope='module')
 def bag(kitti00_seq: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from relato_core.data.kitti2bag import convert
+    from relato_lab.data.kitti2bag import convert
 
     out = tmp_path_factory.mktemp('cli') / 'bag'
     convert(kitti00_seq, out, end=1, progress=False)
@@ -111,7 +111,7 @@ def test_not_set_up(tmp_path: Path, bag: Path) -> None:
     """A checkout without its colcon overlay: one line saying what to run."""
     code = (
         'import sys; from pathlib import Path; import relato_ros.environment as e; '
-        'e.ROOT = Path(sys.argv[1]); from relato_core.cli import main; '
+        'e.ROOT = Path(sys.argv[1]); from relato_lab.cli import main; '
         'bag = sys.argv[2]; sys.argv = ["relato", "replay", bag]; sys.exit(main())'
     )
     proc = subprocess.run(

@@ -54,7 +54,7 @@ def nees(T_est: np.ndarray, T_true: np.ndarray, covariance: np.ndarray) -> float
 
 def kitti_pairs(data: Path) -> Iterator[tuple[str, int, np.ndarray, np.ndarray, np.ndarray]]:
     """``(set, step, source, target, T_target_source)`` of the real reference pairs."""
-    from relato_core.data.kitti import KittiSequence
+    from relato_lab.data.kitti import KittiSequence
 
     for name, folder in (
         ('kitti 00', data / 'kitti_odometry_00' / 'sequences' / '00'),
@@ -72,7 +72,7 @@ def synth_pairs(
     frames: int, seeds: list[int]
 ) -> Iterator[tuple[str, int, np.ndarray, np.ndarray, np.ndarray]]:
     """``(set, step, source, target, T_target_source)`` along simulated drives."""
-    from relato_core.data.synth import SceneSimulator
+    from relato_lab.data.synth import SceneSimulator
 
     for seed in seeds:
         sim = SceneSimulator(seed=seed, trajectory='drive', frames=frames, hz=10.0)

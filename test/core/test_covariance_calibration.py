@@ -24,7 +24,7 @@ from calibrate_covariance import CHI2_6_BAND, nees  # noqa: E402
 
 @pytest.fixture(scope='module')
 def drive() -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    from relato_core.data.synth import SceneSimulator
+    from relato_lab.data.synth import SceneSimulator
 
     sim = SceneSimulator(seed=2, trajectory='drive', frames=12, hz=10.0)
     scans = [sim.scan(k)[:, :3].astype(np.float64) for k in range(12)]

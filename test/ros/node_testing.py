@@ -216,7 +216,7 @@ def chain(ref: dict, i: int, j: int) -> np.ndarray:
 
 def kitti_scans(seq_dir: Path, frames: int = 11) -> tuple[list[np.ndarray], dict]:
     """KITTI 00 frames ``0..frames-1`` (every second point, float64 xyz) and reference pairs."""
-    from relato_core.data.kitti import KittiSequence
+    from relato_lab.data.kitti import KittiSequence
 
     seq = KittiSequence(seq_dir)
     scans = [seq.scan(i)[::2, :3].astype(np.float64) for i in range(frames)]
@@ -363,18 +363,18 @@ class WorkerGate:
 def gated_worker(node: Any) -> Iterator[WorkerGate]:
     """Puts a closed ``WorkerGate`` around the node's odometry registrar for the block.
 
-    The one place that reaches into the node's internals: the odometry object's registrar is
-    swapped under the node's state lock (between scans), and swapped back afterwards.
+    The one place that reaches into the node's internals: the gate is handed to the worker the
+    way a parameter change hands over a new registrar (``node._pending``, applied before the
+    next scan is registered), and the real registrar is handed back afterwards.
     """
-    with node._state_lock:  # noqa: SLF001 - the seam for a test double around a real part
-        odometry = node._odometry  # noqa: SLF001
-        inner = odometry.registrar
-        gate = WorkerGate(inner)
-        odometry.reconfigure(gate, node.config.node)
+    pending = node._pending  # noqa: SLF001 - the seam for a test double around a real part
+    inner = pending[1] if pending is not None and pending[1] is not None else None
+    if inner is None:
+        inner = node._odometry.registrar  # noqa: SLF001
+    gate = WorkerGate(inner)
+    node._pending = (node.config, gate)  # noqa: SLF001
     try:
         yield gate
     finally:
         gate.open()
-        with node._state_lock:  # noqa: SLF001
-            if odometry.registrar is gate:
-                odometry.reconfigure(inner, node.config.node)
+        node._pending = (node.config, inner)  # noqa: SLF001

@@ -12,10 +12,10 @@ from node_testing import ns, pose_matrix, running_node, yawed
 rclpy = pytest.importorskip('rclpy')
 
 from relato_core.config import RelatoConfig  # noqa: E402
-from relato_core.data.kitti import KittiSequence  # noqa: E402
 from relato_core.geometry.metrics import transform_errors  # noqa: E402
 from relato_core.geometry.transforms import rot_z  # noqa: E402
 from relato_core.model.inference import default_weights_path  # noqa: E402
+from relato_lab.data.kitti import KittiSequence  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.data]
 

@@ -100,7 +100,7 @@ def write_bag(path: Path, scans: list[np.ndarray], plan: list[tuple[int, float]]
     """
     from rosbags.rosbag2 import Writer
 
-    from relato_core.data.kitti2bag import typestore
+    from relato_lab.data.kitti2bag import typestore
 
     store = typestore()
     with Writer(path, version=8) as writer:
@@ -371,7 +371,7 @@ def test_node_killed_and_restarted_mid_stream(kitti, tmp_path, ros_client):
 def test_faulty_bag_through_relato_replay(kitti, tmp_path, other_domain):
     from rosbags.rosbag2 import Reader
 
-    from relato_core.data.kitti2bag import typestore
+    from relato_lab.data.kitti2bag import typestore
     from relato_ros.replay import replay
 
     scans, ref = kitti
