@@ -40,7 +40,9 @@ class FpfhFallback:
     def wanted(self, verdict: Verdict) -> bool:
         """Whether the classical global stage should check ``verdict``."""
         if not verdict.success:
-            return bool({'low_fitness', 'high_rmse', 'ambiguous'} & set(verdict.reasons))
+            return bool(
+                {'low_fitness', 'high_rmse', 'ambiguous', 'unconfirmed'} & set(verdict.reasons)
+            )
         best = verdict.best
         if best.fitness < self.confident_fitness:
             return True

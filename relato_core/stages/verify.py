@@ -2,7 +2,9 @@
 
 The reasons not to trust it: too few points (:meth:`Verify.too_few`), low fitness, high inlier
 RMSE, an equally good distinct rival (ambiguous), degenerate geometry (the covariance stage's
-Hessian has a nearly unobservable direction).
+Hessian has a nearly unobservable direction), and a start no global stage produced (the
+caller's guess, or identity) that refinement moved out of its capture range to an unconvincing
+fit (unconfirmed).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 
 from relato_core import covariance as cov
 from relato_core.config import RelatoConfig
+from relato_core.geometry import transform_errors
 from relato_core.stages.hypotheses import Distinct, Hypothesis, get_distinct
 from relato_core.stages.prepare import Cloud
 
@@ -30,7 +33,8 @@ class Verdict:
     covariance: np.ndarray
     success: bool
     message: str
-    reasons: list[str] = field(default_factory=list)  # low_fitness high_rmse ambiguous degenerate
+    # low_fitness high_rmse ambiguous degenerate unconfirmed
+    reasons: list[str] = field(default_factory=list)
 
 
 class Verify:
@@ -46,6 +50,9 @@ class Verify:
         max_inlier_rmse: float,
         min_margin: float,
         max_degeneracy: float,
+        confident_fitness: float = 0.0,
+        max_correction: float = float('inf'),
+        max_correction_deg: float = float('inf'),
     ) -> None:
         self.covariance = covariance
         self.distinct = distinct
@@ -55,6 +62,9 @@ class Verify:
         self.max_inlier_rmse = max_inlier_rmse
         self.min_margin = min_margin
         self.max_degeneracy = max_degeneracy
+        self.confident_fitness = confident_fitness
+        self.max_correction = max_correction
+        self.max_correction_deg = max_correction_deg
 
     def too_few(self, src: Cloud, tgt: Cloud) -> str | None:
         """The reason registration cannot be attempted, or ``None``."""
@@ -85,6 +95,9 @@ class Verify:
                     f'{best.label} {best.fitness:.3f}'
                 )
                 break
+        unbacked = self._unbacked_correction(best)
+        if unbacked:
+            reasons['unconfirmed'] = unbacked
         if best.hessian is not None and self.max_degeneracy > 0.0:
             ratio, weak = cov.degeneracy(best.hessian, src.length)
             if ratio < self.max_degeneracy:
@@ -94,6 +107,26 @@ class Verify:
                 )
         message = '; '.join(reasons.values()) or 'ok'
         return Verdict(best, covariance, not reasons, message, list(reasons))
+
+    def _unbacked_correction(self, best: Hypothesis) -> str | None:
+        """Why a local start's answer is not trusted, or ``None``.
+
+        A start that no global stage produced (the caller's guess, or identity) is refined by
+        GICP alone; when refinement had to move it farther than ``max_correction`` /
+        ``max_correction_deg`` it left the refiner's capture range and may have slid into
+        another local minimum (along a street the ground and the facades fit any shift), so
+        only a confident fitness (``confident_fitness``) lets it pass. The network's answer
+        gets the same test from the fallback stage.
+        """
+        if best.label not in ('guess', 'identity') or best.fitness >= self.confident_fitness:
+            return None
+        re, te = transform_errors(best.transform, best.init)
+        if re <= self.max_correction_deg and te <= self.max_correction:
+            return None
+        return (
+            f'unconfirmed: refinement moved the {best.label} {te:.1f} m, {re:.1f} deg (beyond '
+            f'max_correction) to a fitness of only {best.fitness:.3f} < {self.confident_fitness}'
+        )
 
 
 def get_verify(
@@ -110,4 +143,7 @@ def get_verify(
         p.max_inlier_rmse,
         p.min_hypothesis_margin,
         p.max_degeneracy,
+        p.confident_fitness,
+        p.max_correction,
+        p.max_correction_deg,
     )
