@@ -39,17 +39,9 @@ import numpy as np
 
 from relato_core.config import RelatoConfig
 from relato_core.odometry import se3_log
+from relato_lab.consistency import CHI2_6_BAND, CHI2_6_MEDIAN, nees
 
-CHI2_6_BAND = (1.2373, 14.4494)  # chi-square(6): 2.5 % and 97.5 % quantiles
-CHI2_6_MEDIAN = 5.3481
 RATES = {1: '10 Hz', 2: '5 Hz', 5: '2 Hz', 10: '1 Hz'}
-
-
-def nees(T_est: np.ndarray, T_true: np.ndarray, covariance: np.ndarray) -> float:
-    """``e^T C^-1 e`` with ``e = log(T_true^-1 T_est)`` (``x, y, z, roll, pitch, yaw``)."""
-    e = se3_log(np.linalg.inv(T_true) @ np.asarray(T_est, np.float64))
-    C = np.asarray(covariance, np.float64)
-    return float(e @ np.linalg.solve(C, e))
 
 
 def kitti_pairs(data: Path) -> Iterator[tuple[str, int, np.ndarray, np.ndarray, np.ndarray]]:

@@ -9,17 +9,12 @@ generous band: the raw ``s^2 H^-1`` (over-confident ~5-10x) fails it.
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from relato_core.config import RelatoConfig
 from relato_core.registrar import Registrar
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / 'tools'))
-from calibrate_covariance import CHI2_6_BAND, nees  # noqa: E402
+from relato_lab.consistency import CHI2_6_BAND, CHI2_6_MEDIAN, nees
 
 
 @pytest.fixture(scope='module')
@@ -42,6 +37,18 @@ def _nees(drive, scale: float | None) -> np.ndarray:
         assert result.success, result.message
         values.append(nees(result.transform, T_true, result.covariance))
     return np.array(values)
+
+
+def test_nees_of_a_known_error():
+    """One translation error of 2 sigma along x: NEES 4; a rotation the same way."""
+    C = np.diag([0.01**2] * 3 + [0.001**2] * 3)
+    T = np.eye(4)
+    T[0, 3] = 0.02
+    assert np.isclose(nees(T, np.eye(4), C), 4.0)
+    from relato_core.geometry.transforms import rot_z
+
+    assert np.isclose(nees(rot_z(0.003), np.eye(4), C), 9.0)
+    assert CHI2_6_BAND[0] < CHI2_6_MEDIAN < 6.0 < CHI2_6_BAND[1]
 
 
 @pytest.mark.slow  # ~15 s: a simulated street and 11 registrations
