@@ -101,10 +101,17 @@ def test_bad_clouds_are_counted_and_the_node_keeps_publishing(system, seq):
     ref = {(i, j): T for i, j, T, _, _ in seq.reference_pairs()}
     re, te = transform_errors(pose_matrix(update.pose.pose), ref[(0, 1)])
     assert re < 1.0 and te < 0.2
+
     # /diagnostics carries the counts and a last error
-    assert client.wait_for(lambda: len(client.diagnostics) > 0, 30.0)
+    # (a report published before the last skip was counted may arrive first: wait for one after)
+    def reported() -> bool:
+        return (
+            bool(client.diagnostics)
+            and int(diagnostics_values(client.diagnostics[-1])['skipped']) >= counts['skipped']
+        )
+
+    assert client.wait_for(reported, 30.0), diagnostics_values(client.diagnostics[-1])
     values = diagnostics_values(client.diagnostics[-1])
-    assert int(values['skipped']) >= len(bad) + 3
     warn = b'\x01'  # diagnostic_msgs/DiagnosticStatus.WARN
     assert client.wait_for(
         lambda: any(m.status[0].level == warn and 'skipped' in m.status[0].message
