@@ -186,4 +186,4 @@ def test_score_bags_and_cli(kitti00_seq: Path, tmp_path: Path, capsys) -> None:
     assert data['relato']['num_success'] == 6 and len(data['relato']['per_scan']) == 6
     assert png_path.stat().st_size > 10_000
     assert cli_main(['score', str(gt_bag)]) == 1  # no estimate in a ground-truth bag
-    assert 'no estimate' in capsys.readouterr().out
+    assert 'no estimate' in capsys.readouterr().err  # one line on stderr

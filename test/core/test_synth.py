@@ -192,6 +192,9 @@ class TestCli:
         assert np.degrees(np.arctan2(T[1, 0], T[0, 0])) == pytest.approx(36.0 / 5 + 20.0, abs=1e-2)
         assert 20_000 < len(seq.scan(1)) < 35_000
 
-    def test_cli_rejects_bad_trajectory(self, tmp_path: Path) -> None:
-        with pytest.raises(DataError, match='neither'):
-            relato_main(['synth', str(tmp_path), '--trajectory', 'nope.txt'])
+    def test_cli_rejects_bad_trajectory(
+        self, tmp_path: Path, capsys: pytest.CaptureFixture
+    ) -> None:
+        assert relato_main(['synth', str(tmp_path), '--trajectory', 'nope.txt']) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith('relato synth: error:') and 'neither' in err[0]
