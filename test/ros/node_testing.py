@@ -359,6 +359,15 @@ class WorkerGate:
         return self.inner.register(source, target, initial_guess=initial_guess)
 
 
+def wait_waiting_scan(node: Any, timeout: float = WAIT_S) -> None:
+    """Waits until a scan waits in the node's slot (``received`` is counted before that)."""
+
+    def check() -> dict | None:
+        return {} if node._slot is not None else None  # noqa: SLF001 - see gated_worker
+
+    _poll(check, timeout, 'no scan ever waited in the slot')
+
+
 @contextmanager
 def gated_worker(node: Any) -> Iterator[WorkerGate]:
     """Puts a closed ``WorkerGate`` around the node's odometry registrar for the block.

@@ -223,8 +223,9 @@ def test_busy_worker_keeps_only_the_newest_scan(system, seq):
             client.publish(yawed(seq, 7, 0.0), ns(seq.times[7]))  # waits in the slot
             wait_counts(node, received=before['received'] + 2)
             client.publish(yawed(seq, 8, 0.0), ns(seq.times[8]))  # replaces it
-            wait_counts(node, received=before['received'] + 3)
-            counts = node.stats.snapshot_counts()
+            counts = wait_counts(
+                node, received=before['received'] + 3, dropped_busy=before['dropped_busy'] + 1
+            )
             assert counts['dropped_busy'] - before['dropped_busy'] == 1
             assert counts['processed'] == before['processed']  # 6 is still being registered
             # the executor keeps serving timers while the worker is busy

@@ -43,7 +43,7 @@ from node_testing import (
     running_node,
     settle,
     stamp_of,
-    wait_counts,
+    wait_waiting_scan,
 )
 
 rclpy = pytest.importorskip('rclpy')
@@ -245,7 +245,7 @@ def test_reset_mid_stream_accounts_for_every_scan(system, kitti):
         client.publish(_turning(scans, 1), t0 + ns(0.05))
         assert gate.entered.wait(WAIT_S), 'the worker never started on scan 1'
         client.publish(_turning(scans, 2), t0 + ns(0.1))  # waits in the slot
-        wait_counts(node, received=before['received'] + 2)
+        wait_waiting_scan(node)  # (received is counted before the scan is put there)
         assert client.call(client.reset, Trigger.Request()).success
     counts = settle(node, before, 2)
     assert counts['dropped_reset'] - before['dropped_reset'] == 2, counts  # both counted
