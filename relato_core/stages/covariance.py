@@ -2,7 +2,8 @@
 
 Point-to-plane Hessian and residual variance over the inliers at ``inlier_distance``, from the
 target's plane normals, the same for either refiner (:mod:`relato_core.covariance` holds the
-mathematics).
+mathematics), times ``pipeline.covariance_scale`` (NEES-calibrated by
+``tools/calibrate_covariance.py``: the raw ``s^2 H^-1`` is over-confident).
 """
 
 from __future__ import annotations
@@ -21,16 +22,17 @@ __all__ = ['Covariance', 'get_covariance']
 class Covariance:
     """Fills ``h.hessian``/``h.residual_variance`` and returns the ``(6, 6)`` covariance."""
 
-    def __init__(self, inlier_distance: float, threads: int) -> None:
+    def __init__(self, inlier_distance: float, threads: int, scale: float = 1.0) -> None:
         self.inlier_distance = inlier_distance
         self.threads = threads
+        self.scale = scale
 
     def __call__(self, h: Hypothesis, src: Cloud, tgt: Cloud) -> np.ndarray:
         if tgt.gicp is not None:
             self._information(h, src, tgt)
         if h.hessian is None:
             return np.eye(6) * cov.UNKNOWN_COVARIANCE
-        return cov.covariance_from_hessian(h.hessian, h.residual_variance)
+        return cov.covariance_from_hessian(h.hessian, h.residual_variance * self.scale)
 
     def _information(self, h: Hypothesis, src: Cloud, tgt: Cloud) -> None:
         T = h.transform
@@ -47,6 +49,6 @@ class Covariance:
 
 
 def get_covariance(config: RelatoConfig) -> Covariance:
-    """The covariance stage (``pipeline.inlier_distance``, ``threads``)."""
+    """The covariance stage (``pipeline.inlier_distance``, ``threads``, ``covariance_scale``)."""
     p = config.pipeline
-    return Covariance(p.inlier_distance, p.threads)
+    return Covariance(p.inlier_distance, p.threads, p.covariance_scale)

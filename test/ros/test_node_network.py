@@ -5,23 +5,17 @@ Skipped where the shipped weights are absent (``relato_core/weights/relato_<vari
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 import pytest
-from node_testing import Recorder, ns, pose_matrix, yawed
+from node_testing import ns, pose_matrix, running_node, yawed
 
 rclpy = pytest.importorskip('rclpy')
-
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
 
 from relato_core.config import RelatoConfig  # noqa: E402
 from relato_core.geometry.metrics import transform_errors  # noqa: E402
 from relato_core.geometry.transforms import rot_z  # noqa: E402
 from relato_core.model.inference import default_weights_path  # noqa: E402
 from relato_lab.data.kitti import KittiSequence  # noqa: E402
-from relato_ros.node import RegistrationNode  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.data]
 
@@ -32,32 +26,17 @@ def test_default_network_pipeline_on_a_half_turn(kitti00_seq):
         pytest.skip(f'no shipped weights at {weights}')
     seq = KittiSequence(kitti00_seq)
     ref = {(i, j): T for i, j, T, _, _ in seq.reference_pairs()}
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    node = RegistrationNode(
-        context=ctx, parameter_overrides=[Parameter('node.reliable_qos', value=True)]
-    )
-    executor = MultiThreadedExecutor(num_threads=3, context=ctx)
-    executor.add_node(node)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
-    client = Recorder(ctx)
-    try:
+    with running_node({'node.reliable_qos': True}) as sys_:
+        node, client = sys_.node, sys_.client
         assert node.config.pipeline.coarse == 'network'
-        client.wait_for_subscriber()
         client.publish_and_wait_odom(yawed(seq, 0, 0.0), ns(seq.times[0]))
         msg = client.publish_and_wait_odom(yawed(seq, 1, np.pi), ns(seq.times[1]), timeout=60.0)
-        gt = ref[(0, 1)] @ np.linalg.inv(rot_z(np.pi))
-        re, te = transform_errors(pose_matrix(msg.pose.pose), gt)
-        assert re < 1.0 and te < 0.2, (re, te)
-    finally:
-        client.close()
-        executor.shutdown(timeout_sec=2.0)
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+    gt = ref[(0, 1)] @ np.linalg.inv(rot_z(np.pi))
+    re, te = transform_errors(pose_matrix(msg.pose.pose), gt)
+    assert re < 1.0 and te < 0.2, (re, te)
 
 
-def test_simulated_drive_is_tracked_and_the_paths_are_counted(kitti00_seq):
+def test_simulated_drive_is_tracked_and_the_paths_are_counted():
     """The live node with its defaults on a simulated 10 Hz drive, then a +90 degree jump:
     every scan gets odometry; tracking answers the drive, the global path the jump, and the
     node's counters (and /diagnostics) say so."""
@@ -69,19 +48,9 @@ def test_simulated_drive_is_tracked_and_the_paths_are_counted(kitti00_seq):
     if not weights.is_file():
         pytest.skip(f'no shipped weights at {weights}')
     sim = SceneSimulator(seed=4, trajectory='drive', frames=12, hz=10.0, speed=10.0)
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    node = RegistrationNode(context=ctx, parameter_overrides=[
-        Parameter('node.reliable_qos', value=True),
-        Parameter('node.diagnostics_period', value=0.2),
-    ])  # fmt: skip
-    executor = MultiThreadedExecutor(num_threads=3, context=ctx)
-    executor.add_node(node)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
-    client = Recorder(ctx)
-    try:
-        client.wait_for_subscriber()
+    params = {'node.reliable_qos': True, 'node.diagnostics_period': 0.2}
+    with running_node(params) as sys_:
+        node, client = sys_.node, sys_.client
         poses = []
         for k in range(len(sim)):  # lock-step: each scan waits for its odometry
             msg = client.publish_and_wait_odom(sim.scan(k)[:, :3], ns(0.1 * k), timeout=60.0)
@@ -106,8 +75,3 @@ def test_simulated_drive_is_tracked_and_the_paths_are_counted(kitti00_seq):
         assert client.wait_for(lambda: any(
             diagnostics_values(m).get('path_tracking') == str(counts['path_tracking'])
             for m in client.diagnostics), timeout=10.0)  # fmt: skip
-    finally:
-        client.close()
-        executor.shutdown(timeout_sec=2.0)
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
