@@ -1,11 +1,16 @@
 """Point subsampling: farthest point sampling (FPS) and random subsets, returning indices.
 
-FPS backends, measured with ``tools/bench_geometry.py`` (1024 samples, 1 thread, loaded 2-core
-machine): 20k points numpy float32 117 ms, open3d C++ 190 ms, torch CPU 330-500 ms; 120k points
-384 ms, 541 ms, 1400-2600 ms. open3d (legacy ``farthest_point_down_sample``; the tensor API took
-26 s) also returns a cloud in input order rather than indices in sampling order. So the
-vectorised numpy loop is the default on CPU (numpy arrays and CPU tensors); the batched torch
-loop runs on accelerators.
+FPS backends, measured with ``tools/bench_geometry.py`` (1024 samples, ``OMP_NUM_THREADS=1``,
+shared 2-core machine; see docs/notes/issue13.md for the figures). The default on CPU is
+``fpsample.fps_sampling``: exact FPS (the same indices as the reference loop), one native call
+that releases the GIL once, so a node's worker no longer hands the GIL back ~4,000 times per
+scan (the convoy of docs/reliability.md). ``fpsample``'s faster bucket variants
+(``bucket_fps_kdline_sampling``, ~5x faster) are not used: in fpsample 1.0.2 they take the start
+point from the kd-tree-reordered array, so the first index is not ``start`` (the encoder needs
+every level to start at the canonical first point). fpsample repeats an index once every
+distinct location is taken (its issue #2); the result is made unique here, deterministically,
+the way the reference loop does it. The numpy loop stays as ``backend='numpy'`` (the
+definition, and the benchmark's peer); the batched torch loop runs on accelerators.
 """
 
 from __future__ import annotations
@@ -50,6 +55,35 @@ def _fps_numpy(points: np.ndarray, n: int, start: int, dtype: Any) -> np.ndarray
         dist[last] = -1.0  # never pick a selected point again (duplicates stay selectable)
         last = int(dist.argmax())
     return idx
+
+
+def _unique_like_reference(idx: np.ndarray, xyz: np.ndarray, n: int, start: int) -> np.ndarray:
+    """``idx`` made unique the way the reference loop would have continued (fpsample issue #2).
+
+    fpsample repeats an index once the farthest remaining distance is zero, i.e. every distinct
+    location is taken; the reference then takes the unselected points in ascending order. When
+    a repeat comes earlier than that (a library fault), the exact numpy loop answers instead.
+    """
+    _, first = np.unique(idx, return_index=True)
+    if len(first) == n:
+        return idx
+    repeats = np.setdiff1d(np.arange(n), first)
+    keep = idx[: int(repeats[0])]  # distinct: everything before the first repeat
+    from scipy.spatial import cKDTree
+
+    free = np.setdiff1d(np.arange(len(xyz)), keep)  # ascending
+    gap, _ = cKDTree(xyz[keep]).query(xyz[free], k=1)
+    if np.any(gap > 0.0):
+        return _fps_numpy(xyz, n, start, np.float32)
+    return np.concatenate([keep, free[: n - len(keep)]])
+
+
+def _fps_native(points: np.ndarray, n: int, start: int) -> np.ndarray:
+    import fpsample
+
+    xyz = np.ascontiguousarray(points[:, :3], dtype=np.float32)
+    idx = fpsample.fps_sampling(xyz, int(n), start_idx=int(start)).astype(np.int64)
+    return _unique_like_reference(idx, xyz, int(n), int(start))
 
 
 def _fps_open3d(points: np.ndarray, n: int, start: int) -> np.ndarray:
@@ -128,14 +162,15 @@ def farthest_point_sampling(
             Points must be finite (filter with ``finite_mask`` first).
         n: number of samples, ``1 <= n <= N``.
         start: first index (a tensor ``(B,)`` gives one per batch element for torch input).
-        backend: ``'auto'`` (default): the vectorised numpy loop for numpy input and for CPU
-            tensors (one item at a time: measured 2-4x faster than torch on CPU), the batched
-            torch loop for tensors on an accelerator. ``'torch'`` forces the batched torch loop,
-            ``'numpy'`` the numpy loop; ``'open3d'`` (numpy input only) runs open3d's C++ FPS
-            and maps its cloud back to indices, which then come sorted by position in the
-            input, not in sampling order.
-        dtype: numpy-input working precision (float32 default; CPU tensors use float64 only
-            when they are float64).
+        backend: ``'auto'`` (default): ``'native'`` for numpy input and for CPU tensors (one
+            item at a time), the batched torch loop for tensors on an accelerator.
+            ``'native'``: fpsample's exact FPS in float32, one native call that releases the
+            GIL. ``'torch'`` forces the batched torch loop, ``'numpy'`` the vectorised numpy
+            loop (one Python iteration per sample); ``'open3d'`` (numpy input only) runs
+            open3d's C++ FPS and maps its cloud back to indices, which then come sorted by
+            position in the input, not in sampling order.
+        dtype: working precision of the numpy loop (float32 default; CPU tensors use float64
+            only when they are float64); the native backend works in float32.
 
     Returns:
         numpy ``(n,)`` int64, or torch ``(B, n)`` / ``(n,)`` long on the points' device.
@@ -154,8 +189,13 @@ def farthest_point_sampling(
         if bool(((start_t < 0) | (start_t >= p.shape[1])).any()):
             raise DataError(f'farthest_point_sampling: start {start} out of range')
         if backend == 'auto':
-            backend = 'numpy' if p.device.type == 'cpu' else 'torch'
-        if backend == 'numpy':
+            backend = 'native' if p.device.type == 'cpu' else 'torch'
+        if backend == 'native':
+            starts = start_t.expand(p.shape[0]).tolist()
+            xyz = p[..., :3].detach().cpu().numpy()
+            rows = [_fps_native(xyz[b], int(n), starts[b]) for b in range(p.shape[0])]
+            idx = torch.from_numpy(np.stack(rows)).to(p.device)
+        elif backend == 'numpy':
             work = np.float64 if p.dtype == torch.float64 else np.float32
             starts = start_t.expand(p.shape[0]).tolist()
             xyz = p[..., :3].detach().cpu().numpy()
@@ -165,7 +205,8 @@ def farthest_point_sampling(
             idx = _fps_torch(p, int(n), start_t)
         else:
             raise ConfigError(
-                f"farthest_point_sampling: unknown backend {backend!r} ('auto', 'torch', 'numpy')"
+                f'farthest_point_sampling: unknown backend {backend!r}'
+                " ('auto', 'native', 'torch', 'numpy')"
             )
         return idx[0] if unbatched else idx
     pts = np.asarray(points)
@@ -174,11 +215,16 @@ def farthest_point_sampling(
     _check_n(n, pts.shape[0])
     if not 0 <= int(start) < pts.shape[0]:
         raise DataError(f'farthest_point_sampling: start {start} out of range')
-    if backend in ('numpy', 'auto'):
+    if backend in ('native', 'auto'):
+        return _fps_native(pts, int(n), int(start))
+    if backend == 'numpy':
         return _fps_numpy(pts, int(n), int(start), dtype)
     if backend == 'open3d':
         return _fps_open3d(pts, int(n), int(start))
-    raise ConfigError(f"farthest_point_sampling: unknown backend {backend!r} ('numpy', 'open3d')")
+    raise ConfigError(
+        f'farthest_point_sampling: unknown backend {backend!r}'
+        " ('auto', 'native', 'numpy', 'open3d')"
+    )
 
 
 def random_subsample(num: int, n: int, rng: np.random.Generator | int | None = None) -> np.ndarray:

@@ -59,7 +59,55 @@ class TestFarthestPointSampling:
         b = farthest_point_sampling(p, 100, backend='open3d')
         assert len(np.unique(b)) == 100 and set(a.tolist()) == set(b.tolist())
 
-    @pytest.mark.parametrize('backend', ['numpy', 'open3d'])
+    def test_native_equals_numpy_loop(self) -> None:
+        p = np.random.default_rng(7).uniform(-40, 40, (7168, 3)).astype(np.float32)
+        for start in (0, 5, 7167):
+            a = farthest_point_sampling(p, 1024, start=start, backend='native')
+            assert a[0] == start and a.dtype == np.int64
+            assert np.array_equal(
+                a, farthest_point_sampling(p, 1024, start=start, backend='numpy')
+            )
+
+    def test_native_is_one_call_not_a_loop(self) -> None:
+        """No Python-level work per sample on the default path (the GIL convoy's cause)."""
+        import sys
+
+        p = np.random.default_rng(8).uniform(-40, 40, (5000, 3)).astype(np.float32)
+        pt = torch.from_numpy(p)[None]
+        calls = [0]
+
+        def count(frame: object, event: str, arg: object) -> None:
+            calls[0] += 1
+
+        for backend, points in (('auto', p), ('auto', pt), ('numpy', p)):
+            calls[0] = 0
+            sys.setprofile(count)
+            try:
+                farthest_point_sampling(points, 512, backend=backend)
+            finally:
+                sys.setprofile(None)
+            if backend == 'numpy':
+                assert calls[0] > 512  # the loop: several numpy calls per sample
+            else:
+                assert calls[0] < 300, calls[0]
+
+    def test_native_repeats_are_fixed_like_the_reference(self) -> None:
+        """fpsample repeats an index once every location is taken (its issue #2)."""
+        import fpsample
+
+        base = np.random.default_rng(9).normal(size=(10, 3)).astype(np.float32)
+        p = np.repeat(base, 3, axis=0)
+        raw = fpsample.fps_sampling(p, 30, start_idx=0)
+        assert len(np.unique(raw)) < 30  # the library's behaviour this guards against
+        idx = farthest_point_sampling(p, 30, backend='native')
+        ref = farthest_point_sampling(p, 30, backend='numpy')
+        assert sorted(idx.tolist()) == list(range(30))
+        # the same locations in the same order (exact ties may pick another copy) ...
+        assert np.array_equal(p[idx[:10]], p[ref[:10]])
+        # ... then the unselected copies in ascending order, as the reference loop does
+        assert idx[10:].tolist() == sorted(idx[10:].tolist())
+
+    @pytest.mark.parametrize('backend', ['native', 'numpy', 'open3d'])
     def test_duplicates_give_unique_indices(self, backend: str) -> None:
         base = np.random.default_rng(5).normal(size=(10, 3))
         p = np.repeat(base, 3, axis=0)  # every point three times
