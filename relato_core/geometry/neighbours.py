@@ -1,7 +1,11 @@
 """Neighbour queries (torch, batched) and point filters (numpy; masks for numpy or torch).
 
 ``knn`` and ``ball_query`` run on the inputs' device with exact Euclidean distances
-(``torch.cdist`` without the matmul shortcut), chunked over the queries to bound memory.
+(``torch.cdist`` without the matmul shortcut), chunked over the queries to bound memory. On
+the CPU, for inputs that need no gradient (inference, the network's parameter-free
+structure), a scipy ``cKDTree`` answers instead: the same neighbours (distances in float64,
+so only near-ties can order differently), ~10x faster than the dense distance matrix and
+``topk`` on 1024 points.
 """
 
 from __future__ import annotations
@@ -41,10 +45,30 @@ def _ret(x: torch.Tensor, unbatched: bool, was_numpy: bool) -> Any:
     return x.cpu().numpy() if was_numpy else x
 
 
+def _knn_tree(q: torch.Tensor, r: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``_knn`` by a KD-tree per batch element (CPU tensors without gradients)."""
+    from scipy.spatial import cKDTree
+
+    qn, rn = q.detach().numpy(), r.detach().numpy()
+    dists, idxs = [], []
+    for b in range(q.shape[0]):
+        d, i = cKDTree(rn[b]).query(qn[b], k=k)
+        dists.append(np.asarray(d).reshape(q.shape[1], k))
+        idxs.append(np.asarray(i).reshape(q.shape[1], k))
+    dist = torch.from_numpy(np.stack(dists)).to(q.dtype)
+    return dist, torch.from_numpy(np.stack(idxs).astype(np.int64))
+
+
 def _knn(
     q: torch.Tensor, r: torch.Tensor, k: int, chunk: int | None, exact: bool = True
 ) -> tuple[Any, Any]:
     B, M, _ = q.shape
+    if (
+        q.device.type == 'cpu'
+        and M > 0
+        and not (torch.is_grad_enabled() and (q.requires_grad or r.requires_grad))
+    ):
+        return _knn_tree(q, r, k)
     N = r.shape[1]
     step = chunk or max(1, _CHUNK_ELEMENTS // max(1, B * N))
     mode = 'donot_use_mm_for_euclid_dist' if exact else 'use_mm_for_euclid_dist'
@@ -70,9 +94,10 @@ def knn(
         ref: ``(B, N, D)`` (or ``(N, D)``) reference points, ``N >= k``.
         k: number of neighbours.
         chunk: queries per distance block (default: bounded to ~16M entries).
-        exact: direct differences (default). False uses the matrix-product expansion
-            ``|q|^2 - 2 q.r + |r|^2``: about 2x faster on CPU but with absolute errors of order
-            ``1e-7 * |x|^2`` (float32), which can swap close neighbours far from the origin.
+        exact: direct differences (default; the KD-tree path is always exact). False uses the
+            matrix-product expansion ``|q|^2 - 2 q.r + |r|^2``: about 2x faster than the
+            direct dense path but with absolute errors of order ``1e-7 * |x|^2`` (float32),
+            which can swap close neighbours far from the origin.
 
     Returns:
         ``(dist, idx)``, both ``(B, M, k)``, sorted by increasing Euclidean (not squared)

@@ -15,6 +15,20 @@ def _cloud(batch: int, n: int, seed: int) -> torch.Tensor:
 
 
 class TestKnn:
+    def test_kd_tree_path_equals_the_dense_path(self) -> None:
+        # without gradients a CPU query goes through the KD-tree; with them, the dense cdist
+        q, r = _cloud(2, 500, 3), _cloud(2, 1024, 4)
+        d_tree, i_tree = knn(q, r, 16)
+        rg = r.clone().requires_grad_(True)
+        d_dense, i_dense = knn(q, rg, 16)
+        assert d_dense.requires_grad and not d_tree.requires_grad
+        assert torch.equal(i_tree, i_dense)
+        torch.testing.assert_close(d_tree, d_dense.detach(), atol=1e-5, rtol=0)
+        with torch.inference_mode():
+            idx, mask = ball_query(q, r, 0.8, 16)
+        idx_d, mask_d = ball_query(q, rg, 0.8, 16)
+        assert torch.equal(idx, idx_d) and torch.equal(mask, mask_d)
+
     @pytest.mark.parametrize('batch', [1, 3])
     def test_matches_brute_force(self, batch: int) -> None:
         q, r = _cloud(batch, 70, 0), _cloud(batch, 300, 1)
