@@ -46,6 +46,8 @@ __all__ = [
     'se3_exp',
     'adjoint',
     'to_base_frame',
+    'resolve_min_points',
+    'usable_points',
 ]
 
 _NS = 1e-9
@@ -298,6 +300,42 @@ def _clean_covariance(C: Any) -> np.ndarray:
     return _symmetric(C)
 
 
+def resolve_min_points(registrar: Any, min_points: int | None) -> int:
+    """The least number of finite points a scan needs: ``min_points`` when given, else the
+    registrar's ``min_points`` when it has one, never below 3."""
+    if min_points is not None:
+        return max(int(min_points), 3)
+    return max(int(getattr(registrar, 'min_points', 3)), 3)
+
+
+def usable_points(points: Any, min_points: int) -> np.ndarray:
+    """The finite xyz rows ``(M, 3)`` of a scan ``(N, 3+)``, the input checks every odometry
+    shares.
+
+    Raises:
+        DataError: not a numeric ``(N, 3+)`` array, no finite point, or fewer than
+            ``min_points``.
+    """
+    try:
+        arr = np.asarray(points)
+    except (TypeError, ValueError) as err:
+        raise DataError(f'points are not an array: {err}') from err
+    if arr.ndim != 2 or arr.shape[1] < 3:
+        raise DataError(f'points must be (N, 3+), got shape {arr.shape}')
+    if arr.dtype.kind not in 'fiu':
+        raise DataError(f'points must be numeric, got dtype {arr.dtype}')
+    xyz = arr[:, :3]
+    finite = np.isfinite(xyz).all(axis=1)
+    if not finite.all():
+        xyz = xyz[finite]
+    n = xyz.shape[0]
+    if n == 0:
+        raise DataError('empty scan (no finite points)')
+    if n < min_points:
+        raise DataError(f'too few points: {n} finite, need {min_points}')
+    return xyz
+
+
 class LidarOdometry:
     """Scan-to-previous-scan odometry with a failure policy.
 
@@ -318,11 +356,7 @@ class LidarOdometry:
         self._min_points = self._resolve_min_points(registrar, min_points)
         self.reset()
 
-    @staticmethod
-    def _resolve_min_points(registrar: Any, min_points: int | None) -> int:
-        if min_points is not None:
-            return max(int(min_points), 3)
-        return max(int(getattr(registrar, 'min_points', 3)), 3)
+    _resolve_min_points = staticmethod(resolve_min_points)
 
     # -- state ------------------------------------------------------------------------------
 
@@ -450,24 +484,7 @@ class LidarOdometry:
     # -- internals --------------------------------------------------------------------------
 
     def _usable_points(self, points: Any) -> np.ndarray:
-        try:
-            arr = np.asarray(points)
-        except (TypeError, ValueError) as err:
-            raise DataError(f'points are not an array: {err}') from err
-        if arr.ndim != 2 or arr.shape[1] < 3:
-            raise DataError(f'points must be (N, 3+), got shape {arr.shape}')
-        if arr.dtype.kind not in 'fiu':
-            raise DataError(f'points must be numeric, got dtype {arr.dtype}')
-        xyz = arr[:, :3]
-        finite = np.isfinite(xyz).all(axis=1)
-        if not finite.all():
-            xyz = xyz[finite]
-        n = xyz.shape[0]
-        if n == 0:
-            raise DataError('empty scan (no finite points)')
-        if n < self._min_points:
-            raise DataError(f'too few points: {n} finite, need {self._min_points}')
-        return xyz
+        return usable_points(points, self._min_points)
 
     def _skip(self, reason: str, stamp_ns: int, frame_id: str) -> OdometryUpdate:
         return OdometryUpdate(

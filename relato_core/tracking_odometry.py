@@ -47,14 +47,15 @@ from relato_core.odometry import (
     _GAP_FACTOR,
     _NS,
     _ORIGIN_VARIANCE,
-    LidarOdometry,
     OdometryUpdate,
     RegistrarLike,
     Status,
     _clean_covariance,
     _valid_transform,
+    resolve_min_points,
     se3_exp,
     se3_log,
+    usable_points,
 )
 from relato_core.stages.tracking import LocalMapTracker, TrackResult, TrackScan, get_tracking
 
@@ -263,7 +264,7 @@ class TrackingOdometry:
         settings: see :class:`TrackingSettings`.
         crosscheck_registrar: a second registrar for the cross-check thread (None: no
             cross-check).
-        min_points: as :class:`~relato_core.odometry.LidarOdometry`.
+        min_points: see :func:`~relato_core.odometry.resolve_min_points`.
     """
 
     def __init__(
@@ -279,7 +280,7 @@ class TrackingOdometry:
         self._cfg = node_cfg
         self.tracker = tracker or LocalMapTracker()
         self.settings = settings or TrackingSettings()
-        self._min_points = LidarOdometry._resolve_min_points(registrar, min_points)
+        self._min_points = resolve_min_points(registrar, min_points)
         self.checker = (
             CrossChecker(
                 crosscheck_registrar,
@@ -326,7 +327,7 @@ class TrackingOdometry:
             self.checker.registrar = crosscheck  # read once per job
         if registrar is not None:
             self._registrar = registrar
-            self._min_points = LidarOdometry._resolve_min_points(registrar, None)
+            self._min_points = resolve_min_points(registrar, None)
         self._cfg = node_cfg
 
     def close(self) -> None:
@@ -371,7 +372,7 @@ class TrackingOdometry:
         stamp_ns = int(stamp_ns)
         self._collect_crosschecks()
         try:
-            xyz = LidarOdometry._usable_points(self, points)  # type: ignore[arg-type]
+            xyz = usable_points(points, self._min_points)
         except DataError as err:
             return self._skip(str(err), stamp_ns, frame_id)
         scan = self._prepare(xyz)
