@@ -9,10 +9,18 @@ and loads from one ``.npz``.
 Sources: KITTI-format sequence folders (ground-truth poses, or ``reference_pairs_icp.txt`` for
 a raw drive) and the HDL-64E simulator (``synth:N`` for about ``N`` simulated pairs, along
 generated trajectories and real KITTI pose files).
+
+A spec may carry options after its name, ``:key=value`` each: ``steps`` (frame gaps, ``1-12``
+or ``1+5+10``; overrides the run's), ``max_m`` (drop pairs farther apart, metres), and for
+``synth`` ``speed`` (m/s of generated trajectories), ``hz`` (scan rate: a lower rate spaces
+the scans of the pose-file scenes farther apart) and ``frames`` (scans per scene). Example:
+``synth:600:speed=12:steps=1-8`` (pairs 1.2 to ~10 m apart),
+``../shared/data/kitti_raw_drive_22frames:steps=1-12``.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +40,8 @@ __all__ = [
     'cache_synth',
     'build_cache',
     'sample_batch',
+    'parse_spec',
+    'parse_steps',
 ]
 
 
@@ -88,6 +98,11 @@ class PairCache:
             np.concatenate(clouds), np.concatenate(pairs), np.concatenate(transforms), names
         )
 
+    def within(self, max_distance: float) -> PairCache:
+        """The pairs whose frames are at most ``max_distance`` metres apart."""
+        keep = np.linalg.norm(self.transforms[:, :3, 3], axis=1) <= max_distance
+        return PairCache(self.clouds, self.pairs[keep], self.transforms[keep], self.names)
+
     def split(self, share: float, rng: np.random.Generator) -> tuple[PairCache, PairCache]:
         """Two caches over the same frames with disjoint pairs (``share`` in the second)."""
         order = rng.permutation(len(self.pairs))
@@ -110,7 +125,30 @@ def sequence_pairs(seq: KittiSequence, steps: Iterable[int]) -> list[tuple[int, 
             for s in steps
             if f + s in present
         ]
-    return [(i, j, T) for i, j, T, *_ in seq.reference_pairs() if j - i in steps]
+    return _reference_chain(seq, steps)
+
+
+def _reference_chain(seq: KittiSequence, steps: list[int]) -> list[tuple[int, int, np.ndarray]]:
+    """Reference pairs at ``steps``; a gap without a reference is the product of the step-1
+    (else the longest available) references along the way (ICP drift: millimetres)."""
+    refs = {(i, j): T for i, j, T, *_ in seq.reference_pairs()}
+    frames = sorted({f for key in refs for f in key})
+    out = []
+    for i in frames:
+        for s in steps:
+            j = i + s
+            if (i, j) in refs:
+                out.append((i, j, refs[(i, j)]))
+                continue
+            T, k = np.eye(4), i
+            while k < j:  # greedy: the longest reference hop that does not overshoot
+                hop = next((h for h in range(j - k, 0, -1) if (k, k + h) in refs), 0)
+                if not hop:
+                    break
+                T, k = T @ refs[(k, k + hop)], k + hop
+            if k == j:
+                out.append((i, j, T))
+    return out
 
 
 def _prepare(
@@ -155,11 +193,14 @@ def cache_synth(
     pose_files: list[Path] | None = None,
     frames_per_scene: int = 31,
     progress: bool = True,
+    speed: float = 8.0,
+    hz: float = 10.0,
 ) -> PairCache:
-    """About ``num_pairs`` simulated pairs (10 Hz HDL-64E scans along several scenes).
+    """About ``num_pairs`` simulated pairs (HDL-64E scans along several scenes).
 
-    Scenes alternate between generated trajectories (``drive``, ``turns``, ``straight``) and
-    the given KITTI pose files, each with ``frames_per_scene`` scans.
+    Scenes alternate between generated trajectories (``drive``, ``turns``, ``straight``, at
+    ``speed`` m/s) and the given KITTI pose files, each with ``frames_per_scene`` scans at
+    ``hz``.
     """
     from relato_core.data.synth import SceneSimulator  # heavy; only when asked for
 
@@ -181,7 +222,9 @@ def cache_synth(
 
         bar = tqdm(total=scenes * frames_per_scene, unit='scan', desc='synth cache')
     for k, kind in enumerate(kinds):
-        sim = SceneSimulator(seed=seed * 1000 + k, trajectory=kind, frames=frames_per_scene)
+        sim = SceneSimulator(
+            seed=seed * 1000 + k, trajectory=kind, frames=frames_per_scene, hz=hz, speed=speed
+        )
         clouds = []
         for f in range(frames_per_scene):
             clouds.append(_prepare(sim.scan(f), pre, variants, drop, rng))
@@ -193,7 +236,7 @@ def cache_synth(
                 np.stack(clouds),
                 np.array(pairs, dtype=np.int64),
                 np.stack([sim.relative(i, j) for i, j in pairs]),
-                [f'synth{k}:{f}' for f in range(frames_per_scene)],
+                [f'synth{seed}.{k}:{f}' for f in range(frames_per_scene)],
             )
         )
     if bar is not None:
@@ -213,18 +256,86 @@ def build_cache(
     """Caches for a mix of sequence folders and ``synth:N`` specs (or ``.npz`` caches)."""
     rng = np.random.default_rng(seed)
     parts = []
-    for spec in specs:
-        if spec.startswith('synth:'):
+    for n_spec, spec in enumerate(specs):
+        name, opts = parse_spec(spec)
+        spec_steps = parse_steps(opts.pop('steps')) if 'steps' in opts else list(steps)
+        try:
+            max_m = float(opts.pop('max_m', 'inf'))
+        except ValueError as err:
+            raise DataError(f'bad data spec {spec!r}: max_m must be metres') from err
+        start = len(parts)
+        if name.startswith('synth:'):
             try:
-                n = int(spec.split(':', 1)[1])
+                n = int(name.split(':', 1)[1])
+                kw = {'speed': float(opts.pop('speed', 8.0)), 'hz': float(opts.pop('hz', 10.0))}
+                frames = int(opts.pop('frames', 31))
             except ValueError as err:
-                raise DataError(f'bad data spec {spec!r} (synth:N)') from err
-            parts.append(cache_synth(n, steps, pre, variants, drop, seed, pose_files))
-        elif spec.endswith('.npz'):
-            parts.append(PairCache.load(spec))
+                raise DataError(f'bad data spec {spec!r} (synth:N[:key=value...])') from err
+            _no_options_left(spec, opts)
+            # every synth spec gets its own scenes (seed offset by its position)
+            parts.append(
+                cache_synth(
+                    n,
+                    spec_steps,
+                    pre,
+                    variants,
+                    drop,
+                    seed + 101 * n_spec,
+                    pose_files,
+                    frames_per_scene=frames,
+                    **kw,
+                )
+            )
+        elif name.endswith('.npz'):
+            _no_options_left(spec, opts)
+            parts.append(PairCache.load(name))
         else:
-            parts.append(cache_sequence(spec, steps, pre, variants, drop, rng))
+            _no_options_left(spec, opts)
+            parts.append(cache_sequence(name, spec_steps, pre, variants, drop, rng))
+        if math.isfinite(max_m):
+            parts[start:] = [p.within(max_m) for p in parts[start:]]
     return PairCache.concat(parts)
+
+
+def parse_steps(text: str) -> list[int]:
+    """``'1-4'`` -> ``[1, 2, 3, 4]``; ``'1+5+10'`` or ``'1,5,10'`` -> ``[1, 5, 10]``.
+
+    Raises:
+        DataError: not a list of positive integers.
+    """
+    out: set[int] = set()
+    try:
+        for part in str(text).replace(',', '+').split('+'):
+            if not part:
+                continue
+            if '-' in part:
+                a, b = (int(v) for v in part.split('-', 1))
+                out.update(range(a, b + 1))
+            else:
+                out.add(int(part))
+    except ValueError as err:
+        raise DataError(f'bad frame gaps {text!r} (e.g. 1-12 or 1+5+10)') from err
+    if not out or min(out) < 1:
+        raise DataError(f'bad frame gaps {text!r}: positive integers needed')
+    return sorted(out)
+
+
+def parse_spec(spec: str) -> tuple[str, dict[str, str]]:
+    """``'synth:600:speed=12:steps=1-8'`` -> ``('synth:600', {'speed': '12', 'steps': '1-8'})``.
+
+    Trailing ``:key=value`` parts are options; the rest is the source's name.
+    """
+    parts = spec.split(':')
+    opts: dict[str, str] = {}
+    while len(parts) > 1 and '=' in parts[-1]:
+        key, value = parts.pop().split('=', 1)
+        opts[key.strip()] = value.strip()
+    return ':'.join(parts), opts
+
+
+def _no_options_left(spec: str, opts: dict[str, str]) -> None:
+    if opts:
+        raise DataError(f'data spec {spec!r}: unknown option(s) {sorted(opts)}')
 
 
 def sample_batch(

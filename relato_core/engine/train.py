@@ -17,18 +17,22 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import datetime
 import json
 import math
+import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed as dist
 import yaml
 
 from relato_core.config import ModelConfig, PreprocessConfig, RelatoConfig, load_config
-from relato_core.data.pairs import PairCache, build_cache, sample_batch
+from relato_core.data.pairs import PairCache, build_cache, parse_steps, sample_batch
 from relato_core.engine.checkpoints import load_checkpoint, save_checkpoint
 from relato_core.errors import ConfigError, RelatoError
 from relato_core.geometry import transform_errors
@@ -36,7 +40,7 @@ from relato_core.model.losses import total_loss
 from relato_core.model.network import ReLaTo, Structure
 from relato_core.model.serialization import configs_of
 
-__all__ = ['configure', 'run', 'resolve_model_config', 'validate', 'Trainer']
+__all__ = ['configure', 'run', 'resolve_model_config', 'validate', 'Trainer', 'Distributed']
 
 ROOT = Path(__file__).resolve().parents[2]
 POSE_FILES = ROOT.parent / 'shared' / 'data' / 'kitti_odometry_00' / 'poses'
@@ -73,7 +77,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default='synth:40',
         help='held-out validation pairs (synth:N, a folder or a .npz)',
     )
-    parser.add_argument('--steps', default='1,5,10', help='frame gaps, comma separated')
+    parser.add_argument(
+        '--steps', default='1,5,10', help='frame gaps: 1,5,10 or 1-12 (a spec :steps= wins)'
+    )
     parser.add_argument('--variant', choices=('yaw', 'paper'), default='yaw')
     parser.add_argument('--config', help='YAML with model/preprocess sections')
     parser.add_argument('--yaw-range', type=float, help='source yaw augmentation, ± degrees')
@@ -89,7 +95,29 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help='per-point correspondence terms (default: on for yaw, off paper)',
     )
     parser.add_argument('--denoise-weight', type=float, help='weight of the denoising term')
+    parser.add_argument(
+        '--lr-final',
+        type=float,
+        help='decay the rate geometrically to this by the end of the budget (default: constant)',
+    )
+    parser.add_argument(
+        '--refine-corr-distance', type=float, help='m; denoising targets counted within this'
+    )
+    parser.add_argument(
+        '--loss-lambda', type=float, help='pose loss: coarse weight (refined: 1 - this)'
+    )
+    parser.add_argument(
+        '--init',
+        help='start from these weights (.pt): their architecture, a fresh optimizer; '
+        'training fields (lr, loss weights, yaw range) from the flags',
+    )
     parser.add_argument('--threads', type=int, default=1)
+    parser.add_argument(
+        '--device',
+        choices=('auto', 'cpu', 'cuda'),
+        default='auto',
+        help='auto: CUDA when there is one (under torchrun: cuda:LOCAL_RANK, nccl)',
+    )
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--variants', type=int, default=4, help='pre-processings per frame')
     parser.add_argument('--cache', help='save the training pair cache here (or load it)')
@@ -114,6 +142,8 @@ def resolve_model_config(args: argparse.Namespace) -> tuple[ModelConfig, Preproc
         ('widths', args.widths),
         ('corr_loss', args.corr_loss),
         ('denoise_weight', args.denoise_weight),
+        ('loss_lambda', getattr(args, 'loss_lambda', None)),
+        ('refine_corr_distance', getattr(args, 'refine_corr_distance', None)),
     ):
         if value is not None:
             model[key] = value
@@ -123,17 +153,49 @@ def resolve_model_config(args: argparse.Namespace) -> tuple[ModelConfig, Preproc
     return cfg.model, cfg.preprocess
 
 
+def _init_configs(
+    data: dict[str, Any], args: argparse.Namespace
+) -> tuple[ModelConfig, PreprocessConfig]:
+    """The architecture of ``--init`` weights with this run's training fields."""
+    model_cfg, pre_cfg = configs_of(data)
+    if model_cfg.variant != args.variant:
+        raise ConfigError(
+            f'--init holds a {model_cfg.variant!r} network, --variant is {args.variant!r}'
+        )
+    overrides = {
+        key: value
+        for key, value in (
+            ('train_yaw_range', args.yaw_range),
+            ('lr', args.lr),
+            ('corr_loss', args.corr_loss),
+            ('denoise_weight', args.denoise_weight),
+            ('loss_lambda', getattr(args, 'loss_lambda', None)),
+            ('refine_corr_distance', getattr(args, 'refine_corr_distance', None)),
+        )
+        if value is not None
+    }
+    return dataclasses.replace(model_cfg, weights='default', **overrides), pre_cfg
+
+
 def _median_errors(
-    net: ReLaTo, src: np.ndarray, tgt: np.ndarray, T: np.ndarray, batch: int
+    net: ReLaTo,
+    src: np.ndarray,
+    tgt: np.ndarray,
+    T: np.ndarray,
+    batch: int,
+    device: torch.device | str = 'cpu',
 ) -> dict[str, float]:
     errs: dict[str, list[np.ndarray]] = {'coarse': [], 'refined': []}
     net.eval()
     with torch.inference_mode():
         for s in range(0, len(src), batch):
-            out = net(torch.from_numpy(src[s : s + batch]), torch.from_numpy(tgt[s : s + batch]))
+            out = net(
+                torch.from_numpy(src[s : s + batch]).to(device),
+                torch.from_numpy(tgt[s : s + batch]).to(device),
+            )
             gt = torch.from_numpy(T[s : s + batch])
             for key in errs:
-                re, te = transform_errors(out[key].double(), gt)
+                re, te = transform_errors(out[key].double().cpu(), gt)
                 errs[key].append(np.stack([np.asarray(re), np.asarray(te)], axis=1))
     res = {}
     for key, parts in errs.items():
@@ -144,12 +206,15 @@ def _median_errors(
 
 
 def validate(
-    net: ReLaTo, val: tuple[np.ndarray, np.ndarray, np.ndarray], batch: int = 8
+    net: ReLaTo,
+    val: tuple[np.ndarray, np.ndarray, np.ndarray],
+    batch: int = 8,
+    device: torch.device | str = 'cpu',
 ) -> dict[str, float]:
     """Median RE (deg) / TE (m), coarse and refined, over a fixed validation set."""
     was = net.training
     try:
-        return _median_errors(net, *val, batch)
+        return _median_errors(net, *val, batch, device)
     finally:
         net.train(was)
 
@@ -188,22 +253,105 @@ def _plot(log_path: Path, out: Path) -> None:
     plt.close(fig)
 
 
+@dataclass
+class Distributed:
+    """Where this process stands in a ``torchrun`` job (one process: rank 0 of 1).
+
+    Attributes:
+        rank: global rank.
+        world: number of processes.
+        local_rank: rank on this machine (picks the GPU).
+        device: where the network runs.
+    """
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    device: torch.device = dataclasses.field(default_factory=lambda: torch.device('cpu'))
+
+    @property
+    def main(self) -> bool:
+        """Rank 0: logs, validates, writes checkpoints."""
+        return self.rank == 0
+
+    @classmethod
+    def from_env(cls, device: str = 'auto') -> Distributed:
+        """From torchrun's ``RANK``/``WORLD_SIZE``/``LOCAL_RANK``; starts the process group
+        (``nccl`` on CUDA, else ``gloo``) when there is more than one process."""
+        world = int(os.environ.get('WORLD_SIZE', '1'))
+        rank = int(os.environ.get('RANK', '0'))
+        local = int(os.environ.get('LOCAL_RANK', '0'))
+        use_cuda = device == 'cuda' or (device == 'auto' and torch.cuda.is_available())
+        if use_cuda and not torch.cuda.is_available():
+            raise ConfigError('--device cuda: no CUDA device')
+        dev = torch.device(f'cuda:{local}' if use_cuda else 'cpu')
+        if use_cuda:
+            torch.cuda.set_device(dev)
+        if world > 1 and not dist.is_initialized():
+            dist.init_process_group(
+                backend='nccl' if use_cuda else 'gloo',
+                timeout=datetime.timedelta(hours=2),  # rank 0 may build the cache meanwhile
+            )
+        return cls(rank, world, local, dev)
+
+    def broadcast(self, values: list[float]) -> list[float]:
+        """Rank 0's ``values`` on every rank."""
+        if self.world == 1:
+            return values
+        t = torch.tensor(values, dtype=torch.float64, device=self.device)
+        dist.broadcast(t, 0)
+        return t.tolist()
+
+    def mean(self, values: list[float]) -> list[float]:
+        """The mean of ``values`` over the ranks."""
+        if self.world == 1:
+            return values
+        t = torch.tensor(values, dtype=torch.float64, device=self.device)
+        dist.all_reduce(t)
+        return (t / self.world).tolist()
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            dist.barrier()
+
+    def close(self) -> None:
+        if self.world > 1 and dist.is_initialized():
+            dist.destroy_process_group()
+
+
 class Trainer:
-    """One training run (state, loop, logging, checkpoints)."""
+    """One training run (state, loop, logging, checkpoints), alone or as one DDP rank.
+
+    Under ``torchrun --nproc_per_node N`` every rank draws the same global batch of
+    ``--batch`` pairs from the same seeded stream and trains on its slice; DDP averages the
+    gradients, so N processes take the same steps as one at the same global batch. Rank 0
+    builds the cache, logs, validates and writes the checkpoints.
+    """
 
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
+        self.dist = Distributed.from_env(getattr(args, 'device', 'auto'))
         self.out = Path(args.out)
-        self.out.mkdir(parents=True, exist_ok=True)
+        if args.batch % self.dist.world:
+            raise ConfigError(
+                f'--batch {args.batch} does not split over {self.dist.world} processes'
+            )
+        self.local_batch = args.batch // self.dist.world
+        if self.dist.main:
+            self.out.mkdir(parents=True, exist_ok=True)
         torch.set_num_threads(max(1, args.threads))
         torch.manual_seed(args.seed)
-        self.rng = np.random.default_rng(args.seed)
+        self.rng = np.random.default_rng(args.seed)  # the same stream on every rank
         self.iteration = 0
         self.skipped = 0  # steps with a non-finite loss or gradient
         self.best = math.inf
+        init = getattr(args, 'init', None)
         if args.resume:
             data = load_checkpoint(self.out / 'last.pt')
             self.model_cfg, self.pre_cfg = configs_of(data)
+        elif init:
+            data = load_checkpoint(init)
+            self.model_cfg, self.pre_cfg = _init_configs(data, args)
         else:
             self.model_cfg, self.pre_cfg = resolve_model_config(args)
         self.net = ReLaTo(self.model_cfg)
@@ -215,30 +363,57 @@ class Trainer:
             self.net.load_state_dict(data['state_dict'])
             self.opt.load_state_dict(data['optimizer'])
             self.iteration = int(data['iteration'])
+            self.skipped = int(data['meta'].get('skipped', 0))
             self.best = float(data['meta'].get('best', math.inf))
-            if args.denoise_weight is not None:
-                self.model_cfg = dataclasses.replace(
-                    self.model_cfg, denoise_weight=args.denoise_weight
-                )
+            if 'rng' in data['meta']:  # the pair stream goes on where it stopped
+                self.rng.bit_generator.state = data['meta']['rng']
+            for key in ('denoise_weight', 'loss_lambda', 'refine_corr_distance'):
+                if getattr(args, key, None) is not None:
+                    self.model_cfg = dataclasses.replace(
+                        self.model_cfg, **{key: getattr(args, key)}
+                    )
             if args.lr is not None:  # e.g. a lower rate for the last stretch
                 self.model_cfg = dataclasses.replace(self.model_cfg, lr=args.lr)
                 for group in self.opt.param_groups:
                     group['lr'] = args.lr
-        steps = [int(s) for s in str(args.steps).split(',') if s]
-        self.train_cache = self._cache(args.data, steps, args.cache, args.seed)
+        elif init:
+            self.net.load_state_dict(data['state_dict'])
+        self.net.to(self.dist.device)
+        _move_optimizer(self.opt, self.dist.device)
+        self.model: torch.nn.Module = self.net
+        if self.dist.world > 1:
+            ids = [self.dist.device.index] if self.dist.device.type == 'cuda' else None
+            self.model = torch.nn.parallel.DistributedDataParallel(self.net, device_ids=ids)
+        steps = parse_steps(args.steps)
+        self.train_cache = self._shared_cache(args.data, steps, args.cache, args.seed)
         self.structures = self._structures(self.train_cache)
-        val_cache = self._cache([args.val_data], steps, None, args.seed + 7919)
-        self.val = self._val_set(val_cache, min(24, max(8, len(val_cache))))
-        (self.out / 'config.yaml').write_text(
-            yaml.safe_dump(
-                {
-                    'model': dataclasses.asdict(self.model_cfg),
-                    'preprocess': dataclasses.asdict(self.pre_cfg),
-                    'run': {k: v for k, v in vars(args).items()},
-                },
-                sort_keys=False,
+        self.val = None
+        if self.dist.main:
+            val_cache = self._cache([args.val_data], steps, None, args.seed + 7919)
+            self.val = self._val_set(val_cache, min(24, max(8, len(val_cache))))
+            (self.out / 'config.yaml').write_text(
+                yaml.safe_dump(
+                    {
+                        'model': dataclasses.asdict(self.model_cfg),
+                        'preprocess': dataclasses.asdict(self.pre_cfg),
+                        'run': {k: v for k, v in vars(args).items()},
+                        'world_size': self.dist.world,
+                    },
+                    sort_keys=False,
+                )
             )
-        )
+
+    def _shared_cache(
+        self, specs: list[str], steps: list[int], path: str | None, seed: int
+    ) -> PairCache:
+        """The training cache: built once by rank 0, loaded by the others."""
+        if self.dist.world == 1:
+            return self._cache(specs, steps, path, seed)
+        path = path or str(self.out / 'cache_train.npz')
+        if self.dist.main:
+            cache = self._cache(specs, steps, path, seed)
+        self.dist.barrier()
+        return cache if self.dist.main else PairCache.load(path)
 
     def _cache(self, specs: list[str], steps: list[int], path: str | None, seed: int) -> PairCache:
         if path and Path(path).is_file():
@@ -263,7 +438,8 @@ class Trainer:
         flat = torch.from_numpy(cache.clouds.reshape(-1, *cache.clouds.shape[2:]))
         out: list[Structure] = []
         for s in range(0, len(flat), chunk):
-            out += self.net.structure(flat[s : s + chunk]).split()
+            part = self.net.structure(flat[s : s + chunk].to(self.dist.device))
+            out += part.split()
         return out
 
     def _val_set(self, cache: PairCache, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -274,11 +450,14 @@ class Trainer:
     def _checkpoint(self, name: str, started: float, extra: dict[str, Any]) -> None:
         meta = {
             'best': self.best,
+            'skipped': self.skipped,
+            'rng': self.rng.bit_generator.state,
             'train_pairs': len(self.train_cache),
             'data': list(self.args.data),
             'minutes_this_run': (time.monotonic() - started) / 60.0,
             'threads': self.args.threads,
             'batch': self.args.batch,
+            'world_size': self.dist.world,
             **extra,
         }
         save_checkpoint(
@@ -291,66 +470,111 @@ class Trainer:
             meta,
         )
 
+    def _scheduled_lr(self, started: float, budget_s: float, end_iter: float) -> float:
+        """``lr * (lr_final / lr) ** f``, ``f`` the share of the budget spent (constant
+        without ``--lr-final``)."""
+        lr, final = self.model_cfg.lr, getattr(self.args, 'lr_final', None)
+        if not final:
+            return lr
+        shares = []
+        if math.isfinite(budget_s):
+            shares.append((time.monotonic() - started) / budget_s)
+        if math.isfinite(end_iter) and self.args.iters > 0:
+            shares.append(1.0 - (end_iter - self.iteration) / self.args.iters)
+        f = min(1.0, max(shares)) if shares else 0.0
+        return lr * (final / lr) ** f
+
+    def step(self) -> dict[str, float]:
+        """One optimiser step on the next global batch; returns the loss terms (rank mean)."""
+        args, cfg, dev = self.args, self.model_cfg, self.dist.device
+        src, tgt, T, keys = sample_batch(
+            self.train_cache,
+            args.batch,
+            self.rng,
+            cfg.train_yaw_range,
+            cfg.train_tilt,
+            cfg.train_noise,
+            return_keys=True,
+        )
+        mine = slice(self.dist.rank * self.local_batch, (self.dist.rank + 1) * self.local_batch)
+        src, tgt, T, keys = src[mine], tgt[mine], T[mine], keys[mine]
+        structure = Structure.cat(
+            [self.structures[k] for k in keys[:, 0]] + [self.structures[k] for k in keys[:, 1]]
+        )
+        out = self.model(
+            torch.from_numpy(src).to(dev), torch.from_numpy(tgt).to(dev), structure=structure
+        )
+        loss, terms = total_loss(out, torch.from_numpy(T).to(dev), cfg)
+        self.opt.zero_grad(set_to_none=True)
+        # every rank must take the same branch (DDP's backward is a collective)
+        finite = self.dist.mean([float(torch.isfinite(loss))])[0] == 1.0
+        if finite:
+            loss.backward()
+            norm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), args.clip)
+            if torch.isfinite(norm):  # a degenerate solve can give NaN gradients
+                self.opt.step()
+            else:
+                self.skipped += 1
+        else:
+            self.skipped += 1
+        self.iteration += 1
+        names = sorted(terms)
+        return dict(zip(names, self.dist.mean([terms[k] for k in names]), strict=True))
+
     def run(self) -> dict[str, float]:
         """Trains until the time or iteration budget is spent; returns the last validation."""
-        args, cfg = self.args, self.model_cfg
+        try:
+            return self._run()
+        finally:
+            self.dist.close()
+
+    def _run(self) -> dict[str, float]:
+        args, cfg, main = self.args, self.model_cfg, self.dist.main
         log_path = self.out / 'log.csv'
-        new_log = not (args.resume and log_path.is_file())
-        log = log_path.open('w' if new_log else 'a', newline='')
-        writer = csv.DictWriter(log, LOG_FIELDS, extrasaction='ignore')
-        if new_log:
-            writer.writeheader()
+        log = writer = None
+        if main:
+            new_log = not (args.resume and log_path.is_file())
+            log = log_path.open('w' if new_log else 'a', newline='')
+            writer = csv.DictWriter(log, LOG_FIELDS, extrasaction='ignore')
+            if new_log:
+                writer.writeheader()
         started = time.monotonic()
         last_val = last_ckpt = started
         budget_s = args.minutes * 60.0 if args.minutes > 0 else math.inf
         end_iter = self.iteration + args.iters if args.iters > 0 else math.inf
         bar = None
-        if not args.no_progress:
+        if main and not args.no_progress:
             from tqdm import tqdm
 
             total = args.iters if args.iters > 0 else None
             bar = tqdm(total=total, unit='it', desc=f'train {cfg.variant}')
         val: dict[str, float] = {}
-        self.net.train()
+        self.model.train()
         try:
-            while self.iteration < end_iter and time.monotonic() - started < budget_s:
-                src, tgt, T, keys = sample_batch(
-                    self.train_cache,
-                    args.batch,
-                    self.rng,
-                    cfg.train_yaw_range,
-                    cfg.train_tilt,
-                    cfg.train_noise,
-                    return_keys=True,
-                )
-                structure = Structure.cat(
-                    [self.structures[k] for k in keys[:, 0]]
-                    + [self.structures[k] for k in keys[:, 1]]
-                )
-                out = self.net(torch.from_numpy(src), torch.from_numpy(tgt), structure=structure)
-                loss, terms = total_loss(out, torch.from_numpy(T), cfg)
-                self.opt.zero_grad(set_to_none=True)
-                if torch.isfinite(loss):
-                    loss.backward()
-                    norm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), args.clip)
-                    if torch.isfinite(norm):  # a degenerate solve can give NaN gradients
-                        self.opt.step()
-                    else:
-                        self.skipped += 1
-                else:
-                    self.skipped += 1
-                self.iteration += 1
+            while True:
+                # rank 0's clock decides for everyone (stop, validate, checkpoint)
+                now = time.monotonic()
+                stop = self.iteration >= end_iter or now - started >= budget_s
+                lr = self._scheduled_lr(started, budget_s, end_iter)
+                stop, lr = self.dist.broadcast([float(stop), lr])
+                if stop:
+                    break
+                for group in self.opt.param_groups:
+                    group['lr'] = lr
+                terms = self.step()
+                if not main:
+                    continue
                 now = time.monotonic()
                 row = {
                     'iter': self.iteration,
                     'minutes': f'{(now - started) / 60:.3f}',
-                    'lr': cfg.lr,
+                    'lr': f'{lr:.3g}',
                     'skipped': self.skipped,
                     **{k: f'{v:.5f}' for k, v in terms.items()},
                 }
                 final = self.iteration >= end_iter or now - started >= budget_s
                 if now - last_val >= args.val_every * 60 or final:
-                    val = validate(self.net, self.val)
+                    val = validate(self.net, self.val, device=self.dist.device)
                     row.update({k: f'{v:.4f}' for k, v in val.items()})
                     score = val['val_re_refined'] + val['val_te_refined']
                     if score < self.best:
@@ -372,14 +596,23 @@ class Trainer:
         finally:
             if bar is not None:
                 bar.close()
-            log.close()
-        self._checkpoint('last.pt', started, val)
-        _plot(log_path, self.out / 'curves.png')
+            if log is not None:
+                log.close()
+        if main:
+            self._checkpoint('last.pt', started, val)
+            _plot(log_path, self.out / 'curves.png')
         return val
 
 
+def _move_optimizer(opt: torch.optim.Optimizer, device: torch.device) -> None:
+    for state in opt.state.values():
+        for key, value in state.items():
+            if torch.is_tensor(value) and key != 'step':
+                state[key] = value.to(device)
+
+
 def run(args: argparse.Namespace) -> int:
-    """Entry point of ``relato train``."""
+    """Entry point of ``relato train`` (also one rank of ``torchrun -m relato_core train``)."""
     try:
         val = Trainer(args).run()
     except (RelatoError, ConfigError) as err:

@@ -43,7 +43,13 @@ def pose_loss(
 
 
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    return (x * mask).sum() / mask.sum().clamp_min(1)
+    """Per pair the mean over its counted points, then the mean over the batch ``(B, M)``.
+
+    Every pair weighs the same whatever its overlap, so the loss of a batch is the mean of its
+    pairs' losses: split across processes (DDP averages their gradients) it is unchanged.
+    """
+    per_pair = (x * mask).sum(dim=1) / mask.sum(dim=1).clamp_min(1)
+    return per_pair.mean()
 
 
 def correspondence_loss(
