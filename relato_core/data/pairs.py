@@ -42,6 +42,7 @@ __all__ = [
     'sample_batch',
     'parse_spec',
     'parse_steps',
+    'reference_chain',
 ]
 
 
@@ -125,10 +126,10 @@ def sequence_pairs(seq: KittiSequence, steps: Iterable[int]) -> list[tuple[int, 
             for s in steps
             if f + s in present
         ]
-    return _reference_chain(seq, steps)
+    return reference_chain(seq, steps)
 
 
-def _reference_chain(seq: KittiSequence, steps: list[int]) -> list[tuple[int, int, np.ndarray]]:
+def reference_chain(seq: KittiSequence, steps: list[int]) -> list[tuple[int, int, np.ndarray]]:
     """Reference pairs at ``steps``; a gap without a reference is the product of the step-1
     (else the longest available) references along the way (ICP drift: millimetres)."""
     refs = {(i, j): T for i, j, T, *_ in seq.reference_pairs()}

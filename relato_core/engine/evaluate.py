@@ -5,6 +5,12 @@ source (scan ``j``) is rotated about the sensor's z axis by ``theta`` before pre
 registered onto the target (scan ``i``); the ground truth is ``T_i_j @ inv(Rz(theta))``. The
 network's coarse and refined estimates are scored (no classical refinement).
 
+``--chain`` adds, for the gaps in ``--steps`` without a reference, pairs whose ground truth is
+the product of the references along the way (KITTI 00 in ../shared has frames 0-10 and 15, so
+gaps 3/4 give 2-3 m pairs and 8-11 give 6-9 m ones). Every row records the pair's distance;
+the summary is per level and per distance band (``--bands``), with two success rates: the
+paper-style RE < 5 deg and TE < 2 m, and the strict RE < 5 deg and TE < 0.6 m of the scoring.
+
 Example:
     relato evaluate --variant yaw --out runs/eval_yaw
 """
@@ -22,11 +28,22 @@ import torch
 
 from relato_core.config import RelatoConfig
 from relato_core.data.kitti import KittiSequence
+from relato_core.data.pairs import parse_steps, reference_chain
+from relato_core.engine.scoring import RE_THRESHOLD_DEG, TE_THRESHOLD_M
 from relato_core.errors import RelatoError
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.model.inference import NetworkEstimator
 
-__all__ = ['LEVELS', 'configure', 'run', 'evaluate', 'summarise', 'format_table']
+__all__ = [
+    'LEVELS',
+    'configure',
+    'run',
+    'evaluate',
+    'summarise',
+    'summarise_bands',
+    'format_table',
+    'format_bands',
+]
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = ROOT.parent / 'shared' / 'data' / 'kitti_odometry_00'
@@ -51,7 +68,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help='spatial-consistency weights + re-solves (default: on for yaw, off for paper)',
     )
     parser.add_argument('--levels', default=','.join(str(v) for v in LEVELS), help='degrees')
-    parser.add_argument('--steps', default='1,5,10')
+    parser.add_argument('--steps', default='1,5,10', help='frame gaps: 1,5,10 or 8-11')
+    parser.add_argument(
+        '--chain',
+        action='store_true',
+        help='gaps without a reference: chain the references (ground truth = their product)',
+    )
+    parser.add_argument(
+        '--bands', default='0,1.5,4.5,9.5,20', help='distance band edges (m) of the summary'
+    )
     parser.add_argument('--threads', type=int, default=1)
     parser.add_argument('--out', help='folder for results.json and results.csv')
 
@@ -66,13 +91,17 @@ def evaluate(
     seq: KittiSequence,
     levels: list[float],
     steps: list[int],
+    chain: bool = False,
 ) -> list[dict]:
-    """One row per (pair, level): ``i, j, step, level, re/te coarse/refined, ms``."""
+    """One row per (pair, level): ``i, j, step, dist, level, re/te coarse/refined, ms``."""
     rows = []
-    pairs = [p for p in seq.reference_pairs() if p[1] - p[0] in steps]
+    if chain:
+        pairs = reference_chain(seq, steps)
+    else:
+        pairs = [p[:3] for p in seq.reference_pairs() if p[1] - p[0] in steps]
     if not pairs:
         raise RelatoError(f'{seq.path}: no reference pairs at steps {steps}')
-    for i, j, T_ij, *_ in pairs:
+    for i, j, T_ij in pairs:
         target = est.prepare(seq.scan(i))
         raw = seq.scan(j)
         for level in levels:
@@ -81,7 +110,8 @@ def evaluate(
             src[:, :3] = raw[:, :3] @ Rz[:3, :3].T.astype(np.float32)
             gt = T_ij @ np.linalg.inv(Rz)
             out = est.estimate(src, target)
-            row = {'i': i, 'j': j, 'step': j - i, 'level': level}
+            dist = float(np.linalg.norm(T_ij[:3, 3]))
+            row = {'i': i, 'j': j, 'step': j - i, 'dist': dist, 'level': level}
             for key in ('coarse', 'refined'):
                 re, te = transform_errors(getattr(out, key), gt)
                 row[f're_{key}'] = float(re)
@@ -103,8 +133,64 @@ def summarise(rows: list[dict]) -> list[dict]:
             entry[f're_{key}'] = float(np.median(re))
             entry[f'te_{key}'] = float(np.median(te))
             entry[f'success_{key}'] = float(np.mean((re < 5.0) & (te < 2.0)))
+            entry[f'strict_{key}'] = float(
+                np.mean((re < RE_THRESHOLD_DEG) & (te < TE_THRESHOLD_M))
+            )
         out.append(entry)
     return out
+
+
+def summarise_bands(rows: list[dict], edges: list[float]) -> list[dict]:
+    """Per distance band ``[lo, hi)``: the per-level summaries and their mean / worst.
+
+    Returns:
+        One dict per non-empty band: ``band``, ``pairs`` (per level), ``dist`` (range, m),
+        ``levels`` (the :func:`summarise` entries) and, for coarse and refined, the mean and
+        the worst of the level medians and the lowest strict success over the levels.
+    """
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        sel = [r for r in rows if lo <= r['dist'] < hi]
+        if not sel:
+            continue
+        levels = summarise(sel)
+        dists = [r['dist'] for r in sel]
+        entry = {
+            'band': f'{lo:g}-{hi:g} m',
+            'pairs': levels[0]['pairs'],
+            'dist': [float(min(dists)), float(max(dists))],
+            'levels': levels,
+        }
+        for key in ('coarse', 'refined'):
+            for m in ('re', 'te'):
+                vals = [e[f'{m}_{key}'] for e in levels]
+                entry[f'{m}_{key}_mean'] = float(np.mean(vals))
+                entry[f'{m}_{key}_worst'] = float(np.max(vals))
+            strict = [e[f'strict_{key}'] for e in levels]
+            entry[f'strict_{key}_min'] = float(np.min(strict))
+            entry[f'strict_{key}_mean'] = float(np.mean(strict))
+        out.append(entry)
+    return out
+
+
+def format_bands(bands: list[dict], title: str) -> str:
+    """A Markdown table per distance band (mean / worst of the level medians, strict success)."""
+    lines = [
+        title,
+        '',
+        '| band | pairs/level | dist (m) | stage | RE mean / worst (deg) | TE mean / worst (m) '
+        f'| success RE<{RE_THRESHOLD_DEG:g}°, TE<{TE_THRESHOLD_M:g} m: min / mean |',
+        '|---|---:|---|---|---:|---:|---:|',
+    ]
+    for b in bands:
+        for key in ('coarse', 'refined'):
+            lines.append(
+                f'| {b["band"]} | {b["pairs"]} | {b["dist"][0]:.1f}-{b["dist"][1]:.1f} | {key} | '
+                f'{b[f"re_{key}_mean"]:.2f} / {b[f"re_{key}_worst"]:.2f} | '
+                f'{b[f"te_{key}_mean"]:.2f} / {b[f"te_{key}_worst"]:.2f} | '
+                f'{100 * b[f"strict_{key}_min"]:.0f} / {100 * b[f"strict_{key}_mean"]:.0f} % |'
+            )
+    return '\n'.join(lines)
 
 
 def format_table(summary: list[dict], title: str) -> str:
@@ -113,22 +199,21 @@ def format_table(summary: list[dict], title: str) -> str:
         f'{title}',
         '',
         '| level | pairs | coarse RE (deg) | coarse TE (m) | refined RE (deg) | refined TE (m) '
-        '| refined success |',
-        '|---:|---:|---:|---:|---:|---:|---:|',
+        '| refined success (TE < 2 m) | refined success (TE < 0.6 m) |',
+        '|---:|---:|---:|---:|---:|---:|---:|---:|',
     ]
     for e in summary:
         lines.append(
             f'| {e["level"]:g} | {e["pairs"]} | {e["re_coarse"]:.2f} | {e["te_coarse"]:.2f} | '
-            f'{e["re_refined"]:.2f} | {e["te_refined"]:.2f} | {100 * e["success_refined"]:.0f} % |'
+            f'{e["re_refined"]:.2f} | {e["te_refined"]:.2f} | {100 * e["success_refined"]:.0f} % '
+            f'| {100 * e["strict_refined"]:.0f} % |'
         )
-    mean = {
-        k: float(np.mean([e[k] for e in summary]))
-        for k in ('re_coarse', 'te_coarse', 're_refined', 'te_refined', 'success_refined')
-    }
+    keys = ('re_coarse', 'te_coarse', 're_refined', 'te_refined', 'success_refined')
+    mean = {k: float(np.mean([e[k] for e in summary])) for k in (*keys, 'strict_refined')}
     lines.append(
         f'| mean | | {mean["re_coarse"]:.2f} | {mean["te_coarse"]:.2f} | '
         f'{mean["re_refined"]:.2f} | {mean["te_refined"]:.2f} | '
-        f'{100 * mean["success_refined"]:.0f} % |'
+        f'{100 * mean["success_refined"]:.0f} % | {100 * mean["strict_refined"]:.0f} % |'
     )
     return '\n'.join(lines)
 
@@ -147,8 +232,9 @@ def run(args: argparse.Namespace) -> int:
         est = NetworkEstimator(cfg)
         seq = _sequence(Path(args.data), args.sequence)
         levels = [float(v) for v in args.levels.split(',') if v]
-        steps = [int(v) for v in args.steps.split(',') if v]
-        rows = evaluate(est, seq, levels, steps)
+        steps = parse_steps(args.steps)
+        edges = [float(v) for v in args.bands.split(',') if v]
+        rows = evaluate(est, seq, levels, steps, args.chain)
     except RelatoError as err:
         print(f'relato evaluate: {err}')
         return 1
@@ -157,12 +243,19 @@ def run(args: argparse.Namespace) -> int:
         f'variant {args.variant}, weights {args.weights}, K {est.model_cfg.top_k}, '
         f'robust solve {"on" if robust else "off"}'
     )
+    bands = summarise_bands(rows, edges)
     print(format_table(summary, title))
+    print()
+    print(
+        format_bands(bands, 'per distance band (levels pooled as mean / worst of their medians)')
+    )
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / 'results.json').write_text(
-            json.dumps({'title': title, 'summary': summary, 'rows': rows}, indent=1)
+            json.dumps(
+                {'title': title, 'summary': summary, 'bands': bands, 'rows': rows}, indent=1
+            )
         )
         with (out / 'results.csv').open('w', newline='') as f:
             writer = csv.DictWriter(f, list(rows[0]))

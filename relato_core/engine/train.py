@@ -48,6 +48,7 @@ LOG_FIELDS = [
     'iter',
     'minutes',
     'lr',
+    'yaw',
     'skipped',
     'loss',
     'rot_coarse',
@@ -100,6 +101,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
         type=float,
         help='decay the rate geometrically to this by the end of the budget (default: constant)',
     )
+    parser.add_argument(
+        '--warmup',
+        type=int,
+        default=0,
+        help='iterations of linear learning-rate warm-up from lr/100 (0: none)',
+    )
+    parser.add_argument(
+        '--yaw-start',
+        type=float,
+        help='curriculum: source yaw range (deg) at the start, widened linearly to --yaw-range '
+        "(or the variant's) over the first --yaw-ramp share of the budget",
+    )
+    parser.add_argument('--yaw-ramp', type=float, default=0.5, help='share of the budget')
     parser.add_argument(
         '--refine-corr-distance', type=float, help='m; denoising targets counted within this'
     )
@@ -470,28 +484,45 @@ class Trainer:
             meta,
         )
 
-    def _scheduled_lr(self, started: float, budget_s: float, end_iter: float) -> float:
-        """``lr * (lr_final / lr) ** f``, ``f`` the share of the budget spent (constant
-        without ``--lr-final``)."""
-        lr, final = self.model_cfg.lr, getattr(self.args, 'lr_final', None)
-        if not final:
-            return lr
+    def _share(self, started: float, budget_s: float, end_iter: float) -> float:
+        """The share of this run's budget (time or iterations, whichever is further) spent."""
         shares = []
         if math.isfinite(budget_s):
             shares.append((time.monotonic() - started) / budget_s)
         if math.isfinite(end_iter) and self.args.iters > 0:
             shares.append(1.0 - (end_iter - self.iteration) / self.args.iters)
-        f = min(1.0, max(shares)) if shares else 0.0
-        return lr * (final / lr) ** f
+        return min(1.0, max(shares)) if shares else 0.0
 
-    def step(self) -> dict[str, float]:
-        """One optimiser step on the next global batch; returns the loss terms (rank mean)."""
+    def _scheduled_lr(self, share: float, done: int) -> float:
+        """``lr * (lr_final / lr) ** share`` (constant without ``--lr-final``), times the
+        linear warm-up over the first ``--warmup`` iterations of this run."""
+        lr, final = self.model_cfg.lr, getattr(self.args, 'lr_final', None)
+        if final:
+            lr = lr * (final / lr) ** share
+        warm = getattr(self.args, 'warmup', 0)
+        if warm and done < warm:
+            lr *= 0.01 + 0.99 * done / warm
+        return lr
+
+    def _scheduled_yaw(self, share: float) -> float:
+        """The source yaw range (deg): the curriculum's, else the config's."""
+        full, start = self.model_cfg.train_yaw_range, getattr(self.args, 'yaw_start', None)
+        if start is None:
+            return full
+        ramp = max(1e-9, getattr(self.args, 'yaw_ramp', 0.5))
+        return start + (full - start) * min(1.0, share / ramp)
+
+    def step(self, yaw: float | None = None) -> dict[str, float]:
+        """One optimiser step on the next global batch; returns the loss terms (rank mean).
+
+        ``yaw``: source yaw range (deg) of this batch (default: the config's).
+        """
         args, cfg, dev = self.args, self.model_cfg, self.dist.device
         src, tgt, T, keys = sample_batch(
             self.train_cache,
             args.batch,
             self.rng,
-            cfg.train_yaw_range,
+            cfg.train_yaw_range if yaw is None else yaw,
             cfg.train_tilt,
             cfg.train_noise,
             return_keys=True,
@@ -534,8 +565,12 @@ class Trainer:
         log = writer = None
         if main:
             new_log = not (args.resume and log_path.is_file())
+            fields = LOG_FIELDS
+            if not new_log:  # keep the columns of the log being continued
+                with log_path.open() as f:
+                    fields = next(csv.reader(f), None) or LOG_FIELDS
             log = log_path.open('w' if new_log else 'a', newline='')
-            writer = csv.DictWriter(log, LOG_FIELDS, extrasaction='ignore')
+            writer = csv.DictWriter(log, fields, extrasaction='ignore')
             if new_log:
                 writer.writeheader()
         started = time.monotonic()
@@ -549,19 +584,22 @@ class Trainer:
             total = args.iters if args.iters > 0 else None
             bar = tqdm(total=total, unit='it', desc=f'train {cfg.variant}')
         val: dict[str, float] = {}
+        first = self.iteration
         self.model.train()
         try:
             while True:
                 # rank 0's clock decides for everyone (stop, validate, checkpoint)
                 now = time.monotonic()
                 stop = self.iteration >= end_iter or now - started >= budget_s
-                lr = self._scheduled_lr(started, budget_s, end_iter)
-                stop, lr = self.dist.broadcast([float(stop), lr])
+                share = self._share(started, budget_s, end_iter)
+                lr = self._scheduled_lr(share, self.iteration - first)
+                yaw = self._scheduled_yaw(share)
+                stop, lr, yaw = self.dist.broadcast([float(stop), lr, yaw])
                 if stop:
                     break
                 for group in self.opt.param_groups:
                     group['lr'] = lr
-                terms = self.step()
+                terms = self.step(yaw)
                 if not main:
                     continue
                 now = time.monotonic()
@@ -569,6 +607,7 @@ class Trainer:
                     'iter': self.iteration,
                     'minutes': f'{(now - started) / 60:.3f}',
                     'lr': f'{lr:.3g}',
+                    'yaw': f'{yaw:.1f}',
                     'skipped': self.skipped,
                     **{k: f'{v:.5f}' for k, v in terms.items()},
                 }
