@@ -94,6 +94,9 @@ class ModelConfig:
     train_tilt: float = 2.0  # deg; roll/pitch jitter
     train_noise: float = 0.02  # m; Gaussian noise per point
     train_dropout: float = 0.1  # share of raw points dropped before sampling
+    train_recentre: float = 0.0  # share of pairs whose source is first moved part way (iterations)
+    iterations: int = 1  # inference: passes; each re-runs on the source moved by the estimate
+    iterate_min_translation: float = 1.0  # m; another pass only if the last one moved this much
 
     @staticmethod
     def paper_overrides() -> dict[str, Any]:
@@ -134,6 +137,9 @@ class ModelConfig:
         _check(self.lr > 0.0, 'model.lr must be > 0')
         _check(len(self.adam_betas) == 2, 'model.adam_betas: [beta1, beta2]')
         _check(0.0 <= self.train_dropout < 1.0, 'model.train_dropout must be in [0, 1)')
+        _check(0.0 <= self.train_recentre <= 1.0, 'model.train_recentre must be in [0, 1]')
+        _check(self.iterations >= 1, 'model.iterations must be >= 1')
+        _check(self.iterate_min_translation >= 0.0, 'model.iterate_min_translation must be >= 0')
         _check(self.train_yaw_range >= 0.0, 'model.train_yaw_range must be >= 0')
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ['random_rotation', 'dropout', 'jitter', 'augment_pair', 'swap']
+__all__ = ['random_rotation', 'dropout', 'jitter', 'augment_pair', 'swap', 'recentre']
 
 
 def _rot(axis: int, angle: float) -> np.ndarray:
@@ -78,3 +78,18 @@ def augment_pair(
     tgt_b = (tgt @ B[:3, :3].T).astype(np.float32)
     T_new = B @ T @ np.linalg.inv(A)
     return jitter(src_a, noise, rng), jitter(tgt_b, noise, rng), T_new
+
+
+def recentre(src: np.ndarray, T: np.ndarray, share: float) -> tuple[np.ndarray, np.ndarray]:
+    """Moves the source ``share`` of the way towards the target (translation only).
+
+    What a second inference pass sees (:attr:`ModelConfig.iterations`): the source cloud
+    shifted by ``share * R^T t`` so that its coordinates are close to the target's, observed
+    from its own viewpoint. ``share = 1`` leaves a pure rotation.
+
+    Returns:
+        ``(src', T')`` with ``T' = T @ inv(M)``.
+    """
+    M = np.eye(4)
+    M[:3, 3] = share * (T[:3, :3].T @ T[:3, 3])
+    return (src + M[:3, 3]).astype(src.dtype), T @ np.linalg.inv(M)

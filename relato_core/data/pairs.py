@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from relato_core.config import PreprocessConfig
-from relato_core.data.augment import augment_pair, dropout, swap
+from relato_core.data.augment import augment_pair, dropout, recentre, swap
 from relato_core.data.kitti import KittiSequence
 from relato_core.data.preprocess import preprocess
 from relato_core.errors import DataError
@@ -347,11 +347,14 @@ def sample_batch(
     tilt_deg: float,
     noise: float,
     return_keys: bool = False,
+    recentre_share: float = 0.0,
 ) -> tuple[np.ndarray, ...]:
     """A random augmented batch ``src (B, N, 3)``, ``tgt (B, N, 3)``, ``T_tgt_src (B, 4, 4)``.
 
     Each item: a random pair, a random variant of each frame, source and target swapped half
-    of the time, then :func:`augment_pair`. With ``return_keys``, also ``(B, 2)`` flat indices
+    of the time, with ``recentre_share`` the source moved part of the way to the target
+    (:func:`~relato_core.data.augment.recentre`), then :func:`augment_pair`. With
+    ``return_keys``, also ``(B, 2)`` flat indices
     ``frame * V + variant`` of the source and target clouds (their rigidly moved originals).
     """
     V = cache.clouds.shape[1]
@@ -364,6 +367,9 @@ def sample_batch(
         if rng.random() < 0.5:
             src, tgt, T = swap(src, tgt, T)
             key = key[::-1]
+        if recentre_share > 0.0 and rng.random() < recentre_share:
+            # residual displacement from 0 to the whole: what later inference passes see
+            src, T = recentre(src, T, rng.uniform(0.3, 1.0))
         src, tgt, T = augment_pair(src, tgt, T, rng, yaw_deg, tilt_deg, noise)
         srcs.append(src)
         tgts.append(tgt)

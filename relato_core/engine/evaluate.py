@@ -67,6 +67,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=None,
         help='spatial-consistency weights + re-solves (default: on for yaw, off for paper)',
     )
+    parser.add_argument(
+        '--iterations',
+        type=int,
+        help='network passes, each on the source re-centred by the estimate '
+        "(default: the config's for yaw, 1 for paper)",
+    )
+    parser.add_argument(
+        '--iterate-min-translation', type=float, help='m; another pass only above this'
+    )
     parser.add_argument('--levels', default=','.join(str(v) for v in LEVELS), help='degrees')
     parser.add_argument('--steps', default='1,5,10', help='frame gaps: 1,5,10 or 8-11')
     parser.add_argument(
@@ -117,6 +126,7 @@ def evaluate(
                 row[f're_{key}'] = float(re)
                 row[f'te_{key}'] = float(te)
             row['ms'] = out.timings['network']
+            row['passes'] = out.passes
             rows.append(row)
     return rows
 
@@ -227,6 +237,12 @@ def run(args: argparse.Namespace) -> int:
     robust = args.variant == 'yaw' if args.robust is None else args.robust
     if not robust:
         model.update(consistency_sigma=0.0, robust_iterations=0)
+    if args.iterations is not None:
+        model['iterations'] = args.iterations
+    elif args.variant == 'paper':
+        model['iterations'] = 1
+    if args.iterate_min_translation is not None:
+        model['iterate_min_translation'] = args.iterate_min_translation
     try:
         cfg = RelatoConfig.from_dict({'model': model})
         est = NetworkEstimator(cfg)
@@ -241,7 +257,7 @@ def run(args: argparse.Namespace) -> int:
     summary = summarise(rows)
     title = (
         f'variant {args.variant}, weights {args.weights}, K {est.model_cfg.top_k}, '
-        f'robust solve {"on" if robust else "off"}'
+        f'robust solve {"on" if robust else "off"}, passes <= {est.model_cfg.iterations}'
     )
     bands = summarise_bands(rows, edges)
     print(format_table(summary, title))

@@ -115,6 +115,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument('--yaw-ramp', type=float, default=0.5, help='share of the budget')
     parser.add_argument(
+        '--recentre',
+        type=float,
+        help='share of pairs whose source is first moved 30-100 %% of the way to the target',
+    )
+    parser.add_argument(
         '--refine-corr-distance', type=float, help='m; denoising targets counted within this'
     )
     parser.add_argument(
@@ -158,6 +163,7 @@ def resolve_model_config(args: argparse.Namespace) -> tuple[ModelConfig, Preproc
         ('denoise_weight', args.denoise_weight),
         ('loss_lambda', getattr(args, 'loss_lambda', None)),
         ('refine_corr_distance', getattr(args, 'refine_corr_distance', None)),
+        ('train_recentre', getattr(args, 'recentre', None)),
     ):
         if value is not None:
             model[key] = value
@@ -185,6 +191,7 @@ def _init_configs(
             ('denoise_weight', args.denoise_weight),
             ('loss_lambda', getattr(args, 'loss_lambda', None)),
             ('refine_corr_distance', getattr(args, 'refine_corr_distance', None)),
+            ('train_recentre', getattr(args, 'recentre', None)),
         )
         if value is not None
     }
@@ -381,10 +388,15 @@ class Trainer:
             self.best = float(data['meta'].get('best', math.inf))
             if 'rng' in data['meta']:  # the pair stream goes on where it stopped
                 self.rng.bit_generator.state = data['meta']['rng']
-            for key in ('denoise_weight', 'loss_lambda', 'refine_corr_distance'):
+            for key, field in (
+                ('denoise_weight', 'denoise_weight'),
+                ('loss_lambda', 'loss_lambda'),
+                ('refine_corr_distance', 'refine_corr_distance'),
+                ('recentre', 'train_recentre'),
+            ):
                 if getattr(args, key, None) is not None:
                     self.model_cfg = dataclasses.replace(
-                        self.model_cfg, **{key: getattr(args, key)}
+                        self.model_cfg, **{field: getattr(args, key)}
                     )
             if args.lr is not None:  # e.g. a lower rate for the last stretch
                 self.model_cfg = dataclasses.replace(self.model_cfg, lr=args.lr)
@@ -526,6 +538,7 @@ class Trainer:
             cfg.train_tilt,
             cfg.train_noise,
             return_keys=True,
+            recentre_share=cfg.train_recentre,
         )
         mine = slice(self.dist.rank * self.local_batch, (self.dist.rank + 1) * self.local_batch)
         src, tgt, T, keys = src[mine], tgt[mine], T[mine], keys[mine]

@@ -36,6 +36,8 @@ RUNTIME_FIELDS = (
     'consistency_sigma',
     'robust_iterations',
     'robust_inlier',
+    'iterations',
+    'iterate_min_translation',
 )
 
 
@@ -51,6 +53,7 @@ class NetworkEstimate:
         timings: ms: ``preprocess``, ``network``, ``total``.
         source: the prepared source cloud (its ``refine_points`` serve the refiner).
         target: the prepared target cloud.
+        passes: network passes run (``model.iterations`` caps them).
     """
 
     coarse: np.ndarray
@@ -60,6 +63,7 @@ class NetworkEstimate:
     timings: dict[str, float] = field(default_factory=dict)
     source: PreparedCloud | None = None
     target: PreparedCloud | None = None
+    passes: int = 1
 
 
 def default_weights_path(variant: str) -> Path:
@@ -128,6 +132,45 @@ class NetworkEstimator:
             return points
         return preprocess(points, self.cfg.preprocess, self.cfg.preprocess.seed)
 
+    def _passes(
+        self, src: PreparedCloud, tgt: PreparedCloud
+    ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray], np.ndarray, int]:
+        """Runs the network up to ``model.iterations`` times.
+
+        After each pass the source cloud is moved by the composed coarse estimate and the
+        network runs again on it, as long as the last pass moved it by at least
+        ``iterate_min_translation``: the yaw variant's features are taken about the sensor
+        origin, so a pair several metres apart is first under-estimated (points are matched
+        at similar ranges); once re-centred it is a near pair. Network only: no other stage
+        and no other points than the network's own.
+
+        Returns:
+            ``(coarse, refined, candidates, weights, passes)``, transforms composed
+            ``T_target_source``.
+        """
+        cfg = self.model_cfg
+        tgt_t = torch.from_numpy(tgt.net_points).to(self.device)[None]
+        base = src.net_points
+        pts = base
+        moved = np.eye(4)
+        passes = 0
+        while True:
+            with torch.inference_mode():
+                out = self.net(torch.from_numpy(pts).to(self.device)[None], tgt_t)
+            passes += 1
+            step = out['coarse'][0].double().cpu().numpy()
+            coarse = step @ moved
+            refined = out['refined'][0].double().cpu().numpy() @ moved
+            candidates = [c.double().cpu().numpy() @ moved for c in out['candidates'][0]]
+            if passes >= cfg.iterations or (
+                np.linalg.norm(step[:3, 3]) < cfg.iterate_min_translation
+            ):
+                break
+            moved = coarse
+            pts = (base @ moved[:3, :3].T + moved[:3, 3]).astype(base.dtype)
+        weights = out['weights'][0].double().cpu().numpy()
+        return coarse, refined, candidates, weights, passes
+
     def estimate(
         self, src_points: np.ndarray | PreparedCloud, tgt_points: np.ndarray | PreparedCloud
     ) -> NetworkEstimate:
@@ -150,20 +193,14 @@ class NetworkEstimator:
                 f'prepared clouds differ in size: {src.net_points.shape} vs {tgt.net_points.shape}'
             )
         t1 = time.perf_counter()
-        with torch.inference_mode():
-            out = self.net(
-                torch.from_numpy(src.net_points).to(self.device)[None],
-                torch.from_numpy(tgt.net_points).to(self.device)[None],
-            )
-        coarse = out['coarse'][0].double().cpu().numpy()
-        refined = out['refined'][0].double().cpu().numpy()
-        candidates = [c.double().cpu().numpy() for c in out['candidates'][0]]
+        coarse, refined, candidates, weights, passes = self._passes(src, tgt)
         t2 = time.perf_counter()
         return NetworkEstimate(
             coarse=coarse,
             refined=refined,
             candidates=candidates,
-            weights=out['weights'][0].double().cpu().numpy(),
+            weights=weights,
+            passes=passes,
             timings={
                 'preprocess': 1e3 * (t1 - t0),
                 'network': 1e3 * (t2 - t1),

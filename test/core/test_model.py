@@ -245,6 +245,39 @@ class TestWeights:
         again = est.estimate(out.source, out.target)  # prepared clouds pass through
         np.testing.assert_allclose(again.refined, out.refined, atol=1e-6)
 
+    def test_iterations_re_run_on_the_moved_source_and_compose(self, tmp_path) -> None:
+        cfg = tiny('yaw')
+        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, RelatoConfig().preprocess)
+
+        def estimator(**model) -> NetworkEstimator:
+            full = {**dataclasses.asdict(cfg), 'weights': str(path), **model}
+            pre = {'num_random': 600, 'num_points': 256, 'voxel_size': 0.2}
+            return NetworkEstimator(RelatoConfig.from_dict({'model': full, 'preprocess': pre}))
+
+        src, tgt, _ = pair()
+        one = estimator(iterations=1).estimate(src[0].numpy(), tgt[0].numpy())
+        three = estimator(iterations=3, iterate_min_translation=0.0)
+        out = three.estimate(one.source, one.target)
+        assert one.passes == 1 and out.passes == 3
+        # by hand: pass 2 runs on the source moved by pass 1's coarse estimate, and so on
+        moved = one.coarse
+        for _ in range(2):
+            pts = (one.source.net_points @ moved[:3, :3].T + moved[:3, 3]).astype(np.float32)
+            with torch.inference_mode():
+                res = three.net(
+                    torch.from_numpy(pts)[None], torch.from_numpy(one.target.net_points)[None]
+                )
+            last = res['refined'][0].double().numpy() @ moved
+            moved = res['coarse'][0].double().numpy() @ moved
+        np.testing.assert_allclose(out.coarse, moved, atol=1e-5)
+        np.testing.assert_allclose(out.refined, last, atol=1e-5)
+        # a pass that moved the source less than the threshold ends the iteration
+        lazy = estimator(iterations=3, iterate_min_translation=1e6).estimate(
+            one.source, one.target
+        )
+        assert lazy.passes == 1
+        np.testing.assert_allclose(lazy.refined, one.refined, atol=1e-6)
+
     def test_missing_weights(self, tmp_path) -> None:
         cfg = dataclasses.replace(tiny('yaw'), weights=str(tmp_path / 'none.pt'))
         with pytest.raises(WeightsError, match='no weights'):
