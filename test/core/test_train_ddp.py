@@ -22,7 +22,7 @@ import pytest
 import torch
 import yaml
 
-from relato_core.data.pairs import PairCache
+from relato_lab.data.pairs import PairCache
 from relato_core.geometry import rot_z
 from relato_core.model.network import ReLaTo
 from relato_core.model.serialization import configs_of, load_checkpoint
@@ -65,7 +65,7 @@ def _toy_cache(path: Path) -> None:
 
 def _train(prefix: list[str], out: Path, data: Path, config: Path) -> None:
     cmd = prefix + [
-        '-m', 'relato_core', 'train',
+        '-m', 'relato_lab', 'train',
         '--data', str(data), '--val-data', str(data), '--config', str(config),
         '--iters', '3', '--batch', '4', '--threads', '1', '--device', 'cpu',
         '--no-progress', '--val-every', '1000', '--out', str(out),

@@ -1,1 +1,0 @@
-"""relato_core.engine."""
