@@ -63,6 +63,8 @@ __all__ = [
     'collect_pairs',
     'benchmark',
     'summarise',
+    'summarise_bands',
+    'format_bands',
     'write_outputs',
 ]
 
@@ -120,6 +122,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         '--warm',
         action='store_true',
         help='let relato reuse the prepared target (as in odometry); default: cold pairs',
+    )
+    parser.add_argument(
+        '--bands',
+        default='0,1.5,4.5,6.5,9.5,20',
+        help='pair distance band edges (m) of the fallback/latency table',
     )
     parser.add_argument('--no-progress', action='store_true')
 
@@ -297,6 +304,7 @@ def benchmark(
                             'i': pair.i,
                             'j': pair.j,
                             'step': pair.step,
+                            'dist': float(np.linalg.norm(pair.T_ij[:3, 3])),
                             'level': float(level),
                             'method': method,
                             're': re,
@@ -370,18 +378,79 @@ def format_table(summary: list[dict[str, Any]]) -> str:
     """A Markdown table of the summary."""
     lines = [
         '| method | level | pairs | RE med (deg) | RE mean±std | TE med (m) | TE mean±std '
-        '| success | trusted but wrong | ms med | ms p95 | CPU ms med | mem MiB |',
-        '|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|',
+        '| success | trusted but wrong | FPFH fallback | ms med | ms p95 | CPU ms med | mem MiB |',
+        '|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|',
     ]
     for e in summary:
         level = e['level'] if e['level'] == 'all' else f'{e["level"]:+.0f}'
         wrong = f'{100 * e["trusted_but_wrong"]:.1f} %' if 'trusted_but_wrong' in e else '-'
+        fallback = f'{100 * e["fallback_rate"]:.1f} %' if 'fallback_rate' in e else '-'
         lines.append(
             f'| {e["method"]} | {level} | {e["pairs"]} | {e["re_median"]:.2f} | '
             f'{e["re_mean"]:.2f}±{e["re_std"]:.2f} | {e["te_median"]:.3f} | '
             f'{e["te_mean"]:.2f}±{e["te_std"]:.2f} | {100 * e["success"]:.1f} % | {wrong} | '
+            f'{fallback} | '
             f'{e["ms_median"]:.0f} | {e["ms_p95"]:.0f} | {e["cpu_ms_median"]:.0f} | '
             f'{e["mem_mib_max"]:.0f} |'
+        )
+    return '\n'.join(lines)
+
+
+def summarise_bands(rows: list[dict[str, Any]], edges: list[float]) -> list[dict[str, Any]]:
+    """Per (staged method, distance band ``[lo, hi)``): the FPFH fallback rate per level and
+    over all levels, success, and wall time (median, p95), fallback or not."""
+    out = []
+    staged = [r for r in rows if 'ms_fallback' in r]
+    for method in dict.fromkeys(r['method'] for r in staged):
+        mine = [r for r in staged if r['method'] == method]
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+            sel = [r for r in mine if lo <= r['dist'] < hi]
+            if not sel:
+                continue
+            fell = np.array([r['ms_fallback'] > 0.0 for r in sel])
+            ms = np.array([r['ms'] for r in sel])
+            dist = [r['dist'] for r in sel]
+            out.append(
+                {
+                    'method': method,
+                    'band': f'{lo:g}-{hi:g} m',
+                    'dist': [float(min(dist)), float(max(dist))],
+                    'pairs': len(sel),
+                    'fallback_rate': float(fell.mean()),
+                    'fallback_by_level': {
+                        f'{lv:+.0f}': float(
+                            np.mean([r['ms_fallback'] > 0.0 for r in sel if r['level'] == lv])
+                        )
+                        for lv in sorted({r['level'] for r in sel})
+                    },
+                    'success': float(np.mean([r['success'] for r in sel])),
+                    'ms_median': float(np.median(ms)),
+                    'ms_p95': float(np.percentile(ms, 95)),
+                    'ms_median_no_fallback': float(np.median(ms[~fell])) if (~fell).any() else 0.0,
+                    'ms_median_fallback': float(np.median(ms[fell])) if fell.any() else 0.0,
+                }
+            )
+    return out
+
+
+def format_bands(bands: list[dict[str, Any]]) -> str:
+    """A Markdown table: FPFH fallback per level and distance band, next to latency."""
+    if not bands:
+        return ''
+    levels = list(bands[0]['fallback_by_level'])
+    lines = [
+        '| method | band | dist (m) | pairs x levels | fallback '
+        + ' | '.join(levels)
+        + ' | fallback all | success | ms med | ms p95 | ms med w/o / with fallback |',
+        '|---|---|---|---:|' + '---:|' * (len(levels) + 6),
+    ]
+    for b in bands:
+        per = ' | '.join(f'{100 * b["fallback_by_level"].get(lv, 0.0):.0f} %' for lv in levels)
+        lines.append(
+            f'| {b["method"]} | {b["band"]} | {b["dist"][0]:.1f}-{b["dist"][1]:.1f} | '
+            f'{b["pairs"]} | {per} | {100 * b["fallback_rate"]:.1f} % | '
+            f'{100 * b["success"]:.1f} % | {b["ms_median"]:.0f} | {b["ms_p95"]:.0f} | '
+            f'{b["ms_median_no_fallback"]:.0f} / {b["ms_median_fallback"]:.0f} |'
         )
     return '\n'.join(lines)
 
@@ -416,12 +485,18 @@ def _figure(path: Path, summary: list[dict[str, Any]]) -> None:
 
 
 def write_outputs(
-    out: Path, rows: list[dict[str, Any]], summary: list[dict[str, Any]], meta: dict[str, Any]
+    out: Path,
+    rows: list[dict[str, Any]],
+    summary: list[dict[str, Any]],
+    meta: dict[str, Any],
+    bands: list[dict[str, Any]] | None = None,
 ) -> None:
     """``results.json``, ``summary.csv``, ``pairs.csv`` and ``figure.png`` under ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     (out / 'results.json').write_text(
-        json.dumps({'meta': meta, 'summary': summary, 'pairs': rows}, indent=1)
+        json.dumps(
+            {'meta': meta, 'summary': summary, 'bands': bands or [], 'pairs': rows}, indent=1
+        )
     )
     for name, table in (('summary.csv', summary), ('pairs.csv', rows)):
         with open(out / name, 'w', newline='') as fh:
@@ -441,6 +516,10 @@ def run(args: argparse.Namespace) -> int:
             methods += [m for m in ABLATIONS if m not in methods]
         levels = [float(v) for v in args.levels.split(',') if v]
         steps = [int(s) for s in args.steps.split(',') if s]
+        try:
+            edges = [float(v) for v in args.bands.split(',') if v]
+        except ValueError as err:
+            raise DataError(f'--bands {args.bands!r}: comma-separated metres') from err
         data = [Path(p) for p in args.data]
         if not data and not args.synth:
             raise DataError('no data: give --data FOLDER [FOLDER ...] (KITTI-format) or --synth N')
@@ -464,6 +543,7 @@ def run(args: argparse.Namespace) -> int:
         print(f'relato benchmark: {err}', file=sys.stderr)
         return 2
     summary = summarise(rows)
+    bands = summarise_bands(rows, edges)
     meta = {
         'command': 'relato benchmark ' + ' '.join(sys.argv[2:] if len(sys.argv) > 2 else []),
         'methods': methods,
@@ -489,7 +569,11 @@ def run(args: argparse.Namespace) -> int:
         },
         'config': config.to_dict(),
     }
-    write_outputs(args.out, rows, summary, meta)
+    write_outputs(args.out, rows, summary, meta, bands)
     print(format_table(summary))
+    if bands:
+        print()
+        print('FPFH fallback per level and pair distance, next to latency (wall, ms):')
+        print(format_bands(bands))
     print(f'wrote {args.out}/results.json, summary.csv, pairs.csv, figure.png')
     return 0
