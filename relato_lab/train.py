@@ -426,7 +426,9 @@ class Trainer:
                     {
                         'model': dataclasses.asdict(self.model_cfg),
                         'preprocess': dataclasses.asdict(self.pre_cfg),
-                        'run': {k: v for k, v in vars(args).items()},
+                        'run': {
+                            k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()
+                        },
                         'world_size': self.dist.world,
                     },
                     sort_keys=False,
