@@ -22,10 +22,10 @@ import pytest
 import torch
 import yaml
 
-from relato_lab.data.pairs import PairCache
 from relato_core.geometry import rot_z
 from relato_core.model.network import ReLaTo
 from relato_core.model.serialization import configs_of, load_checkpoint
+from relato_lab.data.pairs import PairCache
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(Path(__file__).parent))
@@ -69,6 +69,7 @@ def _train(prefix: list[str], out: Path, data: Path, config: Path) -> None:
         '--data', str(data), '--val-data', str(data), '--config', str(config),
         '--iters', '3', '--batch', '4', '--threads', '1', '--device', 'cpu',
         '--no-progress', '--val-every', '1000', '--out', str(out),
+        '--trajectories', str(data.parent),  # a Path argument, recorded in config.yaml
     ]  # fmt: skip
     env = {**os.environ, 'OMP_NUM_THREADS': '1', 'CUDA_VISIBLE_DEVICES': ''}
     res = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
