@@ -246,11 +246,12 @@ class TestWeights:
 
     def test_iterations_re_run_on_the_moved_source_and_compose(self, tmp_path) -> None:
         cfg = tiny('yaw')
-        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, RelatoConfig().preprocess)
+        pre = {'num_random': 600, 'num_points': 256, 'voxel_size': 0.2}
+        trained_pre = RelatoConfig.from_dict({'preprocess': pre}).preprocess
+        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, trained_pre)
 
         def estimator(**model) -> NetworkEstimator:
             full = {**dataclasses.asdict(cfg), 'weights': str(path), **model}
-            pre = {'num_random': 600, 'num_points': 256, 'voxel_size': 0.2}
             return NetworkEstimator(RelatoConfig.from_dict({'model': full, 'preprocess': pre}))
 
         src, tgt, _ = pair()
