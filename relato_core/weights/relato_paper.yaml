@@ -46,6 +46,9 @@ model:
   train_tilt: 2.0
   train_noise: 0.02
   train_dropout: 0.1
+  train_recentre: 0.0
+  iterations: 1
+  iterate_min_translation: 1.0
 preprocess:
   min_range: 2.0
   max_range: 60.0
@@ -54,16 +57,25 @@ preprocess:
   num_points: 1024
   refine_voxel_size: 0.5
   seed: 0
-iteration: 182
+iteration: 884
 meta:
-  best: 28.726867723634296
-  train_pairs: 666
+  best: 12.851274301144928
+  skipped: 0
+  rng:
+    bit_generator: PCG64
+    state:
+      state: 34219657505202185953773168944191017878
+      inc: 87136372517582989555478159403783844777
+    has_uint32: 0
+    uinteger: 1293146769
+  train_pairs: 3004
   data:
-  - runs/cache_train.npz
-  minutes_this_run: 9.426780235083333
+  - /work/runs-train/cache_1to10m.npz
+  minutes_this_run: 28.046957809183336
   threads: 1
   batch: 4
-  val_re_coarse: 24.8736617714911
-  val_te_coarse: 4.149744091421763
-  val_re_refined: 24.8736617714911
-  val_te_refined: 3.8532059521431945
+  world_size: 1
+  val_re_coarse: 8.142118507546035
+  val_te_coarse: 4.652772677841997
+  val_re_refined: 8.168591962027346
+  val_te_refined: 4.682682339117582
