@@ -13,6 +13,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -54,6 +55,7 @@ class NetworkEstimate:
             ``match``), ``total``; ``cached``: 0, 1 or 2 clouds whose encoding was reused.
         source: the prepared source cloud (its ``refine_points`` serve the refiner).
         target: the prepared target cloud.
+        passes: network passes run (``model.iterations`` caps them).
     """
 
     coarse: np.ndarray
@@ -63,6 +65,7 @@ class NetworkEstimate:
     timings: dict[str, float] = field(default_factory=dict)
     source: PreparedCloud | None = None
     target: PreparedCloud | None = None
+    passes: int = 1
 
 
 def default_weights_path(variant: str) -> Path:
@@ -192,6 +195,55 @@ class NetworkEstimator:
             return points
         return preprocess(points, self.cfg.preprocess, self.cfg.preprocess.seed)
 
+    def _passes(self, src: PreparedCloud, tgt: PreparedCloud) -> dict[str, Any]:
+        """Runs the network up to ``model.iterations`` times.
+
+        The clouds are encoded once (from the cache when they are there: in odometry the
+        target is the previous scan's source). After each pass the source cloud is moved by
+        the composed coarse estimate, re-encoded and matched again, as long as the last pass
+        moved it by at least ``iterate_min_translation``: the yaw variant's features are taken
+        about the sensor origin, so a pair several metres apart is first under-estimated
+        (points are matched at similar ranges); once re-centred it is a near pair. Network
+        only: no other stage and no other points than the network's own.
+
+        Returns:
+            ``coarse``, ``refined``, ``candidates``, ``weights``, ``passes``, ``cached``
+            (clouds whose first encoding was reused) and ``t_encoded`` (perf_counter after
+            the first encodings); transforms composed ``T_target_source``.
+        """
+        cfg = self.model_cfg
+        tgt_enc, tgt_hit = self.encode(tgt)  # first: in odometry the cached one
+        src_enc, src_hit = self.encode(src)
+        t_encoded = time.perf_counter()
+        base = src.net_points
+        moved = np.eye(4)
+        passes = 0
+        while True:
+            with torch.inference_mode():
+                out = self.net.match(src_enc, tgt_enc)
+            passes += 1
+            step = out['coarse'][0].double().cpu().numpy()
+            coarse = step @ moved
+            refined = out['refined'][0].double().cpu().numpy() @ moved
+            candidates = [c.double().cpu().numpy() @ moved for c in out['candidates'][0]]
+            if passes >= cfg.iterations or (
+                np.linalg.norm(step[:3, 3]) < cfg.iterate_min_translation
+            ):
+                break
+            moved = coarse
+            pts = (base @ moved[:3, :3].T + moved[:3, 3]).astype(base.dtype)
+            with torch.inference_mode():
+                src_enc = self.net.encode(torch.from_numpy(pts).to(self.device)[None])
+        return {
+            'coarse': coarse,
+            'refined': refined,
+            'candidates': candidates,
+            'weights': out['weights'][0].double().cpu().numpy(),
+            'passes': passes,
+            'cached': src_hit + tgt_hit,
+            't_encoded': t_encoded,
+        }
+
     def estimate(
         self, src_points: np.ndarray | PreparedCloud, tgt_points: np.ndarray | PreparedCloud
     ) -> NetworkEstimate:
@@ -214,27 +266,23 @@ class NetworkEstimator:
                 f'prepared clouds differ in size: {src.net_points.shape} vs {tgt.net_points.shape}'
             )
         t1 = time.perf_counter()
-        tgt_enc, tgt_hit = self.encode(tgt)  # first: in odometry the cached one
-        src_enc, src_hit = self.encode(src)
-        t_enc = time.perf_counter()
-        with torch.inference_mode():
-            out = self.net.match(src_enc, tgt_enc)
-        coarse = out['coarse'][0].double().cpu().numpy()
-        refined = out['refined'][0].double().cpu().numpy()
-        candidates = [c.double().cpu().numpy() for c in out['candidates'][0]]
+        res = self._passes(src, tgt)
+        t_enc = res['t_encoded']
+        coarse, refined, candidates = res['coarse'], res['refined'], res['candidates']
         t2 = time.perf_counter()
         return NetworkEstimate(
             coarse=coarse,
             refined=refined,
             candidates=candidates,
-            weights=out['weights'][0].double().cpu().numpy(),
+            weights=res['weights'],
+            passes=res['passes'],
             timings={
                 'preprocess': 1e3 * (t1 - t0),
                 'encode': 1e3 * (t_enc - t1),
                 'match': 1e3 * (t2 - t_enc),
                 'network': 1e3 * (t2 - t1),
                 'total': 1e3 * (t2 - t0),
-                'cached': float(src_hit + tgt_hit),
+                'cached': float(res['cached']),
             },
             source=src,
             target=tgt,
