@@ -105,7 +105,9 @@ def build_registrars(cfg: RelatoConfig) -> tuple[Registrar, Registrar]:
     """
     odometry = Registrar(global_config(cfg))
     if cfg.pipeline.coarse == 'network':
-        odometry.network()  # load now: a bad checkpoint fails the parameter change, not a scan
+        # load now: a bad checkpoint fails the parameter change, not a scan; and warm up, so
+        # that the first cross-check or global registration is not four times slower
+        odometry.network().warm_up()
     return odometry, Registrar(cfg, network=odometry.network)
 
 

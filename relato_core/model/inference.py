@@ -162,6 +162,19 @@ class NetworkEstimator:
         # id(prepared) -> (prepared, encoding); the cloud is held so that its id stays unique
         self._cache: dict[int, tuple[PreparedCloud, Encoded]] = {}
 
+    def warm_up(self, passes: int = 2) -> None:
+        """Runs the network ``passes`` times on a synthetic cloud, so that a live system's first
+        real registration does not pay torch's first-call costs (~4x a later call here)."""
+        n = self.cfg.preprocess.num_points
+        rng = np.random.default_rng(0)
+        xyz = rng.uniform(-20.0, 20.0, (n, 3)).astype(np.float32)
+        xyz[:, 2] *= 0.1
+        pts = torch.from_numpy(xyz).to(self.device)[None]
+        with torch.inference_mode():
+            for _ in range(passes):
+                enc = self.net.encode(pts)
+                self.net.match(enc, enc)
+
     def clear_cache(self) -> None:
         """Forgets the cached encodings (cold timings)."""
         with self._cache_lock:
