@@ -105,9 +105,7 @@ def build_registrars(cfg: RelatoConfig) -> tuple[Registrar, Registrar]:
     """
     odometry = Registrar(global_config(cfg))
     if cfg.pipeline.coarse == 'network':
-        # load now: a bad checkpoint fails the parameter change, not a scan; and warm up, so
-        # that the first cross-check or global registration is not four times slower
-        odometry.network().warm_up()
+        odometry.network()  # load now: a bad checkpoint fails the parameter change, not a scan
     return odometry, Registrar(cfg, network=odometry.network)
 
 
@@ -136,6 +134,10 @@ class RegistrationNode(Node):
         super().__init__('registration_node', **kwargs)
         self._config = declare_config_parameters(self)
         odometry_registrar, self._service_registrar = build_registrars(self._config)
+        if self._config.pipeline.coarse == 'network':
+            # once per process (torch's first calls): the first cross-check or global
+            # registration is then not four times slower; a parameter change need not repeat it
+            odometry_registrar.network().warm_up()
         self._odometry = build_odometry(self._config, odometry_registrar)
         # accepted by on_set, applied by post_set (config, service registrar) and the worker
         self._accepted: tuple[RelatoConfig, Registrar | None, Registrar | None, bool] | None = None
