@@ -313,6 +313,7 @@ class TrackingConfig:
     crosscheck_margin: float = 0.1  # ... and any tracked scan verified with a thinner margin
     crosscheck_rotation_deg: float = 2.0  # a disagreement larger than this re-localises
     crosscheck_translation: float = 0.5  # m; ... or than this
+    crosscheck_process: bool = True  # the cross-check in a niced child process (False: a thread)
 
     def validate(self) -> None:
         _check(self.voxel_size > 0.0, 'tracking.voxel_size must be > 0')

@@ -60,7 +60,8 @@ from relato_core.odometry import (
 from relato_core.stages.tracking import LocalMapTracker, TrackResult, TrackScan, get_tracking
 
 __all__ = ['CrossCheck', 'CrossChecker', 'Path', 'TrackedUpdate', 'TrackingOdometry',
-           'TrackingSettings', 'crosscheck_config', 'get_odometry', 'global_config']  # fmt: skip
+           'TrackingSettings', 'crosscheck_config', 'get_crosscheck', 'get_odometry',
+           'global_config']  # fmt: skip
 
 
 class Path(enum.StrEnum):
@@ -153,7 +154,8 @@ class CrossChecker:
     def __init__(
         self, registrar: RegistrarLike, rotation_deg: float, translation: float, nice: int = 10
     ) -> None:
-        self.registrar = registrar
+        self._registrar = registrar
+        self._retired: list[Any] = []  # replaced registrars, closed by the worker when idle
         self.nice = nice
         self.rotation_deg, self.translation = rotation_deg, translation
         self._cond = threading.Condition()
@@ -164,6 +166,20 @@ class CrossChecker:
         self.counts = dict.fromkeys(('runs', 'agreed', 'disagreed', 'inconclusive', 'replaced'), 0)
         self._thread = threading.Thread(target=self._work, name='relato-crosscheck', daemon=True)
         self._thread.start()
+
+    @property
+    def registrar(self) -> RegistrarLike:
+        return self._registrar
+
+    @registrar.setter
+    def registrar(self, registrar: RegistrarLike) -> None:
+        """Swaps the registrar (read once per job); the old one is closed off the caller's
+        thread, once no job uses it (a child process may be mid-check)."""
+        with self._cond:
+            if registrar is not self._registrar:
+                self._retired.append(self._registrar)
+                self._registrar = registrar
+                self._cond.notify_all()
 
     def submit(self, source: np.ndarray, target: np.ndarray, increment: np.ndarray,
                stamp_ns: int, epoch: int) -> None:  # fmt: skip
@@ -187,11 +203,16 @@ class CrossChecker:
             return self._cond.wait_for(lambda: self._job is None and not self._busy, timeout)
 
     def close(self) -> None:
+        """Stops the worker and closes the registrars that can be (a child process)."""
         with self._cond:
             self._stop = True
             self._cond.notify_all()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=10.0)
+        with self._cond:
+            owned, self._retired = [*self._retired, self._registrar], []
+        for registrar in owned:
+            _close(registrar)
 
     def _work(self) -> None:
         if self.nice > 0:
@@ -201,10 +222,16 @@ class CrossChecker:
                 pass
         while True:
             with self._cond:
-                self._cond.wait_for(lambda: self._stop or self._job is not None)
+                self._cond.wait_for(lambda: self._stop or self._job is not None or self._retired)
                 if self._stop:
                     return
-                job, self._job, self._busy = self._job, None, True
+                retired, self._retired = self._retired, []
+                job, self._job = self._job, None
+                self._busy = job is not None
+            for registrar in retired:
+                _close(registrar)
+            if job is None:
+                continue
             try:
                 check = self._check(job)
             except Exception as err:  # noqa: BLE001 - the worker must survive anything
@@ -219,7 +246,7 @@ class CrossChecker:
                 self._cond.notify_all()
 
     def _check(self, job: _Job) -> CrossCheck:
-        result = self.registrar.register(job.source, job.target, initial_guess=None)
+        result = self._registrar.register(job.source, job.target, initial_guess=None)
         T = np.asarray(getattr(result, 'transform', np.eye(4)), np.float64)
         if not bool(getattr(result, 'success', False)) or not _valid_transform(T):
             msg = f'global answer not trusted: {getattr(result, "message", "")}'
@@ -228,6 +255,15 @@ class CrossChecker:
         agreed = bool(re <= self.rotation_deg and te <= self.translation)
         msg = 'agreed' if agreed else f'disagreed by {re:.2f} deg / {te:.2f} m'
         return CrossCheck(job.stamp_ns, agreed, job.increment, T, (re, te), msg)
+
+
+def _close(registrar: Any) -> None:
+    close = getattr(registrar, 'close', None)
+    if callable(close):
+        try:
+            close()
+        except Exception:  # noqa: BLE001 - closing must not take the worker down
+            pass
 
 
 @dataclass
@@ -670,6 +706,26 @@ def crosscheck_config(config: RelatoConfig) -> RelatoConfig:
     """The cross-check's registrar config: the global path without the classical fallback
     (an answer the network is not sure of is inconclusive, not a second opinion worth 1 s)."""
     return config.replace('pipeline', fallback='none')
+
+
+def get_crosscheck(config: RelatoConfig, network: Any = None) -> RegistrarLike | None:
+    """The cross-check's registrar for ``config`` (``None``: no cross-check).
+
+    None without tracking or without a global stage (``pipeline.coarse: none``). With
+    ``tracking.crosscheck_process`` a :class:`~relato_core.remote.RemoteRegistrar` (its own
+    niced process and network copy: the cross-check shares no GIL with the scan path), else a
+    :class:`~relato_core.registrar.Registrar` on the caller's ``network`` (a thread).
+    """
+    if not config.tracking.enabled or config.pipeline.coarse == 'none':
+        return None
+    cfg = crosscheck_config(config)
+    if config.tracking.crosscheck_process:
+        from relato_core.remote import RemoteRegistrar
+
+        return RemoteRegistrar(cfg, threads=max(1, config.model.threads))
+    from relato_core.registrar import Registrar
+
+    return Registrar(cfg, network=network)
 
 
 def get_odometry(

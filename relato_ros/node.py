@@ -52,7 +52,7 @@ from relato_core.odometry import OdometryUpdate, Status, to_base_frame
 from relato_core.registrar import Registrar
 from relato_core.tracking_odometry import (
     TrackingOdometry,
-    crosscheck_config,
+    get_crosscheck,
     get_odometry,
     global_config,
 )
@@ -70,6 +70,7 @@ from relato_ros.transforms_msg import (
 
 __all__ = ['RegistrationNode', 'NodeStats', 'build_odometry', 'build_registrars', 'main']
 
+_CROSSCHECK_START_S = 60.0  # s, the longest the node waits for its cross-check process
 _REGISTRAR_SECTIONS = {'preprocess', 'model', 'pipeline', 'tracking'}
 _THROTTLE_S = 2.0
 
@@ -114,10 +115,7 @@ def build_odometry(cfg: RelatoConfig, registrar: Registrar) -> TrackingOdometry:
 
     No cross-check without a global stage (``pipeline.coarse: none``) or without tracking.
     """
-    crosscheck = None
-    if cfg.tracking.enabled and cfg.pipeline.coarse != 'none':
-        crosscheck = Registrar(crosscheck_config(cfg), network=registrar.network)
-    return get_odometry(cfg, registrar, crosscheck)
+    return get_odometry(cfg, registrar, get_crosscheck(cfg, registrar.network))
 
 
 class RegistrationNode(Node):
@@ -134,11 +132,12 @@ class RegistrationNode(Node):
         super().__init__('registration_node', **kwargs)
         self._config = declare_config_parameters(self)
         odometry_registrar, self._service_registrar = build_registrars(self._config)
+        self._odometry = build_odometry(self._config, odometry_registrar)  # a child starts
         if self._config.pipeline.coarse == 'network':
             # once per process (torch's first calls): the first cross-check or global
             # registration is then not four times slower; a parameter change need not repeat it
             odometry_registrar.network().warm_up()
-        self._odometry = build_odometry(self._config, odometry_registrar)
+        self._await_crosscheck()
         # accepted by on_set, applied by post_set (config, service registrar) and the worker
         self._accepted: tuple[RelatoConfig, Registrar | None, Registrar | None, bool] | None = None
         # for the worker: (config, new registrar or None, rebuild the odometry)
@@ -203,6 +202,19 @@ class RegistrationNode(Node):
             self._worker.join(timeout=10.0)
         self._odometry.close()
         super().destroy_node()
+
+    def _await_crosscheck(self) -> None:
+        """Waits (bounded) for a cross-check process to be ready, so that the node is whole
+        when it starts listening; one that is not is started again by its first job."""
+        checker = self._odometry.checker
+        wait_ready = getattr(checker.registrar, 'wait_ready', None) if checker else None
+        if wait_ready is None:
+            return
+        if not wait_ready(_CROSSCHECK_START_S):
+            self.get_logger().warning(
+                f'cross-check process not ready after {_CROSSCHECK_START_S:.0f} s; '
+                'tracked scans are published unchecked until it is'
+            )
 
     # -- input ------------------------------------------------------------------------------
 
@@ -304,11 +316,12 @@ class RegistrationNode(Node):
             old = self._odometry
             self._odometry = build_odometry(cfg, registrar or old.registrar)
             self._odometry.reset(pose=old.pose)
-            old.close()
+            # its cross-check may be mid-job (a child process): closed off the scan path
+            threading.Thread(target=old.close, name='relato-close', daemon=True).start()
         else:
             crosscheck = None
-            if registrar is not None and cfg.pipeline.coarse != 'none':
-                crosscheck = Registrar(crosscheck_config(cfg), network=registrar.network)
+            if registrar is not None:
+                crosscheck = get_crosscheck(cfg, registrar.network)
             self._odometry.reconfigure(registrar, cfg.node, crosscheck)
         self._extrinsics.clear()
         self.get_logger().info('parameters applied')

@@ -248,6 +248,8 @@ def quaternion_from_matrix(R: Array) -> Array:
     Returns:
         ``(..., 4)`` in ROS order ``(x, y, z, w)``.
     """
+    if not isinstance(R, torch.Tensor):
+        return _quaternion_from_matrix_numpy(np.asarray(R, dtype=np.float64))
     R_, was_numpy = _as_torch(R)
     if R_.shape[-2:] == (4, 4):
         R_ = R_[..., :3, :3]
@@ -283,6 +285,46 @@ def quaternion_from_matrix(R: Array) -> Array:
     wxyz = wxyz / torch.linalg.vector_norm(wxyz, dim=-1, keepdim=True)
     wxyz = torch.where(wxyz[..., :1] < 0, -wxyz, wxyz)
     return _out(wxyz[..., [1, 2, 3, 0]], was_numpy)
+
+
+def _quaternion_from_matrix_numpy(R: np.ndarray) -> np.ndarray:
+    """:func:`quaternion_from_matrix` for numpy input, in numpy.
+
+    The node converts one pose per message: thirty tiny torch calls each hand the GIL back
+    and wait to get it again while another thread runs (the executor), numpy's do not.
+    """
+    if R.shape[-2:] == (4, 4):
+        R = R[..., :3, :3]
+    if R.ndim < 2 or R.shape[-2:] != (3, 3):
+        raise DataError(f'R must have shape (..., 3, 3), got {tuple(R.shape)}')
+    m = R
+    sq = np.stack(
+        [
+            1.0 + m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2],
+            1.0 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
+            1.0 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2],
+            1.0 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2],
+        ],
+        axis=-1,
+    )
+    q_abs = np.sqrt(np.clip(sq, 0.0, None))
+    a, b, c = m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]
+    d, e, f = m[..., 1, 0] + m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1]
+    cand = np.stack(
+        [
+            np.stack([sq[..., 0], a, b, c], axis=-1),
+            np.stack([a, sq[..., 1], d, e], axis=-1),
+            np.stack([b, d, sq[..., 2], f], axis=-1),
+            np.stack([c, e, f, sq[..., 3]], axis=-1),
+        ],
+        axis=-2,
+    )
+    cand = cand / (2.0 * np.clip(q_abs, 0.1, None))[..., None]
+    best = q_abs.argmax(axis=-1)
+    wxyz = np.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
+    wxyz = wxyz / np.linalg.norm(wxyz, axis=-1, keepdims=True)
+    wxyz = np.where(wxyz[..., :1] < 0, -wxyz, wxyz)
+    return wxyz[..., [1, 2, 3, 0]]
 
 
 def matrix_from_quaternion(q: Array) -> Array:

@@ -1,0 +1,282 @@
+"""A registrar in a child process: the :class:`~relato_core.protocol.Registration` protocol over
+a pipe, for work that must not share the caller's interpreter.
+
+The odometry's cross-check (a full global registration of a tracked scan, ~200 ms of CPU) used
+to run on a thread of the node's process. On two cores that thread competed for the GIL with
+the node's executor and publishing thread between its hundreds of small torch calls, and a
+10 Hz scan that arrived during a check waited for it (the p95 of docs/notes/issue12.md). In a
+child process it shares nothing but the CPU, and it asks for that at a lower priority
+(``nice``), so the publication path keeps the CPU first.
+
+The child is a fresh interpreter (``python -m relato_core.remote FD``) talking over a socket
+pair: not ``fork`` (the parent may run DDS and torch threads, which a fork would copy in an
+undefined state) and not ``multiprocessing``'s ``spawn`` (it re-imports the caller's main
+script). It builds its own :class:`Registrar` from the config, loads the network, warms it up
+and then answers one call at a time. Its start-up (a few seconds: importing torch, loading the
+weights) overlaps the caller's; a call made before it is ready waits (:meth:`wait_ready` waits
+on purpose). A child that dies is restarted on the next call; a call that takes longer than
+``timeout`` raises :class:`RemoteError` and the child is replaced.
+
+Example:
+    >>> remote = RemoteRegistrar(config)  # doctest: +SKIP
+    >>> result = remote.register(source, target)  # same answer as Registrar(config)
+    >>> remote.close()  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from relato_core.config import RelatoConfig
+from relato_core.errors import RelatoError
+from relato_core.protocol import RegistrationResult
+
+__all__ = ['RemoteError', 'RemoteRegistrar']
+
+
+class RemoteError(RelatoError):
+    """The child process failed, died or did not answer in time."""
+
+
+def _serve(conn: Any) -> None:
+    """The child: read its settings, build a registrar, say ready, answer until ``None``."""
+    try:
+        config, nice, threads = conn.recv()
+    except (EOFError, OSError):
+        return
+    if nice > 0:
+        try:
+            os.nice(nice)
+        except OSError:
+            pass
+    os.environ.setdefault('OMP_NUM_THREADS', str(threads))
+    try:
+        import torch
+
+        torch.set_num_threads(threads)
+        from relato_core.registrar import Registrar
+
+        registrar = Registrar(RelatoConfig.from_dict(config))
+        if registrar.config.pipeline.coarse == 'network':
+            registrar.network().warm_up()
+    except Exception as err:  # noqa: BLE001 - reported to the parent, which raises it
+        conn.send(('error', f'{type(err).__name__}: {err}'))
+        return
+    conn.send(('ready', os.getpid()))
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):
+            return  # the parent is gone
+        if job is None:
+            return
+        source, target, guess = job
+        try:
+            registrar.clear_cache()  # every call is a new pair: nothing to reuse, nothing stale
+            reply = ('ok', registrar.register(source, target, initial_guess=guess))
+        except Exception as err:  # noqa: BLE001 - one bad pair must not end the service
+            reply = ('error', f'{type(err).__name__}: {err}')
+        try:
+            conn.send(reply)
+        except (BrokenPipeError, OSError):
+            return
+
+
+class RemoteRegistrar:
+    """``register(source, target, initial_guess)`` answered by a child process.
+
+    Args:
+        config: the child's registrar configuration.
+        nice: niceness of the child (0 leaves it; Linux/Unix).
+        threads: torch / OpenMP threads of the child.
+        timeout: s, the longest a call (or the child's start) may take.
+        start: start the child now (default) rather than on the first call.
+    """
+
+    def __init__(
+        self,
+        config: RelatoConfig,
+        nice: int = 10,
+        threads: int = 1,
+        timeout: float = 120.0,
+        start: bool = True,
+    ) -> None:
+        self.config = config
+        self.nice, self.threads, self.timeout = int(nice), int(threads), float(timeout)
+        self._lock = threading.Lock()  # one call at a time through the pipe
+        self._proc: Any = None
+        self._conn: Any = None
+        self._ready = False
+        self.restarts = 0
+        if start:
+            with self._lock:
+                self._spawn()
+
+    @property
+    def pid(self) -> int | None:
+        """The child's process id (``None`` when none runs)."""
+        return self._proc.pid if self._proc is not None else None
+
+    @property
+    def alive(self) -> bool:
+        """Whether the child runs."""
+        return self._proc is not None and self._proc.poll() is None
+
+    @property
+    def min_points(self) -> int:
+        """Scans with fewer valid points are not registered (as the local registrar)."""
+        return self.config.pipeline.min_points
+
+    def register(
+        self, source: np.ndarray, target: np.ndarray, initial_guess: np.ndarray | None = None
+    ) -> RegistrationResult:
+        """``T_target_source``, computed in the child (see :meth:`Registrar.register`).
+
+        Raises:
+            RemoteError: the child could not start, died, failed, or exceeded ``timeout``.
+            DataError: a cloud is not an ``(N, 3+)`` array (checked here, before sending).
+        """
+        from relato_core.stages.prepare import ensure_points
+
+        src = np.ascontiguousarray(ensure_points(source)[:, :3], dtype=np.float32)
+        tgt = np.ascontiguousarray(ensure_points(target)[:, :3], dtype=np.float32)
+        guess = None if initial_guess is None else np.asarray(initial_guess, np.float64)
+        with self._lock:
+            deadline = time.monotonic() + self.timeout
+            for attempt in (1, 2):  # a child found dead before it got the job: once more
+                if not self.alive:
+                    if self._proc is not None:
+                        self.restarts += 1
+                    self._stop()
+                    self._spawn()
+                self._await_ready(deadline)
+                try:
+                    self._conn.send((src, tgt, guess))
+                    break
+                except OSError as err:  # BrokenPipeError: it died since it was last seen
+                    self._proc.kill()
+                    self._proc.wait()
+                    if attempt == 2:
+                        self._stop()
+                        raise RemoteError(f'registration process lost: {err}') from err
+            try:
+                kind, value = self._receive(deadline)
+            except (EOFError, OSError) as err:  # it died on this job: not retried
+                self._stop()
+                raise RemoteError(f'registration process lost: {err}') from err
+        if kind != 'ok':
+            raise RemoteError(f'registration process: {value}')
+        return value
+
+    def wait_ready(self, timeout: float | None = None) -> bool:
+        """Blocks until the child has loaded its network (starting it if needed).
+
+        Returns:
+            False when it failed to start or ``timeout`` (s; default ``self.timeout``) passed;
+            the next :meth:`register` tries again.
+        """
+        with self._lock:
+            if not self.alive:
+                self._spawn()
+            wait = self.timeout if timeout is None else timeout
+            try:
+                self._await_ready(time.monotonic() + wait)
+            except RemoteError:
+                return False
+        return True
+
+    def close(self) -> None:
+        """Ends the child (waits a little, then terminates it)."""
+        with self._lock:
+            self._stop()
+
+    def __del__(self) -> None:  # a best effort; close() is the contract
+        try:
+            self._stop()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
+
+    # -- internals --------------------------------------------------------------------------
+
+    def _spawn(self) -> None:
+        mine, theirs = socket.socketpair()
+        try:
+            proc = subprocess.Popen(
+                [sys.executable, '-m', 'relato_core.remote', str(theirs.fileno())],
+                pass_fds=(theirs.fileno(),),
+                stdin=subprocess.DEVNULL,
+            )
+        except OSError as err:
+            mine.close()
+            raise RemoteError(f'cannot start the registration process: {err}') from err
+        finally:
+            theirs.close()
+        conn = Connection(mine.detach())
+        conn.send((self.config.to_dict(), self.nice, self.threads))
+        self._proc, self._conn, self._ready = proc, conn, False
+
+    def _await_ready(self, deadline: float) -> None:
+        if self._ready:
+            return
+        try:
+            kind, value = self._receive(deadline)
+        except (EOFError, OSError) as err:
+            self._stop()
+            raise RemoteError(f'registration process did not start: {err}') from err
+        if kind != 'ready':
+            self._stop()
+            raise RemoteError(f'registration process did not start: {value}')
+        self._ready = True
+
+    def _receive(self, deadline: float) -> tuple[str, Any]:
+        while not self._conn.poll(max(0.0, min(1.0, deadline - time.monotonic()))):
+            if self._proc.poll() is not None:
+                code = self._proc.returncode
+                self._stop()
+                raise RemoteError(f'registration process exited (code {code})')
+            if time.monotonic() >= deadline:
+                self._stop()
+                raise RemoteError(f'registration process did not answer in {self.timeout:.0f} s')
+        return self._conn.recv()
+
+    def _stop(self) -> None:
+        proc, conn = self._proc, self._conn
+        self._proc, self._conn, self._ready = None, None, False
+        if conn is not None:
+            try:
+                conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+        if proc is not None:
+            try:
+                proc.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=2.0)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+        if conn is not None:
+            conn.close()
+
+
+def main(argv: list[str] | None = None) -> None:
+    """The child's entry point: ``python -m relato_core.remote FD``."""
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 1 or not args[0].isdigit():
+        raise SystemExit('usage: python -m relato_core.remote FD (started by RemoteRegistrar)')
+    _serve(Connection(int(args[0])))
+
+
+if __name__ == '__main__':
+    main()
