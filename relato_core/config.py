@@ -92,6 +92,7 @@ class PreprocessConfig:
     num_points: int = 1024  # paper: FPS to the network's input size
     refine_voxel_size: float = 0.5  # m; the classical refiner's cloud
     seed: int = 0  # random sampling is deterministic per pair
+    fps: str = 'quick'  # 'quick': QuickFPS from a library-picked start (~10x faster); 'exact'
 
     def validate(self) -> None:
         _check(self.min_range >= 0.0, 'preprocess.min_range must be >= 0')
@@ -100,6 +101,7 @@ class PreprocessConfig:
         _check(self.num_points >= 64, 'preprocess.num_points must be >= 64')
         _check(self.num_random >= self.num_points, 'preprocess.num_random < num_points')
         _check(self.refine_voxel_size >= 0.0, 'preprocess.refine_voxel_size must be >= 0')
+        _check(self.fps in ('quick', 'exact'), "preprocess.fps: 'quick' | 'exact'")
 
 
 @dataclass
@@ -215,6 +217,7 @@ class PipelineConfig:
     ransac_max_iterations: int = 100_000  # coarse='fpfh': RANSAC budget (0.999 confidence)
     fpfh_voxel: float = 1.0  # m; FPFH grid of coarse='fpfh' and the fallback (GICP refines)
     cache_clouds: bool = True  # keep the last 2 prepared scans (odometry prepares each once)
+    parallel_prepare: bool = True  # a pair of new clouds is prepared + encoded on two threads
     fallback: str = 'fpfh'  # 'fpfh': FPFH + RANSAC when the network's hypotheses fail; 'none'
     confident_fitness: float = 0.45  # a passing answer below this is checked by the fallback
     max_correction: float = 3.0  # m; ...and so is one refinement moved farther than this

@@ -2,8 +2,10 @@
 
 Drop non-finite and all-zero points, crop to ``[min_range, max_range]`` (3D distance from the
 sensor), voxel-grid the rest, sample ``num_random`` points at random, then FPS to
-``num_points``. A denser cloud on a ``refine_voxel_size`` grid is kept for the refiner.
-Deterministic for a given ``rng``.
+``num_points`` (``preprocess.fps``: ``exact`` starts at the first of the random points,
+``quick`` at a point fpsample's kd-tree picks: the same kind of sample, ~10x faster). A denser
+cloud on a ``refine_voxel_size`` grid is kept for the refiner. Deterministic for a given
+``rng``.
 """
 
 from __future__ import annotations
@@ -79,7 +81,8 @@ def preprocess(
     if len(grid) > cfg.num_random:
         grid = grid[rng.choice(len(grid), cfg.num_random, replace=False)]
     if len(grid) >= cfg.num_points:
-        net = grid[farthest_point_sampling(grid, cfg.num_points, start=0)]
+        backend = 'quick' if cfg.fps == 'quick' else 'native'
+        net = grid[farthest_point_sampling(grid, cfg.num_points, start=0, backend=backend)]
     else:
         extra = rng.choice(len(grid), cfg.num_points - len(grid), replace=True)
         net = np.concatenate([grid, grid[extra]], axis=0)

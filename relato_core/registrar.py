@@ -14,6 +14,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Any
 
@@ -78,6 +79,8 @@ class Registrar:
         self.refine = get_refine(self.config)
         self.verify = get_verify(self.config, get_covariance(self.config))
         self.fallback = get_fallback(self.config)
+        self._pool: ThreadPoolExecutor | None = None  # the second preparation thread
+        self._pool_lock = threading.Lock()
 
     @property
     def min_points(self) -> int:
@@ -104,9 +107,7 @@ class Registrar:
         ms: dict[str, float] = {}
         start = time.perf_counter()
         with _timed(ms, 'preprocess'):
-            # the target first: in odometry it is the previous call's source, still cached
-            tgt = self.prepare(target)
-            src = self.prepare(source)
+            src, tgt = self._prepare_pair(source, target)
         reason = self.verify.too_few(src, tgt)
         if reason is not None:
             guess = np.eye(4) if initial_guess is None else np.asarray(initial_guess, float)
@@ -142,6 +143,48 @@ class Registrar:
     def clear_cache(self) -> None:
         """Forgets the prepared clouds (cold timings)."""
         self.prepare.clear()
+
+    def close(self) -> None:
+        """Stops the preparation thread (a later call starts it again)."""
+        with self._pool_lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True)
+
+    def _prepare_pair(self, source: np.ndarray, target: np.ndarray) -> tuple[Any, Any]:
+        """Both clouds prepared; a pair of new clouds on two threads, each also encoded.
+
+        The target first: in odometry it is the previous call's source, still cached (and
+        then there is only one cloud to prepare). A cold pair (the service, the benchmark's
+        pairs) is prepared and encoded in parallel: the native calls (voxel grids, FPS,
+        covariances) and torch release the GIL, so two cores halve the wait.
+        """
+        parallel = (
+            self.config.pipeline.parallel_prepare
+            and not self.prepare.cached(target)
+            and not self.prepare.cached(source)
+        )
+        if not parallel:
+            tgt = self.prepare(target)
+            return self.prepare(source), tgt
+        future = self._executor().submit(self._prepared, target, True)
+        try:
+            src = self._prepared(source, True)
+        finally:
+            tgt = future.result()
+        return src, tgt
+
+    def _prepared(self, points: np.ndarray, encode: bool) -> Any:
+        cloud = self.prepare(points)
+        if encode and hasattr(self.coarse, 'encode') and len(cloud.points):
+            self.coarse.encode(cloud)
+        return cloud
+
+    def _executor(self) -> ThreadPoolExecutor:
+        with self._pool_lock:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(1, thread_name_prefix='relato-prepare')
+            return self._pool
 
 
 @contextmanager

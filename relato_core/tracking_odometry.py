@@ -704,8 +704,9 @@ def global_config(config: RelatoConfig) -> RelatoConfig:
 
 def crosscheck_config(config: RelatoConfig) -> RelatoConfig:
     """The cross-check's registrar config: the global path without the classical fallback
-    (an answer the network is not sure of is inconclusive, not a second opinion worth 1 s)."""
-    return config.replace('pipeline', fallback='none')
+    (an answer the network is not sure of is inconclusive, not a second opinion worth 1 s), on
+    one thread (it runs beside the scan path)."""
+    return config.replace('pipeline', fallback='none', parallel_prepare=False)
 
 
 def get_crosscheck(config: RelatoConfig, network: Any = None) -> RegistrarLike | None:

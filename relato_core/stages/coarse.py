@@ -36,6 +36,11 @@ class NetworkCoarse:
     def __init__(self, network: Callable[[], Any]) -> None:
         self.network = network
 
+    def encode(self, cloud: Cloud) -> None:
+        """Encodes one prepared cloud ahead of :meth:`__call__` (the estimator caches it)."""
+        if cloud.prepared is not None:
+            self.network().encode(cloud.prepared)
+
     def __call__(self, src: Cloud, tgt: Cloud) -> Coarse:
         est = self.network().estimate(src.prepared, tgt.prepared)
         return Coarse(

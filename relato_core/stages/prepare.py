@@ -108,6 +108,14 @@ class Preparer:
                 self._clouds.pop(next(iter(self._clouds)))
         return cloud
 
+    def cached(self, points: np.ndarray) -> bool:
+        """Whether ``points`` is among the cached clouds (nothing to prepare)."""
+        if not self.cache:
+            return False
+        key = _fingerprint(ensure_points(points))
+        with self._lock:
+            return key in self._clouds
+
     def clear(self) -> None:
         """Forgets the prepared clouds (cold timings)."""
         with self._lock:

@@ -59,6 +59,14 @@ class TestFarthestPointSampling:
         b = farthest_point_sampling(p, 100, backend='open3d')
         assert len(np.unique(b)) == 100 and set(a.tolist()) == set(b.tolist())
 
+    def test_quick_is_exact_fps_from_its_own_start(self) -> None:
+        p = np.random.default_rng(8).uniform(-40, 40, (7168, 3)).astype(np.float32)
+        q = farthest_point_sampling(p, 1024, backend='quick')
+        assert q.dtype == np.int64 and len(np.unique(q)) == 1024
+        exact = farthest_point_sampling(p, 1024, start=int(q[0]), backend='native')
+        assert np.array_equal(q, exact)
+        assert np.array_equal(q, farthest_point_sampling(p, 1024, backend='quick'))  # fixed
+
     def test_native_equals_numpy_loop(self) -> None:
         p = np.random.default_rng(7).uniform(-40, 40, (7168, 3)).astype(np.float32)
         for start in (0, 5, 7167):
@@ -107,7 +115,7 @@ class TestFarthestPointSampling:
         # ... then the unselected copies in ascending order, as the reference loop does
         assert idx[10:].tolist() == sorted(idx[10:].tolist())
 
-    @pytest.mark.parametrize('backend', ['native', 'numpy', 'open3d'])
+    @pytest.mark.parametrize('backend', ['native', 'numpy', 'open3d', 'quick'])
     def test_duplicates_give_unique_indices(self, backend: str) -> None:
         base = np.random.default_rng(5).normal(size=(10, 3))
         p = np.repeat(base, 3, axis=0)  # every point three times
