@@ -144,6 +144,12 @@ class Registrar:
         """Forgets the prepared clouds (cold timings)."""
         self.prepare.clear()
 
+    def warm_up(self) -> None:
+        """Loads the network and pays torch's first-call costs now (~4x a later call), so that
+        the first registration a user or a benchmark times is not the slow one."""
+        if self.config.pipeline.coarse == 'network':
+            self.network().warm_up()
+
     def close(self) -> None:
         """Stops the preparation thread (a later call starts it again)."""
         with self._pool_lock:

@@ -241,6 +241,9 @@ def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Ru
         if not warm:  # cold: both scans prepared inside the call
             data['pipeline']['cache_clouds'] = False
         method = make_method('relato' if name in ABLATIONS else name, RelatoConfig.from_dict(data))
+        warm_up = getattr(method, 'warm_up', None)
+        if callable(warm_up):  # as the node does at start: the first pair is not torch's first
+            warm_up()
 
         def run(s: np.ndarray, t: np.ndarray, m: Any = method, n: str = name) -> Outputs:
             res = m.register(s, t)

@@ -133,10 +133,9 @@ class RegistrationNode(Node):
         self._config = declare_config_parameters(self)
         odometry_registrar, self._service_registrar = build_registrars(self._config)
         self._odometry = build_odometry(self._config, odometry_registrar)  # a child starts
-        if self._config.pipeline.coarse == 'network':
-            # once per process (torch's first calls): the first cross-check or global
-            # registration is then not four times slower; a parameter change need not repeat it
-            odometry_registrar.network().warm_up()
+        # once per process (torch's first calls): the first global registration is then not
+        # four times slower; a parameter change need not repeat it
+        odometry_registrar.warm_up()
         self._await_crosscheck()
         # accepted by on_set, applied by post_set (config, service registrar) and the worker
         self._accepted: tuple[RelatoConfig, Registrar | None, Registrar | None, bool] | None = None
