@@ -26,6 +26,7 @@ Example:
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -49,6 +50,9 @@ class RemoteError(RelatoError):
 
 def _serve(conn: Any) -> None:
     """The child: read its settings, build a registrar, say ready, answer until ``None``."""
+    # Ctrl-C in a terminal reaches the whole process group: the parent decides when the child
+    # ends (``None`` or a closed pipe), so the child does not die mid-answer with a traceback
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         config, nice, threads = conn.recv()
     except (EOFError, OSError):
