@@ -75,3 +75,32 @@ def test_simulated_drive_is_tracked_and_the_paths_are_counted():
         assert client.wait_for(lambda: any(
             diagnostics_values(m).get('path_tracking') == str(counts['path_tracking'])
             for m in client.diagnostics), timeout=10.0)  # fmt: skip
+
+
+def test_the_cross_check_runs_in_a_child_process_that_ends_with_the_node():
+    """Defaults: the cross-check registrar is a separate, niced interpreter (no GIL shared with
+    the scan path); it answers the node's checks, and destroying the node ends it."""
+    import os
+
+    from relato_core.remote import RemoteRegistrar
+    from relato_lab.data.synth import SceneSimulator
+
+    weights = default_weights_path(RelatoConfig().model.variant)
+    if not weights.is_file():
+        pytest.skip(f'no shipped weights at {weights}')
+    sim = SceneSimulator(seed=5, trajectory='drive', frames=4, hz=10.0, speed=8.0)
+    with running_node({'node.reliable_qos': True}) as sys_:
+        node, client = sys_.node, sys_.client
+        remote = node._odometry.checker.registrar
+        assert isinstance(remote, RemoteRegistrar) and remote.alive  # ready before listening
+        pid = remote.pid
+        assert pid != os.getpid() and os.getpriority(os.PRIO_PROCESS, pid) >= 10
+        for k in range(len(sim)):
+            client.publish_and_wait_odom(sim.scan(k)[:, :3], ns(0.1 * k), timeout=60.0)
+        # the first tracked scan is checked at once; wait for the check, not for time
+        assert node._odometry.checker.wait_idle(120.0)
+        client.publish_and_wait_odom(sim.scan(len(sim) - 1)[:, :3], ns(0.1 * len(sim)), 60.0)
+        counts = node._odometry.checker.counts
+        assert counts['runs'] >= 1 and counts['agreed'] >= 1 and counts['disagreed'] == 0
+    with pytest.raises(ProcessLookupError):  # reaped: close() waited for it
+        os.kill(pid, 0)
