@@ -1,9 +1,14 @@
-"""Scan-to-scan LiDAR odometry over a registrar: state, pose chain, failure policy (no ROS).
+"""What LiDAR odometry produces, and the policy it follows (no ROS).
 
-Each scan is registered (as the source) onto the previous trusted scan (the target, called the
-*reference*); the pose of the new scan is ``T_odom_curr = T_odom_ref @ T_ref_curr``. Poses are
-of the sensor: ``odom`` is the sensor's frame at the first scan (after a reset). The ROS node
-turns them into poses of the vehicle's base with :func:`to_base_frame`.
+The odometry itself is :class:`~relato_core.tracking_odometry.TrackingOdometry` (tracking
+against a local map; ``tracking.enabled: false`` makes it scan-to-scan). This module holds what
+it answers (:class:`OdometryUpdate`, :class:`Status`), the body-twist algebra (``se3_log``,
+``se3_exp``, ``adjoint``), the base-frame conjugation and the input checks.
+
+Each scan is registered (as the source) onto the previous trusted scan or the map (the target,
+called the *reference*); the pose of the new scan is ``T_odom_curr = T_odom_ref @ T_ref_curr``.
+Poses are of the sensor: ``odom`` is the sensor's frame at the first scan (after a reset). The
+ROS node turns them into poses of the vehicle's base with :func:`to_base_frame`.
 
 What is never integrated: a scan whose input is unusable (empty, non-finite, too few points,
 a stamp that does not advance, a different ``frame_id``) and a registration the registrar does
@@ -19,7 +24,7 @@ replaced by the current scan (its pose is the constant-velocity prediction), so 
 recovers from a scene change, a new ``frame_id`` or a bag that loops back in time.
 
 Example:
-    >>> odom = LidarOdometry(Registrar(cfg), cfg.node)  # doctest: +SKIP
+    >>> odom = TrackingOdometry(Registrar(cfg), cfg.node)  # doctest: +SKIP
     >>> update = odom.process(points, stamp_ns, 'velodyne')  # doctest: +SKIP
     >>> update.status, update.pose[:3, 3]  # doctest: +SKIP
 """
@@ -27,20 +32,18 @@ Example:
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
-from relato_core.config import NodeConfig
-from relato_core.errors import DataError, RelatoError
+from relato_core.errors import DataError
 from relato_core.geometry import inverse_transform
 
 __all__ = [
     'Status',
     'OdometryUpdate',
     'BaseOdometry',
-    'LidarOdometry',
     'RegistrarLike',
     'se3_log',
     'se3_exp',
@@ -55,14 +58,14 @@ _NS = 1e-9
 # filters such as robot_localization reject an all-zero covariance.
 _ORIGIN_VARIANCE = 1e-9
 # A scan later than this many times the last trusted interval is after a gap: the constant-
-# velocity guess is then also retried without (see LidarOdometry.process).
+# velocity guess is then also retried without (see TrackingOdometry._global).
 _GAP_FACTOR = 1.5
 # Covariance used when the registrar gives none (or a non-finite one): 5 cm, ~0.6 degrees.
 _FALLBACK_VARIANCE = np.array([0.05**2] * 3 + [0.01**2] * 3)
 
 
 class RegistrarLike(Protocol):
-    """What LidarOdometry needs of a registrar (``relato_core.registrar.Registrar``)."""
+    """What the odometry needs of a registrar (``relato_core.registrar.Registrar``)."""
 
     def register(self, source: np.ndarray, target: np.ndarray, initial_guess: Any = None) -> Any:
         """Returns a result with ``transform`` (T_target_source), ``covariance``, ``success``."""
@@ -85,7 +88,7 @@ class Status(enum.StrEnum):
 
 @dataclass
 class OdometryUpdate:
-    """The outcome of :meth:`LidarOdometry.process` for one scan (sensor frame).
+    """The outcome of ``TrackingOdometry.process`` for one scan (sensor frame).
 
     Attributes:
         status: see :class:`Status`.
@@ -145,15 +148,6 @@ class BaseOdometry:
     twist: np.ndarray
     covariance: np.ndarray
     twist_covariance: np.ndarray
-
-
-@dataclass
-class _Reference:
-    points: np.ndarray  # (N, 3)
-    stamp_ns: int
-    frame_id: str
-    pose: np.ndarray  # (4, 4) T_odom_ref
-    covariance: np.ndarray = field(default_factory=lambda: np.diag(_FALLBACK_VARIANCE))
 
 
 def _hat(w: np.ndarray) -> np.ndarray:
@@ -247,7 +241,7 @@ def to_base_frame(update: OdometryUpdate, T_base_sensor: np.ndarray) -> BaseOdom
     covariances through the adjoint of ``E``.
 
     Args:
-        update: from :meth:`LidarOdometry.process`.
+        update: from ``TrackingOdometry.process``.
         T_base_sensor: ``(4, 4)`` the sensor's pose in the base frame (mounting).
 
     Returns:
@@ -334,245 +328,3 @@ def usable_points(points: Any, min_points: int) -> np.ndarray:
     if n < min_points:
         raise DataError(f'too few points: {n} finite, need {min_points}')
     return xyz
-
-
-class LidarOdometry:
-    """Scan-to-previous-scan odometry with a failure policy.
-
-    Args:
-        registrar: anything with ``register(source, target, initial_guess=None)`` returning a
-            result with ``transform`` (T_target_source), ``covariance`` (6, 6) and ``success``
-            (``relato_core.registrar.Registrar``).
-        node_cfg: ``on_failure``, ``failure_covariance_scale``, ``max_consecutive_failures``.
-        min_points: scans with fewer finite points are skipped without registration (default:
-            the registrar's ``min_points`` when it has one, else 3).
-    """
-
-    def __init__(
-        self, registrar: RegistrarLike, node_cfg: NodeConfig, min_points: int | None = None
-    ) -> None:
-        self._registrar = registrar
-        self._cfg = node_cfg
-        self._min_points = self._resolve_min_points(registrar, min_points)
-        self.reset()
-
-    _resolve_min_points = staticmethod(resolve_min_points)
-
-    # -- state ------------------------------------------------------------------------------
-
-    def reset(self, pose: np.ndarray | None = None) -> None:
-        """Forgets the reference scan, the velocity and the stamps; the next scan is ``first``.
-
-        Args:
-            pose: ``(4, 4)`` T_odom_sensor to restart from (default: identity).
-        """
-        self._reference: _Reference | None = None
-        self._pose0 = np.eye(4) if pose is None else np.asarray(pose, dtype=np.float64).copy()
-        self._twist = np.zeros(6)  # last trusted body twist (sensor frame)
-        self._last_dt = 0.0  # s between the last two trusted scans
-        self._last_stamp_ns: int | None = None
-        self._failures = 0
-
-    def reconfigure(self, registrar: RegistrarLike | None, node_cfg: NodeConfig) -> None:
-        """Swaps the registrar and/or the node settings, keeping the pose and the reference."""
-        if registrar is not None:
-            self._registrar = registrar
-            self._min_points = self._resolve_min_points(registrar, None)
-        self._cfg = node_cfg
-
-    @property
-    def registrar(self) -> RegistrarLike:
-        return self._registrar
-
-    @property
-    def has_reference(self) -> bool:
-        return self._reference is not None
-
-    @property
-    def pose(self) -> np.ndarray:
-        """T_odom_sensor of the reference (the last trusted scan), identity before any."""
-        return (self._reference.pose if self._reference else self._pose0).copy()
-
-    @property
-    def twist(self) -> np.ndarray:
-        """The last trusted body twist ``(6,)`` (sensor frame)."""
-        return self._twist.copy()
-
-    @property
-    def consecutive_failures(self) -> int:
-        return self._failures
-
-    def predict(self, stamp_ns: int) -> np.ndarray:
-        """Constant-velocity prediction of T_ref_curr at ``stamp_ns`` from the last twist.
-
-        Returns identity before a reference exists or for a stamp not after the reference's.
-        """
-        if self._reference is None:
-            return np.eye(4)
-        dt = (int(stamp_ns) - self._reference.stamp_ns) * _NS
-        if dt <= 0.0:
-            return np.eye(4)
-        return se3_exp(self._twist * dt)
-
-    # -- one scan ---------------------------------------------------------------------------
-
-    def process(self, points: np.ndarray, stamp_ns: int, frame_id: str) -> OdometryUpdate:
-        """Registers one scan onto the reference and updates the pose.
-
-        Args:
-            points: ``(N, 3+)`` in the sensor frame (columns past 3 are ignored; non-finite
-                rows are dropped). The array is kept (not copied) as the next reference.
-            stamp_ns: the scan's stamp (header), nanoseconds.
-            frame_id: the scan's frame.
-
-        Returns:
-            The update (never raises for bad input; see :class:`Status`).
-        """
-        stamp_ns = int(stamp_ns)
-        try:
-            xyz = self._usable_points(points)
-        except DataError as err:
-            return self._skip(str(err), stamp_ns, frame_id)
-        ref = self._reference
-        if ref is None:
-            self._reference = _Reference(xyz, stamp_ns, frame_id, self._pose0.copy())
-            self._last_stamp_ns = stamp_ns
-            self._failures = 0
-            return OdometryUpdate(
-                status=Status.FIRST,
-                reason='first scan: origin of odom',
-                pose=self._pose0.copy(),
-                increment=np.eye(4),
-                covariance=np.eye(6) * _ORIGIN_VARIANCE,
-                twist=np.zeros(6),
-                stamp_ns=stamp_ns,
-                frame_id=frame_id,
-            )
-        if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:
-            kind = 'duplicate' if stamp_ns == self._last_stamp_ns else 'non-monotonic'
-            reason = f'{kind} stamp {stamp_ns} ns (last {self._last_stamp_ns} ns)'
-            return self._reject(reason, xyz, stamp_ns, frame_id, registration_failed=False)
-        if frame_id != ref.frame_id:
-            reason = f'frame_id changed from {ref.frame_id!r} to {frame_id!r}'
-            self._last_stamp_ns = stamp_ns
-            return self._reject(reason, xyz, stamp_ns, frame_id, registration_failed=False)
-        self._last_stamp_ns = stamp_ns
-        try:
-            # the constant-velocity prediction is one more hypothesis for the registrar
-            guess = self.predict(stamp_ns) if np.any(self._twist) else None
-            result = self._registrar.register(xyz, ref.points, initial_guess=guess)
-            dt = (stamp_ns - ref.stamp_ns) * _NS
-            if guess is not None and not _trusted(result) and dt > _GAP_FACTOR * self._last_dt:
-                # After a gap the extrapolated guess is the least reliable part (the vehicle may
-                # have stopped): without a global stage it would be the only start. Try once
-                # more without it before calling the scan a failure.
-                retry = self._registrar.register(xyz, ref.points, initial_guess=None)
-                if _trusted(retry):
-                    result = retry
-        except (RelatoError, np.linalg.LinAlgError, ValueError, RuntimeError) as err:
-            reason = f'registration raised {type(err).__name__}: {err}'
-            return self._reject(reason, xyz, stamp_ns, frame_id, registration_failed=True)
-        if not bool(getattr(result, 'success', False)):
-            reason = f'registration not trusted: {getattr(result, "message", "failed")}'
-            return self._reject(reason, xyz, stamp_ns, frame_id, True, result=result)
-        increment = np.asarray(result.transform, dtype=np.float64)
-        if not _valid_transform(increment):
-            reason = 'registrar returned an invalid transform'
-            return self._reject(reason, xyz, stamp_ns, frame_id, True, result=result)
-        return self._accept(xyz, stamp_ns, frame_id, increment, result)
-
-    # -- internals --------------------------------------------------------------------------
-
-    def _usable_points(self, points: Any) -> np.ndarray:
-        return usable_points(points, self._min_points)
-
-    def _skip(self, reason: str, stamp_ns: int, frame_id: str) -> OdometryUpdate:
-        return OdometryUpdate(
-            status=Status.SKIPPED,
-            reason=reason,
-            pose=self.pose,
-            increment=np.eye(4),
-            covariance=np.eye(6) * _ORIGIN_VARIANCE,
-            twist=self._twist.copy(),
-            stamp_ns=stamp_ns,
-            frame_id=frame_id,
-            prev_stamp_ns=self._reference.stamp_ns if self._reference else None,
-            prev_frame_id=self._reference.frame_id if self._reference else None,
-            consecutive_failures=self._failures,
-        )
-
-    def _accept(
-        self, xyz: np.ndarray, stamp_ns: int, frame_id: str, increment: np.ndarray, result: Any
-    ) -> OdometryUpdate:
-        ref = self._reference
-        assert ref is not None
-        dt = (stamp_ns - ref.stamp_ns) * _NS
-        pose = ref.pose @ increment
-        covariance = _clean_covariance(getattr(result, 'covariance', None))
-        self._twist = se3_log(increment) / dt
-        self._last_dt = dt
-        self._reference = _Reference(xyz, stamp_ns, frame_id, pose, covariance)
-        self._failures = 0
-        return OdometryUpdate(
-            status=Status.OK,
-            reason='ok',
-            pose=pose.copy(),
-            increment=increment.copy(),
-            covariance=covariance,
-            twist=self._twist.copy(),
-            stamp_ns=stamp_ns,
-            frame_id=frame_id,
-            prev_stamp_ns=ref.stamp_ns,
-            prev_frame_id=ref.frame_id,
-            result=result,
-            dt=dt,
-        )
-
-    def _reject(
-        self,
-        reason: str,
-        xyz: np.ndarray,
-        stamp_ns: int,
-        frame_id: str,
-        registration_failed: bool,
-        result: Any = None,
-    ) -> OdometryUpdate:
-        ref = self._reference
-        assert ref is not None
-        self._failures += 1
-        failures = self._failures
-        dt = (stamp_ns - ref.stamp_ns) * _NS
-        predicted = self.predict(stamp_ns)
-        held_pose = ref.pose @ predicted
-        inflated = ref.covariance * self._cfg.failure_covariance_scale
-        replaced = failures >= self._cfg.max_consecutive_failures
-        if replaced:
-            # Re-anchor on the current scan at its predicted pose; the time base restarts too.
-            self._reference = _Reference(xyz, stamp_ns, frame_id, held_pose, inflated)
-            self._last_stamp_ns = stamp_ns
-            self._failures = 0
-            reason = (
-                f'{reason}; {failures} consecutive failures: reference replaced by this scan '
-                '(pose held at the constant-velocity prediction)'
-            )
-        if registration_failed and self._cfg.on_failure == 'constant_velocity':
-            status, pose, increment = Status.HELD, held_pose, predicted
-        else:
-            status = Status.FAILED if registration_failed else Status.SKIPPED
-            pose, increment = ref.pose.copy(), np.eye(4)
-        return OdometryUpdate(
-            status=status,
-            reason=reason,
-            pose=pose,
-            increment=increment,
-            covariance=inflated,
-            twist=self._twist.copy(),
-            stamp_ns=stamp_ns,
-            frame_id=frame_id,
-            prev_stamp_ns=ref.stamp_ns,
-            prev_frame_id=ref.frame_id,
-            result=result,
-            consecutive_failures=failures,
-            reference_replaced=replaced,
-            dt=dt,
-        )

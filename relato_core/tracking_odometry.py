@@ -19,8 +19,9 @@ Per scan (sensor frame; ``odom`` is the sensor at the first scan):
    with the tracked increment, the trajectory after that scan is corrected once and the next
    scan is re-localised through the global path (counted: ``crosscheck_disagreed``).
 
-Failures follow :class:`~relato_core.odometry.LidarOdometry`'s policy (``skip`` or
-``constant_velocity``, reference replaced after ``max_consecutive_failures``).
+``tracking.enabled: false`` gives scan-to-scan global odometry (every scan through step 3).
+Failures follow the policy of :mod:`relato_core.odometry` (``skip`` or ``constant_velocity``,
+reference replaced after ``max_consecutive_failures``).
 
 Example:
     >>> odom = TrackingOdometry(Registrar(cfg), cfg.node)  # doctest: +SKIP
@@ -51,6 +52,7 @@ from relato_core.odometry import (
     RegistrarLike,
     Status,
     _clean_covariance,
+    _trusted,
     _valid_transform,
     resolve_min_points,
     se3_exp,
@@ -476,7 +478,16 @@ class TrackingOdometry:
         relocalised = bool(self._relocalise)
         guess = predicted if self._has_motion else None
         try:
+            # the constant-velocity prediction is one more hypothesis for the registrar
             result = self._registrar.register(xyz, ref.points, initial_guess=guess)
+            dt = (stamp_ns - ref.stamp_ns) * _NS
+            if guess is not None and not _trusted(result) and dt > _GAP_FACTOR * self._last_dt:
+                # After a gap the extrapolated guess is the least reliable part (the vehicle may
+                # have stopped): without a global stage it would be the only start. Once more
+                # without it before calling the scan a failure.
+                retry = self._registrar.register(xyz, ref.points, initial_guess=None)
+                if _trusted(retry):
+                    result = retry
         except (RelatoError, np.linalg.LinAlgError, ValueError, RuntimeError) as err:
             why = f'{reason}; global registration raised {type(err).__name__}: {err}'
             return self._reject(why, xyz, scan, stamp_ns, frame_id, True, track=track)

@@ -1,4 +1,5 @@
-"""LidarOdometry on real KITTI scans with added yaw; failure policy; base-frame conjugation."""
+"""Scan-to-scan odometry (TrackingOdometry, tracking off) on real KITTI scans with added yaw;
+failure policy; base-frame conjugation."""
 
 from __future__ import annotations
 
@@ -9,7 +10,6 @@ from relato_core.config import NodeConfig, RelatoConfig
 from relato_core.geometry.metrics import transform_errors
 from relato_core.geometry.transforms import rot_z, xyzrpy_to_transform
 from relato_core.odometry import (
-    LidarOdometry,
     Status,
     adjoint,
     se3_exp,
@@ -17,6 +17,7 @@ from relato_core.odometry import (
     to_base_frame,
 )
 from relato_core.registrar import Registrar
+from relato_core.tracking_odometry import TrackingOdometry, TrackingSettings
 from relato_lab.data.kitti import KittiSequence
 
 # FPFH + RANSAC as the global stage: no network weights needed, still any yaw.
@@ -28,6 +29,11 @@ FAST = {
 
 def _ns(seconds: float) -> int:
     return int(round(seconds * 1e9))
+
+
+def _scan_to_scan(registrar: Registrar, node_cfg: NodeConfig) -> TrackingOdometry:
+    """The node's odometry with tracking off: every scan registered onto the previous one."""
+    return TrackingOdometry(registrar, node_cfg, settings=TrackingSettings(enabled=False))
 
 
 @pytest.fixture(scope='module')
@@ -83,7 +89,7 @@ class TestBaseFrame:
         B_prev = np.eye(4)
         for k in range(1, 6):
             B = B_prev @ se3_exp(twist_base * dt)
-            P = np.linalg.inv(E) @ B @ E  # T_odom_sensor as LidarOdometry reports it
+            P = np.linalg.inv(E) @ B @ E  # T_odom_sensor as the odometry reports it
             P_prev = np.linalg.inv(E) @ B_prev @ E
             inc = np.linalg.inv(P_prev) @ P
             from relato_core.odometry import OdometryUpdate
@@ -123,7 +129,7 @@ class TestRealScans:
         ref = _reference(seq)
         frames = [0, 1, 2, 3]
         yaws = [0.0, np.pi / 2, np.pi / 2 + np.pi, np.pi / 2 + np.pi + 0.5]  # +90, +180, +29
-        odom = LidarOdometry(registrar, NodeConfig())
+        odom = _scan_to_scan(registrar, NodeConfig())
         T_0_k = np.eye(4)
         for n, (frame, yaw) in enumerate(zip(frames, yaws, strict=True)):
             update = odom.process(_yawed(seq, frame, yaw), _ns(seq.times[frame]), 'velodyne')
@@ -149,7 +155,7 @@ class TestRealScans:
 
     def test_bad_input_is_skipped_and_never_integrated(self, seq, local_registrar):
         cfg = NodeConfig(max_consecutive_failures=3)
-        odom = LidarOdometry(local_registrar, cfg)
+        odom = _scan_to_scan(local_registrar, cfg)
         scan0 = _yawed(seq, 0, 0.0)
         t0 = _ns(seq.times[0])
         assert odom.process(scan0, t0, 'velodyne').status is Status.FIRST
@@ -194,7 +200,7 @@ class TestRealScans:
         t = [_ns(seq.times[f]) for f in range(4)]
         for policy in ('skip', 'constant_velocity'):
             cfg = NodeConfig(on_failure=policy, max_consecutive_failures=2)
-            odom = LidarOdometry(local_registrar, cfg)
+            odom = _scan_to_scan(local_registrar, cfg)
             odom.process(scan0, t[0], 'velodyne')
             ok = odom.process(scan1, t[1], 'velodyne')
             assert ok.status is Status.OK, ok.reason
@@ -230,7 +236,7 @@ class TestRealScans:
         # 0, 1, 2 at 10 Hz, then scan 3 after 3 s of silence (the vehicle had stopped): the
         # constant-velocity guess (~21 m ahead) fails; the retry from identity does not.
         ref = _reference(seq)
-        odom = LidarOdometry(local_registrar, NodeConfig())
+        odom = _scan_to_scan(local_registrar, NodeConfig())
         for f in (0, 1, 2):
             assert odom.process(_yawed(seq, f, 0.0), _ns(f * 0.1), 'velodyne').publishable
         update = odom.process(_yawed(seq, 3, 0.0), _ns(3.2), 'velodyne')

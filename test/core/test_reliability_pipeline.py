@@ -1,7 +1,7 @@
 """Reliability of the pipeline and the odometry core on degenerate scenes and faulty streams.
 
 Issue 8 (faults, degenerate scenes), below ROS: the registrar must say it is unsure
-(``success=False``) rather than return a confident wrong pose, and ``LidarOdometry`` must never
+(``success=False``) rather than return a confident wrong pose, and the odometry must never
 integrate a scan it does not trust (gaps, duplicate and out-of-order stamps, a silent sensor, a
 reset, a tunnel in the middle of a drive). The pipeline runs with ``pipeline.coarse='none'``
 (GICP from identity / the constant-velocity guess) and ``'fpfh'`` (a global stage), which need
@@ -13,11 +13,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relato_core.config import RelatoConfig
+from relato_core.config import NodeConfig, RelatoConfig
 from relato_core.geometry.metrics import transform_errors
 from relato_core.geometry.transforms import apply_transform, inverse_transform, rot_z
-from relato_core.odometry import LidarOdometry, Status
+from relato_core.odometry import Status
 from relato_core.registrar import Registrar
+from relato_core.tracking_odometry import TrackingOdometry, TrackingSettings
 from relato_lab.data.kitti import KittiSequence
 
 # A pose error above these, reported with success=True, is a wrong pose published as good.
@@ -151,7 +152,7 @@ def test_unusable_clouds_fail_with_a_reason(points):
     assert not result.success and result.message
 
 
-# --- LidarOdometry on faulty streams (real KITTI scans) -------------------------------------
+# --- scan-to-scan odometry on faulty streams (real KITTI scans) ---------------------------
 
 
 @pytest.fixture(scope='module')
@@ -170,9 +171,14 @@ def chain(ref: dict, i: int, j: int) -> np.ndarray:
     return T
 
 
-def make_odometry(**node: object) -> LidarOdometry:
+def _scan_to_scan(registrar: Registrar, node_cfg: NodeConfig) -> TrackingOdometry:
+    """The node's odometry with tracking off: every scan registered onto the previous one."""
+    return TrackingOdometry(registrar, node_cfg, settings=TrackingSettings(enabled=False))
+
+
+def make_odometry(**node: object) -> TrackingOdometry:
     cfg = local_config()
-    return LidarOdometry(Registrar(cfg), cfg.replace('node', **node).node)
+    return _scan_to_scan(Registrar(cfg), cfg.replace('node', **node).node)
 
 
 @pytest.mark.data
@@ -240,7 +246,7 @@ def test_odometry_never_integrates_an_empty_field(kitti, on_failure):
     assert re < 1.0 and te < 0.3
 
 
-def ref_cov(odom: LidarOdometry) -> np.ndarray:
+def ref_cov(odom: TrackingOdometry) -> np.ndarray:
     return odom._reference.covariance  # noqa: SLF001 - the trusted covariance, for comparison
 
 

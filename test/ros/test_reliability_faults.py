@@ -182,9 +182,20 @@ def test_silent_sensor_comes_back(system, kitti):
         msg = client.publish_and_wait_odom(_turning(scans, k), t0 + k * ns(0.1))
         re, te = transform_errors(pose_matrix(msg.pose.pose), rot_z(-k * STEP))
         assert re < 0.5 and te < 0.2, (k, re, te)
+    # with the sensor streaming again the warning clears: keep it streaming until a report
+    # says so (by construction, not by hoping the next report comes within 2 s on a busy host)
     n_diag = len(client.diagnostics)
-    assert client.wait_for(lambda: len(client.diagnostics) > n_diag + 1, WAIT_S)
-    assert 'no scan' not in client.diagnostics[-1].status[0].message
+
+    def cleared() -> bool:
+        with client.lock:
+            return any('no scan' not in m.status[0].message for m in client.diagnostics[n_diag:])
+
+    k = 40
+    deadline = time.monotonic() + WAIT_S
+    while not cleared() and time.monotonic() < deadline:
+        client.publish_and_wait_odom(_turning(scans, k), t0 + k * ns(0.1))
+        k += 1
+    assert cleared(), 'the silence warning did not clear while scans arrived'
 
 
 def test_reset_mid_stream(system, kitti):
