@@ -162,15 +162,16 @@ def test_a_cold_pair_prepared_on_two_threads_gives_the_same_answer(seq, refs):
     _need_weights()
     par = Registrar()
     seq_reg = Registrar(RelatoConfig().replace('pipeline', parallel_prepare=False))
+    scan0, scan1, scan2 = seq.scan(0), seq.scan(1), seq.scan(2)  # one array each (the cache key)
     try:
-        a = par.register(seq.scan(1), seq.scan(0))
-        b = seq_reg.register(seq.scan(1), seq.scan(0))
+        a = par.register(scan1, scan0)
+        b = seq_reg.register(scan1, scan0)
         assert a.success and b.success
         np.testing.assert_allclose(a.transform, b.transform, atol=1e-9)
         assert par._pool is not None and seq_reg._pool is None  # the thread was used
         # a warm target (odometry: the previous source) is not re-prepared in parallel
-        assert par.prepare.cached(seq.scan(0)) and par.prepare.cached(seq.scan(1))
-        c = par.register(seq.scan(2), seq.scan(1))
+        assert par.prepare.cached(scan0) and par.prepare.cached(scan1)
+        c = par.register(scan2, scan1)
         re, te = transform_errors(c.transform, refs[(1, 2)])
         assert c.success and re < 0.5 and te < 0.2
     finally:
