@@ -118,6 +118,7 @@ class Score:
     latency_p95_ms: float | None = None
     extra: dict[str, Any] = field(default_factory=dict)
     per_scan: list[dict[str, Any]] = field(default_factory=list)
+    latencies_ms: list[float] = field(default_factory=list)  # per answered scan, in order
 
     def to_dict(self) -> dict[str, Any]:
         return _jsonable(asdict(self))
@@ -401,6 +402,7 @@ def score_trajectory(
         latency_p95_ms=float(np.percentile(lat, 95)) if lat.size else None,
         extra=dict(extra or {}),
         per_scan=rows,
+        latencies_ms=[float(x) for x in lat],
     )
 
 
