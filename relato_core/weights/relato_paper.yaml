@@ -37,7 +37,7 @@ model:
   robust_inlier: 1.0
   hypotheses: 2
   hypothesis_inlier: 1.5
-  lr: 0.001
+  lr: 0.0005
   adam_betas:
   - 0.9
   - 0.98
@@ -57,25 +57,26 @@ preprocess:
   num_points: 1024
   refine_voxel_size: 0.5
   seed: 0
-iteration: 884
+  fps: quick
+iteration: 2726
 meta:
-  best: 12.851274301144928
+  best: 3.381147259394446
   skipped: 0
   rng:
     bit_generator: PCG64
     state:
-      state: 34219657505202185953773168944191017878
-      inc: 87136372517582989555478159403783844777
+      state: 120936946450110799006280855166182652154
+      inc: 121863417007658695389390353187995180015
     has_uint32: 0
-    uinteger: 1293146769
+    uinteger: 2838639156
   train_pairs: 3004
   data:
   - /work/runs-train/cache_1to10m.npz
-  minutes_this_run: 28.046957809183336
+  minutes_this_run: 61.09922436561668
   threads: 1
   batch: 4
   world_size: 1
-  val_re_coarse: 8.142118507546035
-  val_te_coarse: 4.652772677841997
-  val_re_refined: 8.168591962027346
-  val_te_refined: 4.682682339117582
+  val_re_coarse: 1.752644602813772
+  val_te_coarse: 1.5603648176081217
+  val_re_refined: 1.7886680823772654
+  val_te_refined: 1.5924791770171804
