@@ -51,6 +51,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             'consistency_sigma': 0.0,
             'robust_iterations': 0,
             'iterations': 1,
+            'refinement': 'paper',
         }
     },
 }
@@ -63,7 +64,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 ARCHITECTURE_FIELDS = frozenset(
     {'scale_to', 'rescale_range', 'fps_points', 'radii', 'max_neighbours', 'widths',
      'attn_groups', 'middle_points', 'denoise_neighbours', 'similarity', 'temperature',
-     'middle_radius', 'decoder_dim'}
+     'middle_radius', 'decoder_dim', 'refinement', 'refine_neighbours', 'refine_source'}
 )  # fmt: skip
 TRAINING_FIELDS = frozenset(
     {'loss_lambda', 'trans_loss_scale', 'corr_loss', 'corr_weight', 'denoise_weight',
@@ -119,6 +120,12 @@ class ModelConfig:
     middle_points: int = 128  # paper: middle Ge-Latto layer on 128 points after the last FPS
     top_k: int = 128  # paper K
     denoise_neighbours: int = 15  # paper P
+    # 'paper': the paper's denoiser (source points relocated among their P decoder neighbours;
+    # a checkpoint without the field is one); 'local': target-side local re-matching after the
+    # coarse alignment (ours, issue 15)
+    refinement: str = 'paper'
+    refine_neighbours: int = 8  # 'local': target decoder points re-matched per source point
+    refine_source: str = 'selected'  # 'local': 'selected' (the K pairs) | 'dense' (all points)
     similarity: str = 'cosine'  # 'dot' (paper) | 'cosine'
     temperature: float = 0.05  # similarity / temperature before the softmaxes (paper: 1, dot)
     loss_lambda: float = 0.6  # paper lambda
@@ -158,6 +165,12 @@ class ModelConfig:
         _check(len(self.widths) == len(self.radii), 'model.widths: one per encoder block')
         _check(self.top_k >= 3, 'model.top_k must be >= 3')
         _check(self.denoise_neighbours >= 1, 'model.denoise_neighbours must be >= 1')
+        _check(self.refinement in ('paper', 'local'), "model.refinement: 'paper' or 'local'")
+        _check(self.refine_neighbours >= 1, 'model.refine_neighbours must be >= 1')
+        _check(
+            self.refine_source in ('selected', 'dense'),
+            "model.refine_source: 'selected' or 'dense'",
+        )
         _check(self.similarity in ('dot', 'cosine'), "model.similarity: 'dot' or 'cosine'")
         _check(self.temperature > 0.0, 'model.temperature must be > 0')
         _check(0.0 <= self.loss_lambda <= 1.0, 'model.loss_lambda must be in [0, 1]')

@@ -7,6 +7,9 @@ point's similarity row toward the target point nearest its gt-transformed positi
 symmetric column term), counted where that neighbour lies within ``corr_distance``; and, for
 the denoising, the distance (m) of each relocated point to the gt position of its matched
 target point, counted where that position is within ``refine_corr_distance`` of the point.
+With ``refinement: 'local'`` the denoising term is instead the distance of each re-matched
+target ``y*`` to the gt position ``T_gt x'`` of its source point, counted where a target
+decoder point lies within ``refine_corr_distance`` of that position (it is visible in both).
 """
 
 from __future__ import annotations
@@ -16,7 +19,9 @@ import torch
 from relato_core.config import ModelConfig
 from relato_core.geometry import knn
 
-__all__ = ['pose_loss', 'correspondence_loss', 'refinement_loss', 'total_loss']
+__all__ = [
+    'pose_loss', 'correspondence_loss', 'refinement_loss', 'rematch_loss', 'total_loss'
+]  # fmt: skip
 
 
 def _apply(points: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
@@ -108,6 +113,33 @@ def refinement_loss(
     return _masked_mean(torch.linalg.norm(relocated - goal, dim=-1), mask)
 
 
+def rematch_loss(
+    rematched: torch.Tensor,
+    src_points: torch.Tensor,
+    tgt_points: torch.Tensor,
+    T_gt: torch.Tensor,
+    max_distance: float,
+) -> torch.Tensor:
+    """Mean distance (m) of re-matched targets ``y*`` to their source points' gt positions.
+
+    Args:
+        rematched: ``(B, S, 3)`` metres, target frame.
+        src_points: ``(B, S, 3)`` the source points they were re-matched for.
+        tgt_points: ``(B, N, 3)`` the target decoder points.
+        T_gt: ``(B, 4, 4)``.
+        max_distance: m; a point counts where a target point lies within this of its gt
+            position.
+
+    Returns:
+        A scalar.
+    """
+    with torch.no_grad():
+        goal = _apply(src_points, T_gt)
+        d, _ = knn(goal, tgt_points, 1)
+        mask = (d[..., 0] < max_distance).to(goal.dtype)
+    return _masked_mean(torch.linalg.norm(rematched - goal, dim=-1), mask)
+
+
 def total_loss(
     out: dict[str, torch.Tensor], T_gt: torch.Tensor, cfg: ModelConfig
 ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -131,13 +163,22 @@ def total_loss(
         ce, share = correspondence_loss(
             out['logits'], out['src_pooled'], out['tgt_pooled'], T_gt, cfg.corr_distance
         )
-        ref = refinement_loss(
-            out['relocated'],
-            out['src_selected'],
-            out['tgt_selected'],
-            T_gt,
-            cfg.refine_corr_distance,
-        )
+        if 'rematch_points' in out:
+            ref = rematch_loss(
+                out['rematch_points'],
+                out['rematch_src'],
+                out['tgt_points'],
+                T_gt,
+                cfg.refine_corr_distance,
+            )
+        else:
+            ref = refinement_loss(
+                out['relocated'],
+                out['src_selected'],
+                out['tgt_selected'],
+                T_gt,
+                cfg.refine_corr_distance,
+            )
         loss = loss + cfg.corr_weight * ce + cfg.denoise_weight * ref
         terms.update({'corr': ce, 'corr_share': share, 'denoise': ref})
     terms['loss'] = loss

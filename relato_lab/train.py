@@ -32,7 +32,7 @@ import torch.distributed as dist
 import yaml
 
 from relato_core.config import ModelConfig, PreprocessConfig, RelatoConfig, load_config
-from relato_core.errors import ConfigError, DataError, RelatoError
+from relato_core.errors import ConfigError, DataError, RelatoError, WeightsError
 from relato_core.geometry import transform_errors
 from relato_core.model.network import ReLaTo, Structure
 from relato_core.model.serialization import configs_of
@@ -40,7 +40,10 @@ from relato_lab.checkpoints import load_checkpoint, save_checkpoint
 from relato_lab.data.pairs import PairCache, build_cache, parse_steps, sample_batch
 from relato_lab.losses import total_loss
 
-__all__ = ['configure', 'run', 'resolve_model_config', 'validate', 'Trainer', 'Distributed']
+__all__ = [
+    'configure', 'run', 'resolve_model_config', 'validate', 'freeze_encoder', 'Trainer',
+    'Distributed',
+]  # fmt: skip
 
 LOG_FIELDS = [
     'iter',
@@ -130,6 +133,22 @@ def configure(parser: argparse.ArgumentParser) -> None:
         '--loss-lambda', type=float, help='pose loss: coarse weight (refined: 1 - this)'
     )
     parser.add_argument(
+        '--refinement',
+        choices=('paper', 'local'),
+        help="refinement head (architecture): 'paper' denoiser or 'local' target-side "
+        're-matching after the coarse alignment; with --init, a new head starts untrained',
+    )
+    parser.add_argument(
+        '--refine-source', choices=('selected', 'dense'), help="'local': points re-matched"
+    )
+    parser.add_argument('--refine-neighbours', type=int, help="'local': target points per point")
+    parser.add_argument(
+        '--freeze-encoder',
+        action='store_true',
+        help='train the decoder and refinement head only: the encoder, hence the coarse '
+        'estimate, stays as loaded (--init/--resume)',
+    )
+    parser.add_argument(
         '--init',
         help='start from these weights (.pt): their architecture, a fresh optimizer; '
         'training fields (lr, loss weights, yaw range) from the flags',
@@ -168,6 +187,7 @@ def resolve_model_config(args: argparse.Namespace) -> tuple[ModelConfig, Preproc
         ('loss_lambda', getattr(args, 'loss_lambda', None)),
         ('refine_corr_distance', getattr(args, 'refine_corr_distance', None)),
         ('train_recentre', getattr(args, 'recentre', None)),
+        *_refinement_overrides(args).items(),
     ):
         if value is not None:
             model[key] = value
@@ -175,6 +195,38 @@ def resolve_model_config(args: argparse.Namespace) -> tuple[ModelConfig, Preproc
         {'model': model, 'preprocess': dataclasses.asdict(base.preprocess)}
     )
     return cfg.model, cfg.preprocess
+
+
+def _refinement_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The refinement-head architecture fields set by the flags."""
+    out = {
+        'refinement': getattr(args, 'refinement', None),
+        'refine_source': getattr(args, 'refine_source', None),
+        'refine_neighbours': getattr(args, 'refine_neighbours', None),
+    }
+    return {k: v for k, v in out.items() if v is not None}
+
+
+def _load_init_state(net: ReLaTo, state: dict[str, torch.Tensor]) -> list[str]:
+    """Loads ``--init`` weights; only the refinement head may be missing (a new head).
+
+    Returns:
+        The parameters left at their fresh initialisation.
+
+    Raises:
+        WeightsError: any other key missing, or shapes that do not fit.
+    """
+    head = 'rematcher.' if net.local else 'denoiser.'
+    other = 'denoiser.' if net.local else 'rematcher.'
+    state = {k: v for k, v in state.items() if not k.startswith(other)}
+    try:
+        res = net.load_state_dict(state, strict=False)
+    except RuntimeError as err:
+        raise WeightsError(f'--init weights do not fit: {err}') from err
+    bad = [k for k in res.missing_keys if not k.startswith(head)] + list(res.unexpected_keys)
+    if bad:
+        raise WeightsError(f'--init weights do not fit: {bad[:5]}')
+    return list(res.missing_keys)
 
 
 def _init_configs(
@@ -196,10 +248,21 @@ def _init_configs(
             ('loss_lambda', getattr(args, 'loss_lambda', None)),
             ('refine_corr_distance', getattr(args, 'refine_corr_distance', None)),
             ('train_recentre', getattr(args, 'recentre', None)),
+            *_refinement_overrides(args).items(),
         )
         if value is not None
     }
     return dataclasses.replace(model_cfg, weights='default', **overrides), pre_cfg
+
+
+def freeze_encoder(net: ReLaTo) -> None:
+    """Stops the encoder's training (its parameters get no gradient; Adam skips them).
+
+    The coarse estimate depends on the encoder only (pooled features, softmax pooling,
+    Procrustes), so it stays exactly as loaded; the decoder and the refinement head train.
+    """
+    for p in net.encoder.parameters():
+        p.requires_grad_(False)
 
 
 def _median_errors(
@@ -407,7 +470,16 @@ class Trainer:
                 for group in self.opt.param_groups:
                     group['lr'] = args.lr
         elif init:
-            self.net.load_state_dict(data['state_dict'])
+            fresh = _load_init_state(self.net, data['state_dict'])
+            if fresh and self.dist.main:
+                print(f'--init: {len(fresh)} new refinement-head tensors start untrained')
+        self.frozen = bool(getattr(args, 'freeze_encoder', False)) or (
+            args.resume and bool(data['meta'].get('frozen_encoder', False))
+        )
+        if self.frozen:
+            if not (args.resume or init):
+                raise ConfigError('--freeze-encoder needs trained weights (--init or --resume)')
+            freeze_encoder(self.net)
         self.net.to(self.dist.device)
         _move_optimizer(self.opt, self.dist.device)
         self.model: torch.nn.Module = self.net
@@ -493,6 +565,7 @@ class Trainer:
             'threads': self.args.threads,
             'batch': self.args.batch,
             'world_size': self.dist.world,
+            'frozen_encoder': self.frozen,
             **extra,
         }
         save_checkpoint(

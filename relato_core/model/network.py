@@ -27,7 +27,7 @@ from relato_core.model.pooling import (
     solve,
     top_k_pairs,
 )
-from relato_core.model.refinement import Decoder, Denoiser
+from relato_core.model.refinement import Decoder, Denoiser, LocalRematcher
 
 __all__ = ['Encoded', 'ReLaTo', 'Structure', 'canonical_order']
 
@@ -153,7 +153,13 @@ class ReLaTo(nn.Module):
         )
         level_widths = list(cfg.widths) + [cfg.widths[-1]]
         self.decoder = Decoder(level_widths, cfg.decoder_dim)
-        self.denoiser = Denoiser(cfg.decoder_dim, cfg.denoise_neighbours)
+        self.local = cfg.refinement == 'local'
+        if self.local:  # ours: target-side re-matching after the coarse alignment
+            self.rematcher = LocalRematcher(
+                cfg.decoder_dim, cfg.refine_neighbours, self.scale, bearing_frame=self.yaw
+            )
+        else:  # the paper's target-guided denoising
+            self.denoiser = Denoiser(cfg.decoder_dim, cfg.denoise_neighbours)
 
     @property
     def scale(self) -> float:
@@ -215,6 +221,10 @@ class ReLaTo(nn.Module):
             into the pooled points; ``weights (B, K)``; ``src_pooled``, ``tgt_pooled``
             ``(B, M, 3)``, ``src_selected``, ``tgt_selected`` and ``relocated`` ``(B, K, 3)``
             in metres; ``candidates`` ``(B, H, 4, 4)`` next-best hypotheses (``H`` may be 0).
+            With ``refinement: 'local'`` also ``rematch_src``, ``rematch_points`` ``(B, S, 3)``
+            (metres: the re-matched source points, their targets ``y*``), ``rematch_weights
+            (B, S)`` and ``tgt_points (B, N, 3)`` (metres); ``relocated`` is then
+            ``src_selected`` (the source points are not moved).
         """
         B = src.shape[0]
         both = self.encode(torch.cat([src, tgt], dim=0), structure)
@@ -249,12 +259,22 @@ class ReLaTo(nn.Module):
         else:
             coarse = solve(x_sel, y_sel, weights)
         # Refinement: decoder points are the input points; pooled points are a subset of them.
-        tgt_dec_sel = take(tgt_enc.dec, take(pt.idx[:, :, None], tgt_idx).squeeze(-1))
-        relocated, theta, _ = self.denoiser(x_sel, xs, src_enc.dec, tgt_dec_sel)
-        if robust:
-            refined = robust_solve(relocated, y_sel, weights, sigma, inlier, cfg.robust_iterations)
+        extra: dict[str, torch.Tensor] = {}
+        if self.local:
+            refined, extra = self._rematch(src_enc, tgt_enc, x_sel, src_idx, weights, coarse)
+            relocated, theta = x_sel, extra.pop('theta')
+            extra['rematch_src'] = extra['rematch_src'] * self.scale + cs[:, None]
+            extra['rematch_points'] = extra['rematch_points'] * self.scale + ct[:, None]
+            extra['tgt_points'] = tgt_enc.xy * self.scale + ct[:, None]
         else:
-            refined = solve(relocated, y_sel, weights)
+            tgt_dec_sel = take(tgt_enc.dec, take(pt.idx[:, :, None], tgt_idx).squeeze(-1))
+            relocated, theta, _ = self.denoiser(x_sel, xs, src_enc.dec, tgt_dec_sel)
+            if robust:
+                refined = robust_solve(
+                    relocated, y_sel, weights, sigma, inlier, cfg.robust_iterations
+                )
+            else:
+                refined = solve(relocated, y_sel, weights)
         hyps = []
         if not self.training and cfg.hypotheses:
             inlier = cfg.hypothesis_inlier / self.scale
@@ -280,4 +300,44 @@ class ReLaTo(nn.Module):
             'relocated': relocated * s + cs[:, None],
             'theta': theta,
             'candidates': candidates,
+            **extra,
+        }
+
+    def _rematch(
+        self,
+        src_enc: Encoded,
+        tgt_enc: Encoded,
+        x_sel: torch.Tensor,
+        src_idx: torch.Tensor,
+        weights: torch.Tensor,
+        coarse: torch.Tensor,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The ``'local'`` refinement: re-matched targets, then a weighted solve.
+
+        Source points: the ``K`` selected ones (``refine_source: 'selected'``, weights = the
+        pooling weights x the learned confidence) or every decoder point (``'dense'``, weights
+        = the confidence). Returns ``refined (B, 4, 4)`` (rescaled units) and ``rematch_src``
+        / ``rematch_points`` ``(B, S, 3)`` (source points and their re-matched targets, rescaled
+        units), ``rematch_weights (B, S)``, ``theta (B, S, P)``.
+        """
+        cfg = self.cfg
+        if cfg.refine_source == 'dense':
+            pts, feats, base = src_enc.xy, src_enc.dec, torch.ones_like(src_enc.xy[..., 0])
+        else:
+            ps = src_enc.levels[-2]
+            pts = x_sel
+            feats = take(src_enc.dec, take(ps.idx[:, :, None], src_idx).squeeze(-1))
+            base = weights
+        y_star, conf, theta, _ = self.rematcher(pts, feats, coarse, tgt_enc.xy, tgt_enc.dec)
+        w = base * conf
+        if not self.training and (cfg.consistency_sigma > 0 or cfg.robust_iterations > 0):
+            sigma, inlier = cfg.consistency_sigma / self.scale, cfg.robust_inlier / self.scale
+            refined = robust_solve(pts, y_star, w, sigma, inlier, cfg.robust_iterations)
+        else:
+            refined = solve(pts, y_star, w)
+        return refined, {
+            'rematch_src': pts,
+            'rematch_points': y_star,
+            'rematch_weights': w,
+            'theta': theta,
         }

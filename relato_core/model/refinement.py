@@ -5,6 +5,12 @@ interpolates the coarser features with 3-NN inverse-distance weights, concatenat
 features of the finer level and applies an MLP. Denoising relocates each selected source point
 to a softmax-weighted mean of its ``P`` nearest decoder points, the weights coming from an MLP
 on ``Q_i - F^{Y''}_i`` (neighbour features minus the matched target point's decoder feature).
+
+:class:`LocalRematcher` (``model.refinement: 'local'``, ours) denoises on the target side after
+the coarse alignment instead: each source point, moved by the (detached) coarse transform, is
+re-matched to a softmax-weighted mean of its ``P`` nearest TARGET decoder points, which after
+the alignment lie within a metre or two, not spread over the ~5 m that the source's own
+neighbours among 1,024 points span.
 """
 
 from __future__ import annotations
@@ -15,7 +21,7 @@ from torch import nn
 from relato_core.geometry import gather, knn
 from relato_core.model.encoder import Level
 
-__all__ = ['interpolation_weights', 'interpolate', 'Decoder', 'Denoiser']
+__all__ = ['interpolation_weights', 'interpolate', 'Decoder', 'Denoiser', 'LocalRematcher']
 
 
 def interpolation_weights(
@@ -122,3 +128,84 @@ class Denoiser(nn.Module):
         theta = torch.softmax(self.mlp(diff).squeeze(-1), dim=-1)  # (B, K, P)
         relocated = (theta.unsqueeze(-1) * gather(src_dense, idx)).sum(dim=2)
         return relocated, theta, idx
+
+
+def _apply(points: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    return points @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+
+
+class LocalRematcher(nn.Module):
+    """Target-side local re-matching after the coarse alignment (``model.refinement: 'local'``).
+
+    For each source point ``x'`` with decoder feature ``F^{X''}(x')``: ``a = T_c x'`` (coarse,
+    detached), its ``P`` nearest target decoder points ``y''_j``, scores and a confidence from
+    an MLP on ``[F^{X''}(x') - F^{Y''}_j, (y''_j - a) / offset_scale, |y''_j - a|]`` (the offset
+    in ``a``'s bearing frame for the yaw variant, so that a rotation about the sensor's z leaves
+    it unchanged), ``theta = softmax_j(score)``, ``y* = sum_j theta_j y''_j`` and the pair's
+    confidence ``sigmoid(sum_j theta_j c_j)``.
+
+    Args:
+        dim: decoder feature width.
+        neighbours: ``P``.
+        metres_per_unit: metres per rescaled unit (offsets are fed in metres).
+        bearing_frame: express offsets in the bearing frame of ``a`` (yaw variant).
+        offset_scale: m; offsets are divided by it.
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        neighbours: int,
+        metres_per_unit: float,
+        bearing_frame: bool,
+        offset_scale: float = 1.0,
+    ) -> None:
+        super().__init__()
+        self.p = int(neighbours)
+        self.metres = float(metres_per_unit)
+        self.bearing = bool(bearing_frame)
+        self.offset_scale = float(offset_scale)
+        hidden = 2 * dim
+        self.mlp = nn.Sequential(
+            nn.Linear(dim + 4, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+            nn.Linear(hidden, 2),
+        )  # fmt: skip
+
+    def forward(
+        self,
+        src: torch.Tensor,
+        src_feat: torch.Tensor,
+        coarse: torch.Tensor,
+        tgt_dense: torch.Tensor,
+        tgt_dec: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Re-matches source points among the target decoder points near their coarse image.
+
+        Args:
+            src: ``(B, K, 3)`` source points ``x'`` (rescaled units).
+            src_feat: ``(B, K, D)`` their decoder features.
+            coarse: ``(B, 4, 4)`` coarse ``T_tgt_src`` (rescaled units); not differentiated.
+            tgt_dense: ``(B, N, 3)`` target decoder points ``Y''``.
+            tgt_dec: ``(B, N, D)`` their decoder features.
+
+        Returns:
+            ``y_star (B, K, 3)``, ``confidence (B, K)`` in (0, 1), ``theta (B, K, P)`` and the
+            neighbour indices ``(B, K, P)`` into ``tgt_dense``.
+        """
+        with torch.no_grad():
+            aligned = _apply(src, coarse.detach())
+            _, idx = knn(aligned, tgt_dense, min(self.p, tgt_dense.shape[1]))  # (B, K, P)
+        ys = gather(tgt_dense, idx)  # (B, K, P, 3)
+        off = (ys - aligned.unsqueeze(2)) * (self.metres / self.offset_scale)
+        if self.bearing:
+            phi = torch.atan2(aligned[..., 1], aligned[..., 0]).unsqueeze(-1)  # (B, K, 1)
+            c, s = torch.cos(phi), torch.sin(phi)
+            ox, oy = off[..., 0], off[..., 1]
+            off = torch.stack([c * ox + s * oy, c * oy - s * ox, off[..., 2]], dim=-1)
+        dist = torch.linalg.norm(off, dim=-1, keepdim=True)
+        diff = src_feat.unsqueeze(2) - gather(tgt_dec, idx)
+        h = self.mlp(torch.cat([diff, off, dist], dim=-1))  # (B, K, P, 2)
+        theta = torch.softmax(h[..., 0], dim=-1)
+        y_star = (theta.unsqueeze(-1) * ys).sum(dim=2)
+        confidence = torch.sigmoid((theta * h[..., 1]).sum(dim=-1))
+        return y_star, confidence, theta, idx
