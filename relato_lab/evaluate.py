@@ -256,7 +256,9 @@ def run(args: argparse.Namespace) -> int:
     summary = summarise(rows)
     title = (
         f'variant {args.variant}, weights {args.weights}, K {est.model_cfg.top_k}, '
-        f'robust solve {"on" if robust else "off"}, passes <= {est.model_cfg.iterations}'
+        f'robust solve {"on" if robust else "off"}, passes <= {est.model_cfg.iterations}, '
+        f'refinement {est.model_cfg.refinement}'
+        + (f' ({est.model_cfg.refine_source})' if est.model_cfg.refinement == 'local' else '')
     )
     bands = summarise_bands(rows, edges)
     print(format_table(summary, title))

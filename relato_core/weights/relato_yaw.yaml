@@ -20,6 +20,9 @@ model:
   middle_points: 128
   top_k: 128
   denoise_neighbours: 15
+  refinement: local
+  refine_neighbours: 8
+  refine_source: dense
   similarity: cosine
   temperature: 0.05
   loss_lambda: 0.4
@@ -29,15 +32,15 @@ model:
   trans_loss_scale: 10.0
   corr_loss: true
   corr_weight: 1.0
-  denoise_weight: 3.0
+  denoise_weight: 1.0
   corr_distance: 2.0
-  refine_corr_distance: 1.5
+  refine_corr_distance: 1.0
   consistency_sigma: 1.0
   robust_iterations: 2
   robust_inlier: 1.0
   hypotheses: 2
   hypothesis_inlier: 1.5
-  lr: 0.00015
+  lr: 0.0005
   adam_betas:
   - 0.9
   - 0.98
@@ -57,25 +60,21 @@ preprocess:
   num_points: 1024
   refine_voxel_size: 0.5
   seed: 0
-iteration: 567
+iteration: 349
 meta:
-  best: 0.7883523575409639
+  best: 0.42816613643858537
   skipped: 0
-  rng:
-    bit_generator: PCG64
-    state:
-      state: 196454579622480821448195994643308293571
-      inc: 194290289479364712180083596243593368443
-    has_uint32: 0
-    uinteger: 3522469443
   train_pairs: 3004
   data:
   - /work/runs-train/cache_1to10m.npz
-  minutes_this_run: 15.32879672471667
+  minutes_this_run: 2.5540243398166544
   threads: 1
   batch: 4
   world_size: 1
-  val_re_coarse: 0.3647938031351424
-  val_te_coarse: 0.22209059592487052
-  val_re_refined: 0.47304855887974395
-  val_te_refined: 0.31530379866121994
+  frozen_encoder: true
+  val_re_coarse: 0.43037377721697534
+  val_te_coarse: 0.24621213512046164
+  val_re_refined: 0.25131642853468594
+  val_te_refined: 0.20178393180556353
+  init: relato_core/weights/relato_yaw.pt (issue 15 run 2 step 567), encoder frozen;
+    the new local head + decoder trained 349 steps
