@@ -162,8 +162,9 @@ class Registrar:
 
         The target first: in odometry it is the previous call's source, still cached (and
         then there is only one cloud to prepare). A cold pair (the service, the benchmark's
-        pairs) is prepared and encoded in parallel: the native calls (voxel grids, FPS,
-        covariances) and torch release the GIL, so two cores halve the wait.
+        pairs) is prepared and encoded on two threads. The gain is small (~10-15 % measured,
+        docs/notes/issue12.md): most of the native calls (voxel grids, FPS, covariances) and
+        the encoder's many small torch calls do not run in parallel under the GIL.
         """
         parallel = (
             self.config.pipeline.parallel_prepare

@@ -1,5 +1,5 @@
 """A registrar in a child process: the :class:`~relato_core.protocol.Registration` protocol over
-a pipe, for work that must not share the caller's interpreter.
+a socket pair, for work that must not share the caller's interpreter.
 
 The odometry's cross-check (a full global registration of a tracked scan, ~200 ms of CPU) used
 to run on a thread of the node's process. On two cores that thread competed for the GIL with
@@ -70,8 +70,7 @@ def _serve(conn: Any) -> None:
         from relato_core.registrar import Registrar
 
         registrar = Registrar(RelatoConfig.from_dict(config))
-        if registrar.config.pipeline.coarse == 'network':
-            registrar.network().warm_up()
+        registrar.warm_up()
     except Exception as err:  # noqa: BLE001 - reported to the parent, which raises it
         conn.send(('error', f'{type(err).__name__}: {err}'))
         return

@@ -363,6 +363,8 @@ class TrackingOdometry:
         the map and the pose."""
         if crosscheck is not None and self.checker is not None:
             self.checker.registrar = crosscheck  # read once per job
+        elif crosscheck is not None:  # no cross-check to give it to: end its child process
+            _close(crosscheck)
         if registrar is not None:
             self._registrar = registrar
             self._min_points = resolve_min_points(registrar, None)

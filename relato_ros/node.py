@@ -319,7 +319,7 @@ class RegistrationNode(Node):
             threading.Thread(target=old.close, name='relato-close', daemon=True).start()
         else:
             crosscheck = None
-            if registrar is not None:
+            if registrar is not None and self._odometry.checker is not None:
                 crosscheck = get_crosscheck(cfg, registrar.network)
             self._odometry.reconfigure(registrar, cfg.node, crosscheck)
         self._extrinsics.clear()
