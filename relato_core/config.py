@@ -215,6 +215,8 @@ class PipelineConfig:
     min_points: int = 100  # fewer valid points after preprocessing: success = False
     min_hypothesis_margin: float = 0.05  # best fitness must beat a distinct rival by this
     threads: int = 1  # small_gicp OpenMP threads; 2 is ~1.6x slower on a loaded 2-core host
+    blas_threads: int = 1  # numpy BLAS threads (0: its own); idle ones spin, see runtime.py
+    keep_heap: bool = True  # glibc keeps freed memory to reuse (relato_core/runtime.py): faster
     preprocess: bool = True  # False: only drop non-finite/zero points (no range crop, no grid)
     use_refined: bool = True  # False: the network's coarse estimate leads (ablation)
     verify: bool = True  # False: no fitness/RMSE/ambiguity/degeneracy checks (success = True)
@@ -230,7 +232,7 @@ class PipelineConfig:
     ransac_max_iterations: int = 100_000  # coarse='fpfh': RANSAC budget (0.999 confidence)
     fpfh_voxel: float = 1.0  # m; FPFH grid of coarse='fpfh' and the fallback (GICP refines)
     cache_clouds: bool = True  # keep the last 2 prepared scans (odometry prepares each once)
-    parallel_prepare: bool = True  # a pair of new clouds is prepared + encoded on two threads
+    parallel_prepare: bool = True  # cold pair: one cloud prepared in a helper process (warm_up)
     fallback: str = 'fpfh'  # 'fpfh': FPFH + RANSAC when the network's hypotheses fail; 'none'
     confident_fitness: float = 0.45  # a passing answer below this is checked by the fallback
     max_correction: float = 3.0  # m; ...and so is one refinement moved farther than this
@@ -252,6 +254,7 @@ class PipelineConfig:
         _check(self.max_inlier_rmse > 0.0, 'pipeline.max_inlier_rmse must be > 0')
         _check(self.min_points >= 3, 'pipeline.min_points must be >= 3')
         _check(self.threads >= 1, 'pipeline.threads must be >= 1')
+        _check(self.blas_threads >= 0, 'pipeline.blas_threads must be >= 0')
         _check(all(d > 0 for d in self.refine_schedule), 'pipeline.refine_schedule: all > 0')
         _check(self.refine_neighbours >= 3, 'pipeline.refine_neighbours must be >= 3')
         _check(self.refine_source_points >= 0, 'pipeline.refine_source_points must be >= 0')

@@ -14,7 +14,6 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Any
 
@@ -22,7 +21,9 @@ import numpy as np
 
 from relato_core.config import RelatoConfig
 from relato_core.protocol import RegistrationResult, failure
+from relato_core.runtime import tune_process
 from relato_core.stages import (
+    ensure_points,
     get_coarse,
     get_covariance,
     get_fallback,
@@ -33,6 +34,8 @@ from relato_core.stages import (
 )
 
 __all__ = ['Network', 'Registrar', 'RegistrationResult']
+
+_HELPER_TIMEOUT_S = 120.0  # the helper's start (a fresh interpreter importing torch) and jobs
 
 
 class Network:
@@ -72,6 +75,8 @@ class Registrar:
 
     def __init__(self, config: RelatoConfig | None = None, network: Any = None) -> None:
         self.config = (config or RelatoConfig()).validate()
+        p = self.config.pipeline
+        tune_process(p.keep_heap, p.blas_threads)  # process-wide (relato_core/runtime.py)
         self.network = network if isinstance(network, Network) else Network(self.config, network)
         self.prepare = get_preparer(self.config)
         self.coarse = get_coarse(self.config, self.network)
@@ -79,8 +84,8 @@ class Registrar:
         self.refine = get_refine(self.config)
         self.verify = get_verify(self.config, get_covariance(self.config))
         self.fallback = get_fallback(self.config)
-        self._pool: ThreadPoolExecutor | None = None  # the second preparation thread
-        self._pool_lock = threading.Lock()
+        self._helper: Any = None  # RemotePreparer of cold pairs (start_helper)
+        self._helper_lock = threading.Lock()
 
     @property
     def min_points(self) -> int:
@@ -107,7 +112,7 @@ class Registrar:
         ms: dict[str, float] = {}
         start = time.perf_counter()
         with _timed(ms, 'preprocess'):
-            src, tgt = self._prepare_pair(source, target)
+            src, tgt = self._prepare_pair(source, target, ms)
         reason = self.verify.too_few(src, tgt)
         if reason is not None:
             guess = np.eye(4) if initial_guess is None else np.asarray(initial_guess, float)
@@ -144,54 +149,94 @@ class Registrar:
         """Forgets the prepared clouds (cold timings)."""
         self.prepare.clear()
 
-    def warm_up(self) -> None:
+    def warm_up(self, helper: bool = True) -> None:
         """Loads the network and pays torch's first-call costs now (~4x a later call), so that
-        the first registration a user or a benchmark times is not the slow one."""
+        the first registration a user or a benchmark times is not the slow one; with ``helper``
+        (and ``pipeline.parallel_prepare``) also starts the preparation process of cold pairs
+        and waits for it (:meth:`start_helper`)."""
         if self.config.pipeline.coarse == 'network':
             self.network().warm_up()
+        if helper:
+            self.start_helper(wait=True)
+
+    def start_helper(self, wait: bool = False) -> bool:
+        """Starts the process that prepares one cloud of a cold pair (``parallel_prepare``).
+
+        A pair of two new clouds is then prepared on both cores: the source in the helper, the
+        target here. Until the helper is ready (a few seconds: a fresh interpreter loads torch
+        and the weights) pairs are prepared here, one cloud after the other.
+
+        Args:
+            wait: block until it is ready (bounded by its start timeout).
+
+        Returns:
+            Whether the helper is ready (False also without ``parallel_prepare``).
+        """
+        if not self.config.pipeline.parallel_prepare:
+            return False
+        with self._helper_lock:
+            if self._helper is None:
+                from relato_core.remote import RemotePreparer
+
+                self._helper = RemotePreparer(self.config, timeout=_HELPER_TIMEOUT_S)
+            helper = self._helper
+        return helper.wait_ready() if wait else helper.ready()
 
     def close(self) -> None:
-        """Stops the preparation thread (a later call starts it again)."""
-        with self._pool_lock:
-            pool, self._pool = self._pool, None
-        if pool is not None:
-            pool.shutdown(wait=True)
+        """Ends the preparation helper (a later :meth:`start_helper` starts another)."""
+        with self._helper_lock:
+            helper, self._helper = self._helper, None
+        if helper is not None:
+            helper.close()
 
-    def _prepare_pair(self, source: np.ndarray, target: np.ndarray) -> tuple[Any, Any]:
-        """Both clouds prepared; a pair of new clouds on two threads, each also encoded.
+    def _prepare_pair(
+        self, source: np.ndarray, target: np.ndarray, ms: dict[str, float]
+    ) -> tuple[Any, Any]:
+        """Both clouds prepared (and encoded); a pair of two new clouds on both cores.
 
         The target first: in odometry it is the previous call's source, still cached (and
         then there is only one cloud to prepare). A cold pair (the service, the benchmark's
-        pairs) is prepared and encoded on two threads. The gain is small (~10-15 % measured,
-        docs/notes/issue12.md): most of the native calls (voxel grids, FPS, covariances) and
-        the encoder's many small torch calls do not run in parallel under the GIL.
+        pairs) with a ready helper (:meth:`start_helper`): the source is prepared and encoded in
+        the helper process while this one does the target. Threads would not do: the voxel
+        grids, covariances and the encoder's many small torch calls hold the GIL (two threads
+        were measured no faster than one, docs/notes/issue12.md). A helper that fails is
+        restarted by a later call; this pair is then prepared here. ``ms['helper_cpu']``: the
+        helper's CPU time for this pair (ms), when it took part.
         """
-        parallel = (
-            self.config.pipeline.parallel_prepare
-            and not self.prepare.cached(target)
-            and not self.prepare.cached(source)
-        )
-        if not parallel:
+        helper = self._helper
+        if (
+            helper is None
+            or self.prepare.cached(target)
+            or self.prepare.cached(source)
+            or not helper.ready()
+        ):
             tgt = self.prepare(target)
             return self.prepare(source), tgt
-        future = self._executor().submit(self._prepared, target, True)
+        from relato_core.remote import RemoteError
+
         try:
-            src = self._prepared(source, True)
-        finally:
-            tgt = future.result()
+            helper.submit(ensure_points(source))
+        except RemoteError:
+            tgt = self.prepare(target)
+            return self.prepare(source), tgt
+        tgt = self._prepared(target)
+        tgt.tree  # noqa: B018 - the target's small_gicp side, built while the helper finishes
+        try:
+            payload = helper.collect()
+        except RemoteError:
+            return self.prepare(source), tgt
+        ms['helper_cpu'] = float(payload.get('cpu_ms', 0.0))
+        src = self.prepare.adopt(source, payload)
+        if payload['encoding'] is not None and hasattr(self.coarse, 'adopt'):
+            self.coarse.adopt(src, payload['encoding'])
         return src, tgt
 
-    def _prepared(self, points: np.ndarray, encode: bool) -> Any:
+    def _prepared(self, points: np.ndarray) -> Any:
+        """One cloud prepared and, for the network, encoded."""
         cloud = self.prepare(points)
-        if encode and hasattr(self.coarse, 'encode') and len(cloud.points):
+        if hasattr(self.coarse, 'encode') and len(cloud.points):
             self.coarse.encode(cloud)
         return cloud
-
-    def _executor(self) -> ThreadPoolExecutor:
-        with self._pool_lock:
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(1, thread_name_prefix='relato-prepare')
-            return self._pool
 
 
 @contextmanager

@@ -17,6 +17,11 @@ weights) overlaps the caller's; a call made before it is ready waits (:meth:`wai
 on purpose). A child that dies is restarted on the next call; a call that takes longer than
 ``timeout`` raises :class:`RemoteError` and the child is replaced.
 
+:class:`RemotePreparer` is the same child in another role: it prepares and encodes one cloud
+while the caller does the other, so that a cold pair (two new scans: the service, a benchmark
+pair) uses both cores; the work is native code and small torch calls that hold the GIL, so two
+threads of one process did not run it in parallel (measured: docs/notes/issue12.md).
+
 Example:
     >>> remote = RemoteRegistrar(config)  # doctest: +SKIP
     >>> result = remote.register(source, target)  # same answer as Registrar(config)
@@ -41,11 +46,32 @@ from relato_core.config import RelatoConfig
 from relato_core.errors import RelatoError
 from relato_core.protocol import RegistrationResult
 
-__all__ = ['RemoteError', 'RemoteRegistrar']
+__all__ = ['RemoteError', 'RemotePreparer', 'RemoteRegistrar', 'prepared_payload']
 
 
 class RemoteError(RelatoError):
     """The child process failed, died or did not answer in time."""
+
+
+def prepared_payload(registrar: Any, points: np.ndarray) -> dict[str, Any]:
+    """One cloud prepared (and encoded) by ``registrar``, as plain numpy arrays.
+
+    Tensors are sent as numpy: ``Connection.send`` pickles with multiprocessing's
+    ``ForkingPickler``, for which torch registers shared-memory reductions that only work
+    between processes that ``multiprocessing`` itself started.
+    """
+    cloud = registrar.prepare(points)
+    encoding = None
+    if cloud.net_points is not None and len(cloud.points) and hasattr(registrar.coarse, 'encode'):
+        encoding = registrar.coarse.encode(cloud).to_numpy()
+    return {
+        'points': cloud.points,
+        'net_points': cloud.net_points,
+        'num_valid': cloud.num_valid,
+        'length': cloud.length,
+        'prepared': cloud.prepared,
+        'encoding': encoding,
+    }
 
 
 def _serve(conn: Any) -> None:
@@ -70,7 +96,7 @@ def _serve(conn: Any) -> None:
         from relato_core.registrar import Registrar
 
         registrar = Registrar(RelatoConfig.from_dict(config))
-        registrar.warm_up()
+        registrar.warm_up(helper=False)  # no grandchild
     except Exception as err:  # noqa: BLE001 - reported to the parent, which raises it
         conn.send(('error', f'{type(err).__name__}: {err}'))
         return
@@ -82,10 +108,17 @@ def _serve(conn: Any) -> None:
             return  # the parent is gone
         if job is None:
             return
-        source, target, guess = job
+        kind, args = job
         try:
-            registrar.clear_cache()  # every call is a new pair: nothing to reuse, nothing stale
-            reply = ('ok', registrar.register(source, target, initial_guess=guess))
+            registrar.clear_cache()  # every call is new work: nothing to reuse, nothing stale
+            if kind == 'prepare':
+                cpu = time.process_time()
+                payload = prepared_payload(registrar, args)
+                payload['cpu_ms'] = (time.process_time() - cpu) * 1e3
+                reply = ('ok', payload)
+            else:
+                source, target, guess = args
+                reply = ('ok', registrar.register(source, target, initial_guess=guess))
         except Exception as err:  # noqa: BLE001 - one bad pair must not end the service
             reply = ('error', f'{type(err).__name__}: {err}')
         try:
@@ -94,24 +127,21 @@ def _serve(conn: Any) -> None:
             return
 
 
-class RemoteRegistrar:
-    """``register(source, target, initial_guess)`` answered by a child process.
+class _Child:
+    """A child interpreter running :func:`_serve`: start, readiness, answers, restarts, end.
 
     Args:
         config: the child's registrar configuration.
         nice: niceness of the child (0 leaves it; Linux/Unix).
         threads: torch / OpenMP threads of the child.
         timeout: s, the longest a call (or the child's start) may take.
-        start: start the child now (default) rather than on the first call.
+        start: start the child now rather than on the first call.
     """
 
+    _what = 'registration process'
+
     def __init__(
-        self,
-        config: RelatoConfig,
-        nice: int = 10,
-        threads: int = 1,
-        timeout: float = 120.0,
-        start: bool = True,
+        self, config: RelatoConfig, nice: int, threads: int, timeout: float, start: bool
     ) -> None:
         self.config = config
         self.nice, self.threads, self.timeout = int(nice), int(threads), float(timeout)
@@ -134,58 +164,12 @@ class RemoteRegistrar:
         """Whether the child runs."""
         return self._proc is not None and self._proc.poll() is None
 
-    @property
-    def min_points(self) -> int:
-        """Scans with fewer valid points are not registered (as the local registrar)."""
-        return self.config.pipeline.min_points
-
-    def register(
-        self, source: np.ndarray, target: np.ndarray, initial_guess: np.ndarray | None = None
-    ) -> RegistrationResult:
-        """``T_target_source``, computed in the child (see :meth:`Registrar.register`).
-
-        Raises:
-            RemoteError: the child could not start, died, failed, or exceeded ``timeout``.
-            DataError: a cloud is not an ``(N, 3+)`` array (checked here, before sending).
-        """
-        from relato_core.stages.prepare import ensure_points
-
-        src = np.ascontiguousarray(ensure_points(source)[:, :3], dtype=np.float32)
-        tgt = np.ascontiguousarray(ensure_points(target)[:, :3], dtype=np.float32)
-        guess = None if initial_guess is None else np.asarray(initial_guess, np.float64)
-        with self._lock:
-            deadline = time.monotonic() + self.timeout
-            for attempt in (1, 2):  # a child found dead before it got the job: once more
-                if not self.alive:
-                    if self._proc is not None:
-                        self.restarts += 1
-                    self._stop()
-                    self._spawn()
-                self._await_ready(deadline)
-                try:
-                    self._conn.send((src, tgt, guess))
-                    break
-                except OSError as err:  # BrokenPipeError: it died since it was last seen
-                    self._proc.kill()
-                    self._proc.wait()
-                    if attempt == 2:
-                        self._stop()
-                        raise RemoteError(f'registration process lost: {err}') from err
-            try:
-                kind, value = self._receive(deadline)
-            except (EOFError, OSError) as err:  # it died on this job: not retried
-                self._stop()
-                raise RemoteError(f'registration process lost: {err}') from err
-        if kind != 'ok':
-            raise RemoteError(f'registration process: {value}')
-        return value
-
     def wait_ready(self, timeout: float | None = None) -> bool:
         """Blocks until the child has loaded its network (starting it if needed).
 
         Returns:
             False when it failed to start or ``timeout`` (s; default ``self.timeout``) passed;
-            the next :meth:`register` tries again.
+            the next call tries again.
         """
         with self._lock:
             if not self.alive:
@@ -208,7 +192,7 @@ class RemoteRegistrar:
         except Exception:  # noqa: BLE001 - interpreter shutdown
             pass
 
-    # -- internals --------------------------------------------------------------------------
+    # -- internals (called with self._lock held) --------------------------------------------
 
     def _spawn(self) -> None:
         mine, theirs = socket.socketpair()
@@ -220,7 +204,7 @@ class RemoteRegistrar:
             )
         except OSError as err:
             mine.close()
-            raise RemoteError(f'cannot start the registration process: {err}') from err
+            raise RemoteError(f'cannot start the {self._what}: {err}') from err
         finally:
             theirs.close()
         conn = Connection(mine.detach())
@@ -234,10 +218,10 @@ class RemoteRegistrar:
             kind, value = self._receive(deadline)
         except (EOFError, OSError) as err:
             self._stop()
-            raise RemoteError(f'registration process did not start: {err}') from err
+            raise RemoteError(f'{self._what} did not start: {err}') from err
         if kind != 'ready':
             self._stop()
-            raise RemoteError(f'registration process did not start: {value}')
+            raise RemoteError(f'{self._what} did not start: {value}')
         self._ready = True
 
     def _receive(self, deadline: float) -> tuple[str, Any]:
@@ -245,10 +229,10 @@ class RemoteRegistrar:
             if self._proc.poll() is not None:
                 code = self._proc.returncode
                 self._stop()
-                raise RemoteError(f'registration process exited (code {code})')
+                raise RemoteError(f'{self._what} exited (code {code})')
             if time.monotonic() >= deadline:
                 self._stop()
-                raise RemoteError(f'registration process did not answer in {self.timeout:.0f} s')
+                raise RemoteError(f'{self._what} did not answer in {self.timeout:.0f} s')
         return self._conn.recv()
 
     def _stop(self) -> None:
@@ -271,6 +255,151 @@ class RemoteRegistrar:
                     proc.wait()
         if conn is not None:
             conn.close()
+
+    def _send_job(self, job: Any, deadline: float) -> None:
+        """Sends ``job`` to a ready child, (re)starting it as needed."""
+        for attempt in (1, 2):  # a child found dead before it got the job: once more
+            if not self.alive:
+                if self._proc is not None:
+                    self.restarts += 1
+                self._stop()
+                self._spawn()
+            self._await_ready(deadline)
+            try:
+                self._conn.send(job)
+                return
+            except OSError as err:  # BrokenPipeError: it died since it was last seen
+                self._proc.kill()
+                self._proc.wait()
+                if attempt == 2:
+                    self._stop()
+                    raise RemoteError(f'{self._what} lost: {err}') from err
+
+    def _answer(self, deadline: float) -> Any:
+        try:
+            kind, value = self._receive(deadline)
+        except (EOFError, OSError) as err:  # it died on this job: not retried
+            self._stop()
+            raise RemoteError(f'{self._what} lost: {err}') from err
+        if kind != 'ok':
+            raise RemoteError(f'{self._what}: {value}')
+        return value
+
+
+class RemoteRegistrar(_Child):
+    """``register(source, target, initial_guess)`` answered by a child process.
+
+    Args:
+        config: the child's registrar configuration.
+        nice: niceness of the child (0 leaves it; Linux/Unix).
+        threads: torch / OpenMP threads of the child.
+        timeout: s, the longest a call (or the child's start) may take.
+        start: start the child now (default) rather than on the first call.
+    """
+
+    def __init__(
+        self,
+        config: RelatoConfig,
+        nice: int = 10,
+        threads: int = 1,
+        timeout: float = 120.0,
+        start: bool = True,
+    ) -> None:
+        super().__init__(config, nice, threads, timeout, start)
+
+    @property
+    def min_points(self) -> int:
+        """Scans with fewer valid points are not registered (as the local registrar)."""
+        return self.config.pipeline.min_points
+
+    def register(
+        self, source: np.ndarray, target: np.ndarray, initial_guess: np.ndarray | None = None
+    ) -> RegistrationResult:
+        """``T_target_source``, computed in the child (see :meth:`Registrar.register`).
+
+        Raises:
+            RemoteError: the child could not start, died, failed, or exceeded ``timeout``.
+            DataError: a cloud is not an ``(N, 3+)`` array (checked here, before sending).
+        """
+        from relato_core.stages.prepare import ensure_points
+
+        src = np.ascontiguousarray(ensure_points(source)[:, :3], dtype=np.float32)
+        tgt = np.ascontiguousarray(ensure_points(target)[:, :3], dtype=np.float32)
+        guess = None if initial_guess is None else np.asarray(initial_guess, np.float64)
+        with self._lock:
+            deadline = time.monotonic() + self.timeout
+            self._send_job(('register', (src, tgt, guess)), deadline)
+            return self._answer(deadline)
+
+
+class RemotePreparer(_Child):
+    """One cloud prepared and encoded in a child process while the caller does another.
+
+    Not niced: its answer is on the caller's critical path. Used by :class:`Registrar` for a
+    pair of two new clouds once it is :meth:`ready` (see ``pipeline.parallel_prepare``).
+
+    Args:
+        config: the configuration (the child's preparation and network are the caller's).
+        threads: torch / OpenMP threads of the child.
+        timeout: s, the longest a job (or the child's start) may take.
+        start: start the child now (default).
+    """
+
+    _what = 'preparation process'
+
+    def __init__(
+        self, config: RelatoConfig, threads: int = 1, timeout: float = 60.0, start: bool = True
+    ) -> None:
+        own = config.replace('pipeline', parallel_prepare=False)  # no grandchild
+        super().__init__(own, 0, threads, timeout, start)
+        self._pending = False
+
+    def ready(self) -> bool:
+        """Whether the child is up and idle (never blocks); a dead one is started again (and
+        is ready some seconds later)."""
+        if not self._lock.acquire(blocking=False):
+            return False
+        try:
+            if self._pending:
+                return False
+            if not self.alive:
+                if self._proc is not None:
+                    self.restarts += 1
+                self._stop()
+                self._spawn()
+                return False
+            if not self._ready and self._conn.poll(0):
+                self._await_ready(time.monotonic())
+            return self._ready
+        except RemoteError:
+            return False
+        finally:
+            self._lock.release()
+
+    def submit(self, points: np.ndarray) -> None:
+        """Sends ``points (N, 3+)`` to be prepared; :meth:`collect` gets the answer.
+
+        Raises:
+            RemoteError: the child could not take the job.
+        """
+        xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float32)
+        with self._lock:
+            if self._pending:
+                raise RemoteError('preparation process: a job is already pending')
+            self._send_job(('prepare', xyz), time.monotonic() + self.timeout)
+            self._pending = True
+
+    def collect(self) -> dict[str, Any]:
+        """The submitted cloud's :func:`prepared_payload`.
+
+        Raises:
+            RemoteError: the child failed, died or exceeded ``timeout``.
+        """
+        with self._lock:
+            if not self._pending:
+                raise RemoteError('preparation process: nothing was submitted')
+            self._pending = False
+            return self._answer(time.monotonic() + self.timeout)
 
 
 def main(argv: list[str] | None = None) -> None:

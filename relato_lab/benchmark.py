@@ -255,6 +255,7 @@ def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Ru
             if 'preprocess' in res.timings:  # the staged pipeline
                 info['message'] = res.message
                 info.update({f'ms_{k}': res.timings.get(k, 0.0) for k in STAGES})
+                info['helper_cpu_ms'] = res.timings.get('helper_cpu', 0.0)
             return out, info
 
         runners[name] = run
@@ -295,7 +296,8 @@ def benchmark(
                     c0, t0 = time.process_time(), time.perf_counter()
                     outputs, info = runner(source, target)
                     ms = (time.perf_counter() - t0) * 1e3
-                    cpu_ms = (time.process_time() - c0) * 1e3
+                    # with the CPU time of relato's preparation helper (another process)
+                    cpu_ms = (time.process_time() - c0) * 1e3 + info.get('helper_cpu_ms', 0.0)
                 for method, T in outputs.items():
                     if T is None:
                         continue

@@ -135,7 +135,7 @@ class RegistrationNode(Node):
         self._odometry = build_odometry(self._config, odometry_registrar)  # a child starts
         # once per process (torch's first calls): the first global registration is then not
         # four times slower; a parameter change need not repeat it
-        odometry_registrar.warm_up()
+        odometry_registrar.warm_up(helper=False)  # its pairs have a cached target
         self._await_crosscheck()
         # accepted by on_set, applied by post_set (config, service registrar) and the worker
         self._accepted: tuple[RelatoConfig, Registrar | None, Registrar | None, bool] | None = None
@@ -200,6 +200,7 @@ class RegistrationNode(Node):
         if self._worker.is_alive() and threading.current_thread() is not self._worker:
             self._worker.join(timeout=10.0)
         self._odometry.close()
+        self._service_registrar.close()
         super().destroy_node()
 
     def _await_crosscheck(self) -> None:
@@ -418,7 +419,10 @@ class RegistrationNode(Node):
                     response.message = f'{name} cloud has {len(cloud)} valid points'
                     return response
             # (one call at a time: the service's callback group is mutually exclusive)
-            result = self._service_registrar.register(source.xyz, target.xyz, initial_guess=guess)
+            registrar = self._service_registrar
+            # the first call starts the helper process of cold pairs; later ones use both cores
+            registrar.start_helper()
+            result = registrar.register(source.xyz, target.xyz, initial_guess=guess)
         except (RelatoError, ValueError, RuntimeError) as err:
             response.message = f'{type(err).__name__}: {err}'
             return response
@@ -468,7 +472,8 @@ class RegistrationNode(Node):
         self._accepted = None
         old, self._config = self._config, new
         if service_registrar is not None:
-            self._service_registrar = service_registrar  # at once; the odometry's: next scan
+            replaced, self._service_registrar = self._service_registrar, service_registrar
+            replaced.close()  # its helper process (a call still on it prepares here instead)
         if self._pending is not None:  # not applied yet: keep what the earlier change needs
             _, earlier_registrar, earlier_rebuild = self._pending
             registrar = registrar or earlier_registrar

@@ -23,6 +23,7 @@ from relato_core.errors import DataError, WeightsError
 from relato_core.model.network import Encoded, ReLaTo
 from relato_core.model.serialization import configs_of, load_checkpoint
 from relato_core.preprocess import PreparedCloud, preprocess
+from relato_core.runtime import keep_heap
 
 __all__ = [
     'NETWORK_PREPROCESS',
@@ -155,6 +156,8 @@ class NetworkEstimator:
         self.cfg = (cfg or RelatoConfig()).validate()
         if self.cfg.model.threads > 0:
             torch.set_num_threads(self.cfg.model.threads)
+        if self.cfg.pipeline.keep_heap:
+            keep_heap()  # process-wide: the encoder's temporaries reuse the heap (once)
         self.net, self.model_cfg = load_network(self.cfg.model, self.cfg.preprocess)
         self.device = torch.device(self.model_cfg.device)
         self.cache_size = cache_size
@@ -194,13 +197,23 @@ class NetworkEstimator:
                 return hit[1], True
         with torch.inference_mode():
             enc = self.net.encode(torch.from_numpy(prepared.net_points).to(self.device)[None])
-        if self.cache_size > 0:
-            with self._cache_lock:
-                self._cache.pop(key, None)
-                self._cache[key] = (prepared, enc)
-                while len(self._cache) > self.cache_size:
-                    self._cache.pop(next(iter(self._cache)))
+        self._remember(prepared, enc)
         return enc, False
+
+    def adopt(self, prepared: PreparedCloud, encoding: dict[str, Any]) -> None:
+        """Caches an encoding of ``prepared`` made by this network in another process
+        (``Encoded.to_numpy()``), as if :meth:`encode` had made it here."""
+        self._remember(prepared, Encoded.from_numpy(encoding, self.device))
+
+    def _remember(self, prepared: PreparedCloud, enc: Encoded) -> None:
+        if self.cache_size <= 0:
+            return
+        key = id(prepared)
+        with self._cache_lock:
+            self._cache.pop(key, None)
+            self._cache[key] = (prepared, enc)
+            while len(self._cache) > self.cache_size:
+                self._cache.pop(next(iter(self._cache)))
 
     def prepare(self, points: np.ndarray | PreparedCloud) -> PreparedCloud:
         """Pre-processes a raw ``(N, 3+)`` cloud (a :class:`PreparedCloud` passes through)."""

@@ -13,12 +13,14 @@ cloud and reuses it under every rigid augmentation.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
 from relato_core.config import ModelConfig
-from relato_core.model.encoder import Encoder, input_features, take
+from relato_core.model.encoder import Encoder, Level, input_features, take
 from relato_core.model.pooling import (
     bilateral_consensus,
     next_hypotheses,
@@ -126,6 +128,25 @@ class Encoded:
             for lv in self.levels
         ]
         return Encoded(self.xy[start:stop], self.centre[start:stop], levels, self.dec[start:stop])
+
+    def to_numpy(self) -> dict[str, Any]:
+        """The tensors as numpy arrays (to cross a process boundary; see :meth:`from_numpy`)."""
+        return {
+            'xy': self.xy.numpy(),
+            'centre': self.centre.numpy(),
+            'levels': [(v.points.numpy(), v.feats.numpy(), v.idx.numpy()) for v in self.levels],
+            'dec': self.dec.numpy(),
+        }
+
+    @staticmethod
+    def from_numpy(data: dict[str, Any], device: str | torch.device = 'cpu') -> Encoded:
+        """The encoding :meth:`to_numpy` gave, on ``device``."""
+
+        def t(a: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(np.ascontiguousarray(a)).to(device)
+
+        levels = [Level(t(p), t(f), t(i)) for p, f, i in data['levels']]
+        return Encoded(t(data['xy']), t(data['centre']), levels, t(data['dec']))
 
 
 class ReLaTo(nn.Module):

@@ -89,8 +89,11 @@ def consistency_scores(src: torch.Tensor, tgt: torch.Tensor, sigma: float) -> to
     Returns:
         ``(B, K)`` scores in ``[0, 1]`` (1: the most consistent pair).
     """
-    d = (torch.cdist(src, src) - torch.cdist(tgt, tgt)).abs()
-    M = (1.0 - (d / sigma) ** 2).clamp_min(0.0)
+    d = torch.cdist(src, src) - torch.cdist(tgt, tgt)
+    if torch.is_grad_enabled():
+        M = (1.0 - (d / sigma) ** 2).clamp_min(0.0)
+    else:  # the same in place: (K, K) is 1,024^2 for the dense re-matching (~2x faster)
+        M = d.mul_(d).mul_(-1.0 / sigma**2).add_(1.0).clamp_min_(0.0)
     v = torch.ones_like(src[..., 0])
     for _ in range(10):
         v = (M @ v.unsqueeze(-1)).squeeze(-1)

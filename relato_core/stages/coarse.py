@@ -36,10 +36,21 @@ class NetworkCoarse:
     def __init__(self, network: Callable[[], Any]) -> None:
         self.network = network
 
-    def encode(self, cloud: Cloud) -> None:
-        """Encodes one prepared cloud ahead of :meth:`__call__` (the estimator caches it)."""
+    def encode(self, cloud: Cloud) -> Any:
+        """Encodes one prepared cloud ahead of :meth:`__call__` (the estimator caches it).
+
+        Returns:
+            The :class:`~relato_core.model.network.Encoded` (``None`` without a prepared cloud).
+        """
+        if cloud.prepared is None:
+            return None
+        return self.network().encode(cloud.prepared)[0]
+
+    def adopt(self, cloud: Cloud, encoding: dict[str, Any]) -> None:
+        """Takes the encoding of ``cloud`` made elsewhere (``Encoded.to_numpy()`` of the same
+        network on the same prepared points: another process)."""
         if cloud.prepared is not None:
-            self.network().encode(cloud.prepared)
+            self.network().adopt(cloud.prepared, encoding)
 
     def __call__(self, src: Cloud, tgt: Cloud) -> Coarse:
         est = self.network().estimate(src.prepared, tgt.prepared)

@@ -28,7 +28,7 @@ class Covariance:
         self.scale = scale
 
     def __call__(self, h: Hypothesis, src: Cloud, tgt: Cloud) -> np.ndarray:
-        if tgt.gicp is not None:
+        if tgt.usable:
             self._information(h, src, tgt)
         if h.hessian is None:
             return np.eye(6) * cov.UNKNOWN_COVARIANCE

@@ -2,15 +2,15 @@
 
 The cloud is checked as ``(N, 3+)`` here and nowhere after; non-finite and zero points are
 dropped by ``preprocess`` (or :func:`valid_points` when preprocessing is off). The refiner's
-voxel cloud gets GICP covariances and plane normals. The last two prepared clouds are kept,
-keyed by a fingerprint of the array: in odometry each scan is the source of one call and the
-target of the next, so it is prepared once.
+voxel cloud gets GICP covariances and plane normals (on first use). The last two prepared
+clouds are kept, keyed by a fingerprint of the array: in odometry each scan is the source of
+one call and the target of the next, so it is prepared once.
 """
 
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -27,25 +27,64 @@ __all__ = ['Cloud', 'Preparer', 'ensure_points', 'get_preparer']
 class Cloud:
     """One prepared scan.
 
+    The small_gicp side (``gicp``, ``tree``) is built on first use: a cold pair's source needs
+    only a strided subset of it (the refiner's ``sub``) and never its own covariances, which
+    cost ~9 ms a scan; in odometry a scan's are built once, when it becomes the target.
+
     Attributes:
         points: ``(M, 3)`` float64 on the refiner's voxel grid.
         net_points: ``(num_points, 3)`` float32 network input (``None`` unless needed).
         num_valid: points left after the finite/zero/range filters.
-        gicp: small_gicp cloud with covariances (and normals) of ``points``.
-        tree: small_gicp KD-tree over ``points``.
         length: RMS range (m) of ``points``: turns radians into metres for degeneracy.
         prepared: the ``preprocess`` result the network consumes (``None`` without one).
         sub: small_gicp cloud of at most ``refine_source_points`` (made by the refiner).
+        neighbours: neighbours for the covariances and normals (0: no small_gicp side).
+        threads: small_gicp threads.
     """
 
     points: np.ndarray
     net_points: np.ndarray | None
     num_valid: int
-    gicp: Any = None
-    tree: Any = None
     length: float = 1.0
     prepared: PreparedCloud | None = None
     sub: Any = None
+    neighbours: int = 0
+    threads: int = 1
+    _gicp: Any = field(default=None, init=False, repr=False, compare=False)
+    _tree: Any = field(default=None, init=False, repr=False, compare=False)
+    _lock: threading.Lock = field(
+        default_factory=threading.Lock, init=False, repr=False, compare=False
+    )
+
+    @property
+    def usable(self) -> bool:
+        """Whether the cloud has a small_gicp side (enough points for its neighbourhoods)."""
+        return 0 < self.neighbours <= len(self.points)
+
+    @property
+    def gicp(self) -> Any:
+        """small_gicp cloud of ``points`` with covariances and normals (``None``: too few)."""
+        self._build()
+        return self._gicp
+
+    @property
+    def tree(self) -> Any:
+        """small_gicp KD-tree over ``points`` (``None``: too few)."""
+        self._build()
+        return self._tree
+
+    def _build(self) -> None:
+        if not self.usable:
+            return
+        with self._lock:
+            if self._gicp is not None:
+                return
+            gicp = small_gicp.PointCloud(self.points)
+            tree = small_gicp.KdTree(gicp, num_threads=self.threads)
+            small_gicp.estimate_normals_covariances(
+                gicp, tree, self.neighbours, num_threads=self.threads
+            )
+            self._tree, self._gicp = tree, gicp
 
 
 def ensure_points(points: np.ndarray) -> np.ndarray:
@@ -102,11 +141,32 @@ class Preparer:
                 self._clouds[key] = hit  # least recently used first: odometry's next target
                 return hit
         cloud = self._prepare(points)
+        self._keep(key, cloud)
+        return cloud
+
+    def adopt(self, points: np.ndarray, payload: dict[str, Any]) -> Cloud:
+        """The :class:`Cloud` of ``points`` from another process's preparation of them
+        (:func:`relato_core.remote.prepared_payload` of a preparer with this configuration),
+        cached as if prepared here; its small_gicp side is built here, on first use."""
+        cloud = Cloud(
+            np.ascontiguousarray(payload['points'], dtype=np.float64),
+            payload['net_points'] if self.need_net else None,
+            int(payload['num_valid']),
+            length=float(payload['length']),
+            prepared=payload['prepared'],
+            neighbours=self.neighbours,
+            threads=self.threads,
+        )
+        if self.cache:
+            self._keep(_fingerprint(ensure_points(points)), cloud)
+        return cloud
+
+    def _keep(self, key: tuple, cloud: Cloud) -> None:
         with self._lock:
+            self._clouds.pop(key, None)
             self._clouds[key] = cloud
             while len(self._clouds) > 2:
                 self._clouds.pop(next(iter(self._clouds)))
-        return cloud
 
     def cached(self, points: np.ndarray) -> bool:
         """Whether ``points`` is among the cached clouds (nothing to prepare)."""
@@ -134,13 +194,15 @@ class Preparer:
             xyz = valid_points(points, 0.0, np.inf).astype(np.float64)
             net, n_valid = None, len(xyz)
         xyz = np.ascontiguousarray(xyz, dtype=np.float64)
-        cloud = Cloud(xyz, net if self.need_net else None, n_valid, prepared=prep)
-        if len(xyz) >= self.neighbours:
-            cloud.gicp = small_gicp.PointCloud(xyz)
-            cloud.tree = small_gicp.KdTree(cloud.gicp, num_threads=self.threads)
-            small_gicp.estimate_normals_covariances(
-                cloud.gicp, cloud.tree, self.neighbours, num_threads=self.threads
-            )
+        cloud = Cloud(
+            xyz,
+            net if self.need_net else None,
+            n_valid,
+            prepared=prep,
+            neighbours=self.neighbours,
+            threads=self.threads,
+        )
+        if cloud.usable:
             cloud.length = float(np.sqrt(np.mean(np.einsum('ij,ij->i', xyz, xyz)))) or 1.0
         return cloud
 

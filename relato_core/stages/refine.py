@@ -142,7 +142,7 @@ class Refine:
 
     def __call__(self, hyps: list[Hypothesis], src: Cloud, tgt: Cloud) -> list[Hypothesis]:
         """The refined hypotheses, best quick-score first (at most ``max_hypotheses``)."""
-        if tgt.tree is None or len(src.points) == 0:
+        if not tgt.usable or len(src.points) == 0:
             return hyps[:1]
         sample = stride(src.points, SCORE_POINTS // 2)
         score_src = stride(src.points, SCORE_POINTS)
@@ -164,7 +164,7 @@ class Refine:
                 continue  # cannot rival what refinement already reached
             if any(self._in_basin(h.init, d.transform) for d in done):
                 continue  # starts within the refiner's reach of a solution already found
-            if self.local is not None and src.gicp is not None:
+            if self.local is not None and src.usable:
                 h.transform = self.local(h.init, src, tgt)
             h.fitness, h.rmse = self._score(score_src, tgt, h.transform, self.inlier_distance)
             bar = max(bar, self._score(sample, tgt, h.transform, self.prescore_distance)[0])

@@ -69,7 +69,7 @@ class Verify:
     def too_few(self, src: Cloud, tgt: Cloud) -> str | None:
         """The reason registration cannot be attempted, or ``None``."""
         for name, c in (('source', src), ('target', tgt)):
-            if c.num_valid < self.min_points or c.tree is None:
+            if c.num_valid < self.min_points or not c.usable:
                 return (
                     f'too few points: {name} has {c.num_valid} valid points (< {self.min_points})'
                 )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
 
 import numpy as np
@@ -158,24 +160,46 @@ def test_two_threads_share_one_registrar(seq, refs):
 
 
 @pytest.mark.data
-def test_a_cold_pair_prepared_on_two_threads_gives_the_same_answer(seq, refs):
+def test_a_cold_pair_prepared_with_the_helper_process_gives_the_same_answer(seq, refs):
     _need_weights()
     par = Registrar()
     seq_reg = Registrar(RelatoConfig().replace('pipeline', parallel_prepare=False))
     scan0, scan1, scan2 = seq.scan(0), seq.scan(1), seq.scan(2)  # one array each (the cache key)
     try:
+        assert par.start_helper(wait=True), 'the preparation process did not start'
+        assert not seq_reg.start_helper(wait=True)  # parallel_prepare off: no process
         a = par.register(scan1, scan0)
         b = seq_reg.register(scan1, scan0)
         assert a.success and b.success
-        np.testing.assert_allclose(a.transform, b.transform, atol=1e-9)
-        assert par._pool is not None and seq_reg._pool is None  # the thread was used
-        # a warm target (odometry: the previous source) is not re-prepared in parallel
+        np.testing.assert_array_equal(a.transform, b.transform)  # the same computation
+        assert a.timings['helper_cpu'] > 0.0 and 'helper_cpu' not in b.timings  # it was used
+        # a warm target (odometry: the previous source) is not prepared in the helper
         assert par.prepare.cached(scan0) and par.prepare.cached(scan1)
         c = par.register(scan2, scan1)
+        assert 'helper_cpu' not in c.timings
         re, te = transform_errors(c.transform, refs[(1, 2)])
         assert c.success and re < 0.5 and te < 0.2
     finally:
         par.close()
+
+
+@pytest.mark.data
+def test_a_helper_that_dies_costs_one_pair_its_parallelism_not_its_answer(seq):
+    _need_weights()
+    reg = Registrar()
+    scan0, scan1 = seq.scan(0), seq.scan(1)
+    try:
+        assert reg.start_helper(wait=True)
+        os.kill(reg._helper.pid, signal.SIGKILL)
+        reg._helper._proc.wait()
+        reg.clear_cache()
+        res = reg.register(scan1, scan0)  # prepared here; the helper is started again
+        assert res.success and 'helper_cpu' not in res.timings
+        assert reg.start_helper(wait=True) and reg._helper.restarts == 1
+        reg.clear_cache()
+        assert 'helper_cpu' in reg.register(scan1, scan0).timings
+    finally:
+        reg.close()
 
 
 def test_stages_switch_off():

@@ -1,0 +1,82 @@
+"""The speed paths change how the work is done, never the answer: process settings, in-place
+inference, lazy covariances, encodings that cross a process boundary."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from relato_core.config import ModelConfig, RelatoConfig
+from relato_core.model.attention import GeLatto
+from relato_core.model.network import Encoded, ReLaTo
+from relato_core.model.pooling import consistency_scores
+from relato_core.registrar import Registrar
+from relato_core.runtime import keep_heap, limit_blas_threads
+
+
+@pytest.mark.skipif(not sys.platform.startswith('linux'), reason='glibc mallopt')
+def test_the_heap_is_kept_once_and_for_all() -> None:
+    assert keep_heap() and keep_heap()  # idempotent
+
+
+def test_blas_is_capped_at_the_configured_threads() -> None:
+    from threadpoolctl import threadpool_info
+
+    limit_blas_threads(1)
+    blas = [i for i in threadpool_info() if i['user_api'] == 'blas']
+    assert blas and all(i['num_threads'] == 1 for i in blas)
+
+
+@pytest.mark.parametrize(('n', 'c', 'groups'), [(300, 32, 8), (120, 48, 0)])
+def test_in_place_attention_equals_the_differentiable_one(n: int, c: int, groups: int) -> None:
+    torch.manual_seed(0)
+    layer = GeLatto(c, c, 0.3, 16, True, groups).eval()
+    points, feats = torch.randn(1, n, 3) * 0.5, torch.randn(1, n, c)
+    expected = layer(points, feats)  # grad enabled: the autograd path
+    with torch.inference_mode():
+        got = layer(points, feats)
+    assert expected.requires_grad and not got.requires_grad
+    torch.testing.assert_close(got, expected.detach(), atol=1e-5, rtol=1e-5)
+
+
+def test_in_place_consistency_equals_the_differentiable_one() -> None:
+    torch.manual_seed(1)
+    src = torch.randn(2, 500, 3)
+    tgt = src + 0.05 * torch.randn(2, 500, 3)
+    tgt[:, :100] += 3.0 * torch.randn(2, 100, 3)  # outliers
+    expected = consistency_scores(src, tgt, 0.2)
+    with torch.no_grad():
+        got = consistency_scores(src, tgt, 0.2)
+    torch.testing.assert_close(got, expected, atol=1e-6, rtol=1e-5)
+    assert float(got[:, 100:].mean()) > 3.0 * float(got[:, :100].mean())  # outliers score low
+
+
+def test_an_encoding_survives_the_trip_through_numpy() -> None:
+    torch.manual_seed(2)
+    net = ReLaTo(ModelConfig(refinement='local')).eval()
+    pts = torch.randn(1, 256, 3) * 10.0
+    with torch.inference_mode():
+        enc = net.encode(pts)
+        back = Encoded.from_numpy(enc.to_numpy())
+        a, b = net.match(enc, enc), net.match(back, back)
+    for key in ('coarse', 'refined'):
+        torch.testing.assert_close(a[key], b[key], atol=0.0, rtol=0.0)
+
+
+def test_a_cold_pair_builds_the_small_gicp_side_of_its_target_only() -> None:
+    rng = np.random.default_rng(3)
+    target = rng.uniform(-20.0, 20.0, (20000, 3))
+    target[:, 2] *= 0.1
+    source = target + np.array([0.3, 0.0, 0.0])
+    cfg = RelatoConfig().replace('pipeline', coarse='none', fallback='none')
+    reg = Registrar(cfg)
+    res = reg.register(source, target)
+    src, tgt = reg.prepare(source), reg.prepare(target)  # the cached clouds of the call
+    assert res.success
+    assert len(src.points) > cfg.pipeline.refine_source_points  # GICP takes a strided subset
+    assert tgt._gicp is not None and src._gicp is None  # ~9 ms a scan not spent
+    assert src.usable and src.gicp is not None  # built on demand (odometry: the next target)
+    reg.close()
