@@ -215,6 +215,7 @@ class PipelineConfig:
     min_points: int = 100  # fewer valid points after preprocessing: success = False
     min_hypothesis_margin: float = 0.05  # best fitness must beat a distinct rival by this
     threads: int = 1  # small_gicp OpenMP threads; 2 is ~1.6x slower on a loaded 2-core host
+    cold_pair_threads: int = 2  # small_gicp threads of a cold pair that the helper prepared
     blas_threads: int = 1  # numpy BLAS threads (0: its own); idle ones spin, see runtime.py
     keep_heap: bool = True  # glibc keeps freed memory to reuse (relato_core/runtime.py): faster
     preprocess: bool = True  # False: only drop non-finite/zero points (no range crop, no grid)
@@ -255,6 +256,7 @@ class PipelineConfig:
         _check(self.min_points >= 3, 'pipeline.min_points must be >= 3')
         _check(self.threads >= 1, 'pipeline.threads must be >= 1')
         _check(self.blas_threads >= 0, 'pipeline.blas_threads must be >= 0')
+        _check(self.cold_pair_threads >= 1, 'pipeline.cold_pair_threads must be >= 1')
         _check(all(d > 0 for d in self.refine_schedule), 'pipeline.refine_schedule: all > 0')
         _check(self.refine_neighbours >= 3, 'pipeline.refine_neighbours must be >= 3')
         _check(self.refine_source_points >= 0, 'pipeline.refine_source_points must be >= 0')

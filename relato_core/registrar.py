@@ -84,6 +84,9 @@ class Registrar:
         self.refine = get_refine(self.config)
         self.verify = get_verify(self.config, get_covariance(self.config))
         self.fallback = get_fallback(self.config)
+        # refine and verify of a cold pair whose source the helper prepared (start_helper)
+        wide = self.config.replace('pipeline', threads=max(p.threads, p.cold_pair_threads))
+        self._wide = (get_refine(wide), get_verify(wide, get_covariance(wide)))
         self._helper: Any = None  # RemotePreparer of cold pairs (start_helper)
         self._helper_lock = threading.Lock()
 
@@ -120,16 +123,18 @@ class Registrar:
                 ms.setdefault(key, 0.0)
             ms['total'] = (time.perf_counter() - start) * 1e3
             return failure(guess, reason, ms)
+        # both cores are this pair's when the helper prepared its source (it is idle now)
+        refine, verify = self._wide if 'helper_cpu' in ms else (self.refine, self.verify)
         with _timed(ms, 'network'):
             coarse = self.coarse(src, tgt)
         with _timed(ms, 'refine'):
-            refined = self.refine(self.hypotheses(coarse, initial_guess), src, tgt)
+            refined = refine(self.hypotheses(coarse, initial_guess), src, tgt)
         with _timed(ms, 'verify'):
-            verdict = self.verify(refined, src, tgt)
+            verdict = verify(refined, src, tgt)
         if self.fallback is not None and self.fallback.wanted(verdict):
             with _timed(ms, 'fallback'):
-                refined += self.refine(self.fallback(src, tgt), src, tgt)
-                verdict = self.verify(refined, src, tgt)
+                refined += refine(self.fallback(src, tgt), src, tgt)
+                verdict = verify(refined, src, tgt)
         ms['total'] = (time.perf_counter() - start) * 1e3
         ranked = sorted(refined, key=lambda h: (-h.fitness, h.rmse))
         return RegistrationResult(
@@ -220,7 +225,8 @@ class Registrar:
             tgt = self.prepare(target)
             return self.prepare(source), tgt
         tgt = self._prepared(target)
-        tgt.tree  # noqa: B018 - the target's small_gicp side, built while the helper finishes
+        # the target's small_gicp side, while the helper finishes: it is then (nearly) idle
+        tgt.build(max(self.config.pipeline.threads, self.config.pipeline.cold_pair_threads))
         try:
             payload = helper.collect()
         except RemoteError:

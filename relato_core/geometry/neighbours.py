@@ -45,22 +45,43 @@ def _ret(x: torch.Tensor, unbatched: bool, was_numpy: bool) -> Any:
     return x.cpu().numpy() if was_numpy else x
 
 
-def _knn_tree(q: torch.Tensor, r: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``_knn`` by a KD-tree per batch element (CPU tensors without gradients)."""
+def _knn_tree(
+    q: torch.Tensor, r: torch.Tensor, k: int, bound: float = np.inf
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``_knn`` by a KD-tree per batch element (CPU tensors without gradients).
+
+    ``bound``: neighbours beyond it are not searched for (the ball query masks them anyway;
+    ~2x faster where most of the k lie outside); their slots repeat the nearest neighbour, at
+    distance ``inf``. The nearest neighbour is always found, whatever its distance.
+    """
     from scipy.spatial import cKDTree
 
     qn, rn = q.detach().numpy(), r.detach().numpy()
     dists, idxs = [], []
     for b in range(q.shape[0]):
-        d, i = cKDTree(rn[b]).query(qn[b], k=k)
-        dists.append(np.asarray(d).reshape(q.shape[1], k))
-        idxs.append(np.asarray(i).reshape(q.shape[1], k))
+        tree = cKDTree(rn[b])
+        d, i = tree.query(qn[b], k=k, distance_upper_bound=bound)
+        d, i = np.asarray(d).reshape(q.shape[1], k), np.asarray(i).reshape(q.shape[1], k)
+        if np.isfinite(bound):
+            lone = ~np.isfinite(d[:, 0])  # not even the nearest within the bound
+            if lone.any():
+                d0, i0 = tree.query(qn[b][lone], k=1)
+                d[lone, 0], i[lone, 0] = d0, i0
+            missing = ~np.isfinite(d)
+            i = np.where(missing, i[:, :1], i)
+        dists.append(d)
+        idxs.append(i)
     dist = torch.from_numpy(np.stack(dists)).to(q.dtype)
     return dist, torch.from_numpy(np.stack(idxs).astype(np.int64))
 
 
 def _knn(
-    q: torch.Tensor, r: torch.Tensor, k: int, chunk: int | None, exact: bool = True
+    q: torch.Tensor,
+    r: torch.Tensor,
+    k: int,
+    chunk: int | None,
+    exact: bool = True,
+    bound: float = np.inf,
 ) -> tuple[Any, Any]:
     B, M, _ = q.shape
     if (
@@ -68,7 +89,7 @@ def _knn(
         and M > 0
         and not (torch.is_grad_enabled() and (q.requires_grad or r.requires_grad))
     ):
-        return _knn_tree(q, r, k)
+        return _knn_tree(q, r, k, bound)
     N = r.shape[1]
     step = chunk or max(1, _CHUNK_ELEMENTS // max(1, B * N))
     mode = 'donot_use_mm_for_euclid_dist' if exact else 'use_mm_for_euclid_dist'
@@ -148,7 +169,7 @@ def ball_query(
     if r.shape[1] < 1:
         raise DataError('ball_query: empty reference cloud')
     kk = min(int(k), r.shape[1])
-    d, idx = _knn(q, r, kk, chunk)
+    d, idx = _knn(q, r, kk, chunk, bound=float(radius) * (1.0 + 1e-6))
     mask = d <= radius
     mask[..., 0] = True
     idx = torch.where(mask, idx, idx[..., :1])

@@ -15,6 +15,7 @@ finite even when the rotation is genuinely undetermined (collinear points, all-z
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -101,6 +102,10 @@ def weighted_procrustes(
             f'weighted_procrustes: weights must be ({B}, {N}), got {tuple(weights.shape)}'
         )
     out_dtype = src.dtype if src.is_floating_point() else torch.float32
+    if not torch.is_grad_enabled() and src.device.type == 'cpu':
+        T, valid = _procrustes_numpy(src, tgt, weights, rank_tol, min_points)
+        T = T.to(out_dtype)
+        return (T[0], valid[0]) if unbatched else (T, valid)
     p = src.to(torch.float64)
     q = tgt.to(torch.float64)
     if weights is None:
@@ -139,6 +144,48 @@ def weighted_procrustes(
     if unbatched:
         return T[0], valid[0]
     return T, valid
+
+
+def _procrustes_numpy(
+    src: torch.Tensor,
+    tgt: torch.Tensor,
+    weights: torch.Tensor | None,
+    rank_tol: float,
+    min_points: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`weighted_procrustes` without autograd, on the CPU: the same steps in numpy
+    float64 (~60 tiny torch calls cost ~0.25 ms a solve; a match makes ~8 of them)."""
+    p = src.detach().numpy().astype(np.float64)
+    q = tgt.detach().numpy().astype(np.float64)
+    B, N, _ = p.shape
+    w = np.ones((B, N)) if weights is None else weights.detach().numpy().astype(np.float64)
+    finite = np.isfinite(p).all(-1) & np.isfinite(q).all(-1)
+    with np.errstate(invalid='ignore'):
+        ok = finite & np.isfinite(w) & (w > 0)
+    w = np.where(ok, w, 0.0)
+    p = np.where(finite[..., None], p, 0.0)
+    q = np.where(finite[..., None], q, 0.0)
+    w_sum = w.sum(-1, keepdims=True)
+    has_weight = w_sum[:, 0] > 0
+    wn = w / np.maximum(w_sum, np.finfo(np.float64).tiny)
+    mu_p = np.einsum('bn,bnc->bc', wn, p)
+    mu_q = np.einsum('bn,bnc->bc', wn, q)
+    H = np.einsum('bn,bni,bnj->bij', wn, p - mu_p[:, None], q - mu_q[:, None])
+    U, S, Vh = np.linalg.svd(np.swapaxes(H, 1, 2))  # the polar factor of H^T, as above
+    d = np.sign(np.linalg.det(U @ Vh))
+    d = np.where(d == 0, 1.0, d)
+    U[..., 2] *= d[:, None]
+    S[..., 2] *= d
+    R = U @ Vh
+    rank_ok = (S[:, 1] + S[:, 2]) > rank_tol * S[:, 0]
+    count_ok = ok.sum(-1) >= min_points
+    valid = has_weight & count_ok & rank_ok & (S[:, 0] > 0) & np.isfinite(R).all((-1, -2))
+    R = np.where(valid[:, None, None], R, np.eye(3))
+    t = mu_q - np.einsum('bij,bj->bi', R, mu_p)
+    t = np.where(has_weight[:, None], t, 0.0)
+    T = np.zeros((B, 4, 4))
+    T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = R, t, 1.0
+    return torch.from_numpy(T), torch.from_numpy(valid)
 
 
 class WeightedProcrustes(nn.Module):

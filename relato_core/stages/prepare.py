@@ -64,26 +64,27 @@ class Cloud:
     @property
     def gicp(self) -> Any:
         """small_gicp cloud of ``points`` with covariances and normals (``None``: too few)."""
-        self._build()
+        self.build()
         return self._gicp
 
     @property
     def tree(self) -> Any:
         """small_gicp KD-tree over ``points`` (``None``: too few)."""
-        self._build()
+        self.build()
         return self._tree
 
-    def _build(self) -> None:
+    def build(self, threads: int | None = None) -> None:
+        """Builds the small_gicp side now (default: on first use), on ``threads`` (default
+        ``self.threads``)."""
         if not self.usable:
             return
+        n = self.threads if threads is None else int(threads)
         with self._lock:
             if self._gicp is not None:
                 return
             gicp = small_gicp.PointCloud(self.points)
-            tree = small_gicp.KdTree(gicp, num_threads=self.threads)
-            small_gicp.estimate_normals_covariances(
-                gicp, tree, self.neighbours, num_threads=self.threads
-            )
+            tree = small_gicp.KdTree(gicp, num_threads=n)
+            small_gicp.estimate_normals_covariances(gicp, tree, self.neighbours, num_threads=n)
             self._tree, self._gicp = tree, gicp
 
 

@@ -80,3 +80,51 @@ def test_a_cold_pair_builds_the_small_gicp_side_of_its_target_only() -> None:
     assert tgt._gicp is not None and src._gicp is None  # ~9 ms a scan not spent
     assert src.usable and src.gicp is not None  # built on demand (odometry: the next target)
     reg.close()
+
+
+def _procrustes_cases() -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]]:
+    g = torch.Generator().manual_seed(4)
+    src = torch.randn(3, 200, 3, generator=g, dtype=torch.float64)
+    R = torch.linalg.qr(torch.randn(3, 3, generator=g, dtype=torch.float64))[0]
+    tgt = src @ R.T + torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+    w = torch.rand(3, 200, generator=g, dtype=torch.float64)
+    bad_w = w.clone()
+    bad_w[0] = 0.0  # no weight
+    bad_w[1, :198] = 0.0  # too few points
+    bad_w[2, :5] = float('nan')
+    nan_src = src.clone()
+    nan_src[1, :10] = float('inf')
+    line = torch.zeros(1, 50, 3, dtype=torch.float64)
+    line[0, :, 0] = torch.arange(50.0)  # collinear: rotation not unique
+    return [
+        (src, tgt, w),
+        (src.float(), tgt.float(), None),
+        (src, tgt, bad_w),
+        (nan_src, tgt, w),
+        (line, line + 1.0, None),
+    ]
+
+
+@pytest.mark.parametrize('case', range(5))
+def test_the_numpy_procrustes_equals_the_differentiable_one(case: int) -> None:
+    from relato_core.geometry import weighted_procrustes
+
+    src, tgt, w = _procrustes_cases()[case]
+    T_ref, valid_ref = weighted_procrustes(src, tgt, w)  # grad enabled: the torch path
+    with torch.no_grad():
+        T, valid = weighted_procrustes(src, tgt, w)
+    assert T.dtype == T_ref.dtype and T.shape == T_ref.shape
+    assert torch.equal(valid, valid_ref)
+    torch.testing.assert_close(T, T_ref, atol=1e-6, rtol=1e-6)
+
+
+@pytest.mark.parametrize('radius', [0.05, 0.2, 5.0])
+def test_the_bounded_tree_ball_query_equals_the_dense_one(radius: float) -> None:
+    from relato_core.geometry import ball_query
+
+    g = torch.Generator().manual_seed(5)
+    ref = torch.rand(2, 700, 3, generator=g)
+    query = torch.rand(2, 300, 3, generator=g) * 1.2  # some far from every point
+    idx, mask = ball_query(query, ref, radius, 16)  # KD-tree, bounded search
+    dense_idx, dense_mask = ball_query(query, ref.requires_grad_(), radius, 16)  # cdist
+    assert torch.equal(mask, dense_mask) and torch.equal(idx, dense_idx)
