@@ -171,7 +171,8 @@ def test_a_cold_pair_prepared_with_the_helper_process_gives_the_same_answer(seq,
         a = par.register(scan1, scan0)
         b = seq_reg.register(scan1, scan0)
         assert a.success and b.success
-        np.testing.assert_array_equal(a.transform, b.transform)  # the same computation
+        # the same computation, but refined on two threads (another summation order)
+        np.testing.assert_allclose(a.transform, b.transform, atol=1e-6)
         assert a.timings['helper_cpu'] > 0.0 and 'helper_cpu' not in b.timings  # it was used
         # a warm target (odometry: the previous source) is not prepared in the helper
         assert par.prepare.cached(scan0) and par.prepare.cached(scan1)
