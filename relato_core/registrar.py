@@ -126,7 +126,10 @@ class Registrar:
         # both cores are this pair's when the helper prepared its source (it is idle now)
         refine, verify = self._wide if 'helper_cpu' in ms else (self.refine, self.verify)
         with _timed(ms, 'network'):
-            coarse = self.coarse(src, tgt)
+            if 'helper_cpu' in ms and hasattr(self.coarse, 'encode'):
+                coarse = self._coarse_in_helper(src, tgt, refine, ms)
+            else:
+                coarse = self.coarse(src, tgt)
         with _timed(ms, 'refine'):
             refined = refine(self.hypotheses(coarse, initial_guess), src, tgt)
         with _timed(ms, 'verify'):
@@ -202,7 +205,8 @@ class Registrar:
         The target first: in odometry it is the previous call's source, still cached (and
         then there is only one cloud to prepare). A cold pair (the service, the benchmark's
         pairs) with a ready helper (:meth:`start_helper`): the source is prepared and encoded in
-        the helper process while this one does the target. Threads would not do: the voxel
+        the helper process while this one does the target (and the helper then matches the
+        pair: :meth:`_coarse_in_helper`). Threads would not do: the voxel
         grids, covariances and the encoder's many small torch calls hold the GIL (two threads
         were measured no faster than one, docs/notes/issue12.md). A helper that fails is
         restarted by a later call; this pair is then prepared here. ``ms['helper_cpu']``: the
@@ -225,8 +229,6 @@ class Registrar:
             tgt = self.prepare(target)
             return self.prepare(source), tgt
         tgt = self._prepared(target)
-        # the target's small_gicp side, while the helper finishes: it is then (nearly) idle
-        tgt.build(max(self.config.pipeline.threads, self.config.pipeline.cold_pair_threads))
         try:
             payload = helper.collect()
         except RemoteError:
@@ -236,6 +238,31 @@ class Registrar:
         if payload['encoding'] is not None and hasattr(self.coarse, 'adopt'):
             self.coarse.adopt(src, payload['encoding'])
         return src, tgt
+
+    def _coarse_in_helper(self, src: Any, tgt: Any, refine: Any, ms: dict[str, float]) -> Any:
+        """The network's estimate of a helper-prepared pair, computed in the helper (it holds
+        the source's encoding and gets the target's) while this process builds the refiner's
+        side of both clouds (the target's covariances, GICP's source subset): the match and
+        those run on the two cores. Computed here instead when the helper fails."""
+        from relato_core.remote import RemoteError
+        from relato_core.stages.coarse import network_coarse
+
+        helper = self._helper
+        encoding = self.coarse.encode(tgt) if tgt.prepared is not None else None
+        if helper is None or encoding is None:
+            return self.coarse(src, tgt)
+        try:
+            helper.submit_estimate(tgt.prepared, encoding.to_numpy())
+        except RemoteError:
+            return self.coarse(src, tgt)
+        tgt.build()
+        refine.prepare_source(src)
+        try:
+            reply = helper.collect()
+        except RemoteError:
+            return self.coarse(src, tgt)
+        ms['helper_cpu'] = ms.get('helper_cpu', 0.0) + float(reply.get('cpu_ms', 0.0))
+        return network_coarse(reply)
 
     def _prepared(self, points: np.ndarray) -> Any:
         """One cloud prepared and, for the network, encoded."""

@@ -44,6 +44,7 @@ import numpy as np
 
 from relato_core.config import RelatoConfig
 from relato_core.errors import RelatoError
+from relato_core.preprocess import PreparedCloud
 from relato_core.protocol import RegistrationResult
 
 __all__ = ['RemoteError', 'RemotePreparer', 'RemoteRegistrar', 'prepared_payload']
@@ -74,6 +75,23 @@ def prepared_payload(registrar: Any, points: np.ndarray) -> dict[str, Any]:
     }
 
 
+def _estimate(registrar: Any, source: Any, target: Any, encoding: dict) -> dict[str, Any]:
+    """The network's estimate of the last prepared source onto ``target`` (a PreparedCloud
+    whose encoding, made by the caller, is ``encoding``), as plain numpy."""
+    if source is None:
+        raise RelatoError("an 'estimate' job needs a 'prepare' job before it")
+    net = registrar.network()
+    net.adopt(target, encoding)
+    est = net.estimate(source, target)
+    return {
+        'coarse': est.coarse,
+        'refined': est.refined,
+        'candidates': list(est.candidates),
+        'timings': est.timings,
+        'passes': est.passes,
+    }
+
+
 def _serve(conn: Any) -> None:
     """The child: read its settings, build a registrar, say ready, answer until ``None``."""
     # Ctrl-C in a terminal reaches the whole process group: the parent decides when the child
@@ -101,6 +119,7 @@ def _serve(conn: Any) -> None:
         conn.send(('error', f'{type(err).__name__}: {err}'))
         return
     conn.send(('ready', os.getpid()))
+    last: Any = None  # the last 'prepare' job's PreparedCloud: the source of an 'estimate'
     while True:
         try:
             job = conn.recv()
@@ -111,14 +130,18 @@ def _serve(conn: Any) -> None:
         kind, args = job
         try:
             registrar.clear_cache()  # every call is new work: nothing to reuse, nothing stale
+            cpu = time.process_time()
             if kind == 'prepare':
-                cpu = time.process_time()
-                payload = prepared_payload(registrar, args)
-                payload['cpu_ms'] = (time.process_time() - cpu) * 1e3
-                reply = ('ok', payload)
+                answer = prepared_payload(registrar, args)
+                last = answer['prepared']
+            elif kind == 'estimate':
+                answer = _estimate(registrar, last, *args)
             else:
                 source, target, guess = args
-                reply = ('ok', registrar.register(source, target, initial_guess=guess))
+                answer = registrar.register(source, target, initial_guess=guess)
+            if isinstance(answer, dict):
+                answer['cpu_ms'] = (time.process_time() - cpu) * 1e3
+            reply = ('ok', answer)
         except Exception as err:  # noqa: BLE001 - one bad pair must not end the service
             reply = ('error', f'{type(err).__name__}: {err}')
         try:
@@ -382,15 +405,29 @@ class RemotePreparer(_Child):
         Raises:
             RemoteError: the child could not take the job.
         """
-        xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float32)
+        self._submit(('prepare', np.ascontiguousarray(np.asarray(points)[:, :3], np.float32)))
+
+    def submit_estimate(self, target: Any, encoding: dict[str, Any]) -> None:
+        """Sends the network's job for the pair of the last :meth:`submit` (its source) and
+        ``target`` (a ``PreparedCloud``, with its ``Encoded.to_numpy()``); :meth:`collect`
+        gets ``coarse``, ``refined``, ``candidates``, ``timings``, ``passes``.
+
+        Raises:
+            RemoteError: the child could not take the job.
+        """
+        light = PreparedCloud(target.net_points, np.zeros((0, 3)), target.num_valid)
+        self._submit(('estimate', (light, encoding)))
+
+    def _submit(self, job: tuple[str, Any]) -> None:
         with self._lock:
             if self._pending:
                 raise RemoteError('preparation process: a job is already pending')
-            self._send_job(('prepare', xyz), time.monotonic() + self.timeout)
+            self._send_job(job, time.monotonic() + self.timeout)
             self._pending = True
 
     def collect(self) -> dict[str, Any]:
-        """The submitted cloud's :func:`prepared_payload`.
+        """The answer to the last submitted job (for :meth:`submit`: the cloud's
+        :func:`prepared_payload`; ``cpu_ms``: the child's CPU time for it).
 
         Raises:
             RemoteError: the child failed, died or exceeded ``timeout``.

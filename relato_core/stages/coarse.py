@@ -16,7 +16,15 @@ import numpy as np
 from relato_core.config import RelatoConfig
 from relato_core.stages.prepare import Cloud
 
-__all__ = ['COARSE', 'Coarse', 'NetworkCoarse', 'FpfhCoarse', 'NoCoarse', 'get_coarse']
+__all__ = [
+    'COARSE',
+    'Coarse',
+    'NetworkCoarse',
+    'FpfhCoarse',
+    'NoCoarse',
+    'get_coarse',
+    'network_coarse',
+]
 
 
 @dataclass
@@ -53,13 +61,19 @@ class NetworkCoarse:
             self.network().adopt(cloud.prepared, encoding)
 
     def __call__(self, src: Cloud, tgt: Cloud) -> Coarse:
-        est = self.network().estimate(src.prepared, tgt.prepared)
-        return Coarse(
-            np.asarray(est.coarse, np.float64),
-            np.asarray(est.refined, np.float64),
-            [np.asarray(T, np.float64) for T in (est.candidates or [])],
-            dict(getattr(est, 'timings', {}) or {}),
-        )
+        return network_coarse(self.network().estimate(src.prepared, tgt.prepared))
+
+
+def network_coarse(est: Any) -> Coarse:
+    """The :class:`Coarse` of a network estimate (a ``NetworkEstimate``, or a mapping with
+    its ``coarse``, ``refined``, ``candidates`` and ``timings``: the helper process's reply)."""
+    get = est.get if isinstance(est, dict) else lambda name, default=None: getattr(est, name)
+    return Coarse(
+        np.asarray(get('coarse'), np.float64),
+        np.asarray(get('refined'), np.float64),
+        [np.asarray(T, np.float64) for T in (get('candidates') or [])],
+        dict(get('timings') or {}),
+    )
 
 
 class FpfhCoarse:
