@@ -226,7 +226,6 @@ class PipelineConfig:
     refine_source_points: int = 4000  # GICP's source side is strided down to this (0: all)
     prescore_distance: float = 1.0  # m; quick fitness that ranks hypotheses before refinement
     prescore_keep: float = 0.65  # refine hypotheses whose quick fitness >= this x the best
-    refine_direct_prescore: float = 0.75  # quick fitness from which only the last stage runs
     min_prescore: float = 0.1  # best quick fitness below this: no overlap, nothing refined
     distinct_rotation_deg: float = 5.0  # hypotheses closer than this (and distinct_translation)
     distinct_translation: float = 1.0  # m; are the same one
@@ -263,7 +262,6 @@ class PipelineConfig:
         _check(self.refine_source_points >= 0, 'pipeline.refine_source_points must be >= 0')
         _check(self.prescore_distance > 0.0, 'pipeline.prescore_distance must be > 0')
         _check(0.0 <= self.prescore_keep <= 1.0, 'pipeline.prescore_keep must be in [0, 1]')
-        _check(self.refine_direct_prescore > 0.0, 'pipeline.refine_direct_prescore must be > 0')
         _check(0.0 <= self.min_prescore <= 1.0, 'pipeline.min_prescore must be in [0, 1]')
         _check(self.distinct_rotation_deg > 0.0, 'pipeline.distinct_rotation_deg must be > 0')
         _check(self.distinct_translation > 0.0, 'pipeline.distinct_translation must be > 0')

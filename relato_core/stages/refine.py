@@ -2,9 +2,7 @@
 
 A hypothesis is refined only while its quick fitness is at least ``prescore_keep`` times the
 best quick fitness reached so far (before or after refinement): a rival that could make the
-answer ambiguous is always refined, a hopeless one is not. One whose quick fitness (at
-``prescore_distance``, not beyond the final stage's distance) reaches
-``refine_direct_prescore`` runs the final stage only. The local method is chosen by
+answer ambiguous is always refined, a hopeless one is not. The local method is chosen by
 ``pipeline.refine`` from :data:`REFINERS`: GICP (small_gicp), point-to-plane ICP (open3d) or
 none; each runs the coarse-to-fine schedule ``refine_schedule + [refine_max_correspondence]``.
 """
@@ -57,11 +55,9 @@ class Gicp:
             src.sub = sub
         return src.sub
 
-    def __call__(
-        self, T: np.ndarray, src: Cloud, tgt: Cloud, final_only: bool = False
-    ) -> np.ndarray:
+    def __call__(self, T: np.ndarray, src: Cloud, tgt: Cloud) -> np.ndarray:
         source = self.source(src)
-        for dist in self.schedule[-1:] if final_only else self.schedule:
+        for dist in self.schedule:
             res = small_gicp.align(
                 tgt.gicp,
                 source,
@@ -83,9 +79,7 @@ class PointToPlane:
         self.schedule = tuple(schedule)
         self.iterations = iterations
 
-    def __call__(
-        self, T: np.ndarray, src: Cloud, tgt: Cloud, final_only: bool = False
-    ) -> np.ndarray:
+    def __call__(self, T: np.ndarray, src: Cloud, tgt: Cloud) -> np.ndarray:
         import open3d as o3d
 
         from relato_core.classical import refine_point_to_plane, to_o3d
@@ -93,8 +87,7 @@ class PointToPlane:
         s = to_o3d(src.points, 0.0)
         t = to_o3d(tgt.points, 0.0)
         t.normals = o3d.utility.Vector3dVector(tgt.gicp.normals()[:, :3])
-        schedule = self.schedule[-1:] if final_only else self.schedule
-        return refine_point_to_plane(s, t, T, schedule, self.iterations)
+        return refine_point_to_plane(s, t, T, self.schedule, self.iterations)
 
 
 def _gicp(config: RelatoConfig) -> Gicp:
@@ -137,10 +130,8 @@ class Refine:
         inlier_distance: float,
         basin: tuple[float, float],
         threads: int,
-        direct_prescore: float = 1.1,
     ) -> None:
         self.local = local
-        self.direct_prescore = direct_prescore
         self.prescore_distance = prescore_distance
         self.prescore_keep = prescore_keep
         self.min_prescore = min_prescore
@@ -174,10 +165,7 @@ class Refine:
             if any(self._in_basin(h.init, d.transform) for d in done):
                 continue  # starts within the refiner's reach of a solution already found
             if self.local is not None and src.usable:
-                # a start already this well aligned at the final distance is in that stage's
-                # basin: the wider stages would only cost iterations (~40 % of GICP's time)
-                direct = h.prescore >= self.direct_prescore
-                h.transform = self.local(h.init, src, tgt, direct)
+                h.transform = self.local(h.init, src, tgt)
             h.fitness, h.rmse = self._score(score_src, tgt, h.transform, self.inlier_distance)
             bar = max(bar, self._score(sample, tgt, h.transform, self.prescore_distance)[0])
             done.append(h)
@@ -215,5 +203,4 @@ def get_refine(config: RelatoConfig) -> Refine:
         p.inlier_distance,
         (2.0 * p.distinct_rotation_deg, _schedule(config)[0]),
         p.threads,
-        p.refine_direct_prescore if p.prescore_distance <= p.refine_max_correspondence else 1.1,
     )
