@@ -128,4 +128,3 @@ def test_the_bounded_tree_ball_query_equals_the_dense_one(radius: float) -> None
     idx, mask = ball_query(query, ref, radius, 16)  # KD-tree, bounded search
     dense_idx, dense_mask = ball_query(query, ref.requires_grad_(), radius, 16)  # cdist
     assert torch.equal(mask, dense_mask) and torch.equal(idx, dense_idx)
-
