@@ -252,7 +252,7 @@ class Registrar:
         if helper is None or encoding is None:
             return self.coarse(src, tgt)
         try:
-            helper.submit_estimate(tgt.prepared, encoding.to_numpy())
+            helper.submit_estimate(tgt.prepared, encoding.to_numpy(match_only=True))
         except RemoteError:
             return self.coarse(src, tgt)
         tgt.build()

@@ -54,17 +54,21 @@ class RemoteError(RelatoError):
     """The child process failed, died or did not answer in time."""
 
 
-def prepared_payload(registrar: Any, points: np.ndarray) -> dict[str, Any]:
+def prepared_payload(
+    registrar: Any, points: np.ndarray, with_encoding: bool = True
+) -> dict[str, Any]:
     """One cloud prepared (and encoded) by ``registrar``, as plain numpy arrays.
 
     Tensors are sent as numpy: ``Connection.send`` pickles with multiprocessing's
     ``ForkingPickler``, for which torch registers shared-memory reductions that only work
-    between processes that ``multiprocessing`` itself started.
+    between processes that ``multiprocessing`` itself started. Without ``with_encoding`` the
+    encoding stays here (the helper matches the pair itself) and ``encoding`` is ``None``.
     """
     cloud = registrar.prepare(points)
     encoding = None
     if cloud.net_points is not None and len(cloud.points) and hasattr(registrar.coarse, 'encode'):
-        encoding = registrar.coarse.encode(cloud).to_numpy()
+        encoded = registrar.coarse.encode(cloud)  # kept in the estimator's cache
+        encoding = encoded.to_numpy() if with_encoding else None
     return {
         'points': cloud.points,
         'net_points': cloud.net_points,
@@ -131,8 +135,8 @@ def _serve(conn: Any) -> None:
         try:
             registrar.clear_cache()  # every call is new work: nothing to reuse, nothing stale
             cpu = time.process_time()
-            if kind == 'prepare':
-                answer = prepared_payload(registrar, args)
+            if kind == 'prepare':  # the caller gets no encoding: the 'estimate' job uses it
+                answer = prepared_payload(registrar, args, with_encoding=False)
                 last = answer['prepared']
             elif kind == 'estimate':
                 answer = _estimate(registrar, last, *args)

@@ -129,12 +129,23 @@ class Encoded:
         ]
         return Encoded(self.xy[start:stop], self.centre[start:stop], levels, self.dec[start:stop])
 
-    def to_numpy(self) -> dict[str, Any]:
-        """The tensors as numpy arrays (to cross a process boundary; see :meth:`from_numpy`)."""
+    def to_numpy(self, match_only: bool = False) -> dict[str, Any]:
+        """The tensors as numpy arrays (to cross a process boundary; see :meth:`from_numpy`).
+
+        ``match_only``: only what :meth:`ReLaTo.match` reads of a target (the pooled level,
+        the decoder features, the points): the other levels are ``None`` (half the bytes).
+        """
+        pooled = len(self.levels) - 2
+        levels = [
+            None
+            if match_only and i != pooled
+            else (v.points.numpy(), v.feats.numpy(), v.idx.numpy())
+            for i, v in enumerate(self.levels)
+        ]
         return {
             'xy': self.xy.numpy(),
             'centre': self.centre.numpy(),
-            'levels': [(v.points.numpy(), v.feats.numpy(), v.idx.numpy()) for v in self.levels],
+            'levels': levels,
             'dec': self.dec.numpy(),
         }
 
@@ -145,7 +156,7 @@ class Encoded:
         def t(a: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(np.ascontiguousarray(a)).to(device)
 
-        levels = [Level(t(p), t(f), t(i)) for p, f, i in data['levels']]
+        levels = [None if v is None else Level(t(v[0]), t(v[1]), t(v[2])) for v in data['levels']]
         return Encoded(t(data['xy']), t(data['centre']), levels, t(data['dec']))
 
 
