@@ -89,6 +89,7 @@ class Registrar:
         self._wide = (get_refine(wide), get_verify(wide, get_covariance(wide)))
         self._helper: Any = None  # RemotePreparer of cold pairs (start_helper)
         self._helper_lock = threading.Lock()
+        self._helper_busy = threading.Lock()  # held by the call the helper serves
 
     @property
     def min_points(self) -> int:
@@ -114,22 +115,31 @@ class Registrar:
         """
         ms: dict[str, float] = {}
         start = time.perf_counter()
-        with _timed(ms, 'preprocess'):
-            src, tgt = self._prepare_pair(source, target, ms)
-        reason = self.verify.too_few(src, tgt)
-        if reason is not None:
-            guess = np.eye(4) if initial_guess is None else np.asarray(initial_guess, float)
-            for key in ('network', 'refine', 'verify'):
-                ms.setdefault(key, 0.0)
-            ms['total'] = (time.perf_counter() - start) * 1e3
-            return failure(guess, reason, ms)
-        # both cores are this pair's when the helper prepared its source (it is idle now)
-        refine, verify = self._wide if 'helper_cpu' in ms else (self.refine, self.verify)
-        with _timed(ms, 'network'):
-            if 'helper_cpu' in ms and hasattr(self.coarse, 'encode'):
-                coarse = self._coarse_in_helper(src, tgt, refine, ms)
-            else:
-                coarse = self.coarse(src, tgt)
+        # the helper serves one call from its first job (the source) to its last (the match):
+        # a concurrent call (another thread on this registrar) prepares its pair here
+        claimed = self._helper_busy.acquire(blocking=False)
+        helper = self._helper if claimed else None
+        try:
+            with _timed(ms, 'preprocess'):
+                src, tgt = self._prepare_pair(source, target, ms, helper)
+            reason = self.verify.too_few(src, tgt)
+            if reason is not None:
+                guess = np.eye(4) if initial_guess is None else np.asarray(initial_guess, float)
+                for key in ('network', 'refine', 'verify'):
+                    ms.setdefault(key, 0.0)
+                ms['total'] = (time.perf_counter() - start) * 1e3
+                return failure(guess, reason, ms)
+            # both cores are this pair's when the helper prepared its source (it is idle now)
+            used = 'helper_cpu' in ms
+            refine, verify = self._wide if used else (self.refine, self.verify)
+            with _timed(ms, 'network'):
+                if used and hasattr(self.coarse, 'encode'):
+                    coarse = self._coarse_in_helper(helper, src, tgt, refine, ms)
+                else:
+                    coarse = self.coarse(src, tgt)
+        finally:
+            if claimed:
+                self._helper_busy.release()
         with _timed(ms, 'refine'):
             refined = refine(self.hypotheses(coarse, initial_guess), src, tgt)
         with _timed(ms, 'verify'):
@@ -198,7 +208,7 @@ class Registrar:
             helper.close()
 
     def _prepare_pair(
-        self, source: np.ndarray, target: np.ndarray, ms: dict[str, float]
+        self, source: np.ndarray, target: np.ndarray, ms: dict[str, float], helper: Any
     ) -> tuple[Any, Any]:
         """Both clouds prepared (and encoded); a pair of two new clouds on both cores.
 
@@ -212,7 +222,6 @@ class Registrar:
         restarted by a later call; this pair is then prepared here. ``ms['helper_cpu']``: the
         helper's CPU time for this pair (ms), when it took part.
         """
-        helper = self._helper
         if (
             helper is None
             or self.prepare.cached(target)
@@ -239,7 +248,9 @@ class Registrar:
             self.coarse.adopt(src, payload['encoding'])
         return src, tgt
 
-    def _coarse_in_helper(self, src: Any, tgt: Any, refine: Any, ms: dict[str, float]) -> Any:
+    def _coarse_in_helper(
+        self, helper: Any, src: Any, tgt: Any, refine: Any, ms: dict[str, float]
+    ) -> Any:
         """The network's estimate of a helper-prepared pair, computed in the helper (it holds
         the source's encoding and gets the target's) while this process builds the refiner's
         side of both clouds (the target's covariances, GICP's source subset): the match and
@@ -247,9 +258,8 @@ class Registrar:
         from relato_core.remote import RemoteError
         from relato_core.stages.coarse import network_coarse
 
-        helper = self._helper
         encoding = self.coarse.encode(tgt) if tgt.prepared is not None else None
-        if helper is None or encoding is None:
+        if encoding is None:
             return self.coarse(src, tgt)
         try:
             helper.submit_estimate(tgt.prepared, encoding.to_numpy(match_only=True))

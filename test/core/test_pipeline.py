@@ -185,6 +185,34 @@ def test_a_cold_pair_prepared_with_the_helper_process_gives_the_same_answer(seq,
 
 
 @pytest.mark.data
+def test_two_threads_on_one_registrar_share_its_helper_without_mixing_their_pairs(seq, refs):
+    _need_weights()
+    reg = Registrar()
+    pairs = [(seq.scan(1), seq.scan(0), (0, 1)), (seq.scan(2), seq.scan(1), (1, 2))]
+    results: dict[int, list] = {0: [], 1: []}
+
+    def work(k: int) -> None:
+        source, target, _ = pairs[k]
+        for _ in range(3):
+            reg.clear_cache()
+            results[k].append(reg.register(source.copy(), target.copy()))
+
+    try:
+        assert reg.start_helper(wait=True)
+        threads = [threading.Thread(target=work, args=(k,)) for k in (0, 1)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        for k, (_, _, ref) in enumerate(pairs):
+            for res in results[k]:
+                re, te = transform_errors(res.transform, refs[ref])
+                assert res.success and re < 0.5 and te < 0.2, (k, re, te)
+    finally:
+        reg.close()
+
+
+@pytest.mark.data
 def test_a_helper_that_dies_costs_one_pair_its_parallelism_not_its_answer(seq):
     _need_weights()
     reg = Registrar()
