@@ -30,6 +30,7 @@ Example:
 
 from __future__ import annotations
 
+import mmap
 import os
 import signal
 import socket
@@ -96,8 +97,11 @@ def _estimate(registrar: Any, source: Any, target: Any, encoding: dict) -> dict[
     }
 
 
-def _serve(conn: Any) -> None:
-    """The child: read its settings, build a registrar, say ready, answer until ``None``."""
+def _serve(conn: Any, shm: Any = None) -> None:
+    """The child: read its settings, build a registrar, say ready, answer until ``None``.
+
+    ``shm``: a memory map shared with the parent, where ``prepare_shm`` jobs find their points.
+    """
     # Ctrl-C in a terminal reaches the whole process group: the parent decides when the child
     # ends (``None`` or a closed pipe), so the child does not die mid-answer with a traceback
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -135,6 +139,8 @@ def _serve(conn: Any) -> None:
         try:
             registrar.clear_cache()  # every call is new work: nothing to reuse, nothing stale
             cpu = time.process_time()
+            if kind == 'prepare_shm':  # n points (float32 xyz) at the start of the shared map
+                kind, args = 'prepare', np.frombuffer(shm, np.float32, 3 * args).reshape(-1, 3)
             if kind == 'prepare':  # the caller gets no encoding: the 'estimate' job uses it
                 answer = prepared_payload(registrar, args, with_encoding=False)
                 last = answer['prepared']
@@ -166,11 +172,13 @@ class _Child:
     """
 
     _what = 'registration process'
+    _shm_bytes = 0  # size of the memory map shared with the child (0: none)
 
     def __init__(
         self, config: RelatoConfig, nice: int, threads: int, timeout: float, start: bool
     ) -> None:
         self.config = config
+        self._shm: Any = None  # the parent's side of the shared map (while a child runs)
         self.nice, self.threads, self.timeout = int(nice), int(threads), float(timeout)
         self._lock = threading.Lock()  # one call at a time through the pipe
         self._proc: Any = None
@@ -223,10 +231,15 @@ class _Child:
 
     def _spawn(self) -> None:
         mine, theirs = socket.socketpair()
+        fds, args = [theirs.fileno()], [str(theirs.fileno())]
+        shm_fd = _shared_file(self._shm_bytes)
+        if shm_fd is not None:
+            fds.append(shm_fd)
+            args.append(str(shm_fd))
         try:
             proc = subprocess.Popen(
-                [sys.executable, '-m', 'relato_core.remote', str(theirs.fileno())],
-                pass_fds=(theirs.fileno(),),
+                [sys.executable, '-m', 'relato_core.remote', *args],
+                pass_fds=tuple(fds),
                 stdin=subprocess.DEVNULL,
             )
         except OSError as err:
@@ -234,6 +247,9 @@ class _Child:
             raise RemoteError(f'cannot start the {self._what}: {err}') from err
         finally:
             theirs.close()
+            if shm_fd is not None:
+                self._shm = mmap.mmap(shm_fd, self._shm_bytes)
+                os.close(shm_fd)
         conn = Connection(mine.detach())
         conn.send((self.config.to_dict(), self.nice, self.threads))
         self._proc, self._conn, self._ready = proc, conn, False
@@ -263,8 +279,10 @@ class _Child:
         return self._conn.recv()
 
     def _stop(self) -> None:
-        proc, conn = self._proc, self._conn
-        self._proc, self._conn, self._ready = None, None, False
+        proc, conn, shm = self._proc, self._conn, self._shm
+        self._proc, self._conn, self._ready, self._shm = None, None, False, None
+        if shm is not None:
+            shm.close()
         if conn is not None:
             try:
                 conn.send(None)
@@ -373,6 +391,7 @@ class RemotePreparer(_Child):
     """
 
     _what = 'preparation process'
+    _shm_bytes = 16 << 20  # a scan's xyz goes through shared memory up to 1.4 M points
 
     def __init__(
         self, config: RelatoConfig, threads: int = 1, timeout: float = 60.0, start: bool = True
@@ -409,7 +428,24 @@ class RemotePreparer(_Child):
         Raises:
             RemoteError: the child could not take the job.
         """
-        self._submit(('prepare', np.ascontiguousarray(np.asarray(points)[:, :3], np.float32)))
+        xyz = np.asarray(points)[:, :3]
+        with self._lock:
+            if self._pending:
+                raise RemoteError('preparation process: a job is already pending')
+            shm = self._shm if self.alive and self._ready else None
+            if shm is not None and xyz.size * 4 <= len(shm):
+                # through the map this running child shares (no pickling of ~1.5 MB); never
+                # after a restart here, whose child would have another map
+                np.frombuffer(shm, np.float32, xyz.size).reshape(xyz.shape)[:] = xyz
+                try:
+                    self._conn.send(('prepare_shm', len(xyz)))
+                except OSError as err:
+                    self._stop()
+                    raise RemoteError(f'{self._what} lost: {err}') from err
+            else:
+                job = ('prepare', np.ascontiguousarray(xyz, np.float32))
+                self._send_job(job, time.monotonic() + self.timeout)
+            self._pending = True
 
     def submit_estimate(self, target: Any, encoding: dict[str, Any]) -> None:
         """Sends the network's job for the pair of the last :meth:`submit` (its source) and
@@ -443,12 +479,31 @@ class RemotePreparer(_Child):
             return self._answer(time.monotonic() + self.timeout)
 
 
+def _shared_file(size: int) -> int | None:
+    """A file descriptor of ``size`` bytes of anonymous shared memory (Linux memfd), or None."""
+    if size <= 0 or not hasattr(os, 'memfd_create'):
+        return None
+    try:
+        fd = os.memfd_create('relato-points')
+        os.ftruncate(fd, size)
+    except OSError:
+        return None
+    return fd
+
+
 def main(argv: list[str] | None = None) -> None:
-    """The child's entry point: ``python -m relato_core.remote FD``."""
+    """The child's entry point: ``python -m relato_core.remote FD [SHM_FD]``."""
     args = sys.argv[1:] if argv is None else argv
-    if len(args) != 1 or not args[0].isdigit():
-        raise SystemExit('usage: python -m relato_core.remote FD (started by RemoteRegistrar)')
-    _serve(Connection(int(args[0])))
+    if len(args) not in (1, 2) or not all(a.isdigit() for a in args):
+        raise SystemExit(
+            'usage: python -m relato_core.remote FD [SHM_FD] (started by RemoteRegistrar)'
+        )
+    shm = None
+    if len(args) == 2:
+        fd = int(args[1])
+        shm = mmap.mmap(fd, os.fstat(fd).st_size)
+        os.close(fd)
+    _serve(Connection(int(args[0])), shm)
 
 
 if __name__ == '__main__':

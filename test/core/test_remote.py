@@ -12,7 +12,7 @@ import pytest
 from relato_core.config import RelatoConfig
 from relato_core.errors import DataError
 from relato_core.registrar import Registrar
-from relato_core.remote import RemoteError, RemoteRegistrar
+from relato_core.remote import RemoteError, RemotePreparer, RemoteRegistrar
 from relato_core.tracking_odometry import CrossChecker, get_crosscheck
 from relato_lab.data.kitti import KittiSequence
 
@@ -104,3 +104,25 @@ def test_the_cross_check_closes_a_replaced_child() -> None:
         assert _gone(pid)
     finally:
         checker.close()
+
+
+def test_the_preparation_process_prepares_what_this_process_would(scans) -> None:
+    cfg = RelatoConfig()
+    helper = RemotePreparer(cfg, timeout=_START_S)
+    try:
+        assert helper.wait_ready() and helper.ready()
+        local = Registrar(cfg).prepare
+        rng = np.random.default_rng(7)
+        huge = rng.uniform(-50.0, 50.0, (1_500_000, 4)).astype(np.float32)  # > the shared map
+        for cloud in (scans[0], scans[1][:, :3].astype(np.float64), huge):
+            helper.submit(cloud)
+            payload = helper.collect()
+            mine = local(cloud)
+            np.testing.assert_array_equal(payload['points'], mine.points)
+            np.testing.assert_array_equal(payload['net_points'], mine.net_points)
+            assert payload['num_valid'] == mine.num_valid and payload['cpu_ms'] > 0.0
+        with pytest.raises(RemoteError, match='nothing was submitted'):
+            helper.collect()
+    finally:
+        helper.close()
+    assert not helper.alive
