@@ -216,11 +216,11 @@ class Registrar:
         then there is only one cloud to prepare). A cold pair (the service, the benchmark's
         pairs) with a ready helper (:meth:`start_helper`): the source is prepared and encoded in
         the helper process while this one does the target (and the helper then matches the
-        pair: :meth:`_coarse_in_helper`). Threads would not do: the voxel
-        grids, covariances and the encoder's many small torch calls hold the GIL (two threads
-        were measured no faster than one, docs/notes/issue12.md). A helper that fails is
-        restarted by a later call; this pair is then prepared here. ``ms['helper_cpu']``: the
-        helper's CPU time for this pair (ms), when it took part.
+        pair: :meth:`_coarse_in_helper`). Threads would not do: the voxel grids, covariances
+        and the encoder's many small torch calls hold the GIL (two threads were measured no
+        faster than one, docs/notes/issue12.md). A helper that fails is restarted by a later
+        call; this pair is then prepared here. ``ms['helper_cpu']``: the helper's CPU time for
+        this pair (ms), when it took part.
         """
         if (
             helper is None

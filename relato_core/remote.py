@@ -399,6 +399,7 @@ class RemotePreparer(_Child):
         own = config.replace('pipeline', parallel_prepare=False)  # no grandchild
         super().__init__(own, 0, threads, timeout, start)
         self._pending = False
+        self._closed = False  # closed for good: ready() starts no child any more
 
     def ready(self) -> bool:
         """Whether the child is up and idle (never blocks); a dead one is started again (and
@@ -406,7 +407,7 @@ class RemotePreparer(_Child):
         if not self._lock.acquire(blocking=False):
             return False
         try:
-            if self._pending:
+            if self._pending or self._closed:
                 return False
             if not self.alive:
                 if self._proc is not None:
@@ -426,44 +427,49 @@ class RemotePreparer(_Child):
         """Sends ``points (N, 3+)`` to be prepared; :meth:`collect` gets the answer.
 
         Raises:
-            RemoteError: the child could not take the job.
+            RemoteError: the child is not ready (a job never waits for a start) or is lost.
         """
         xyz = np.asarray(points)[:, :3]
-        with self._lock:
-            if self._pending:
-                raise RemoteError('preparation process: a job is already pending')
-            shm = self._shm if self.alive and self._ready else None
-            if shm is not None and xyz.size * 4 <= len(shm):
-                # through the map this running child shares (no pickling of ~1.5 MB); never
-                # after a restart here, whose child would have another map
+
+        def job(shm: Any) -> tuple[str, Any]:
+            if shm is not None and xyz.size * 4 <= len(shm):  # no pickling of ~1.5 MB
                 np.frombuffer(shm, np.float32, xyz.size).reshape(xyz.shape)[:] = xyz
-                try:
-                    self._conn.send(('prepare_shm', len(xyz)))
-                except OSError as err:
-                    self._stop()
-                    raise RemoteError(f'{self._what} lost: {err}') from err
-            else:
-                job = ('prepare', np.ascontiguousarray(xyz, np.float32))
-                self._send_job(job, time.monotonic() + self.timeout)
-            self._pending = True
+                return 'prepare_shm', len(xyz)
+            return 'prepare', np.ascontiguousarray(xyz, np.float32)
+
+        self._submit(job)
 
     def submit_estimate(self, target: Any, encoding: dict[str, Any]) -> None:
         """Sends the network's job for the pair of the last :meth:`submit` (its source) and
         ``target`` (a ``PreparedCloud``, with its ``Encoded.to_numpy()``); :meth:`collect`
-        gets ``coarse``, ``refined``, ``candidates``, ``timings``, ``passes``.
+        gets ``coarse``, ``refined``, ``candidates``, ``timings``, ``passes``. A child that
+        was restarted since has no such source and answers an error.
 
         Raises:
-            RemoteError: the child could not take the job.
+            RemoteError: the child is not ready or is lost.
         """
         light = PreparedCloud(target.net_points, np.zeros((0, 3)), target.num_valid)
-        self._submit(('estimate', (light, encoding)))
+        self._submit(lambda shm: ('estimate', (light, encoding)))
 
-    def _submit(self, job: tuple[str, Any]) -> None:
+    def _submit(self, make: Any) -> None:
+        """Sends ``make(shared map)`` to the running, ready child (never starts one: the caller
+        is on a critical path and does the work itself instead)."""
         with self._lock:
             if self._pending:
                 raise RemoteError('preparation process: a job is already pending')
-            self._send_job(job, time.monotonic() + self.timeout)
+            if not (self.alive and self._ready):
+                raise RemoteError(f'{self._what} is not ready')
+            try:
+                self._conn.send(make(self._shm))  # the map this very child shares
+            except OSError as err:
+                self._stop()
+                raise RemoteError(f'{self._what} lost: {err}') from err
             self._pending = True
+
+    def close(self) -> None:
+        """Ends the child for good (a call still on it gets a :class:`RemoteError`)."""
+        self._closed = True
+        super().close()
 
     def collect(self) -> dict[str, Any]:
         """The answer to the last submitted job (for :meth:`submit`: the cloud's

@@ -33,6 +33,7 @@ _TRIM_THRESHOLD = 1 << 30  # the heap is trimmed only when 1 GiB at its top is f
 _lock = threading.Lock()
 _heap_kept = False
 _blas_limit: Any = None  # the threadpoolctl limiter in force (kept: it holds the setting)
+_blas_threads: int | None = None  # the cap it set
 
 
 def keep_heap() -> bool:
@@ -64,11 +65,14 @@ def limit_blas_threads(threads: int) -> None:
     Libraries loaded later are not capped: call it after importing numpy and scipy (the
     registrar does, at construction).
     """
-    global _blas_limit
+    global _blas_limit, _blas_threads
     from threadpoolctl import threadpool_limits
 
     with _lock:
+        if _blas_threads == int(threads):
+            return  # already (each call inspects the loaded libraries: ~ms)
         _blas_limit = threadpool_limits(limits=int(threads), user_api='blas')
+        _blas_threads = int(threads)
 
 
 def tune_process(keep: bool, blas_threads: int) -> None:

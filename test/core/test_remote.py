@@ -126,3 +126,6 @@ def test_the_preparation_process_prepares_what_this_process_would(scans) -> None
     finally:
         helper.close()
     assert not helper.alive
+    assert not helper.ready() and not helper.alive  # closed for good: no child starts again
+    with pytest.raises(RemoteError, match='not ready'):
+        helper.submit(scans[0])
