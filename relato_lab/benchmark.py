@@ -183,34 +183,74 @@ def collect_pairs(
 
 
 class _PeakRss:
-    """Samples the resident set size in a thread; ``peak - start`` in MiB (psutil)."""
+    """The peak resident set size of one call, ``peak - start`` in MiB.
+
+    Read from the kernel's high-water mark (``VmHWM``), reset before the call through
+    ``/proc/self/clear_refs`` (Linux): nothing runs beside the measured call. Where that is not
+    available, a thread samples the RSS every 2 ms (psutil); that thread takes the GIL 500
+    times a second, which costs a Python-heavy method ~10 % of its time (measured:
+    docs/notes/issue12.md), so it is only the fallback.
+    """
 
     def __init__(self, period: float = 0.002) -> None:
-        import psutil
-
-        self._proc = psutil.Process()
         self._period = period
         self._stop = threading.Event()
-        self.start = self.peak = self._proc.memory_info().rss
+        self._thread: threading.Thread | None = None
+        self.start = self.peak = _rss_bytes()
 
     def __enter__(self) -> _PeakRss:
-        self.start = self.peak = self._proc.memory_info().rss
-        self._thread = threading.Thread(target=self._loop, daemon=True)
-        self._thread.start()
+        self.start = self.peak = _rss_bytes()
+        if not _reset_peak():
+            self._thread = threading.Thread(target=self._loop, daemon=True)
+            self._thread.start()
         return self
 
     def _loop(self) -> None:
         while not self._stop.wait(self._period):
-            self.peak = max(self.peak, self._proc.memory_info().rss)
+            self.peak = max(self.peak, _rss_bytes())
 
     def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.peak = max(self.peak, self._proc.memory_info().rss)
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join()
+            self.peak = max(self.peak, _rss_bytes())
+        else:
+            self.peak = max(self.start, _status_kib('VmHWM') * 1024)
 
     @property
     def mib(self) -> float:
         return (self.peak - self.start) / 2**20
+
+
+def _status_kib(field: str) -> int:
+    """A ``kB`` field of ``/proc/self/status`` (0 where there is none)."""
+    try:
+        with open('/proc/self/status') as f:
+            for line in f:
+                if line.startswith(field + ':'):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+def _rss_bytes() -> int:
+    kib = _status_kib('VmRSS')
+    if kib:
+        return kib * 1024
+    import psutil
+
+    return psutil.Process().memory_info().rss
+
+
+def _reset_peak() -> bool:
+    """Resets the kernel's peak-RSS mark of this process (Linux >= 4.0); False where it cannot."""
+    try:
+        with open('/proc/self/clear_refs', 'w') as f:
+            f.write('5')
+    except OSError:
+        return False
+    return _status_kib('VmHWM') > 0
 
 
 Outputs = tuple[dict[str, np.ndarray | None], dict[str, Any]]

@@ -128,3 +128,14 @@ def test_the_bounded_tree_ball_query_equals_the_dense_one(radius: float) -> None
     idx, mask = ball_query(query, ref, radius, 16)  # KD-tree, bounded search
     dense_idx, dense_mask = ball_query(query, ref.requires_grad_(), radius, 16)  # cdist
     assert torch.equal(mask, dense_mask) and torch.equal(idx, dense_idx)
+
+
+def test_the_benchmark_reads_a_calls_peak_memory_without_a_sampler() -> None:
+    from relato_lab.benchmark import _PeakRss
+
+    with _PeakRss() as mem:
+        block = np.ones(64 << 17)  # 64 MiB of float64, touched
+        del block
+    assert 48.0 < mem.mib < 80.0
+    if sys.platform.startswith('linux'):
+        assert mem._thread is None  # the kernel's high-water mark, reset before the call
