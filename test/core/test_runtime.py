@@ -131,11 +131,14 @@ def test_the_bounded_tree_ball_query_equals_the_dense_one(radius: float) -> None
 
 
 def test_the_benchmark_reads_a_calls_peak_memory_without_a_sampler() -> None:
+    import mmap
+
     from relato_lab.benchmark import _PeakRss
 
     with _PeakRss() as mem:
-        block = np.ones(64 << 17)  # 64 MiB of float64, touched
-        del block
+        block = mmap.mmap(-1, 64 << 20)  # fresh pages (not the kept heap), then touched
+        np.frombuffer(block, np.uint8)[::4096] = 1
+        block.close()
     assert 48.0 < mem.mib < 80.0
     if sys.platform.startswith('linux'):
         assert mem._thread is None  # the kernel's high-water mark, reset before the call
