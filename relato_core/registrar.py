@@ -243,10 +243,7 @@ class Registrar:
         except RemoteError:
             return self.prepare(source), tgt
         ms['helper_cpu'] = float(payload.get('cpu_ms', 0.0))
-        src = self.prepare.adopt(source, payload)
-        if payload['encoding'] is not None and hasattr(self.coarse, 'adopt'):
-            self.coarse.adopt(src, payload['encoding'])
-        return src, tgt
+        return self.prepare.adopt(source, payload), tgt
 
     def _coarse_in_helper(
         self, helper: Any, src: Any, tgt: Any, refine: Any, ms: dict[str, float]
@@ -258,7 +255,7 @@ class Registrar:
         from relato_core.remote import RemoteError
         from relato_core.stages.coarse import network_coarse
 
-        encoding = self.coarse.encode(tgt) if tgt.prepared is not None else None
+        encoding = self.coarse.encode(tgt)  # cached: made by _prepare_pair
         if encoding is None:
             return self.coarse(src, tgt)
         try:

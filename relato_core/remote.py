@@ -55,28 +55,25 @@ class RemoteError(RelatoError):
     """The child process failed, died or did not answer in time."""
 
 
-def prepared_payload(
-    registrar: Any, points: np.ndarray, with_encoding: bool = True
-) -> dict[str, Any]:
-    """One cloud prepared (and encoded) by ``registrar``, as plain numpy arrays.
+def prepared_payload(registrar: Any, points: np.ndarray) -> dict[str, Any]:
+    """One cloud prepared by ``registrar``, as plain numpy arrays (what
+    :meth:`~relato_core.stages.prepare.Preparer.adopt` takes).
 
-    Tensors are sent as numpy: ``Connection.send`` pickles with multiprocessing's
-    ``ForkingPickler``, for which torch registers shared-memory reductions that only work
-    between processes that ``multiprocessing`` itself started. Without ``with_encoding`` the
-    encoding stays here (the helper matches the pair itself) and ``encoding`` is ``None``.
+    For the network the cloud is also encoded, and the encoding stays here, in the estimator's
+    cache: the ``estimate`` job that follows matches the pair in this process (tensors would
+    not cross anyway: ``Connection.send`` pickles with multiprocessing's ``ForkingPickler``,
+    for which torch registers shared-memory reductions that only work between processes that
+    ``multiprocessing`` itself started; the target's encoding comes over as numpy).
     """
     cloud = registrar.prepare(points)
-    encoding = None
     if cloud.net_points is not None and len(cloud.points) and hasattr(registrar.coarse, 'encode'):
-        encoded = registrar.coarse.encode(cloud)  # kept in the estimator's cache
-        encoding = encoded.to_numpy() if with_encoding else None
+        registrar.coarse.encode(cloud)
     return {
         'points': cloud.points,
         'net_points': cloud.net_points,
         'num_valid': cloud.num_valid,
         'length': cloud.length,
         'prepared': cloud.prepared,
-        'encoding': encoding,
     }
 
 
@@ -141,8 +138,8 @@ def _serve(conn: Any, shm: Any = None) -> None:
             cpu = time.process_time()
             if kind == 'prepare_shm':  # n points (float32 xyz) at the start of the shared map
                 kind, args = 'prepare', np.frombuffer(shm, np.float32, 3 * args).reshape(-1, 3)
-            if kind == 'prepare':  # the caller gets no encoding: the 'estimate' job uses it
-                answer = prepared_payload(registrar, args, with_encoding=False)
+            if kind == 'prepare':  # its encoding stays here, for the 'estimate' job
+                answer = prepared_payload(registrar, args)
                 last = answer['prepared']
             elif kind == 'estimate':
                 answer = _estimate(registrar, last, *args)

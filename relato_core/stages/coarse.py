@@ -54,12 +54,6 @@ class NetworkCoarse:
             return None
         return self.network().encode(cloud.prepared)[0]
 
-    def adopt(self, cloud: Cloud, encoding: dict[str, Any]) -> None:
-        """Takes the encoding of ``cloud`` made elsewhere (``Encoded.to_numpy()`` of the same
-        network on the same prepared points: another process)."""
-        if cloud.prepared is not None:
-            self.network().adopt(cloud.prepared, encoding)
-
     def __call__(self, src: Cloud, tgt: Cloud) -> Coarse:
         return network_coarse(self.network().estimate(src.prepared, tgt.prepared))
 
