@@ -9,9 +9,16 @@ is ``sum_j attn_ij * (value_j + pos_ij)``. Everything is vectorised over ``(B, M
 The ``yaw`` flavour expresses each relative position in the centre point's yaw-canonical
 frame (its offset rotated by minus the centre's bearing ``atan2(y, x)`` about the sensor's
 z axis), so that a rotation of the whole scan about the sensor leaves every feature unchanged.
+
+Without autograd (inference) a sparse neighbourhood is *packed*: only the slots inside the ball
+are computed (:class:`PackedHood`). On a KITTI scan's 1,024-point level 42-69 % of the 16 slots
+are, and a slot outside the ball gets exactly zero attention, so the output is the same (to
+float summation order) for about half the work of that level.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -19,9 +26,49 @@ from torch import nn
 
 from relato_core.geometry import ball_query, gather
 
-__all__ = ['GeLatto', 'neighbourhood', 'relative_positions']
+__all__ = ['GeLatto', 'PackedHood', 'neighbourhood', 'relative_positions']
 
 _NEG = -1e9
+# Pack a neighbourhood (inference) when fewer of its slots than this are inside the ball: the
+# packed layer's own gathers and scatters cost about what the skipped slots save at ~0.85
+# (measured per level on KITTI scans: 0.42-0.72 filled -> 1.1-1.8x faster, 0.9+ -> slower).
+PACK_BELOW = 0.8
+
+
+@dataclass
+class PackedHood:
+    """The slots of a ``(B, N, k)`` neighbourhood that are inside the ball, flattened.
+
+    Attributes:
+        rows: ``(E,)`` the centre of each slot, ``b * N + i``.
+        cols: ``(E,)`` its neighbour, ``b * N + j``.
+        slots: ``(E,)`` its place in the ``(B * N * k)`` slots.
+        rel: ``(E, 3)`` the neighbour's relative position.
+        shape: ``(B, N, k)``.
+    """
+
+    rows: torch.Tensor
+    cols: torch.Tensor
+    slots: torch.Tensor
+    rel: torch.Tensor
+    shape: tuple[int, int, int]
+
+    @staticmethod
+    def of(
+        points: torch.Tensor, idx: torch.Tensor, mask: torch.Tensor, yaw_canonical: bool
+    ) -> PackedHood:
+        """The packed form of ``idx, mask (B, N, k)`` over ``points (B, N, 3)``."""
+        B, N, k = idx.shape
+        slots = mask.reshape(-1).nonzero().squeeze(1)
+        cols = idx.reshape(B, N * k)
+        if B > 1:
+            cols = cols + torch.arange(B, device=idx.device).mul_(N)[:, None]
+        cols = cols.reshape(-1).index_select(0, slots)
+        rows = torch.div(slots, k, rounding_mode='floor')
+        flat = points.reshape(B * N, 3)
+        centre, neighbour = flat.index_select(0, rows), flat.index_select(0, cols)
+        rel = relative_positions(centre[None], neighbour[None, :, None], yaw_canonical)
+        return PackedHood(rows, cols, slots, rel.reshape(-1, 3), (B, N, k))
 
 
 def neighbourhood(
@@ -105,9 +152,13 @@ class GeLatto(nn.Module):
 
     def neighbours(
         self, points: torch.Tensor, hood: tuple[torch.Tensor, torch.Tensor] | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``idx, mask (B, N, k)`` (searched unless given) and ``rel (B, N, k, 3)``."""
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | PackedHood:
+        """``idx, mask (B, N, k)`` (searched unless given) and ``rel (B, N, k, 3)``; without
+        autograd, a :class:`PackedHood` instead when few slots are inside the ball
+        (:data:`PACK_BELOW`)."""
         idx, mask = neighbourhood(points, points, self.radius, self.k) if hood is None else hood
+        if not torch.is_grad_enabled() and mask.numel() and mask.float().mean() < PACK_BELOW:
+            return PackedHood.of(points, idx, mask, self.yaw_canonical)
         rel = relative_positions(points, gather(points, idx), self.yaw_canonical)
         return idx, mask, rel
 
@@ -115,20 +166,24 @@ class GeLatto(nn.Module):
         self,
         points: torch.Tensor,
         feats: torch.Tensor,
-        hood: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+        hood: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | PackedHood | None = None,
     ) -> torch.Tensor:
         """Attention over each point's neighbourhood.
 
         Args:
             points: ``(B, N, 3)`` rescaled coordinates.
             feats: ``(B, N, C_in)``.
-            hood: ``(idx, mask, rel)`` from :meth:`neighbours` (computed when ``None``);
-                layers on the same points and radius share it.
+            hood: ``(idx, mask, rel)`` or a :class:`PackedHood` (inference only) from
+                :meth:`neighbours` (computed when ``None``); layers on the same points and
+                radius share it.
 
         Returns:
             ``(B, N, C_out)``.
         """
-        idx, mask, rel = self.neighbours(points) if hood is None else hood
+        hood = self.neighbours(points) if hood is None else hood
+        if isinstance(hood, PackedHood):
+            return self._attend_packed(feats, hood)
+        idx, mask, rel = hood
         if not torch.is_grad_enabled():
             return self._attend_in_place(feats, idx, mask, rel)
         pos = self.geometric(rel)  # (B, N, k, C)
@@ -160,3 +215,27 @@ class GeLatto(nn.Module):
         B, N, k, C = values.shape
         grouped = values.view(B, N, k, self.groups, C // self.groups).mul_(attn.unsqueeze(-1))
         return grouped.sum(dim=2).reshape(B, N, C)
+
+    def _attend_packed(self, feats: torch.Tensor, hood: PackedHood) -> torch.Tensor:
+        """:meth:`forward` over the slots inside the ball only (no autograd: in place).
+
+        The scores are scattered back into the ``(B * N, k, G)`` slots (the others at
+        ``_NEG``, as in :meth:`forward`) for the softmax, and the weighted values summed per
+        centre with ``index_add_``."""
+        B, N, k = hood.shape
+        G = self.groups
+        pos = self.geometric(hood.rel)  # (E, C)
+        flat = feats.reshape(B * N, -1)
+        lat = self.latent(flat)
+        diff = lat.index_select(0, hood.cols).sub_(lat.index_select(0, hood.rows)).relu_()
+        linear = self.latent_score[1]
+        score = F.linear(diff, linear.weight, linear.bias).add_(self.geo_score(pos))  # (E, G)
+        slots = torch.full((B * N * k, G), _NEG, dtype=score.dtype, device=score.device)
+        slots.index_copy_(0, hood.slots, score)
+        attn = torch.softmax(slots.view(B * N, k, G).transpose(1, 2), dim=-1)  # (B*N, G, k)
+        attn = attn.transpose(1, 2).reshape(B * N * k, G).index_select(0, hood.slots)
+        values = self.value(flat).index_select(0, hood.cols).add_(pos)  # (E, C)
+        E, C = values.shape
+        values = values.view(E, G, C // G).mul_(attn.unsqueeze(-1)).view(E, C)
+        out = torch.zeros(B * N, C, dtype=values.dtype, device=values.device)
+        return out.index_add_(0, hood.rows, values).view(B, N, C)

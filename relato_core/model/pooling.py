@@ -89,16 +89,32 @@ def consistency_scores(src: torch.Tensor, tgt: torch.Tensor, sigma: float) -> to
     Returns:
         ``(B, K)`` scores in ``[0, 1]`` (1: the most consistent pair).
     """
-    d = torch.cdist(src, src) - torch.cdist(tgt, tgt)
     if torch.is_grad_enabled():
+        d = torch.cdist(src, src) - torch.cdist(tgt, tgt)
         M = (1.0 - (d / sigma) ** 2).clamp_min(0.0)
-    else:  # the same in place: (K, K) is 1,024^2 for the dense re-matching (~2x faster)
-        M = d.mul_(d).mul_(-1.0 / sigma**2).add_(1.0).clamp_min_(0.0)
+    else:
+        M = _compatibility(src, tgt, sigma)
     v = torch.ones_like(src[..., 0])
     for _ in range(10):
         v = (M @ v.unsqueeze(-1)).squeeze(-1)
         v = v / v.amax(dim=1, keepdim=True).clamp_min(1e-12)
     return v
+
+
+_BLOCK_ROWS = 256  # rows of the (K, K) compatibility computed at once: ~1 MB, cache-resident
+
+
+def _compatibility(src: torch.Tensor, tgt: torch.Tensor, sigma: float) -> torch.Tensor:
+    """:func:`consistency_scores`'s ``M`` without autograd, in place and by blocks of rows
+    (the same values, to rounding): for the dense re-matching ``K`` is 1,024, and a whole
+    ``(K, K)`` float temporary (4 MB) leaves the cache on each of the six passes over it."""
+    B, K, _ = src.shape
+    M = torch.empty(B, K, K, dtype=src.dtype, device=src.device)
+    for start in range(0, K, _BLOCK_ROWS):
+        stop = min(K, start + _BLOCK_ROWS)
+        d = torch.cdist(src[:, start:stop], src).sub_(torch.cdist(tgt[:, start:stop], tgt))
+        M[:, start:stop] = d.mul_(d).mul_(-1.0 / sigma**2).add_(1.0).clamp_min_(0.0)
+    return M
 
 
 def robust_solve(

@@ -167,9 +167,12 @@ class LocalRematcher(nn.Module):
         self.offset_scale = float(offset_scale)
         hidden = 2 * dim
         self.mlp = nn.Sequential(
-            nn.Linear(dim + 4, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+            nn.Linear(dim + 4, hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(inplace=True),
             nn.Linear(hidden, 2),
-        )  # fmt: skip
+        )  # fmt: skip (in place: (B, K, P, 2D) temporaries; autograd keeps what it needs)
 
     def forward(
         self,

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from relato_core.config import ModelConfig, RelatoConfig
-from relato_core.model.attention import GeLatto
+from relato_core.model.attention import GeLatto, PackedHood
 from relato_core.model.network import Encoded, ReLaTo
 from relato_core.model.pooling import consistency_scores
 from relato_core.registrar import Registrar
@@ -40,6 +40,40 @@ def test_in_place_attention_equals_the_differentiable_one(n: int, c: int, groups
         got = layer(points, feats)
     assert expected.requires_grad and not got.requires_grad
     torch.testing.assert_close(got, expected.detach(), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ('batch', 'spread', 'packed'), [(1, 1.5, True), (2, 1.5, True), (1, 0.1, False)]
+)
+def test_a_sparse_neighbourhood_is_packed_and_gives_the_same_features(
+    batch: int, spread: float, packed: bool
+) -> None:
+    torch.manual_seed(4)
+    layer = GeLatto(32, 32, 0.3, 16, True, 8).eval()
+    points, feats = torch.randn(batch, 400, 3) * spread, torch.randn(batch, 400, 32)
+    expected = layer(points, feats)
+    with torch.inference_mode():
+        hood = layer.neighbours(points)
+        got = layer(points, feats, hood)
+    assert isinstance(hood, PackedHood) == packed  # few slots in the ball: only those computed
+    if packed:
+        assert len(hood.rows) < 0.8 * batch * 400 * 16
+    torch.testing.assert_close(got, expected.detach(), atol=1e-5, rtol=1e-5)
+
+
+def test_the_encoder_gives_the_same_encoding_packed_or_not(monkeypatch) -> None:
+    import relato_core.model.attention as attention
+
+    torch.manual_seed(5)
+    net = ReLaTo(ModelConfig(variant='yaw', refinement='local')).eval()
+    pts = torch.randn(1, 1024, 3) * torch.tensor([15.0, 15.0, 1.0])
+    with torch.inference_mode():
+        packed = net.encode(pts)
+        monkeypatch.setattr(attention, 'PACK_BELOW', 0.0)
+        dense = net.encode(pts)
+    torch.testing.assert_close(packed.dec, dense.dec, atol=1e-5, rtol=1e-5)
+    for a, b in zip(packed.levels, dense.levels, strict=True):
+        torch.testing.assert_close(a.feats, b.feats, atol=1e-5, rtol=1e-5)
 
 
 def test_in_place_consistency_equals_the_differentiable_one() -> None:
