@@ -159,7 +159,7 @@ class Refine:
             return keep
         done: list[Hypothesis] = []
         bar = 0.0  # the best quick fitness reached after refinement so far
-        for h in keep:
+        for i, h in enumerate(keep):
             if h.prescore < self.prescore_keep * bar:
                 continue  # cannot rival what refinement already reached
             if any(self._in_basin(h.init, d.transform) for d in done):
@@ -167,7 +167,8 @@ class Refine:
             if self.local is not None and src.usable:
                 h.transform = self.local(h.init, src, tgt)
             h.fitness, h.rmse = self._score(score_src, tgt, h.transform, self.inlier_distance)
-            bar = max(bar, self._score(sample, tgt, h.transform, self.prescore_distance)[0])
+            if i + 1 < len(keep):  # the bar only judges the hypotheses still to come
+                bar = max(bar, self._score(sample, tgt, h.transform, self.prescore_distance)[0])
             done.append(h)
         return done
 
