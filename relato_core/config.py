@@ -287,7 +287,7 @@ class NodeConfig:
     publish_tf: bool = True  # TF odom_frame -> base_frame on /tf with each odometry (REP 105)
     invert_tf: bool = False  # publish base_frame -> odom_frame instead (map -> odom owner)
     reliable_qos: bool = False  # False: SensorDataQoS (drivers); True: reliable (bag replay)
-    queue_depth: int = 1  # depth of the 'points' subscription
+    queue_depth: int = 5  # depth of the 'points' subscription (the node keeps the newest scan)
     # base_frame <- sensor extrinsic [x, y, z, roll, pitch, yaw] (m, rad); used when TF has none
     sensor_extrinsic: list[float] = field(default_factory=lambda: [0.0] * 6)
     use_tf_extrinsic: bool = True  # look the mounting up in TF (/tf_static) first

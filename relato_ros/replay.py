@@ -906,8 +906,8 @@ def run(args: argparse.Namespace) -> int:
         )
         if result.not_received:
             print(
-                f'replay: {result.not_received} scan(s) never reached the node (its reader kept '
-                'only the newest while it was busy: DDS history depth node.queue_depth)'
+                f'replay: {result.not_received} scan(s) never reached the node (its DDS reader '
+                'kept only the newest node.queue_depth of them)'
             )
         if args.compare_kiss:
             print('replay: running KISS-ICP on the same scans (in-process)')
