@@ -262,8 +262,8 @@ class Registrar:
             helper.submit_estimate(tgt.prepared, encoding.to_numpy(match_only=True))
         except RemoteError:
             return self.coarse(src, tgt)
-        tgt.build()
-        refine.prepare_source(src)
+        tgt.build()  # one thread each: the helper's core is busy with the match
+        refine.prepare_source(src, threads=1)
         try:
             reply = helper.collect()
         except RemoteError:

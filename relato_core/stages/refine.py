@@ -43,15 +43,17 @@ class Gicp:
         self.neighbours = neighbours
         self.threads = threads
 
-    def source(self, src: Cloud) -> Any:
-        """At most ``source_points`` of the source (halves the cost for ~0.01 m), made once."""
+    def source(self, src: Cloud, threads: int | None = None) -> Any:
+        """At most ``source_points`` of the source (halves the cost for ~0.01 m), made once
+        (on ``threads``, default this refiner's)."""
         cap = self.source_points
         if cap <= 0 or len(src.points) <= cap:
             return src.gicp
         if src.sub is None:
+            n = self.threads if threads is None else int(threads)
             sub = small_gicp.PointCloud(np.ascontiguousarray(stride(src.points, cap)))
-            tree = small_gicp.KdTree(sub, num_threads=self.threads)
-            small_gicp.estimate_covariances(sub, tree, self.neighbours, num_threads=self.threads)
+            tree = small_gicp.KdTree(sub, num_threads=n)
+            small_gicp.estimate_covariances(sub, tree, self.neighbours, num_threads=n)
             src.sub = sub
         return src.sub
 
@@ -172,12 +174,13 @@ class Refine:
             done.append(h)
         return done
 
-    def prepare_source(self, src: Cloud) -> None:
+    def prepare_source(self, src: Cloud, threads: int | None = None) -> None:
         """Makes what the local method needs of the source ahead of :meth:`__call__` (GICP's
-        strided subset with its covariances), e.g. while the network runs elsewhere."""
+        strided subset with its covariances), e.g. while the network runs elsewhere (then on
+        ``threads``: the other core is busy)."""
         make = getattr(self.local, 'source', None)
         if make is not None and src.usable:
-            make(src)
+            make(src, threads)
 
     def _score(self, pts: np.ndarray, tgt: Cloud, T: np.ndarray, d: float) -> tuple[float, float]:
         return inlier_fitness(pts, tgt.tree, T, d, self.threads)
