@@ -166,13 +166,15 @@ class LocalRematcher(nn.Module):
         self.bearing = bool(bearing_frame)
         self.offset_scale = float(offset_scale)
         hidden = 2 * dim
+        # ReLUs in place: the (B, K, P, 2D) temporaries are not needed twice (autograd keeps
+        # what it needs); the layer indices, hence the checkpoints' keys, are unchanged
         self.mlp = nn.Sequential(
             nn.Linear(dim + 4, hidden),
             nn.ReLU(inplace=True),
             nn.Linear(hidden, hidden),
             nn.ReLU(inplace=True),
             nn.Linear(hidden, 2),
-        )  # fmt: skip (in place: (B, K, P, 2D) temporaries; autograd keeps what it needs)
+        )
 
     def forward(
         self,
