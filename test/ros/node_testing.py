@@ -82,7 +82,7 @@ def pose_matrix(pose: Any) -> np.ndarray:
 class Recorder:
     """A client node: publishes on ``points``, records ``odom`` and friends, calls services."""
 
-    def __init__(self, context: Any, namespace: str = '') -> None:
+    def __init__(self, context: Any, namespace: str = '', depth: int = 10) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import TransformStamped
         from nav_msgs.msg import Odometry
@@ -100,7 +100,8 @@ class Recorder:
         self.transform: list[Any] = []
         self.relative: list[Any] = []
         self.diagnostics: list[Any] = []
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        # depth: a reliable KEEP_LAST writer forgets an unacknowledged scan past it
+        qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
         self.points = self.node.create_publisher(PointCloud2, f'{namespace}points', qos)
         for topic, kind, store in (
             ('odom', Odometry, self.odom),
@@ -246,8 +247,9 @@ class NodeSystem:
 
 
 @contextmanager
-def running_node(params: dict[str, Any]) -> Iterator[NodeSystem]:
-    """A ``RegistrationNode`` with ``params`` spinning in this process, and a client for it."""
+def running_node(params: dict[str, Any], publisher_depth: int = 10) -> Iterator[NodeSystem]:
+    """A ``RegistrationNode`` with ``params`` spinning in this process, and a client for it
+    (its ``points`` publisher keeps ``publisher_depth`` scans for the reliable delivery)."""
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
     from rclpy.parameter import Parameter
@@ -262,7 +264,7 @@ def running_node(params: dict[str, Any]) -> Iterator[NodeSystem]:
     executor.add_node(node)
     thread = threading.Thread(target=executor.spin, daemon=True)
     thread.start()
-    client = Recorder(ctx)
+    client = Recorder(ctx, depth=publisher_depth)
     try:
         client.wait_for_subscriber()
         yield NodeSystem(node, client, ctx)

@@ -50,10 +50,14 @@ from relato_ros.pointcloud import numpy_to_cloud  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.data]
 
+_DEPTH = 256
 PARAMS = {
     **GICP_PARAMS,
     'node.diagnostics_period': 0.3,
-    'node.queue_depth': 10,
+    # Every scan the 20 Hz test publishes (at most 201) must reach the node, however far its
+    # executor falls behind on a loaded machine: reliable KEEP_LAST histories (the client's
+    # writer, the node's reader) drop an unread scan past their depth, so both hold them all.
+    'node.queue_depth': _DEPTH,
 }
 FRAMES = 11  # KITTI 00 frames 0..10
 
@@ -73,7 +77,7 @@ def kitti(kitti00_seq):
 
 @pytest.fixture(scope='module')
 def system():
-    with running_node(PARAMS) as sys_:
+    with running_node(PARAMS, publisher_depth=_DEPTH) as sys_:
         yield sys_.node, sys_.client
 
 
