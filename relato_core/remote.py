@@ -205,7 +205,7 @@ class _Child:
         """
         with self._lock:
             if not self.alive:
-                self._spawn()
+                self._respawn()
             wait = self.timeout if timeout is None else timeout
             try:
                 self._await_ready(time.monotonic() + wait)
@@ -225,6 +225,13 @@ class _Child:
             pass
 
     # -- internals (called with self._lock held) --------------------------------------------
+
+    def _respawn(self) -> None:
+        """Starts a child in place of a dead one (counted in ``restarts``) or of none."""
+        if self._proc is not None:
+            self.restarts += 1
+        self._stop()
+        self._spawn()
 
     def _spawn(self) -> None:
         mine, theirs = socket.socketpair()
@@ -302,10 +309,7 @@ class _Child:
         """Sends ``job`` to a ready child, (re)starting it as needed."""
         for attempt in (1, 2):  # a child found dead before it got the job: once more
             if not self.alive:
-                if self._proc is not None:
-                    self.restarts += 1
-                self._stop()
-                self._spawn()
+                self._respawn()
             self._await_ready(deadline)
             try:
                 self._conn.send(job)
@@ -407,10 +411,7 @@ class RemotePreparer(_Child):
             if self._pending or self._closed:
                 return False
             if not self.alive:
-                if self._proc is not None:
-                    self.restarts += 1
-                self._stop()
-                self._spawn()
+                self._respawn()
                 return False
             if not self._ready and self._conn.poll(0):
                 self._await_ready(time.monotonic())
