@@ -227,16 +227,12 @@ class Registrar:
             or self.prepare.cached(target)
             or self.prepare.cached(source)
             or not helper.ready()
+            or not _submitted(helper, source)
         ):
             tgt = self.prepare(target)
             return self.prepare(source), tgt
         from relato_core.remote import RemoteError
 
-        try:
-            helper.submit(ensure_points(source))
-        except RemoteError:
-            tgt = self.prepare(target)
-            return self.prepare(source), tgt
         tgt = self._prepared(target)
         try:
             payload = helper.collect()
@@ -260,11 +256,8 @@ class Registrar:
             return self.coarse(src, tgt)
         try:
             helper.submit_estimate(tgt.prepared, encoding.to_numpy(match_only=True))
-        except RemoteError:
-            return self.coarse(src, tgt)
-        tgt.build()  # one thread each: the helper's core is busy with the match
-        refine.prepare_source(src, threads=1)
-        try:
+            tgt.build()  # one thread each: the helper's core is busy with the match
+            refine.prepare_source(src, threads=1)
             reply = helper.collect()
         except RemoteError:
             return self.coarse(src, tgt)
@@ -277,6 +270,17 @@ class Registrar:
         if hasattr(self.coarse, 'encode') and len(cloud.points):
             self.coarse.encode(cloud)
         return cloud
+
+
+def _submitted(helper: Any, points: np.ndarray) -> bool:
+    """Whether the helper took ``points`` to prepare (False: it failed; prepare them here)."""
+    from relato_core.remote import RemoteError
+
+    try:
+        helper.submit(ensure_points(points))
+    except RemoteError:
+        return False
+    return True
 
 
 @contextmanager
