@@ -222,6 +222,7 @@ class PipelineConfig:
     use_refined: bool = True  # False: the network's coarse estimate leads (ablation)
     verify: bool = True  # False: no fitness/RMSE/ambiguity/degeneracy checks (success = True)
     refine_schedule: list[float] = field(default_factory=lambda: [2.0])  # m; before the final
+    fine_start_prescore: float = 0.9  # prescore from which a start skips refine_schedule (>1: off)
     refine_neighbours: int = 10  # neighbours for GICP covariances / plane normals
     refine_source_points: int = 4000  # GICP's source side is strided down to this (0: all)
     prescore_distance: float = 1.0  # m; quick fitness that ranks hypotheses before refinement
@@ -258,6 +259,7 @@ class PipelineConfig:
         _check(self.blas_threads >= 0, 'pipeline.blas_threads must be >= 0')
         _check(self.cold_pair_threads >= 1, 'pipeline.cold_pair_threads must be >= 1')
         _check(all(d > 0 for d in self.refine_schedule), 'pipeline.refine_schedule: all > 0')
+        _check(self.fine_start_prescore >= 0.0, 'pipeline.fine_start_prescore must be >= 0')
         _check(self.refine_neighbours >= 3, 'pipeline.refine_neighbours must be >= 3')
         _check(self.refine_source_points >= 0, 'pipeline.refine_source_points must be >= 0')
         _check(self.prescore_distance > 0.0, 'pipeline.prescore_distance must be > 0')

@@ -4,7 +4,9 @@ A hypothesis is refined only while its quick fitness is at least ``prescore_keep
 best quick fitness reached so far (before or after refinement): a rival that could make the
 answer ambiguous is always refined, a hopeless one is not. The local method is chosen by
 ``pipeline.refine`` from :data:`REFINERS`: GICP (small_gicp), point-to-plane ICP (open3d) or
-none; each runs the coarse-to-fine schedule ``refine_schedule + [refine_max_correspondence]``.
+none; each runs the coarse-to-fine schedule ``refine_schedule + [refine_max_correspondence]``,
+or only its last step from a start that is already close (quick fitness >= ``fine_start_prescore``:
+the coarse steps then only repeat what the fine one does, ~1.6 ms a GICP on a KITTI pair).
 """
 
 from __future__ import annotations
@@ -57,9 +59,10 @@ class Gicp:
             src.sub = sub
         return src.sub
 
-    def __call__(self, T: np.ndarray, src: Cloud, tgt: Cloud) -> np.ndarray:
+    def __call__(self, T: np.ndarray, src: Cloud, tgt: Cloud, fine: bool = False) -> np.ndarray:
+        """``T`` refined by the schedule (``fine``: its last, finest step only)."""
         source = self.source(src)
-        for dist in self.schedule:
+        for dist in self.schedule[-1:] if fine else self.schedule:
             res = small_gicp.align(
                 tgt.gicp,
                 source,
@@ -81,7 +84,8 @@ class PointToPlane:
         self.schedule = tuple(schedule)
         self.iterations = iterations
 
-    def __call__(self, T: np.ndarray, src: Cloud, tgt: Cloud) -> np.ndarray:
+    def __call__(self, T: np.ndarray, src: Cloud, tgt: Cloud, fine: bool = False) -> np.ndarray:
+        """``T`` refined by the schedule (``fine``: its last, finest step only)."""
         import open3d as o3d
 
         from relato_core.classical import refine_point_to_plane, to_o3d
@@ -89,7 +93,8 @@ class PointToPlane:
         s = to_o3d(src.points, 0.0)
         t = to_o3d(tgt.points, 0.0)
         t.normals = o3d.utility.Vector3dVector(tgt.gicp.normals()[:, :3])
-        return refine_point_to_plane(s, t, T, self.schedule, self.iterations)
+        schedule = self.schedule[-1:] if fine else self.schedule
+        return refine_point_to_plane(s, t, T, schedule, self.iterations)
 
 
 def _gicp(config: RelatoConfig) -> Gicp:
@@ -111,7 +116,8 @@ def _none(config: RelatoConfig) -> None:
     return None
 
 
-# pipeline.refine -> factory(config) of a local method f(T, src, tgt) -> T (None: no refinement)
+# pipeline.refine -> factory(config) of a local method f(T, src, tgt, fine=False) -> T (None: no
+# refinement); ``fine``: the start is close, run the schedule's last step only
 REFINERS: dict[str, Callable[[RelatoConfig], Any]] = {
     'gicp': _gicp,
     'point_to_plane': _point_to_plane,
@@ -132,6 +138,7 @@ class Refine:
         inlier_distance: float,
         basin: tuple[float, float],
         threads: int,
+        fine_start: float = float('inf'),
     ) -> None:
         self.local = local
         self.prescore_distance = prescore_distance
@@ -141,6 +148,7 @@ class Refine:
         self.inlier_distance = inlier_distance
         self.basin = basin  # (degrees, metres): a start this close lands on the same solution
         self.threads = threads
+        self.fine_start = fine_start  # a quick fitness from which the fine step alone refines
 
     def __call__(self, hyps: list[Hypothesis], src: Cloud, tgt: Cloud) -> list[Hypothesis]:
         """The refined hypotheses, best quick-score first (at most ``max_hypotheses``)."""
@@ -167,7 +175,7 @@ class Refine:
             if any(self._in_basin(h.init, d.transform) for d in done):
                 continue  # starts within the refiner's reach of a solution already found
             if self.local is not None and src.usable:
-                h.transform = self.local(h.init, src, tgt)
+                h.transform = self.local(h.init, src, tgt, fine=h.prescore >= self.fine_start)
             h.fitness, h.rmse = self._score(score_src, tgt, h.transform, self.inlier_distance)
             if i + 1 < len(keep):  # the bar only judges the hypotheses still to come
                 bar = max(bar, self._score(sample, tgt, h.transform, self.prescore_distance)[0])
@@ -207,4 +215,5 @@ def get_refine(config: RelatoConfig) -> Refine:
         p.inlier_distance,
         (2.0 * p.distinct_rotation_deg, _schedule(config)[0]),
         p.threads,
+        p.fine_start_prescore,
     )

@@ -105,6 +105,37 @@ def test_initial_guess_alone_is_refined(seq, refs):
 
 
 @pytest.mark.data
+def test_a_close_start_skips_the_coarse_refinement_steps(seq, refs, monkeypatch):
+    """``pipeline.fine_start_prescore``: a start that already overlaps the target is refined by
+    the schedule's last (finest) step only; a poor start runs the whole coarse-to-fine schedule.
+    Both end at the reference."""
+    import relato_core.stages.refine as refine
+
+    distances: list[float] = []
+    align = refine.small_gicp.align
+
+    def spy(*args, **kwargs):
+        distances.append(kwargs['max_correspondence_distance'])
+        return align(*args, **kwargs)
+
+    monkeypatch.setattr(refine.small_gicp, 'align', spy)
+    cfg = RelatoConfig.from_dict({'pipeline': {'coarse': 'none', 'hypotheses': False}})
+    reg = Registrar(cfg)
+    truth = refs[(0, 1)]
+    poor = truth.copy()
+    poor[:3, 3] += [1.5, -1.0, 0.0]
+    steps = {}
+    for name, guess in (('close', truth), ('poor', poor)):
+        distances.clear()
+        res = reg.register(seq.scan(1), seq.scan(0), initial_guess=guess)
+        re, te = transform_errors(res.transform, truth)
+        assert res.success and re < 0.3 and te < 0.1, name
+        steps[name] = list(distances)
+    schedule = [*cfg.pipeline.refine_schedule, cfg.pipeline.refine_max_correspondence]
+    assert steps == {'close': schedule[-1:], 'poor': schedule}
+
+
+@pytest.mark.data
 def test_too_few_points_is_refused(seq):
     res = Registrar(RelatoConfig.from_dict(FPFH)).register(seq.scan(0)[:10], seq.scan(1))
     _check_result(res)
