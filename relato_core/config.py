@@ -220,6 +220,8 @@ class PipelineConfig:
     keep_heap: bool = True  # glibc keeps freed memory to reuse (relato_core/runtime.py): faster
     preprocess: bool = True  # False: only drop non-finite/zero points (no range crop, no grid)
     use_refined: bool = True  # False: the network's coarse estimate leads (ablation)
+    seed_network: bool = True  # an initial guess (odometry: the prediction) is the first start
+    seed_max_rotation_deg: float = 30.0  # ...unless it turns more (then a hypothesis only)
     verify: bool = True  # False: no fitness/RMSE/ambiguity/degeneracy checks (success = True)
     refine_schedule: list[float] = field(default_factory=lambda: [2.0])  # m; before the final
     fine_start_prescore: float = 0.9  # prescore from which a start skips refine_schedule (>1: off)
@@ -260,6 +262,7 @@ class PipelineConfig:
         _check(self.cold_pair_threads >= 1, 'pipeline.cold_pair_threads must be >= 1')
         _check(all(d > 0 for d in self.refine_schedule), 'pipeline.refine_schedule: all > 0')
         _check(self.fine_start_prescore >= 0.0, 'pipeline.fine_start_prescore must be >= 0')
+        _check(self.seed_max_rotation_deg >= 0.0, 'pipeline.seed_max_rotation_deg must be >= 0')
         _check(self.refine_neighbours >= 3, 'pipeline.refine_neighbours must be >= 3')
         _check(self.refine_source_points >= 0, 'pipeline.refine_source_points must be >= 0')
         _check(self.prescore_distance > 0.0, 'pipeline.prescore_distance must be > 0')

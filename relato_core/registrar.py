@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from relato_core.config import RelatoConfig
+from relato_core.geometry import transform_errors
 from relato_core.protocol import RegistrationResult, failure
 from relato_core.runtime import tune_process
 from relato_core.stages import (
@@ -119,9 +120,10 @@ class Registrar:
         # a concurrent call (another thread on this registrar) prepares its pair here
         claimed = self._helper_busy.acquire(blocking=False)
         helper = self._helper if claimed else None
+        seed = self._seed(initial_guess)
         try:
             with _timed(ms, 'preprocess'):
-                src, tgt = self._prepare_pair(source, target, ms, helper)
+                src, tgt = self._prepare_pair(source, target, ms, helper, seed)
             reason = self.verify.too_few(src, tgt)
             if reason is not None:
                 guess = np.eye(4) if initial_guess is None else np.asarray(initial_guess, float)
@@ -134,9 +136,9 @@ class Registrar:
             refine, verify = self._wide if used else (self.refine, self.verify)
             with _timed(ms, 'network'):
                 if used and hasattr(self.coarse, 'encode'):
-                    coarse = self._coarse_in_helper(helper, src, tgt, refine, ms)
+                    coarse = self._coarse_in_helper(helper, src, tgt, refine, ms, seed)
                 else:
-                    coarse = self.coarse(src, tgt)
+                    coarse = self.coarse(src, tgt, seed=seed)
         finally:
             if claimed:
                 self._helper_busy.release()
@@ -207,27 +209,65 @@ class Registrar:
         if helper is not None:
             helper.close()
 
+    def _seed(self, initial_guess: np.ndarray | None) -> np.ndarray | None:
+        """The network's first start: the initial guess (``pipeline.seed_network``) where the
+        network uses it (``NetworkEstimator.seed``: it moves the source far enough), else
+        ``None``. Not a guess that turns by more than ``pipeline.seed_max_rotation_deg``: an
+        extrapolated turn that large swings the direction of its translation with any error in
+        the turn rate (a scan that spun +90 deg about the sensor while driving straight is
+        predicted metres off), and a start metres off costs the network a pass; the guess is
+        then a hypothesis only, as without seeding."""
+        use = getattr(self.coarse, 'seed', None)
+        p = self.config.pipeline
+        if initial_guess is None or not p.seed_network or use is None:
+            return None
+        T = np.asarray(initial_guess, np.float64).reshape(4, 4)
+        if (
+            not np.all(np.isfinite(T))
+            or transform_errors(T, np.eye(4))[0] > p.seed_max_rotation_deg
+        ):
+            return None
+        return use(T)
+
+    def _target_ready(self, target: np.ndarray, seed: np.ndarray | None) -> bool:
+        """Whether the target needs no work here: prepared (cached) and, for a seeded pair,
+        encoded as it is. The source of a seeded pair is encoded at its seed only, so the next
+        pair's target (odometry: that source) is prepared but not encoded: with a seed of its
+        own that pair has work on both sides and goes to the helper too. An unseeded pair
+        encodes a cached target here, as before (splitting it would re-encode every odometry
+        target on the other core)."""
+        if not self.prepare.cached(target):
+            return False
+        encoded = getattr(self.coarse, 'encoded', None)
+        return seed is None or encoded is None or encoded(self.prepare(target))
+
     def _prepare_pair(
-        self, source: np.ndarray, target: np.ndarray, ms: dict[str, float], helper: Any
+        self,
+        source: np.ndarray,
+        target: np.ndarray,
+        ms: dict[str, float],
+        helper: Any,
+        seed: np.ndarray | None = None,
     ) -> tuple[Any, Any]:
         """Both clouds prepared (and encoded); a pair of two new clouds on both cores.
 
         The target first: in odometry it is the previous call's source, still cached (and
-        then there is only one cloud to prepare). A cold pair (the service, the benchmark's
-        pairs) with a ready helper (:meth:`start_helper`): the source is prepared and encoded in
-        the helper process while this one does the target (and the helper then matches the
-        pair: :meth:`_coarse_in_helper`). Threads would not do: the voxel grids, covariances
-        and the encoder's many small torch calls hold the GIL (two threads were measured no
-        faster than one, docs/notes/issue12.md). A helper that fails is restarted by a later
-        call; this pair is then prepared here. ``ms['helper_cpu']``: the helper's CPU time for
-        this pair (ms), when it took part.
+        then there is only one cloud to prepare and encode). A pair with work on both sides (a
+        cold pair: the service, the benchmark's pairs; or a seeded pair whose target is not
+        encoded, :meth:`_target_ready`) with a ready helper (:meth:`start_helper`): the source is
+        prepared and encoded (at ``seed``) in the helper process while this one does the
+        target (and the helper then matches the pair: :meth:`_coarse_in_helper`). Threads
+        would not do: the voxel grids, covariances and the encoder's many small torch calls
+        hold the GIL (two threads were measured no faster than one, docs/notes/issue12.md). A
+        helper that fails is restarted by a later call; this pair is then prepared here.
+        ``ms['helper_cpu']``: the helper's CPU time for this pair (ms), when it took part.
         """
         if (
             helper is None
-            or self.prepare.cached(target)
+            or self._target_ready(target, seed)
             or self.prepare.cached(source)
             or not helper.ready()
-            or not _submitted(helper, source)
+            or not _submitted(helper, source, seed)
         ):
             tgt = self.prepare(target)
             return self.prepare(source), tgt
@@ -242,7 +282,13 @@ class Registrar:
         return self.prepare.adopt(source, payload), tgt
 
     def _coarse_in_helper(
-        self, helper: Any, src: Any, tgt: Any, refine: Any, ms: dict[str, float]
+        self,
+        helper: Any,
+        src: Any,
+        tgt: Any,
+        refine: Any,
+        ms: dict[str, float],
+        seed: np.ndarray | None = None,
     ) -> Any:
         """The network's estimate of a helper-prepared pair, computed in the helper (it holds
         the source's encoding and gets the target's) while this process builds the refiner's
@@ -253,14 +299,14 @@ class Registrar:
 
         encoding = self.coarse.encode(tgt)  # cached: made by _prepare_pair
         if encoding is None:
-            return self.coarse(src, tgt)
+            return self.coarse(src, tgt, seed=seed)
         try:
-            helper.submit_estimate(tgt.prepared, encoding.to_numpy(match_only=True))
+            helper.submit_estimate(tgt.prepared, encoding.to_numpy(match_only=True), seed)
             tgt.build()  # one thread each: the helper's core is busy with the match
             refine.prepare_source(src, threads=1)
             reply = helper.collect()
         except RemoteError:
-            return self.coarse(src, tgt)
+            return self.coarse(src, tgt, seed=seed)
         ms['helper_cpu'] = ms.get('helper_cpu', 0.0) + float(reply.get('cpu_ms', 0.0))
         return network_coarse(reply)
 
@@ -272,12 +318,13 @@ class Registrar:
         return cloud
 
 
-def _submitted(helper: Any, points: np.ndarray) -> bool:
-    """Whether the helper took ``points`` to prepare (False: it failed; prepare them here)."""
+def _submitted(helper: Any, points: np.ndarray, seed: np.ndarray | None = None) -> bool:
+    """Whether the helper took ``points`` to prepare (and encode at ``seed``; False: it failed,
+    prepare them here)."""
     from relato_core.remote import RemoteError
 
     try:
-        helper.submit(ensure_points(points))
+        helper.submit(ensure_points(points), seed)
     except RemoteError:
         return False
     return True

@@ -55,11 +55,14 @@ class RemoteError(RelatoError):
     """The child process failed, died or did not answer in time."""
 
 
-def prepared_payload(registrar: Any, points: np.ndarray) -> dict[str, Any]:
+def prepared_payload(
+    registrar: Any, points: np.ndarray, seed: np.ndarray | None = None
+) -> dict[str, Any]:
     """One cloud prepared by ``registrar``, as plain numpy arrays (what
     :meth:`~relato_core.stages.prepare.Preparer.adopt` takes).
 
-    For the network the cloud is also encoded, and the encoding stays here, in the estimator's
+    For the network the cloud is also encoded (moved by ``seed``, where the network's first
+    pass starts: the source of a seeded pair), and the encoding stays here, in the estimator's
     cache: the ``estimate`` job that follows matches the pair in this process (tensors would
     not cross anyway: ``Connection.send`` pickles with multiprocessing's ``ForkingPickler``,
     for which torch registers shared-memory reductions that only work between processes that
@@ -67,7 +70,7 @@ def prepared_payload(registrar: Any, points: np.ndarray) -> dict[str, Any]:
     """
     cloud = registrar.prepare(points)
     if cloud.net_points is not None and len(cloud.points) and hasattr(registrar.coarse, 'encode'):
-        registrar.coarse.encode(cloud)
+        registrar.coarse.encode(cloud, seed)
     return {
         'points': cloud.points,
         'net_points': cloud.net_points,
@@ -77,14 +80,16 @@ def prepared_payload(registrar: Any, points: np.ndarray) -> dict[str, Any]:
     }
 
 
-def _estimate(registrar: Any, source: Any, target: Any, encoding: dict) -> dict[str, Any]:
+def _estimate(
+    registrar: Any, source: Any, target: Any, encoding: dict, seed: np.ndarray | None = None
+) -> dict[str, Any]:
     """The network's estimate of the last prepared source onto ``target`` (a PreparedCloud
-    whose encoding, made by the caller, is ``encoding``), as plain numpy."""
+    whose encoding, made by the caller, is ``encoding``) from ``seed``, as plain numpy."""
     if source is None:
         raise RelatoError("an 'estimate' job needs a 'prepare' job before it")
     net = registrar.network()
     net.adopt(target, encoding)
-    est = net.estimate(source, target)
+    est = net.estimate(source, target, seed)
     return {
         'coarse': est.coarse,
         'refined': est.refined,
@@ -137,9 +142,11 @@ def _serve(conn: Any, shm: Any = None) -> None:
             registrar.clear_cache()  # every call is new work: nothing to reuse, nothing stale
             cpu = time.process_time()
             if kind == 'prepare_shm':  # n points (float32 xyz) at the start of the shared map
-                kind, args = 'prepare', np.frombuffer(shm, np.float32, 3 * args).reshape(-1, 3)
+                n, seed = args
+                xyz = np.frombuffer(shm, np.float32, 3 * n).reshape(-1, 3)
+                kind, args = 'prepare', (xyz, seed)
             if kind == 'prepare':  # its encoding stays here, for the 'estimate' job
-                answer = prepared_payload(registrar, args)
+                answer = prepared_payload(registrar, *args)
                 last = answer['prepared']
             elif kind == 'estimate':
                 answer = _estimate(registrar, last, *args)
@@ -421,8 +428,9 @@ class RemotePreparer(_Child):
         finally:
             self._lock.release()
 
-    def submit(self, points: np.ndarray) -> None:
-        """Sends ``points (N, 3+)`` to be prepared; :meth:`collect` gets the answer.
+    def submit(self, points: np.ndarray, seed: np.ndarray | None = None) -> None:
+        """Sends ``points (N, 3+)`` to be prepared (and encoded at ``seed``: the start of the
+        network's first pass, see :func:`prepared_payload`); :meth:`collect` gets the answer.
 
         Raises:
             RemoteError: the child is not ready (a job never waits for a start) or is lost.
@@ -432,22 +440,25 @@ class RemotePreparer(_Child):
         def job(shm: Any) -> tuple[str, Any]:
             if shm is not None and xyz.size * 4 <= len(shm):  # no pickling of ~1.5 MB
                 np.frombuffer(shm, np.float32, xyz.size).reshape(xyz.shape)[:] = xyz
-                return 'prepare_shm', len(xyz)
-            return 'prepare', np.ascontiguousarray(xyz, np.float32)
+                return 'prepare_shm', (len(xyz), seed)
+            return 'prepare', (np.ascontiguousarray(xyz, np.float32), seed)
 
         self._submit(job)
 
-    def submit_estimate(self, target: Any, encoding: dict[str, Any]) -> None:
+    def submit_estimate(
+        self, target: Any, encoding: dict[str, Any], seed: np.ndarray | None = None
+    ) -> None:
         """Sends the network's job for the pair of the last :meth:`submit` (its source) and
-        ``target`` (a ``PreparedCloud``, with its ``Encoded.to_numpy()``); :meth:`collect`
-        gets ``coarse``, ``refined``, ``candidates``, ``timings``, ``passes``. A child that
-        was restarted since has no such source and answers an error.
+        ``target`` (a ``PreparedCloud``, with its ``Encoded.to_numpy()``), from ``seed`` (the
+        one given to :meth:`submit`); :meth:`collect` gets ``coarse``, ``refined``,
+        ``candidates``, ``timings``, ``passes``. A child that was restarted since has no such
+        source and answers an error.
 
         Raises:
             RemoteError: the child is not ready or is lost.
         """
         light = PreparedCloud(target.net_points, np.zeros((0, 3)), target.num_valid)
-        self._submit(lambda shm: ('estimate', (light, encoding)))
+        self._submit(lambda shm: ('estimate', (light, encoding, seed)))
 
     def _submit(self, make: Any) -> None:
         """Sends ``make(shared map)`` to the running, ready child (never starts one: the caller

@@ -140,9 +140,9 @@ class NetworkEstimator:
     """Loads the network once; estimates ``T_target_source`` for numpy clouds.
 
     The encodings of the last ``cache_size`` prepared clouds are kept (keyed by the
-    :class:`PreparedCloud` object, which the pipeline itself caches per scan): in odometry
-    each scan is the source of one pair and the target of the next, so it is encoded once.
-    Thread-safe (one estimator may serve several pipelines).
+    :class:`PreparedCloud` object, which the pipeline itself caches per scan, and the start it
+    was moved by): in odometry each scan is the source of one pair and the target of the next,
+    so it is encoded once. Thread-safe (one estimator may serve several pipelines).
 
     Args:
         cfg: the whole configuration (``model`` and ``preprocess`` sections are used).
@@ -162,8 +162,9 @@ class NetworkEstimator:
         self.device = torch.device(self.model_cfg.device)
         self.cache_size = cache_size
         self._cache_lock = threading.Lock()
-        # id(prepared) -> (prepared, encoding); the cloud is held so that its id stays unique
-        self._cache: dict[int, tuple[PreparedCloud, Encoded]] = {}
+        # (id(prepared), start) -> (prepared, encoding); the cloud is held so that its id stays
+        # unique; start: the seed's bytes (None: the cloud as it is)
+        self._cache: dict[tuple[int, bytes | None], tuple[PreparedCloud, Encoded]] = {}
 
     def warm_up(self, passes: int = 2) -> None:
         """Runs the network ``passes`` times on a synthetic cloud, so that a live system's first
@@ -183,32 +184,65 @@ class NetworkEstimator:
         with self._cache_lock:
             self._cache.clear()
 
-    def encode(self, prepared: PreparedCloud) -> tuple[Encoded, bool]:
-        """The encoding of one prepared cloud, from the cache when it is there.
+    def seed(self, start: np.ndarray | None) -> np.ndarray | None:
+        """The start the first pass uses of a given ``start`` (``T_target_source``, e.g. the
+        odometry's constant-velocity prediction), ``None`` for the cloud as it is.
+
+        A start that moves the source by at least ``model.iterate_min_translation`` is used:
+        the network then matches a near pair in its first pass instead of under-estimating a
+        far one and passing again (each pass: an encode and a match, ~45 ms on a KITTI scan).
+        A smaller one is not: that first pass is the only one anyway, and the source's own
+        encoding is the one the next pair reuses as its target. A wrong start costs nothing
+        but that: the passes go on from where it led (see :meth:`_passes`).
+        """
+        if start is None:
+            return None
+        T = np.asarray(start, np.float64).reshape(4, 4)
+        if not np.all(np.isfinite(T)):
+            return None
+        if np.linalg.norm(T[:3, 3]) < self.model_cfg.iterate_min_translation:
+            return None
+        return T
+
+    def encode(
+        self, prepared: PreparedCloud, start: np.ndarray | None = None
+    ) -> tuple[Encoded, bool]:
+        """The encoding of one prepared cloud (moved by ``start`` when :meth:`seed` uses it),
+        from the cache when it is there.
 
         Returns:
             ``(encoding, cached)``.
         """
-        key = id(prepared)
+        start = self.seed(start)
+        key = _key(prepared, start)
         with self._cache_lock:
             hit = self._cache.pop(key, None)
             if hit is not None and hit[0] is prepared:
                 self._cache[key] = hit  # most recently used last
                 return hit[1], True
+        pts = prepared.net_points
+        if start is not None:
+            pts = (pts @ start[:3, :3].T + start[:3, 3]).astype(pts.dtype)
         with torch.inference_mode():
-            enc = self.net.encode(torch.from_numpy(prepared.net_points).to(self.device)[None])
-        self._remember(prepared, enc)
+            enc = self.net.encode(torch.from_numpy(pts).to(self.device)[None])
+        self._remember(key, prepared, enc)
         return enc, False
 
-    def adopt(self, prepared: PreparedCloud, encoding: dict[str, Any]) -> None:
-        """Caches an encoding of ``prepared`` made by this network in another process
-        (``Encoded.to_numpy()``), as if :meth:`encode` had made it here."""
-        self._remember(prepared, Encoded.from_numpy(encoding, self.device))
+    def encoded(self, prepared: PreparedCloud) -> bool:
+        """Whether the cloud's own encoding (no start) is in the cache."""
+        with self._cache_lock:
+            hit = self._cache.get(_key(prepared, None))
+        return hit is not None and hit[0] is prepared
 
-    def _remember(self, prepared: PreparedCloud, enc: Encoded) -> None:
+    def adopt(self, prepared: PreparedCloud, encoding: dict[str, Any]) -> None:
+        """Caches an encoding of ``prepared`` (as it is) made by this network in another
+        process (``Encoded.to_numpy()``), as if :meth:`encode` had made it here."""
+        enc = Encoded.from_numpy(encoding, self.device)
+        self._remember(_key(prepared, None), prepared, enc)
+
+    def _remember(self, key: tuple, prepared: PreparedCloud, enc: Encoded) -> None:
         if self.cache_size <= 0:
             return
-        key = id(prepared)
         with self._cache_lock:
             self._cache.pop(key, None)
             self._cache[key] = (prepared, enc)
@@ -221,7 +255,9 @@ class NetworkEstimator:
             return points
         return preprocess(points, self.cfg.preprocess, self.cfg.preprocess.seed)
 
-    def _passes(self, src: PreparedCloud, tgt: PreparedCloud) -> dict[str, Any]:
+    def _passes(
+        self, src: PreparedCloud, tgt: PreparedCloud, start: np.ndarray | None = None
+    ) -> dict[str, Any]:
         """Runs the network up to ``model.iterations`` times.
 
         The clouds are encoded once (from the cache when they are there: in odometry the
@@ -229,8 +265,9 @@ class NetworkEstimator:
         the composed coarse estimate, re-encoded and matched again, as long as the last pass
         moved it by at least ``iterate_min_translation``: the yaw variant's features are taken
         about the sensor origin, so a pair several metres apart is first under-estimated
-        (points are matched at similar ranges); once re-centred it is a near pair. Network
-        only: no other stage and no other points than the network's own.
+        (points are matched at similar ranges); once re-centred it is a near pair. The first
+        pass starts from ``start`` where :meth:`seed` takes it. Network only: no other stage
+        and no other points than the network's own.
 
         Returns:
             ``coarse``, ``refined``, ``candidates``, ``weights``, ``passes``, ``cached``
@@ -239,10 +276,11 @@ class NetworkEstimator:
         """
         cfg = self.model_cfg
         tgt_enc, tgt_hit = self.encode(tgt)  # first: in odometry the cached one
-        src_enc, src_hit = self.encode(src)
+        seed = self.seed(start)
+        src_enc, src_hit = self.encode(src, seed)
         t_encoded = time.perf_counter()
         base = src.net_points
-        moved = np.eye(4)
+        moved = np.eye(4) if seed is None else seed
         passes = 0
         while True:
             with torch.inference_mode():
@@ -268,16 +306,22 @@ class NetworkEstimator:
             'passes': passes,
             'cached': src_hit + tgt_hit,
             't_encoded': t_encoded,
+            'seeded': seed is not None,
         }
 
     def estimate(
-        self, src_points: np.ndarray | PreparedCloud, tgt_points: np.ndarray | PreparedCloud
+        self,
+        src_points: np.ndarray | PreparedCloud,
+        tgt_points: np.ndarray | PreparedCloud,
+        start: np.ndarray | None = None,
     ) -> NetworkEstimate:
         """Registers a source cloud onto a target cloud.
 
         Args:
             src_points: ``(N, 3+)`` metres, or a prepared cloud.
             tgt_points: ``(M, 3+)`` metres, or a prepared cloud.
+            start: optional ``(4, 4)`` ``T_target_source`` the first pass starts from (see
+                :meth:`seed`; the answer is still the network's own, not a refinement of it).
 
         Returns:
             The estimate (``refined`` maps source coordinates into the target frame).
@@ -292,7 +336,7 @@ class NetworkEstimator:
                 f'prepared clouds differ in size: {src.net_points.shape} vs {tgt.net_points.shape}'
             )
         t1 = time.perf_counter()
-        res = self._passes(src, tgt)
+        res = self._passes(src, tgt, start)
         t_enc = res['t_encoded']
         coarse, refined, candidates = res['coarse'], res['refined'], res['candidates']
         t2 = time.perf_counter()
@@ -309,7 +353,12 @@ class NetworkEstimator:
                 'network': 1e3 * (t2 - t1),
                 'total': 1e3 * (t2 - t0),
                 'cached': float(res['cached']),
+                'seeded': float(res['seeded']),
             },
             source=src,
             target=tgt,
         )
+
+
+def _key(prepared: PreparedCloud, start: np.ndarray | None) -> tuple[int, bytes | None]:
+    return id(prepared), None if start is None else np.ascontiguousarray(start).tobytes()

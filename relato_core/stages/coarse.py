@@ -2,7 +2,10 @@
 
 ``network``: the ReLaTo network's coarse and refined transforms and its next-best candidates;
 ``fpfh``: FPFH + RANSAC (:mod:`relato_core.classical`); ``none``: nothing (identity or the
-initial guess). Chosen by ``pipeline.coarse`` from :data:`COARSE`.
+initial guess). Chosen by ``pipeline.coarse`` from :data:`COARSE`. Each is called as
+``stage(src, tgt, seed=None)``: ``seed``, an optional start (the initial guess, with
+``pipeline.seed_network``), only tells the network where its first pass starts; the estimate
+is still global (its later passes correct a wrong start), and the other stages ignore it.
 """
 
 from __future__ import annotations
@@ -44,18 +47,29 @@ class NetworkCoarse:
     def __init__(self, network: Callable[[], Any]) -> None:
         self.network = network
 
-    def encode(self, cloud: Cloud) -> Any:
-        """Encodes one prepared cloud ahead of :meth:`__call__` (the estimator caches it).
+    def encode(self, cloud: Cloud, seed: np.ndarray | None = None) -> Any:
+        """Encodes one prepared cloud ahead of :meth:`__call__` (the estimator caches it),
+        moved by ``seed`` where the network starts there (a source; see
+        :meth:`~relato_core.model.inference.NetworkEstimator.seed`).
 
         Returns:
             The :class:`~relato_core.model.network.Encoded` (``None`` without a prepared cloud).
         """
         if cloud.prepared is None:
             return None
-        return self.network().encode(cloud.prepared)[0]
+        return self.network().encode(cloud.prepared, seed)[0]
 
-    def __call__(self, src: Cloud, tgt: Cloud) -> Coarse:
-        return network_coarse(self.network().estimate(src.prepared, tgt.prepared))
+    def seed(self, start: np.ndarray) -> np.ndarray | None:
+        """``start`` where the network's first pass would start there, else ``None``."""
+        return self.network().seed(start)
+
+    def encoded(self, cloud: Cloud) -> bool:
+        """Whether the cloud's own encoding is cached (``True`` without a prepared cloud:
+        nothing to encode)."""
+        return cloud.prepared is None or self.network().encoded(cloud.prepared)
+
+    def __call__(self, src: Cloud, tgt: Cloud, seed: np.ndarray | None = None) -> Coarse:
+        return network_coarse(self.network().estimate(src.prepared, tgt.prepared, seed))
 
 
 def network_coarse(est: Any) -> Coarse:
@@ -79,7 +93,7 @@ class FpfhCoarse:
         self.max_iterations = max_iterations
         self.seed = seed
 
-    def __call__(self, src: Cloud, tgt: Cloud) -> Coarse:
+    def __call__(self, src: Cloud, tgt: Cloud, seed: np.ndarray | None = None) -> Coarse:
         from relato_core.classical import fpfh_cloud, ransac_fpfh
 
         s, s_f = fpfh_cloud(src.points, self.voxel, downsample=self.downsample)
@@ -91,7 +105,7 @@ class FpfhCoarse:
 class NoCoarse:
     """No global estimate: the hypotheses are the initial guess (or the identity)."""
 
-    def __call__(self, src: Cloud, tgt: Cloud) -> Coarse:
+    def __call__(self, src: Cloud, tgt: Cloud, seed: np.ndarray | None = None) -> Coarse:
         return Coarse()
 
 

@@ -215,6 +215,70 @@ def test_a_cold_pair_prepared_with_the_helper_process_gives_the_same_answer(seq,
         par.close()
 
 
+def _near(T: np.ndarray, dx: float, yaw_deg: float) -> np.ndarray:
+    """``T`` off by ``dx`` metres along x and ``yaw_deg`` about z (an imperfect prediction)."""
+    out = T @ rot_z(np.deg2rad(yaw_deg))
+    out[0, 3] += dx
+    return out
+
+
+@pytest.mark.data
+def test_a_start_near_the_answer_saves_the_network_its_extra_passes(seq, refs):
+    """``NetworkEstimator.estimate(..., start=)``: an 8 m pair from a prediction 0.6 m / 3 deg
+    off is matched as a near pair in one pass (from no start: re-centred passes); a start
+    that moves the source less than ``model.iterate_min_translation`` is not used."""
+    _need_weights()
+    est = Registrar().network()
+    truth = refs[(5, 15)]  # 8.1 m
+    src, tgt = est.prepare(seq.scan(15)), est.prepare(seq.scan(5))
+    alone = est.estimate(src, tgt)
+    seeded = est.estimate(src, tgt, start=_near(truth, 0.6, 3.0))
+    assert alone.passes >= 2 and seeded.passes == 1
+    assert seeded.timings['seeded'] == 1.0 and alone.timings['seeded'] == 0.0
+    for out in (alone, seeded):
+        re, te = transform_errors(out.refined, truth)
+        assert re < 1.0 and te < 0.4
+    small = np.eye(4)
+    small[0, 3] = 0.5 * est.model_cfg.iterate_min_translation
+    assert est.seed(small) is None and est.seed(None) is None
+    assert est.estimate(src, tgt, start=small).timings['seeded'] == 0.0
+
+
+@pytest.mark.data
+def test_a_seeded_pair_is_right_through_the_helper_and_here_and_without_seeding(seq, refs):
+    """The initial guess is the network's first start (``pipeline.seed_network``) in both
+    paths: the source encoded at the guess in the helper process or here; and a seeded pair
+    whose target is prepared but not encoded as it is (odometry: the last pair was seeded too)
+    sends its source to the helper. With ``seed_network: false`` the guess is a hypothesis
+    only."""
+    _need_weights()
+    truth = refs[(5, 15)]
+    guess = _near(truth, 0.6, 3.0)
+    par = Registrar()
+    here = Registrar(RelatoConfig().replace('pipeline', parallel_prepare=False))
+    unseeded = Registrar(RelatoConfig().replace('pipeline', seed_network=False))
+    scan5, scan10, scan15 = seq.scan(5), seq.scan(10), seq.scan(15)
+    try:
+        assert par.start_helper(wait=True), 'the preparation process did not start'
+        results = [r.register(scan15, scan5, initial_guess=guess) for r in (par, here, unseeded)]
+        for res in results:
+            re, te = transform_errors(res.transform, truth)
+            assert res.success and re < 0.3 and te < 0.1
+        assert 'helper_cpu' in results[0].timings and 'helper_cpu' not in results[1].timings
+        # scan15 is prepared here now, but its own encoding was never made (it was encoded
+        # at the guess, in the helper): the next pair has work on both sides
+        assert par.prepare.cached(scan15) and not par._target_ready(scan15, guess)
+        assert par._target_ready(scan15, None)  # unseeded: encoded here, as before
+        truth = np.linalg.inv(refs[(10, 15)])  # 4.2 m, source scan 10 onto scan 15
+        nxt = par.register(scan10, scan15, initial_guess=_near(truth, 0.6, 3.0))
+        assert 'helper_cpu' in nxt.timings
+        re, te = transform_errors(nxt.transform, truth)
+        assert nxt.success and re < 0.3 and te < 0.1
+    finally:
+        par.close()
+        unseeded.close()
+
+
 @pytest.mark.data
 def test_two_threads_on_one_registrar_share_its_helper_without_mixing_their_pairs(seq, refs):
     _need_weights()
