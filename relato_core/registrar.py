@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from relato_core.config import RelatoConfig
+from relato_core.errors import DataError
 from relato_core.geometry import transform_errors
 from relato_core.protocol import RegistrationResult, failure
 from relato_core.runtime import tune_process
@@ -112,15 +113,15 @@ class Registrar:
             confident wrong pose).
 
         Raises:
-            DataError: a cloud is not an ``(N, 3+)`` array.
+            DataError: a cloud is not an ``(N, 3+)`` array, or the guess not a ``(4, 4)`` one.
         """
         ms: dict[str, float] = {}
         start = time.perf_counter()
         # the helper serves one call from its first job (the source) to its last (the match):
         # a concurrent call (another thread on this registrar) prepares its pair here
+        seed = self._seed(initial_guess)  # before the helper is claimed: a bad guess raises
         claimed = self._helper_busy.acquire(blocking=False)
         helper = self._helper if claimed else None
-        seed = self._seed(initial_guess)
         try:
             with _timed(ms, 'preprocess'):
                 src, tgt = self._prepare_pair(source, target, ms, helper, seed)
@@ -217,11 +218,16 @@ class Registrar:
         the turn rate (a scan that spun +90 deg about the sensor while driving straight is
         predicted metres off), and a start metres off costs the network a pass; the guess is
         then a hypothesis only, as without seeding."""
+        if initial_guess is None:
+            return None
+        T = np.asarray(initial_guess, np.float64)
+        if T.size != 16:
+            raise DataError(f'initial_guess must be a (4, 4) matrix, got shape {T.shape}')
+        T = T.reshape(4, 4)
         use = getattr(self.coarse, 'seed', None)
         p = self.config.pipeline
-        if initial_guess is None or not p.seed_network or use is None:
+        if not p.seed_network or use is None:
             return None
-        T = np.asarray(initial_guess, np.float64).reshape(4, 4)
         if (
             not np.all(np.isfinite(T))
             or transform_errors(T, np.eye(4))[0] > p.seed_max_rotation_deg

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from relato_core.config import RelatoConfig
+from relato_core.errors import DataError
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.model.inference import default_weights_path
 from relato_core.registrar import Registrar, RegistrationResult
@@ -324,6 +325,17 @@ def test_a_helper_that_dies_costs_one_pair_its_parallelism_not_its_answer(seq):
         assert 'helper_cpu' in reg.register(scan1, scan0).timings
     finally:
         reg.close()
+
+
+def test_a_malformed_initial_guess_is_refused_clearly():
+    rng = np.random.default_rng(3)
+    cloud = rng.uniform(-20, 20, (3000, 3))
+    reg = Registrar(RelatoConfig.from_dict({'pipeline': {'coarse': 'none'}}))
+    with pytest.raises(DataError, match=r'initial_guess must be a \(4, 4\) matrix'):
+        reg.register(cloud, cloud, initial_guess=np.eye(3))
+    assert reg._helper_busy.acquire(blocking=False)  # the refused call left nothing claimed
+    reg._helper_busy.release()
+    assert reg.register(cloud, cloud, initial_guess=np.eye(4)).success
 
 
 def test_stages_switch_off():
