@@ -226,14 +226,10 @@ class Registrar:
         T = T.reshape(4, 4)
         use = getattr(self.coarse, 'seed', None)
         p = self.config.pipeline
-        if not p.seed_network or use is None:
+        seed = use(T) if p.seed_network and use is not None else None  # None if not finite
+        if seed is None or transform_errors(seed, np.eye(4))[0] > p.seed_max_rotation_deg:
             return None
-        if (
-            not np.all(np.isfinite(T))
-            or transform_errors(T, np.eye(4))[0] > p.seed_max_rotation_deg
-        ):
-            return None
-        return use(T)
+        return seed
 
     def _target_ready(self, target: np.ndarray, seed: np.ndarray | None) -> bool:
         """Whether the target needs no work here: prepared (cached) and, for a seeded pair,
