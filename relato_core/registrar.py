@@ -212,7 +212,7 @@ class Registrar:
 
     def _seed(self, initial_guess: np.ndarray | None) -> np.ndarray | None:
         """The network's first start: the initial guess (``pipeline.seed_network``) where the
-        network uses it (``NetworkEstimator.seed``: it moves the source far enough), else
+        network uses it (``NetworkCoarse.first_start``: it moves the source far enough), else
         ``None``. Not a guess that turns by more than ``pipeline.seed_max_rotation_deg``: an
         extrapolated turn that large swings the direction of its translation with any error in
         the turn rate (a scan that spun +90 deg about the sensor while driving straight is
@@ -224,7 +224,7 @@ class Registrar:
         if T.size != 16:
             raise DataError(f'initial_guess must be a (4, 4) matrix, got shape {T.shape}')
         T = T.reshape(4, 4)
-        use = getattr(self.coarse, 'seed', None)
+        use = getattr(self.coarse, 'first_start', None)  # the network's; other stages: None
         p = self.config.pipeline
         seed = use(T) if p.seed_network and use is not None else None  # None if not finite
         if seed is None or transform_errors(seed, np.eye(4))[0] > p.seed_max_rotation_deg:

@@ -59,8 +59,9 @@ class NetworkCoarse:
             return None
         return self.network().encode(cloud.prepared, seed)[0]
 
-    def seed(self, start: np.ndarray) -> np.ndarray | None:
-        """``start`` where the network's first pass would start there, else ``None``."""
+    def first_start(self, start: np.ndarray) -> np.ndarray | None:
+        """``start`` where the network's first pass would start there, else ``None`` (the
+        registrar asks for it by this name; ``FpfhCoarse.seed`` is RANSAC's random seed)."""
         return self.network().seed(start)
 
     def encoded(self, cloud: Cloud) -> bool:

@@ -281,6 +281,18 @@ def test_a_seeded_pair_is_right_through_the_helper_and_here_and_without_seeding(
 
 
 @pytest.mark.data
+def test_a_guess_within_the_seeding_bounds_is_a_hypothesis_for_the_classical_stage(seq, refs):
+    """``pipeline.coarse: fpfh`` has no network to seed: a guess that would seed it (3.6 m,
+    3 deg) is one more hypothesis there (FpfhCoarse's own ``seed`` is RANSAC's, not a start)."""
+    truth = refs[(0, 5)]
+    reg = Registrar(RelatoConfig.from_dict(FPFH))
+    assert reg._seed(_near(truth, 0.6, 3.0)) is None
+    res = reg.register(seq.scan(5), seq.scan(0), initial_guess=_near(truth, 0.6, 3.0))
+    re, te = transform_errors(res.transform, truth)
+    assert res.success and re < 0.3 and te < 0.1
+
+
+@pytest.mark.data
 def test_two_threads_on_one_registrar_share_its_helper_without_mixing_their_pairs(seq, refs):
     _need_weights()
     reg = Registrar()
