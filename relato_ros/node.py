@@ -16,13 +16,15 @@ Topics (relative names, remap as usual):
 Services: ``register_clouds`` (relato_interfaces/srv/RegisterClouds) and ``reset``
 (std_srvs/srv/Trigger).
 
-Threads: the executor (a MultiThreadedExecutor) only converts each cloud and puts it into a
-one-scan slot; a worker thread takes the newest scan, tracks it against the local map or, when
-tracking cannot be trusted, registers it globally (``TrackingOdometry.process``), and publishes;
-a cross-check thread re-registers some tracked scans globally meanwhile (issue 12). A scan
-still waiting when a newer one arrives is dropped (counted), and a scan
-older than ``node.max_scan_age`` (by arrival time, so bag replays with old stamps work) when the
-worker picks it up is dropped too. Services and parameter changes stay responsive meanwhile.
+Threads: the executor (:class:`~relato_ros.executor.PoolExecutor`, a thread pool that hands
+each callback over once: rclpy's MultiThreadedExecutor held clouds up to 480 ms on two cores)
+only converts each cloud and puts it into a one-scan slot; a worker thread takes the newest
+scan, tracks it against the local map or, when tracking cannot be trusted, registers it
+globally (``TrackingOdometry.process``), and publishes; a cross-check thread re-registers some
+tracked scans globally meanwhile (issue 12). A scan still waiting when a newer one arrives is
+dropped (counted), and a scan older than ``node.max_scan_age`` (by arrival time, so bag replays
+with old stamps work) when the worker picks it up is dropped too. Services and parameter
+changes stay responsive meanwhile.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from geometry_msgs.msg import TransformStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
@@ -58,6 +60,7 @@ from relato_core.tracking_odometry import (
 )
 from relato_interfaces.srv import RegisterClouds
 from relato_ros.diagnostics import NodeStats, diagnostics_msg
+from relato_ros.executor import PoolExecutor
 from relato_ros.messages import fill_register_response, odometry_msgs
 from relato_ros.parameters import apply_changes, changed_sections, declare_config_parameters
 from relato_ros.pointcloud import CloudFormatError, cloud_to_numpy, ns_to_stamp
@@ -71,6 +74,9 @@ from relato_ros.transforms_msg import (
 __all__ = ['RegistrationNode', 'NodeStats', 'build_odometry', 'build_registrars', 'main']
 
 _CROSSCHECK_START_S = 60.0  # s, the longest the node waits for its cross-check process
+# one per callback group that can be busy at once: clouds, register_clouds, reset, diagnostics
+# (parameter services and /tf_static share the default group; a full pool delays, not drops)
+_EXECUTOR_THREADS = 4
 _REGISTRAR_SECTIONS = {'preprocess', 'model', 'pipeline', 'tracking'}
 _THROTTLE_S = 2.0
 
@@ -497,7 +503,7 @@ def main(args: list[str] | None = None) -> None:
     node = None
     try:
         node = RegistrationNode()
-        executor = MultiThreadedExecutor(num_threads=3)
+        executor = PoolExecutor(num_threads=_EXECUTOR_THREADS)
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -86,13 +86,13 @@ class Recorder:
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import TransformStamped
         from nav_msgs.msg import Odometry
-        from rclpy.executors import MultiThreadedExecutor
         from rclpy.node import Node
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import PointCloud2
         from std_srvs.srv import Trigger
 
         from relato_interfaces.srv import RegisterClouds
+        from relato_ros.executor import PoolExecutor
 
         self.node = Node('relato_test_client', context=context)
         self.lock = threading.Condition()
@@ -113,7 +113,7 @@ class Recorder:
             self.node.create_subscription(kind, name, self._store(store), 10)
         self.register = self.node.create_client(RegisterClouds, f'{namespace}register_clouds')
         self.reset = self.node.create_client(Trigger, f'{namespace}reset')
-        self.executor = MultiThreadedExecutor(num_threads=2, context=context)
+        self.executor = PoolExecutor(num_threads=2, context=context)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self.executor.spin, daemon=True)
         self._thread.start()
@@ -251,16 +251,16 @@ def running_node(params: dict[str, Any], publisher_depth: int = 10) -> Iterator[
     """A ``RegistrationNode`` with ``params`` spinning in this process, and a client for it
     (its ``points`` publisher keeps ``publisher_depth`` scans for the reliable delivery)."""
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
     from rclpy.parameter import Parameter
 
+    from relato_ros.executor import PoolExecutor
     from relato_ros.node import RegistrationNode
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     overrides = [Parameter(k, value=v) for k, v in params.items()]
     node = RegistrationNode(context=ctx, parameter_overrides=overrides)
-    executor = MultiThreadedExecutor(num_threads=3, context=ctx)
+    executor = PoolExecutor(num_threads=4, context=ctx)  # as main() runs it
     executor.add_node(node)
     thread = threading.Thread(target=executor.spin, daemon=True)
     thread.start()

@@ -1,0 +1,139 @@
+"""The node's executor (relato_ros/executor.py): a thread pool, each callback handed over once.
+
+The callbacks here are guard conditions triggered by the test (no DDS, nothing timed by the
+machine's load): while a callback waits for a pool thread, the spinning thread waits too
+(blocked, using no CPU) rather than looking for work again; callbacks of different groups run
+side by side; exceptions and futures behave as with rclpy's executors. What the executor is for
+(rclpy#1452: 2 MB clouds held 110-480 ms in the node on two cores) is measured by replaying
+bags through the node, not here: docs/notes/issue12.md, session 7.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+rclpy = pytest.importorskip('rclpy')
+
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.task import Future  # noqa: E402
+
+from relato_ros.executor import PoolExecutor  # noqa: E402
+
+
+@pytest.fixture
+def node():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    n = Node('relato_executor_test', context=ctx)
+    try:
+        yield n
+    finally:
+        n.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
+def _spinning(executor: PoolExecutor) -> threading.Thread:
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    return thread
+
+
+def _thread_cpu_s(thread: threading.Thread) -> float:
+    return time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
+
+
+def test_a_callback_waiting_for_a_pool_thread_does_not_spin_the_executor(node) -> None:
+    busy, done_a, done_b = threading.Event(), threading.Event(), threading.Event()
+    release = threading.Event()
+
+    def slow() -> None:
+        busy.set()
+        release.wait(10.0)
+        done_a.set()
+
+    a = node.create_guard_condition(slow, MutuallyExclusiveCallbackGroup())
+    b = node.create_guard_condition(done_b.set, MutuallyExclusiveCallbackGroup())
+    executor = PoolExecutor(num_threads=1, context=node.context)
+    executor.add_node(node)
+    thread = _spinning(executor)
+    try:
+        a.trigger()
+        assert busy.wait(10.0)
+        b.trigger()  # ready, but the only pool thread is taken until `release`
+        time.sleep(0.2)  # the hand-over of b is under way
+        cpu0 = _thread_cpu_s(thread)
+        time.sleep(0.6)
+        spun = _thread_cpu_s(thread) - cpu0
+        assert not done_b.is_set()
+        # waiting for the pool costs the spinning thread nothing
+        assert spun < 0.1, f'the spinning thread used {spun:.3f} s of CPU while waiting'
+        release.set()
+        assert done_a.wait(10.0) and done_b.wait(10.0), 'b never ran after a'
+    finally:
+        release.set()
+        executor.shutdown(timeout_sec=5.0)
+        thread.join(timeout=5.0)
+
+
+def test_callbacks_of_different_groups_run_side_by_side(node) -> None:
+    met = threading.Event()
+    started = threading.Event()
+    result: list[bool] = []
+
+    def waits_for_the_other() -> None:
+        started.set()
+        result.append(met.wait(10.0))
+
+    a = node.create_guard_condition(waits_for_the_other, MutuallyExclusiveCallbackGroup())
+    b = node.create_guard_condition(met.set, MutuallyExclusiveCallbackGroup())
+    executor = PoolExecutor(num_threads=2, context=node.context)
+    executor.add_node(node)
+    thread = _spinning(executor)
+    try:
+        a.trigger()
+        assert started.wait(10.0)
+        b.trigger()
+        deadline = time.monotonic() + 10.0
+        while not result and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert result == [True], 'the second group did not run while the first was busy'
+    finally:
+        met.set()
+        executor.shutdown(timeout_sec=5.0)
+        thread.join(timeout=5.0)
+
+
+def test_a_callback_exception_reaches_the_spinning_thread(node) -> None:
+    def broken() -> None:
+        raise ValueError('from the callback')
+
+    node.create_guard_condition(broken).trigger()
+    executor = PoolExecutor(num_threads=2, context=node.context)
+    executor.add_node(node)
+    try:
+        with pytest.raises(ValueError, match='from the callback'):
+            for _ in range(200):  # the exception surfaces once the task is seen done
+                executor.spin_once(timeout_sec=0.05)
+    finally:
+        executor.shutdown(timeout_sec=5.0)
+
+
+def test_spin_until_future_complete(node) -> None:
+    future = Future()
+    node.create_guard_condition(lambda: future.set_result(42)).trigger()
+    executor = PoolExecutor(num_threads=2, context=node.context)
+    executor.add_node(node)
+    try:
+        executor.spin_until_future_complete(future, timeout_sec=10.0)
+        assert future.done() and future.result() == 42
+    finally:
+        executor.shutdown(timeout_sec=5.0)
+
+
+def test_needs_a_thread() -> None:
+    with pytest.raises(ValueError, match='num_threads'):
+        PoolExecutor(num_threads=0)
