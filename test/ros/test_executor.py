@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import pytest
 
@@ -36,10 +38,20 @@ def node():
         rclpy.try_shutdown(context=ctx)
 
 
-def _spinning(executor: PoolExecutor) -> threading.Thread:
+@contextmanager
+def _spun(node, threads: int, release: threading.Event) -> Iterator[threading.Thread]:
+    """A PoolExecutor of ``threads`` spinning ``node`` on a thread; ``release`` is set (the
+    test's callbacks stop waiting) before it is shut down."""
+    executor = PoolExecutor(num_threads=threads, context=node.context)
+    executor.add_node(node)
     thread = threading.Thread(target=executor.spin, daemon=True)
     thread.start()
-    return thread
+    try:
+        yield thread
+    finally:
+        release.set()
+        executor.shutdown(timeout_sec=5.0)
+        thread.join(timeout=5.0)
 
 
 def _thread_cpu_s(thread: threading.Thread) -> float:
@@ -57,10 +69,7 @@ def test_a_callback_waiting_for_a_pool_thread_does_not_spin_the_executor(node) -
 
     a = node.create_guard_condition(slow, MutuallyExclusiveCallbackGroup())
     b = node.create_guard_condition(done_b.set, MutuallyExclusiveCallbackGroup())
-    executor = PoolExecutor(num_threads=1, context=node.context)
-    executor.add_node(node)
-    thread = _spinning(executor)
-    try:
+    with _spun(node, 1, release) as thread:
         a.trigger()
         assert busy.wait(10.0)
         b.trigger()  # ready, but the only pool thread is taken until `release`
@@ -73,10 +82,6 @@ def test_a_callback_waiting_for_a_pool_thread_does_not_spin_the_executor(node) -
         assert spun < 0.1, f'the spinning thread used {spun:.3f} s of CPU while waiting'
         release.set()
         assert done_a.wait(10.0) and done_b.wait(10.0), 'b never ran after a'
-    finally:
-        release.set()
-        executor.shutdown(timeout_sec=5.0)
-        thread.join(timeout=5.0)
 
 
 def test_callbacks_of_different_groups_run_side_by_side(node) -> None:
@@ -90,10 +95,7 @@ def test_callbacks_of_different_groups_run_side_by_side(node) -> None:
 
     a = node.create_guard_condition(waits_for_the_other, MutuallyExclusiveCallbackGroup())
     b = node.create_guard_condition(met.set, MutuallyExclusiveCallbackGroup())
-    executor = PoolExecutor(num_threads=2, context=node.context)
-    executor.add_node(node)
-    thread = _spinning(executor)
-    try:
+    with _spun(node, 2, met):
         a.trigger()
         assert started.wait(10.0)
         b.trigger()
@@ -101,10 +103,6 @@ def test_callbacks_of_different_groups_run_side_by_side(node) -> None:
         while not result and time.monotonic() < deadline:
             time.sleep(0.01)
         assert result == [True], 'the second group did not run while the first was busy'
-    finally:
-        met.set()
-        executor.shutdown(timeout_sec=5.0)
-        thread.join(timeout=5.0)
 
 
 def test_a_callback_exception_reaches_the_spinning_thread(node) -> None:
