@@ -71,7 +71,14 @@ from relato_ros.transforms_msg import (
     transform_msg_to_matrix,
 )
 
-__all__ = ['RegistrationNode', 'NodeStats', 'build_odometry', 'build_registrars', 'main']
+__all__ = [
+    'RegistrationNode',
+    'NodeStats',
+    'build_odometry',
+    'build_registrars',
+    'main',
+    'make_executor',
+]
 
 _CROSSCHECK_START_S = 60.0  # s, the longest the node waits for its cross-check process
 # one per callback group that can be busy at once: clouds, register_clouds, reset, diagnostics
@@ -497,13 +504,18 @@ class RegistrationNode(Node):
             )
 
 
+def make_executor(context: Any = None) -> PoolExecutor:
+    """The executor ``main()`` spins the node with (tests spinning it in-process use it too)."""
+    return PoolExecutor(num_threads=_EXECUTOR_THREADS, context=context)
+
+
 def main(args: list[str] | None = None) -> None:
     """Entry point of ``registration_node`` (``ros2 run relato_ros registration_node``)."""
     rclpy.init(args=args)
     node = None
     try:
         node = RegistrationNode()
-        executor = PoolExecutor(num_threads=_EXECUTOR_THREADS)
+        executor = make_executor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

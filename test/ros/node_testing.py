@@ -253,14 +253,13 @@ def running_node(params: dict[str, Any], publisher_depth: int = 10) -> Iterator[
     import rclpy
     from rclpy.parameter import Parameter
 
-    from relato_ros.executor import PoolExecutor
-    from relato_ros.node import RegistrationNode
+    from relato_ros.node import RegistrationNode, make_executor
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     overrides = [Parameter(k, value=v) for k, v in params.items()]
     node = RegistrationNode(context=ctx, parameter_overrides=overrides)
-    executor = PoolExecutor(num_threads=4, context=ctx)  # as main() runs it
+    executor = make_executor(ctx)  # as main() spins it
     executor.add_node(node)
     thread = threading.Thread(target=executor.spin, daemon=True)
     thread.start()
