@@ -33,6 +33,7 @@ from relato_core.geometry import transform_errors  # noqa: E402
 from relato_core.registrar import Registrar  # noqa: E402
 from relato_core.tracking_odometry import global_config  # noqa: E402
 from relato_lab.data.kitti import KittiSequence  # noqa: E402
+from relato_lab.scoring import RE_THRESHOLD_DEG, TE_THRESHOLD_M  # noqa: E402
 
 SEQUENCES = ('kitti_raw_drive_22frames', 'kitti_odometry_00/sequences/00')
 SETTINGS = (('unseeded', False), ('seeded', True))
@@ -86,7 +87,8 @@ def main() -> None:
                             ms = (time.perf_counter() - t0) * 1e3
                             re, te = transform_errors(res.transform, refs[(a, b)])
                             if guess is not None:
-                                ok = bool(res.success and re < 5.0 and te < 0.6)
+                                right = re < RE_THRESHOLD_DEG and te < TE_THRESHOLD_M
+                                ok = bool(res.success and right)
                                 rows[name].append((step, ms, re, te, ok))
                             guess = res.transform if res.success else None
                     print(f'{seq.name} step {step} chain {chain[0]}..{chain[-1]}', flush=True)
