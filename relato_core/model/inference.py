@@ -282,22 +282,26 @@ class NetworkEstimator:
         base = src.net_points
         moved = np.eye(4) if seed is None else seed
         passes = 0
-        while True:
-            with torch.inference_mode():
-                out = self.net.match(src_enc, tgt_enc)
-            passes += 1
-            step = out['coarse'][0].double().cpu().numpy()
-            coarse = step @ moved
-            refined = out['refined'][0].double().cpu().numpy() @ moved
-            candidates = [c.double().cpu().numpy() @ moved for c in out['candidates'][0]]
-            if passes >= cfg.iterations or (
-                np.linalg.norm(step[:3, 3]) < cfg.iterate_min_translation
-            ):
-                break
-            moved = coarse
-            pts = (base @ moved[:3, :3].T + moved[:3, 3]).astype(base.dtype)
-            with torch.inference_mode():
-                src_enc = self.net.encode(torch.from_numpy(pts).to(self.device)[None])
+        with torch.inference_mode():
+            while True:
+                # the pooling first: a pass that is not the last needs only its coarse step
+                pooled = self.net.pool(src_enc, tgt_enc)
+                step = self.net.in_metres(pooled.coarse, src_enc, tgt_enc)[0]
+                step = step.double().cpu().numpy()
+                passes += 1
+                if passes >= cfg.iterations or (
+                    np.linalg.norm(step[:3, 3]) < cfg.iterate_min_translation
+                ):
+                    break
+                moved = step @ moved
+                pts = torch.from_numpy((base @ moved[:3, :3].T + moved[:3, 3]).astype(base.dtype))
+                # a new structure: re-using the first one (as training does under its rigid
+                # augmentations) lost 1-10 % of the 1.5-10 m pairs (docs/notes/issue12.md)
+                src_enc = self.net.encode(pts.to(self.device)[None])
+            out = self.net.match(src_enc, tgt_enc, pooled=pooled)
+        coarse = step @ moved
+        refined = out['refined'][0].double().cpu().numpy() @ moved
+        candidates = [c.double().cpu().numpy() @ moved for c in out['candidates'][0]]
         return {
             'coarse': coarse,
             'refined': refined,

@@ -31,7 +31,7 @@ from relato_core.model.pooling import (
 )
 from relato_core.model.refinement import Decoder, Denoiser, LocalRematcher
 
-__all__ = ['Encoded', 'ReLaTo', 'Structure', 'canonical_order']
+__all__ = ['Encoded', 'Pooled', 'ReLaTo', 'Structure', 'canonical_order']
 
 
 def canonical_order(points: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
@@ -160,6 +160,31 @@ class Encoded:
         return Encoded(t(data['xy']), t(data['centre']), levels, t(data['dec']))
 
 
+@dataclass
+class Pooled:
+    """The pooling of a pair (:meth:`ReLaTo.pool`; rescaled units, batch first).
+
+    Attributes:
+        logits: ``(B, M, M)`` similarities of the pooled points.
+        consensus: ``(B, M, M)`` their bilateral consensus.
+        src_idx: ``(B, K)`` the selected pairs' source points among the pooled ones.
+        tgt_idx: ``(B, K)`` their target points.
+        weights: ``(B, K)`` consensus weights of the selected pairs.
+        x_sel: ``(B, K, 3)`` the selected source points.
+        y_sel: ``(B, K, 3)`` the selected target points.
+        coarse: ``(B, 4, 4)`` the weighted (robust) SVD of the selected pairs.
+    """
+
+    logits: torch.Tensor
+    consensus: torch.Tensor
+    src_idx: torch.Tensor
+    tgt_idx: torch.Tensor
+    weights: torch.Tensor
+    x_sel: torch.Tensor
+    y_sel: torch.Tensor
+    coarse: torch.Tensor
+
+
 class ReLaTo(nn.Module):
     """The network.
 
@@ -271,25 +296,56 @@ class ReLaTo(nn.Module):
         levels, dec = self.embed(xy, structure)
         return Encoded(xy, centre, levels, dec)
 
-    def match(
-        self, src_enc: Encoded, tgt_enc: Encoded, top_k: int | None = None
-    ) -> dict[str, torch.Tensor]:
-        """Registers encoded source clouds onto encoded target clouds (see :meth:`forward`)."""
+    def pool(self, src_enc: Encoded, tgt_enc: Encoded, top_k: int | None = None) -> Pooled:
+        """The softmax pooling and the coarse transform of a pair, without the refinement.
+
+        What an intermediate pass of the estimator needs (only its coarse transform moves the
+        source for the next pass); :meth:`match` goes on from it.
+        """
         cfg = self.cfg
-        xs, B = src_enc.xy, src_enc.xy.shape[0]
-        cs, ct = src_enc.centre, tgt_enc.centre
         ps, pt = src_enc.levels[-2], tgt_enc.levels[-2]
-        px, py = ps.points, pt.points
         logits = similarity(ps.feats, pt.feats, cfg.similarity, cfg.temperature)
         consensus = bilateral_consensus(logits)
         src_idx, tgt_idx, weights = top_k_pairs(consensus, top_k or cfg.top_k)
-        x_sel, y_sel = take(px, src_idx), take(py, tgt_idx)  # (B, K, 3)
-        robust = not self.training and (cfg.consistency_sigma > 0 or cfg.robust_iterations > 0)
-        sigma, inlier = cfg.consistency_sigma / self.scale, cfg.robust_inlier / self.scale
-        if robust:
+        x_sel, y_sel = take(ps.points, src_idx), take(pt.points, tgt_idx)  # (B, K, 3)
+        if self._robust:
+            sigma, inlier = cfg.consistency_sigma / self.scale, cfg.robust_inlier / self.scale
             coarse = robust_solve(x_sel, y_sel, weights, sigma, inlier, cfg.robust_iterations)
         else:
             coarse = solve(x_sel, y_sel, weights)
+        return Pooled(logits, consensus, src_idx, tgt_idx, weights, x_sel, y_sel, coarse)
+
+    def in_metres(self, T: torch.Tensor, src_enc: Encoded, tgt_enc: Encoded) -> torch.Tensor:
+        """A ``(B, 4, 4)`` transform between the rescaled clouds of a pair, in metres."""
+        return self._to_metres(T, src_enc.centre, tgt_enc.centre)
+
+    @property
+    def _robust(self) -> bool:
+        cfg = self.cfg
+        return not self.training and (cfg.consistency_sigma > 0 or cfg.robust_iterations > 0)
+
+    def match(
+        self,
+        src_enc: Encoded,
+        tgt_enc: Encoded,
+        top_k: int | None = None,
+        pooled: Pooled | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Registers encoded source clouds onto encoded target clouds (see :meth:`forward`).
+
+        ``pooled``: this pair's :meth:`pool` (computed when ``None``).
+        """
+        cfg = self.cfg
+        xs, B = src_enc.xy, src_enc.xy.shape[0]
+        cs, ct = src_enc.centre, tgt_enc.centre
+        pt = tgt_enc.levels[-2]
+        px, py = src_enc.levels[-2].points, pt.points
+        pooled = self.pool(src_enc, tgt_enc, top_k) if pooled is None else pooled
+        logits, consensus, weights = pooled.logits, pooled.consensus, pooled.weights
+        src_idx, tgt_idx, coarse = pooled.src_idx, pooled.tgt_idx, pooled.coarse
+        x_sel, y_sel = pooled.x_sel, pooled.y_sel
+        robust = self._robust
+        sigma, inlier = cfg.consistency_sigma / self.scale, cfg.robust_inlier / self.scale
         # Refinement: decoder points are the input points; pooled points are a subset of them.
         extra: dict[str, torch.Tensor] = {}
         if self.local:

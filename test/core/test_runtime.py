@@ -176,3 +176,38 @@ def test_the_benchmark_reads_a_calls_peak_memory_without_a_sampler() -> None:
     assert 48.0 < mem.mib < 80.0
     if sys.platform.startswith('linux'):
         assert mem._thread is None  # the kernel's high-water mark, reset before the call
+
+
+def test_the_passes_before_the_last_skip_the_refinement_and_change_no_answer(monkeypatch) -> None:
+    """``NetworkEstimator``'s passes that only move the source run the pooling alone
+    (``ReLaTo.pool``); the answer is the one of a full ``match`` on every pass."""
+    from relato_core.model.inference import NetworkEstimator
+
+    cfg = RelatoConfig().replace(
+        'model', weights='none', refinement='local', iterations=3, iterate_min_translation=0.0
+    )
+    torch.manual_seed(6)
+    est = NetworkEstimator(cfg)
+    refinements = []
+    rematch = est.net._rematch
+    monkeypatch.setattr(est.net, '_rematch', lambda *a: refinements.append(1) or rematch(*a))
+    rng = np.random.default_rng(6)
+    tgt = rng.uniform(-25.0, 25.0, (6000, 3)) * np.array([1.0, 1.0, 0.08])
+    src = tgt + np.array([6.0, 1.0, 0.0])
+    out = est.estimate(src, tgt)
+    assert out.passes == 3  # every pass moves the source (no threshold)
+    assert len(refinements) == 1  # the last pass only
+
+    # the reference: a full match on every pass, the source moved by the coarse steps
+    net, src_p, tgt_p = est.net, est.prepare(src), est.prepare(tgt)
+    moved = np.eye(4)
+    with torch.inference_mode():
+        tgt_enc = net.encode(torch.from_numpy(tgt_p.net_points)[None])
+        for _ in range(3):
+            pts = src_p.net_points @ moved[:3, :3].T + moved[:3, 3]
+            full = net.match(net.encode(torch.from_numpy(pts.astype(np.float32))[None]), tgt_enc)
+            step, last = full['coarse'][0].double().numpy(), moved
+            moved = step @ moved
+    np.testing.assert_allclose(out.coarse, moved, atol=1e-9)
+    np.testing.assert_allclose(out.refined, full['refined'][0].double().numpy() @ last, atol=1e-9)
+    assert len(out.candidates) == full['candidates'].shape[1]
