@@ -215,7 +215,7 @@ class PipelineConfig:
     min_points: int = 100  # fewer valid points after preprocessing: success = False
     min_hypothesis_margin: float = 0.05  # best fitness must beat a distinct rival by this
     threads: int = 1  # small_gicp OpenMP threads; 2 is ~1.6x slower on a loaded 2-core host
-    cold_pair_threads: int = 2  # small_gicp threads of a cold pair that the helper prepared
+    cold_pair_threads: int = 2  # small_gicp threads, helper-prepared cold pair (core not shared)
     blas_threads: int = 1  # numpy BLAS threads (0: its own); idle ones spin, see runtime.py
     keep_heap: bool = True  # glibc keeps freed memory to reuse (relato_core/runtime.py): faster
     preprocess: bool = True  # False: only drop non-finite/zero points (no range crop, no grid)

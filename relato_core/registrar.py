@@ -38,6 +38,13 @@ from relato_core.stages import (
 __all__ = ['Network', 'Registrar', 'RegistrationResult']
 
 _HELPER_TIMEOUT_S = 120.0  # the helper's start (a fresh interpreter importing torch) and jobs
+# A cold pair's refine and verify run on ``pipeline.cold_pair_threads`` only when this thread had
+# its core while it prepared and encoded the target (its CPU time over that wall time): with the
+# other core taken by another process, a 2-thread OpenMP region waits for its descheduled
+# thread (one CPU-bound process beside the benchmark: refine + verify 12-62 ms on 2 threads, 9-12
+# on 1; quiet: 2 threads ~4 ms faster). Measured per cold pair: quiet 0.86-1.0 (most 1.0), with
+# one such process 0.50-0.79 (docs/notes/issue12.md, session 8).
+_QUIET_CPU_SHARE = 0.8
 
 
 class Network:
@@ -124,7 +131,7 @@ class Registrar:
         helper = self._helper if claimed else None
         try:
             with _timed(ms, 'preprocess'):
-                src, tgt = self._prepare_pair(source, target, ms, helper, seed)
+                src, tgt, quiet = self._prepare_pair(source, target, ms, helper, seed)
             reason = self.verify.too_few(src, tgt)
             if reason is not None:
                 guess = np.eye(4) if initial_guess is None else np.asarray(initial_guess, float)
@@ -132,9 +139,10 @@ class Registrar:
                     ms.setdefault(key, 0.0)
                 ms['total'] = (time.perf_counter() - start) * 1e3
                 return failure(guess, reason, ms)
-            # both cores are this pair's when the helper prepared its source (it is idle now)
+            # both cores are this pair's when the helper prepared its source (it is idle now),
+            # unless another process has taken one (quiet: see _QUIET_CPU_SHARE)
             used = 'helper_cpu' in ms
-            refine, verify = self._wide if used else (self.refine, self.verify)
+            refine, verify = self._wide if used and quiet else (self.refine, self.verify)
             with _timed(ms, 'network'):
                 if used and hasattr(self.coarse, 'encode'):
                     coarse = self._coarse_in_helper(helper, src, tgt, refine, ms, seed)
@@ -250,7 +258,7 @@ class Registrar:
         ms: dict[str, float],
         helper: Any,
         seed: np.ndarray | None = None,
-    ) -> tuple[Any, Any]:
+    ) -> tuple[Any, Any, bool]:
         """Both clouds prepared (and encoded); a pair of two new clouds on both cores.
 
         The target first: in odometry it is the previous call's source, still cached (and
@@ -263,6 +271,10 @@ class Registrar:
         hold the GIL (two threads were measured no faster than one, docs/notes/issue12.md). A
         helper that fails is restarted by a later call; this pair is then prepared here.
         ``ms['helper_cpu']``: the helper's CPU time for this pair (ms), when it took part.
+
+        Returns:
+            ``(source, target, quiet)``; ``quiet``: this thread had its core to itself while it
+            prepared the target beside the helper (:data:`_QUIET_CPU_SHARE`).
         """
         if (
             helper is None
@@ -272,16 +284,19 @@ class Registrar:
             or not _submitted(helper, source, seed)
         ):
             tgt = self.prepare(target)
-            return self.prepare(source), tgt
+            return self.prepare(source), tgt, False
         from relato_core.remote import RemoteError
 
+        wall, cpu = time.perf_counter(), time.thread_time()
         tgt = self._prepared(target)
+        wall, cpu = time.perf_counter() - wall, time.thread_time() - cpu
+        quiet = cpu >= _QUIET_CPU_SHARE * wall
         try:
             payload = helper.collect()
         except RemoteError:
-            return self.prepare(source), tgt
+            return self.prepare(source), tgt, False
         ms['helper_cpu'] = float(payload.get('cpu_ms', 0.0))
-        return self.prepare.adopt(source, payload), tgt
+        return self.prepare.adopt(source, payload), tgt, quiet
 
     def _coarse_in_helper(
         self,

@@ -216,6 +216,60 @@ def test_a_cold_pair_prepared_with_the_helper_process_gives_the_same_answer(seq,
         par.close()
 
 
+class _Counted:
+    """A refine or verify stage that counts its calls."""
+
+    def __init__(self, stage) -> None:
+        self.stage, self.calls = stage, 0
+
+    def __call__(self, *args, **kwargs):
+        self.calls += 1
+        return self.stage(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.stage, name)
+
+
+@pytest.mark.data
+@pytest.mark.skipif(not hasattr(os, 'sched_setaffinity'), reason='needs sched_setaffinity')
+def test_a_cold_pair_refines_on_one_thread_when_another_process_has_its_core(seq, monkeypatch):
+    """Refine and verify of a helper-prepared pair run on ``cold_pair_threads`` only when the
+    calling thread had its core while it prepared the target: here a CPU-bound process is put
+    on that thread's core (by construction: the thread gets about half of it)."""
+    import subprocess
+    import sys
+
+    import relato_core.registrar as registrar_module
+
+    _need_weights()
+    reg = Registrar()
+    wide = tuple(_Counted(stage) for stage in reg._wide)
+    reg._wide = wide
+    scan0, scan1 = seq.scan(0), seq.scan(1)
+    before = os.sched_getaffinity(0)
+    try:
+        assert reg.start_helper(wait=True), 'the preparation process did not start'
+        monkeypatch.setattr(registrar_module, '_QUIET_CPU_SHARE', 0.0)  # any share is quiet
+        assert reg.register(scan1, scan0).success and wide[0].calls == 1
+        monkeypatch.undo()
+        core = min(before)
+        os.sched_setaffinity(0, {core})  # this thread only; the helper keeps its cores
+        burner = subprocess.Popen([sys.executable, '-c', 'while True: pass'])
+        try:
+            os.sched_setaffinity(burner.pid, {core})
+            reg.clear_cache()
+            reg.network().clear_cache()
+            res = reg.register(scan1, scan0)
+        finally:
+            burner.kill()
+            burner.wait()
+        assert res.success and 'helper_cpu' in res.timings  # the helper prepared the source
+        assert wide[0].calls == 1 and wide[1].calls == 1  # not again: the narrow stages ran
+    finally:
+        os.sched_setaffinity(0, before)
+        reg.close()
+
+
 def _near(T: np.ndarray, dx: float, yaw_deg: float) -> np.ndarray:
     """``T`` off by ``dx`` metres along x and ``yaw_deg`` about z (an imperfect prediction)."""
     out = T @ rot_z(np.deg2rad(yaw_deg))
