@@ -166,10 +166,11 @@ class Probe:
     def __init__(self, context: Any, reliable: bool = True) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from nav_msgs.msg import Odometry
-        from rclpy.executors import MultiThreadedExecutor
         from rclpy.node import Node
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import PointCloud2
+
+        from relato_ros.executor import PoolExecutor  # not rclpy's MultiThreadedExecutor: #1452
 
         self.node = Node(f'relato_probe_{os.getpid()}', context=context)
         self.cond = threading.Condition()
@@ -182,7 +183,7 @@ class Probe:
         )
         self.node.create_subscription(Odometry, 'odom', self._on_odom, 50)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
-        self.executor = MultiThreadedExecutor(num_threads=2, context=context)
+        self.executor = PoolExecutor(num_threads=2, context=context)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
         self.thread.start()

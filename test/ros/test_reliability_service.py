@@ -30,7 +30,6 @@ from node_testing import (
 
 rclpy = pytest.importorskip('rclpy')
 
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from sensor_msgs.msg import PointCloud2  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
@@ -39,6 +38,7 @@ from test_pointcloud_fuzz import layouts, rclpy_messages  # noqa: E402
 from relato_core.geometry.metrics import transform_errors  # noqa: E402
 from relato_core.geometry.transforms import rot_z  # noqa: E402
 from relato_interfaces.srv import RegisterClouds  # noqa: E402
+from relato_ros.executor import PoolExecutor  # noqa: E402
 from relato_ros.pointcloud import numpy_to_cloud  # noqa: E402
 from relato_ros.transforms_msg import matrix_to_transform_msg, transform_msg_to_matrix  # noqa: E402
 
@@ -211,7 +211,7 @@ def test_concurrent_clients_while_streaming(system, kitti):
     client.call(client.reset, Trigger.Request())
     clients = [Node(f'relato_test_caller_{i}', context=ctx) for i in range(4)]
     services = [n.create_client(RegisterClouds, 'register_clouds') for n in clients]
-    executor = MultiThreadedExecutor(num_threads=4, context=ctx)
+    executor = PoolExecutor(num_threads=4, context=ctx)  # not rclpy's: rclpy#1452
     for n in clients:
         executor.add_node(n)
     spin = threading.Thread(target=executor.spin, daemon=True)
