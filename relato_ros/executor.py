@@ -15,13 +15,20 @@ until the pool thread has started the callback it was handed, and only then look
 work. Callbacks still run side by side in their callback groups (a ``register_clouds`` call does
 not hold up the clouds). It is written against rclpy's executor extension point
 (``spin_once`` over ``wait_for_ready_callbacks``), not its private methods.
+
+Its :meth:`~PoolExecutor.shutdown` waits for the callbacks under way before the executor's guard
+condition is destroyed, and starts none after: rclpy 7.1's ``Executor.shutdown`` skips that wait
+(its check of the flag comes after it set the flag), so a callback handed over just before
+shutdown started on a destroyed guard condition and raised ``InvalidHandle`` in the spinning
+thread (seen at the end of a test node's life).
 """
 
 from __future__ import annotations
 
+import inspect
 import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from typing import Any
 
 from rclpy.executors import (
@@ -57,6 +64,13 @@ class PoolExecutor(Executor):
         super().__init__(context=context)
         self._pool = ThreadPoolExecutor(num_threads, thread_name_prefix='relato-executor')
         self._handlers: list[Any] = []  # dispatched tasks, checked for exceptions when done
+        self._stopping = threading.Event()  # shutdown() began: start no more callbacks
+        self._running: set[Future] = set()  # hand-overs not finished yet
+        self._running_lock = threading.Lock()
+
+    def __del__(self) -> None:
+        if hasattr(self, '_sigint_gc'):  # not when __init__ refused its arguments
+            super().__del__()
 
     def spin_once(self, timeout_sec: float | None = None) -> None:
         self._spin_once(timeout_sec)
@@ -68,9 +82,20 @@ class PoolExecutor(Executor):
         self._spin_once(timeout_sec, future.done)
 
     def shutdown(self, timeout_sec: float | None = None) -> bool:
-        done = super().shutdown(timeout_sec)
+        """Starts no more callbacks, waits for those under way (``timeout_sec``: ``None`` or
+        negative, as long as they take; 0, not at all), then shuts the executor down.
+
+        Returns:
+            Whether every callback under way finished in time.
+        """
+        self._stopping.set()
+        with self._running_lock:
+            running = list(self._running)
+        timeout = None if timeout_sec is None or timeout_sec < 0 else timeout_sec
+        finished = not wait(running, timeout).not_done
+        done = super().shutdown(0.0)
         self._pool.shutdown(wait=False)
-        return done
+        return finished and done
 
     def _spin_once(
         self, timeout_sec: float | None, condition: Callable[[], bool] = lambda: False
@@ -83,9 +108,18 @@ class PoolExecutor(Executor):
 
         def run() -> None:
             started.set()
-            handler()  # a second hand-over of a running or finished task returns at once
+            if not self._stopping.is_set():
+                handler()  # a second hand-over of a running or finished task returns at once
+            else:  # never to run: close its coroutine (no "never awaited" warning)
+                handler.cancel()
+                coroutine = getattr(handler, '_handler', None)
+                if inspect.iscoroutine(coroutine):
+                    coroutine.close()
 
-        self._pool.submit(run)
+        with self._running_lock:
+            job = self._pool.submit(run)
+            self._running.add(job)
+        job.add_done_callback(self._finished)
         self._handlers.append(handler)
         while not started.wait(_START_POLL_S):
             if self._is_shutdown or not self._context.ok():
@@ -93,3 +127,7 @@ class PoolExecutor(Executor):
         for task in [t for t in self._handlers if t.done()]:
             self._handlers.remove(task)
             task.result()  # raises what the callback raised, as rclpy's executors do
+
+    def _finished(self, job: Future) -> None:
+        with self._running_lock:
+            self._running.discard(job)

@@ -135,3 +135,42 @@ def test_spin_until_future_complete(node) -> None:
 def test_needs_a_thread() -> None:
     with pytest.raises(ValueError, match='num_threads'):
         PoolExecutor(num_threads=0)
+
+
+def test_shutdown_waits_for_the_callbacks_under_way_and_starts_no_more(node) -> None:
+    """A callback handed over just before shutdown does not start on a destroyed executor
+    (rclpy 7.1's ``shutdown`` did not wait: the next one raised ``InvalidHandle`` in the
+    spinning thread); the one under way finishes before ``shutdown`` returns."""
+    busy, release = threading.Event(), threading.Event()
+    finished_a, ran_b = threading.Event(), threading.Event()
+    errors: list[BaseException] = []
+
+    def slow() -> None:
+        busy.set()
+        release.wait(10.0)
+        time.sleep(0.05)
+        finished_a.set()
+
+    a = node.create_guard_condition(slow, MutuallyExclusiveCallbackGroup())
+    b = node.create_guard_condition(ran_b.set, MutuallyExclusiveCallbackGroup())
+    executor = PoolExecutor(num_threads=1, context=node.context)
+    executor.add_node(node)
+
+    def spin() -> None:
+        try:
+            executor.spin()
+        except BaseException as err:  # noqa: BLE001 - what the spinning thread would raise
+            errors.append(err)
+
+    thread = threading.Thread(target=spin, daemon=True)
+    thread.start()
+    a.trigger()
+    assert busy.wait(10.0)
+    b.trigger()  # handed over, waiting for the only pool thread
+    time.sleep(0.2)
+    threading.Timer(0.3, release.set).start()
+    assert executor.shutdown(timeout_sec=10.0)
+    assert finished_a.is_set()  # shutdown returned after the callback under way
+    thread.join(timeout=5.0)
+    time.sleep(0.2)  # a callback started late would have run by now
+    assert not thread.is_alive() and not errors and not ran_b.is_set()
