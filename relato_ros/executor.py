@@ -20,7 +20,9 @@ Its :meth:`~PoolExecutor.shutdown` waits for the callbacks under way before the 
 condition is destroyed, and starts none after: rclpy 7.1's ``Executor.shutdown`` skips that wait
 (its check of the flag comes after it set the flag), so a callback handed over just before
 shutdown started on a destroyed guard condition and raised ``InvalidHandle`` in the spinning
-thread (seen at the end of a test node's life).
+thread (seen at the end of a test node's life). A task it will not start has its coroutine
+closed (read from the task: the one private attribute used here), so that Python does not warn
+that it was never awaited.
 """
 
 from __future__ import annotations
