@@ -441,6 +441,46 @@ def format_table(summary: list[dict[str, Any]]) -> str:
     return '\n'.join(lines)
 
 
+def speedups(summary: list[dict[str, Any]], reference: str = 'relato') -> list[dict[str, Any]]:
+    """How many times slower each other method of this run is than ``reference``: medians over
+    all levels (``level='all'``), by wall clock and by CPU time; empty without ``reference``.
+    The stage rows of ``reference`` (``relato:network``, ...) are not methods of their own."""
+    alls = {e['method']: e for e in summary if e['level'] == 'all'}
+    ref = alls.get(reference)
+    if ref is None:
+        return []
+    out = []
+    for method, e in alls.items():
+        if method == reference or method.startswith(f'{reference}:'):
+            continue
+        out.append(
+            {
+                'method': method,
+                'reference': reference,
+                'wall': e['ms_median'] / max(ref['ms_median'], 1e-9),
+                'cpu': e['cpu_ms_median'] / max(ref['cpu_ms_median'], 1e-9),
+                'success': e['success'],
+                'reference_success': ref['success'],
+            }
+        )
+    return out
+
+
+def format_speedups(rows: list[dict[str, Any]]) -> str:
+    """A Markdown table of :func:`speedups`."""
+    lines = [
+        '| method | x slower by wall | x slower by CPU | its success | '
+        f'{rows[0]["reference"]} success |',
+        '|---|---:|---:|---:|---:|',
+    ]
+    for r in rows:
+        lines.append(
+            f'| {r["method"]} | {r["wall"]:.1f} | {r["cpu"]:.1f} | {100 * r["success"]:.1f} % '
+            f'| {100 * r["reference_success"]:.1f} % |'
+        )
+    return '\n'.join(lines)
+
+
 def summarise_bands(rows: list[dict[str, Any]], edges: list[float]) -> list[dict[str, Any]]:
     """Per (staged method, distance band ``[lo, hi)``): the FPFH fallback rate per level and
     over all levels, success, and wall time (median, p95), fallback or not."""
@@ -538,11 +578,14 @@ def write_outputs(
 ) -> None:
     """``results.json``, ``summary.csv``, ``pairs.csv`` and ``figure.png`` under ``out``."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / 'results.json').write_text(
-        json.dumps(
-            {'meta': meta, 'summary': summary, 'bands': bands or [], 'pairs': rows}, indent=1
-        )
-    )
+    results = {
+        'meta': meta,
+        'summary': summary,
+        'speedups': speedups(summary),
+        'bands': bands or [],
+        'pairs': rows,
+    }
+    (out / 'results.json').write_text(json.dumps(results, indent=1))
     for name, table in (('summary.csv', summary), ('pairs.csv', rows)):
         with open(out / name, 'w', newline='') as fh:
             fields = list(dict.fromkeys(k for row in table for k in row))
@@ -616,6 +659,11 @@ def run(args: argparse.Namespace) -> int:
     }
     write_outputs(args.out, rows, summary, meta, bands)
     print(format_table(summary))
+    versus = speedups(summary)
+    if versus:
+        print()
+        print('Against relato in this run (medians over all levels):')
+        print(format_speedups(versus))
     if bands:
         print()
         print('FPFH fallback per level and pair distance, next to latency (wall, ms):')

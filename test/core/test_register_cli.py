@@ -84,3 +84,28 @@ def test_benchmark_cli_writes_json_csv_png(kitti00, tmp_path, capsys):
     assert by[('gicp', 'all')]['pairs'] == 2
     assert (out / 'summary.csv').read_text().startswith('method,level,pairs,')
     assert (out / 'pairs.csv').is_file() and (out / 'figure.png').stat().st_size > 10_000
+
+
+def test_the_benchmark_states_each_peer_against_relato_as_a_ratio():
+    from relato_lab.benchmark import format_speedups, speedups
+
+    def row(method, level, ms, cpu, success=1.0):
+        return {'method': method, 'level': level, 'ms_median': ms, 'cpu_ms_median': cpu,
+                'success': success}  # fmt: skip
+
+    summary = [
+        row('relato', 0.0, 60.0, 100.0),
+        row('relato', 'all', 70.0, 130.0),
+        row('relato:network', 'all', 70.0, 130.0, 0.9),  # a stage of relato, not a peer
+        row('fpfh_ransac', 'all', 840.0, 1560.0),
+        row('kiss_matcher', 'all', 665.0, 1040.0, 0.5),
+    ]
+    got = {r['method']: r for r in speedups(summary)}
+    assert set(got) == {'fpfh_ransac', 'kiss_matcher'}
+    assert got['fpfh_ransac']['wall'] == pytest.approx(12.0)
+    assert got['fpfh_ransac']['cpu'] == pytest.approx(12.0)
+    assert got['kiss_matcher']['wall'] == pytest.approx(9.5) and got['kiss_matcher']['cpu'] == 8.0
+    table = format_speedups(speedups(summary))
+    assert '| fpfh_ransac | 12.0 | 12.0 | 100.0 % | 100.0 % |' in table
+    assert '| kiss_matcher | 9.5 | 8.0 | 50.0 % | 100.0 % |' in table
+    assert speedups([row('gicp', 'all', 50.0, 50.0)]) == []  # no relato in the run: no ratios
