@@ -174,6 +174,16 @@ class Registrar:
             hypotheses=[(h.transform.copy(), h.fitness, h.rmse) for h in ranked],
         )
 
+    def prime(self, points: np.ndarray) -> None:
+        """Prepares ``points`` now (and, for the network, encodes them), so that a later call
+        with them as its target finds that work done: the odometry primes its first scan while
+        the second is awaited.
+
+        Raises:
+            DataError: not an ``(N, 3+)`` array.
+        """
+        self._prepared(ensure_points(points))
+
     def clear_cache(self) -> None:
         """Forgets the prepared clouds (cold timings)."""
         self.prepare.clear()

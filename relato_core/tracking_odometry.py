@@ -19,6 +19,10 @@ Per scan (sensor frame; ``odom`` is the sensor at the first scan):
    with the tracked increment, the trajectory after that scan is corrected once and the next
    scan is re-localised through the global path (counted: ``crosscheck_disagreed``).
 
+5. **Idle** (``idle()``, called by the node while the next scan is awaited): after a first scan
+   the registrar prepares and encodes it, the target of the first pair, which knows no
+   velocity and takes the global path when the sensor moves or turns fast.
+
 ``tracking.enabled: false`` gives scan-to-scan global odometry (every scan through step 3).
 Failures follow the policy of :mod:`relato_core.odometry` (``skip`` or ``constant_velocity``,
 reference replaced after ``max_consecutive_failures``).
@@ -351,6 +355,7 @@ class TrackingOdometry:
         self._failures = 0
         self._tracked_since_check = 0
         self._relocalise = ''  # why the next scan must take the global path
+        self._prime: np.ndarray | None = None  # the first scan, for the registrar (idle())
         self.tracker.reset()
 
     def reconfigure(
@@ -447,6 +452,25 @@ class TrackingOdometry:
             reason = f'tracking not trusted: {track.message}'
         return self._global(xyz, scan, stamp_ns, frame_id, predicted, reason, track)
 
+    def idle(self) -> bool:
+        """Work the next scan may need, done while it is awaited (the node calls this when no
+        scan is waiting). After a first scan (start, reset) the registrar prepares and encodes
+        it: it is the target of the first pair, which knows no velocity yet and takes the global
+        path when the sensor moves or turns fast (~40 ms of that pair's work done ahead).
+
+        Returns:
+            Whether there was work. Never raises: a failure leaves the work to the pair.
+        """
+        points, self._prime = self._prime, None
+        prime = getattr(self._registrar, 'prime', None)
+        if points is None or prime is None:
+            return False
+        try:
+            prime(points)
+        except (RelatoError, np.linalg.LinAlgError, ValueError, RuntimeError):
+            return False
+        return True
+
     # -- paths ------------------------------------------------------------------------------
 
     def _global_reason(self, predicted: np.ndarray) -> str:
@@ -523,6 +547,7 @@ class TrackingOdometry:
     def _first(self, xyz: np.ndarray, scan: TrackScan | None, stamp_ns: int,
                frame_id: str) -> TrackedUpdate:  # fmt: skip
         self._reference = _Trusted(xyz, scan, stamp_ns, frame_id, self._pose0.copy())
+        self._prime = xyz  # the first pair's target (idle())
         self._history.append(self._reference)
         if scan is not None:
             self.tracker.integrate(scan, self._pose0)

@@ -280,6 +280,10 @@ class RegistrationNode(Node):
                 continue
             try:
                 self._process(scan)
+                with self._slot_cond:
+                    waiting = self._slot is not None
+                if not waiting:  # work the next scan may need, while it is awaited
+                    self._odometry.idle()
             except Exception as err:  # noqa: BLE001 - the worker must survive anything
                 self.stats.add('failed')
                 self.stats.error(f'{type(err).__name__}: {err}')

@@ -160,3 +160,29 @@ def test_simulated_drive_every_scan_gets_odometry(registrars) -> None:
         assert max(e[0] for e in errors) < 0.5 and max(e[1] for e in errors) < 0.1
     finally:
         odo.close()
+
+
+def test_the_first_scan_is_prepared_for_the_global_path_while_the_second_is_awaited(
+    seq, refs, registrars
+) -> None:
+    """``idle()`` after a first scan: the registrar prepares and encodes it (the first pair's
+    target), once; the pair then finds it ready and still answers right."""
+    odo = _odometry(registrars)
+    main = registrars[0]
+    main.clear_cache()
+    main.network().clear_cache()
+    try:
+        assert not odo.idle()  # nothing yet
+        odo.process(seq.scan(0), _stamp(0), 'velodyne')
+        ref = odo._reference.points  # what the first pair registers onto
+        assert not main.prepare.cached(ref)
+        assert odo.idle() and not odo.idle()  # the work once
+        assert main.prepare.cached(ref) and main.network().encoded(main.prepare(ref).prepared)
+        u = odo.process(seq.scan(1), _stamp(1), 'velodyne')
+        assert u.status is Status.OK
+        re, te = transform_errors(u.increment, refs[(0, 1)])
+        assert re < 0.3 and te < 0.05
+        odo.reset()
+        assert not odo.idle()  # a reset forgets it (the next first scan primes anew)
+    finally:
+        odo.close()
