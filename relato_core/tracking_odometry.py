@@ -20,8 +20,8 @@ Per scan (sensor frame; ``odom`` is the sensor at the first scan):
    scan is re-localised through the global path (counted: ``crosscheck_disagreed``).
 
 5. **Idle** (``idle()``, called by the node while the next scan is awaited): after a first scan
-   the registrar prepares and encodes it, the target of the first pair, which knows no
-   velocity and takes the global path when the sensor moves or turns fast.
+   or a global answer the registrar prepares and encodes that scan as it is, the target of the
+   next pair, which then likely takes the global path too.
 
 ``tracking.enabled: false`` gives scan-to-scan global odometry (every scan through step 3).
 Failures follow the policy of :mod:`relato_core.odometry` (``skip`` or ``constant_velocity``,
@@ -355,7 +355,7 @@ class TrackingOdometry:
         self._failures = 0
         self._tracked_since_check = 0
         self._relocalise = ''  # why the next scan must take the global path
-        self._prime: np.ndarray | None = None  # the first scan, for the registrar (idle())
+        self._prime: np.ndarray | None = None  # the next pair's target, to prime (idle())
         self.tracker.reset()
 
     def reconfigure(
@@ -454,9 +454,10 @@ class TrackingOdometry:
 
     def idle(self) -> bool:
         """Work the next scan may need, done while it is awaited (the node calls this when no
-        scan is waiting). After a first scan (start, reset) the registrar prepares and encodes
-        it: it is the target of the first pair, which knows no velocity yet and takes the global
-        path when the sensor moves or turns fast (~40 ms of that pair's work done ahead).
+        scan is waiting). After a first scan (start, reset) or a global answer the registrar
+        prepares and encodes the scan as it is: it is the target of the next pair, which then
+        likely takes the global path too (no velocity known yet; a low rate, a fast turn), and
+        finds that work done (~40 ms; nothing to do where the pair already encoded it).
 
         Returns:
             Whether there was work. Never raises: a failure leaves the work to the pair.
@@ -602,6 +603,10 @@ class TrackingOdometry:
             else:
                 self.tracker.integrate(scan, pose, predicted)
         self._reference = new
+        # after a global answer the next pair is likely global too (a low rate, a fast turn):
+        # its target, this scan, is primed while that pair is awaited (a seeded pair encoded
+        # this scan at its seed only)
+        self._prime = xyz if re_anchor else None
         self._history.append(new)
         self.counts[path.value] += 1
         check = False

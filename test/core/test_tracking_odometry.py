@@ -77,6 +77,8 @@ def test_large_turns_take_the_global_path(seq, refs, registrars) -> None:
             gt = rot_z((k - 1) * yaw) @ refs[(frames[k - 1], f)] @ np.linalg.inv(rot_z(k * yaw))
             re, te = transform_errors(u.increment, gt)
             assert re < 1.0 and te < 0.2, (f, re, te)
+            # a global answer: the next pair's target (this scan) is primed while it is awaited
+            assert odo.idle() and not odo.idle()
         assert odo.counts['global'] + odo.counts['fallback'] == 3
     finally:
         odo.close()
@@ -166,7 +168,8 @@ def test_the_first_scan_is_prepared_for_the_global_path_while_the_second_is_awai
     seq, refs, registrars
 ) -> None:
     """``idle()`` after a first scan: the registrar prepares and encodes it (the first pair's
-    target), once; the pair then finds it ready and still answers right."""
+    target), once; the pair then finds it ready and still answers right; a tracked or rejected
+    scan primes nothing."""
     odo = _odometry(registrars)
     main = registrars[0]
     main.clear_cache()
@@ -179,9 +182,12 @@ def test_the_first_scan_is_prepared_for_the_global_path_while_the_second_is_awai
         assert odo.idle() and not odo.idle()  # the work once
         assert main.prepare.cached(ref) and main.network().encoded(main.prepare(ref).prepared)
         u = odo.process(seq.scan(1), _stamp(1), 'velodyne')
-        assert u.status is Status.OK
+        assert u.status is Status.OK and u.path is Path.TRACKING
         re, te = transform_errors(u.increment, refs[(0, 1)])
         assert re < 0.3 and te < 0.05
+        assert not odo.idle()  # a tracked scan: the next pair will likely track too
+        odo.process(seq.scan(1), _stamp(1), 'velodyne')  # a duplicate stamp: rejected
+        assert not odo.idle()
         odo.reset()
         assert not odo.idle()  # a reset forgets it (the next first scan primes anew)
     finally:
