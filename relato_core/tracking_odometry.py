@@ -460,7 +460,7 @@ class TrackingOdometry:
         finds that work done (~40 ms; nothing to do where the pair already encoded it).
 
         Returns:
-            Whether there was work. Never raises: a failure leaves the work to the pair.
+            Whether a scan was primed. Never raises: a failure leaves the work to the pair.
         """
         points, self._prime = self._prime, None
         prime = getattr(self._registrar, 'prime', None)
