@@ -182,7 +182,7 @@ class Registrar:
         Raises:
             DataError: not an ``(N, 3+)`` array.
         """
-        self._prepared(ensure_points(points))
+        self._prepared(points)  # the preparer checks the array
 
     def clear_cache(self) -> None:
         """Forgets the prepared clouds (cold timings)."""

@@ -308,21 +308,21 @@ class ReLaTo(nn.Module):
         consensus = bilateral_consensus(logits)
         src_idx, tgt_idx, weights = top_k_pairs(consensus, top_k or cfg.top_k)
         x_sel, y_sel = take(ps.points, src_idx), take(pt.points, tgt_idx)  # (B, K, 3)
-        if self._robust:
-            sigma, inlier = cfg.consistency_sigma / self.scale, cfg.robust_inlier / self.scale
-            coarse = robust_solve(x_sel, y_sel, weights, sigma, inlier, cfg.robust_iterations)
-        else:
-            coarse = solve(x_sel, y_sel, weights)
+        coarse = self._solve(x_sel, y_sel, weights)
         return Pooled(logits, consensus, src_idx, tgt_idx, weights, x_sel, y_sel, coarse)
 
     def in_metres(self, T: torch.Tensor, src_enc: Encoded, tgt_enc: Encoded) -> torch.Tensor:
         """A ``(B, 4, 4)`` transform between the rescaled clouds of a pair, in metres."""
         return self._to_metres(T, src_enc.centre, tgt_enc.centre)
 
-    @property
-    def _robust(self) -> bool:
+    def _solve(self, src: torch.Tensor, tgt: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """The weighted SVD of pairs ``(B, K, 3)`` (rescaled units); at inference the robust
+        one (spatial consistency, re-solves without outliers) when the config asks for it."""
         cfg = self.cfg
-        return not self.training and (cfg.consistency_sigma > 0 or cfg.robust_iterations > 0)
+        if self.training or not (cfg.consistency_sigma > 0 or cfg.robust_iterations > 0):
+            return solve(src, tgt, weights)
+        sigma, inlier = cfg.consistency_sigma / self.scale, cfg.robust_inlier / self.scale
+        return robust_solve(src, tgt, weights, sigma, inlier, cfg.robust_iterations)
 
     def match(
         self,
@@ -344,8 +344,6 @@ class ReLaTo(nn.Module):
         logits, consensus, weights = pooled.logits, pooled.consensus, pooled.weights
         src_idx, tgt_idx, coarse = pooled.src_idx, pooled.tgt_idx, pooled.coarse
         x_sel, y_sel = pooled.x_sel, pooled.y_sel
-        robust = self._robust
-        sigma, inlier = cfg.consistency_sigma / self.scale, cfg.robust_inlier / self.scale
         # Refinement: decoder points are the input points; pooled points are a subset of them.
         extra: dict[str, torch.Tensor] = {}
         if self.local:
@@ -357,12 +355,7 @@ class ReLaTo(nn.Module):
         else:
             tgt_dec_sel = take(tgt_enc.dec, take(pt.idx[:, :, None], tgt_idx).squeeze(-1))
             relocated, theta, _ = self.denoiser(x_sel, xs, src_enc.dec, tgt_dec_sel)
-            if robust:
-                refined = robust_solve(
-                    relocated, y_sel, weights, sigma, inlier, cfg.robust_iterations
-                )
-            else:
-                refined = solve(relocated, y_sel, weights)
+            refined = self._solve(relocated, y_sel, weights)
         hyps = []
         if not self.training and cfg.hypotheses:
             inlier = cfg.hypothesis_inlier / self.scale
@@ -418,11 +411,7 @@ class ReLaTo(nn.Module):
             base = weights
         y_star, conf, theta, _ = self.rematcher(pts, feats, coarse, tgt_enc.xy, tgt_enc.dec)
         w = base * conf
-        if not self.training and (cfg.consistency_sigma > 0 or cfg.robust_iterations > 0):
-            sigma, inlier = cfg.consistency_sigma / self.scale, cfg.robust_inlier / self.scale
-            refined = robust_solve(pts, y_star, w, sigma, inlier, cfg.robust_iterations)
-        else:
-            refined = solve(pts, y_star, w)
+        refined = self._solve(pts, y_star, w)
         return refined, {
             'rematch_src': pts,
             'rematch_points': y_star,
