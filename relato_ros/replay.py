@@ -785,7 +785,7 @@ def _append_kiss(out_bag: Path, traj: Any, times_ms: list[float]) -> None:
     """Rewrites ``out_bag`` with ``/kiss_icp/odom`` added (rosbags writers cannot append)."""
     from rosbags.rosbag2 import Reader, Writer
 
-    from relato_lab.data.kitti2bag import _odometry_msg, typestore
+    from relato_lab.data.kitti2bag import odometry_msg, typestore
     from relato_lab.scoring import REPLAY_METADATA_KEY, read_custom_data
 
     store = typestore()
@@ -809,7 +809,7 @@ def _append_kiss(out_bag: Path, traj: Any, times_ms: list[float]) -> None:
         zero = (np.zeros(3), np.zeros(3))
         kiss = []
         for stamp, T in zip(traj.stamps_ns, traj.poses, strict=True):
-            msg = _odometry_msg(store.types, int(stamp), T, zero)
+            msg = odometry_msg(store.types, int(stamp), T, zero)
             msg.header.frame_id, msg.child_frame_id = 'kiss_odom', 'velodyne'
             kiss.append((int(stamp), kconn, store.serialize_cdr(msg, 'nav_msgs/msg/Odometry')))
         # both streams are in time order: merged, the bag stays one ordered timeline

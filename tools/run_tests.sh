@@ -9,5 +9,8 @@ source tools/env.sh
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( (RANDOM % 100) + 101 ))}"
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}"
 t0=$(date +%s)
-python -m pytest test -q -rs "$@"
+# Paths among the arguments run those tests only; otherwise the whole suite.
+targets=(test)
+for a in "$@"; do case "$a" in test/*|./test/*) targets=(); break;; esac; done
+python -m pytest "${targets[@]}" -q -rs "$@"
 echo "[tests] finished in $(( $(date +%s) - t0 )) s"

@@ -290,7 +290,7 @@ def _tf_static_msg(types: dict[str, type], stamp_ns: int, mount: np.ndarray, Tr:
     return types['tf2_msgs/msg/TFMessage'](transforms=transforms)
 
 
-def _odometry_msg(
+def odometry_msg(
     types: dict[str, type], stamp_ns: int, T: np.ndarray, twist: tuple[np.ndarray, np.ndarray]
 ) -> Any:
     vec = types['geometry_msgs/msg/Vector3']
@@ -482,7 +482,7 @@ def convert(
                 twist = (np.zeros(3), np.zeros(3))
                 if k:
                     twist = _twist(gt[k - 1], gt[k], (stamp - stamps[k - 1]) / _NS)
-                odom = _odometry_msg(types, stamp, gt[k], twist)
+                odom = odometry_msg(types, stamp, gt[k], twist)
                 writer.write(gt_conn, stamp, store.serialize_cdr(odom, 'nav_msgs/msg/Odometry'))
             bar.update(1)
         bar.close()
