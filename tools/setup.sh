@@ -33,11 +33,39 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 PY="$VENV/bin/python"
 
-# 3. Pinned dependencies (torch==2.13.0 takes the CPU wheel on disk).
-req_hash=$(hash_of requirements.txt)
+# 3. Pinned dependencies (torch==2.13.0 takes the CPU wheel on disk). requirements.lock holds
+#    every distribution's exact version, requirements.txt resolved once (`uv pip compile`;
+#    `tools/setup.sh --relock` redoes it). uv installs the lock in ~30 s where pip took ~150 s
+#    (most of it resolving the unpinned ROS wheels); pip is the fallback when uv is unavailable.
+find_links=()
+for d in /opt/wheels; do [ -d "$d" ] && find_links+=(--find-links "$d"); done
+uv_args=("${find_links[@]}" --index-strategy unsafe-best-match)
+# pip's configured extra indexes (local mirrors) apply to uv too; uv does not read pip.conf.
+for u in $("$PY" -m pip config get global.extra-index-url 2>/dev/null || true); do
+  uv_args+=(--extra-index-url "$u")
+done
+have_uv() {
+  [ -x "$VENV/bin/uv" ] || "$PY" -m pip install -q --disable-pip-version-check 'uv==0.13.15' \
+    >/dev/null 2>&1
+}
+if [ "${1:-}" = --relock ]; then
+  have_uv || { say 'ERROR: --relock needs uv (pip install uv)'; exit 1; }
+  say 'resolving requirements.txt into requirements.lock'
+  { sed -n 1,2p requirements.lock; "$VENV/bin/uv" pip compile -q requirements.txt --python "$PY" \
+      "${uv_args[@]}" --no-header --no-annotate; } > requirements.lock.new
+  mv requirements.lock.new requirements.lock
+fi
+req_hash=$(hash_of requirements.txt requirements.lock)
 if [ "$(cat "$VENV/.relato-req" 2>/dev/null)" != "$req_hash" ]; then
-  say 'installing pinned dependencies (a few minutes on a fresh machine)'
-  "$PY" -m pip install -q --disable-pip-version-check -r requirements.txt
+  ts=$(date +%s)
+  if have_uv; then
+    say 'installing the locked dependencies with uv'
+    "$VENV/bin/uv" pip install -q --python "$PY" "${uv_args[@]}" -r requirements.lock
+  else
+    say 'installing the locked dependencies with pip (uv unavailable: a few minutes)'
+    "$PY" -m pip install -q --disable-pip-version-check "${find_links[@]}" -r requirements.lock
+  fi
+  say "dependencies installed in $(( $(date +%s) - ts )) s"
   echo "$req_hash" > "$VENV/.relato-req"
   rm -f "$VENV/.relato-patched" "$VENV/.relato-build"
 fi
@@ -79,6 +107,7 @@ build_hash=$( { hash_of package.xml setup.py setup.cfg config/* launch/* resourc
 if [ "$(cat "$VENV/.relato-build" 2>/dev/null)" != "$build_hash" ] \
    || [ ! -x install/relato_ros/lib/relato_ros/registration_node ]; then
   say "colcon build (relato_interfaces, relato_ros$tf2_note)"
+  ts=$(date +%s)
   mkdir -p log
   (
     export CMAKE_PREFIX_PATH="$VENV" AMENT_PREFIX_PATH="$VENV" PATH="$VENV/bin:$PATH"
@@ -88,5 +117,6 @@ if [ "$(cat "$VENV/.relato-build" 2>/dev/null)" != "$build_hash" ] \
       || { mkdir -p log; cat log/colcon-last.txt; exit 1; }
   ) || { say 'ERROR: colcon build failed (output above)'; exit 1; }
   echo "$build_hash" > "$VENV/.relato-build"
+  say "built in $(( $(date +%s) - ts )) s"
 fi
 say "ready in $(( $(date +%s) - t0 )) s  (activate with: source tools/env.sh)"
