@@ -1,14 +1,20 @@
 """sensor_msgs/PointCloud2 <-> numpy, duck-typed over rclpy and rosbags messages.
 
-ROS-free at import time: the node passes rclpy messages, the bag tools pass the dataclasses of
-``rosbags.typesys``, tests pass either. Only the attributes of PointCloud2 are read (``header``,
-``height``, ``width``, ``fields``, ``is_bigendian``, ``point_step``, ``row_step``, ``data``,
-``is_dense``), so any object carrying them works.
+ROS-free everywhere (no ROS or bag module is imported, not even inside a function): reading
+takes any object with the attributes of PointCloud2 (``header``, ``height``, ``width``,
+``fields``, ``is_bigendian``, ``point_step``, ``row_step``, ``data``, ``is_dense``): rclpy
+messages, the dataclasses of ``rosbags.typesys``, tests' own. Writing builds the message from
+the classes the caller passes (``types``, keyed by the ROS type names of
+:data:`MESSAGE_TYPES`): the node side gives rclpy's (``relato_ros.pointcloud``), the bag side a
+rosbags typestore's ``types``.
 
 Reading builds one numpy structured dtype (the x/y/z/intensity fields at their offsets, item
 size ``point_step``, the message's byte order) and views ``data`` through it with the message's
 row and point strides: no per-point Python loop, no copy of the raw buffer where ``data`` already
 exposes one (``bytes``, ``bytearray``, ``array.array``, numpy arrays).
+
+Per-point times (asked for with ``cloud_to_numpy(msg, with_times=True)``): the drivers' own
+fields, :data:`TIME_FIELDS`, converted to float64 seconds relative to the header stamp.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import array
 import dataclasses
 import itertools
 import operator
-import sys
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,8 +36,11 @@ __all__ = [
     'INTENSITY_NAMES',
     'MAX_FIELDS',
     'MAX_POINT_STEP',
+    'MESSAGE_TYPES',
+    'TIME_FIELDS',
     'Cloud',
     'CloudFormatError',
+    'TimeField',
     'cloud_to_numpy',
     'ns_to_stamp',
     'numpy_to_cloud',
@@ -49,13 +58,51 @@ DATATYPES: dict[int, tuple[str, int]] = {
     7: ('f4', 4),  # FLOAT32
     8: ('f8', 8),  # FLOAT64
 }
-_FLOAT32, _FLOAT64 = 7, 8
+_UINT32, _FLOAT32, _FLOAT64 = 6, 7, 8
 _NAMES = {1: 'INT8', 2: 'UINT8', 3: 'INT16', 4: 'UINT16', 5: 'INT32', 6: 'UINT32'}
 # Names drivers give the return strength, in order of preference.
 INTENSITY_NAMES = ('intensity', 'i', 'reflectance')
 MAX_POINT_STEP = 1 << 20  # bytes; anything larger is a corrupt header, not a point layout
 MAX_FIELDS = 1024  # likewise for the number of declared fields
 _NS = 1_000_000_000
+# The classes :func:`numpy_to_cloud` builds, by their ROS type names (the keys of a rosbags
+# typestore's ``types``).
+MESSAGE_TYPES = (
+    'sensor_msgs/msg/PointCloud2',
+    'sensor_msgs/msg/PointField',
+    'std_msgs/msg/Header',
+    'builtin_interfaces/msg/Time',
+)
+
+
+@dataclass(frozen=True)
+class TimeField:
+    """How a driver writes the per-point time into its PointCloud2.
+
+    Attributes:
+        driver: whose convention it is.
+        datatypes: the PointField datatype codes accepted for it.
+        per_second: units of the field per second (1e9 for nanoseconds; divided by, so that
+            whole nanoseconds become the nearest float64 seconds).
+        absolute: the field is seconds since the epoch (relative to the header stamp
+            otherwise).
+    """
+
+    driver: str
+    datatypes: tuple[int, ...]
+    per_second: float
+    absolute: bool
+
+
+# Per-point time fields by name, in order of preference (the first one present is read).
+# Relative ones are taken as relative to the header stamp: the drivers stamp the scan (Ouster,
+# Livox: its start; Velodyne: the stamp its ``time`` is relative to).
+TIME_FIELDS: dict[str, TimeField] = {
+    't': TimeField('Ouster', (_UINT32,), 1e9, False),  # ns since the scan's start
+    'time': TimeField('Velodyne', (_FLOAT32, _FLOAT64), 1.0, False),  # s, relative
+    'timestamp': TimeField('Hesai', (_FLOAT64,), 1.0, True),  # s since the epoch
+    'offset_time': TimeField('Livox', (_UINT32,), 1e9, False),  # ns since the frame's start
+}
 
 
 class CloudFormatError(DataError):
@@ -74,6 +121,12 @@ class Cloud:
         stamp_ns: ``header.stamp`` in nanoseconds.
         num_raw: points in the message (``width * height``).
         num_dropped: points dropped as non-finite or all-zero (``num_raw - N``).
+        times: ``(N,)`` float64 seconds of each point relative to ``stamp_ns`` (negative: before
+            it), as the message's time field says (not checked for finiteness or order); None
+            unless read with ``with_times=True`` from a message that has one of
+            :data:`TIME_FIELDS`.
+        time_field: the name of the field ``times`` came from (a key of :data:`TIME_FIELDS`),
+            or None.
     """
 
     xyz: np.ndarray
@@ -82,6 +135,8 @@ class Cloud:
     stamp_ns: int
     num_raw: int
     num_dropped: int
+    times: np.ndarray | None = None
+    time_field: str | None = None
 
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
@@ -92,16 +147,13 @@ def stamp_to_ns(stamp: Any) -> int:
     return int(stamp.sec) * _NS + int(stamp.nanosec)
 
 
-def ns_to_stamp(ns: int, time_type: type | None = None) -> Any:
+def ns_to_stamp(ns: int, time_type: type) -> Any:
     """A ``builtin_interfaces/Time`` for ``ns`` nanoseconds (``nanosec`` always in [0, 1e9)).
 
     Args:
         ns: nanoseconds since the epoch (may be negative).
-        time_type: the Time class to build (rclpy's or a rosbags dataclass); rclpy's
-            ``builtin_interfaces.msg.Time`` (imported lazily) when None.
+        time_type: the Time class to build (rclpy's or a rosbags dataclass).
     """
-    if time_type is None:
-        from builtin_interfaces.msg import Time as time_type  # noqa: N813 (lazy ROS import)
     sec, nanosec = divmod(int(ns), _NS)
     return time_type(sec=sec, nanosec=nanosec)
 
@@ -148,8 +200,13 @@ def _byte_buffer(data: Any) -> np.ndarray:
     raise CloudFormatError(f'PointCloud2.data of type {type(data).__name__} is not a byte buffer')
 
 
-def _read_fields(msg: Any, point_step: int) -> dict[str, tuple[int, int]]:
-    """Validates every declared field; returns ``name -> (offset, datatype)`` of the first ones."""
+def _read_fields(
+    msg: Any, point_step: int, with_times: bool = False
+) -> dict[str, tuple[int, int]]:
+    """Validates every declared field; returns ``name -> (offset, datatype)`` of those read.
+
+    Those read: x, y, z, the intensity names and, ``with_times``, the time names.
+    """
     try:
         fields = list(itertools.islice(msg.fields, MAX_FIELDS + 1))
     except AttributeError as err:
@@ -159,7 +216,7 @@ def _read_fields(msg: Any, point_step: int) -> dict[str, tuple[int, int]]:
     if len(fields) > MAX_FIELDS:
         raise CloudFormatError(f'PointCloud2 declares more than {MAX_FIELDS} fields')
     found: dict[str, tuple[int, int]] = {}
-    wanted = {'x', 'y', 'z', *INTENSITY_NAMES}
+    wanted = {'x', 'y', 'z', *INTENSITY_NAMES, *(TIME_FIELDS if with_times else ())}
     for index, field in enumerate(fields):
         name = getattr(field, 'name', None)
         if not isinstance(name, str):
@@ -186,6 +243,14 @@ def _read_fields(msg: Any, point_step: int) -> dict[str, tuple[int, int]]:
                 )
             if count != 1:
                 raise CloudFormatError(f'field {name!r} has count {count}; x/y/z need count 1')
+        if with_times and name in TIME_FIELDS and count >= 1:
+            convention = TIME_FIELDS[name]
+            if datatype not in convention.datatypes or count != 1:
+                expected = ' or '.join(_datatype_name(d) for d in convention.datatypes)
+                raise CloudFormatError(
+                    f'time field {name!r} is {_datatype_name(datatype)} x {count}; '
+                    f'{convention.driver} writes {name!r} as one {expected}'
+                )
         if name in wanted and count >= 1:
             if name in found:
                 raise CloudFormatError(f'field {name!r} is declared twice')
@@ -195,6 +260,23 @@ def _read_fields(msg: Any, point_step: int) -> dict[str, tuple[int, int]]:
         names = [getattr(f, 'name', '?') for f in fields]
         raise CloudFormatError(f'PointCloud2 lacks field(s) {missing} (has {names})')
     return found
+
+
+def _datatype_name(datatype: int) -> str:
+    return {**_NAMES, _FLOAT32: 'FLOAT32', _FLOAT64: 'FLOAT64'}.get(datatype, str(datatype))
+
+
+def _relative_times(values: np.ndarray, name: str, stamp_ns: int) -> np.ndarray:
+    """``values`` of time field ``name`` as float64 seconds relative to the stamp."""
+    convention = TIME_FIELDS[name]
+    with np.errstate(over='ignore', invalid='ignore'):
+        seconds = values.astype(np.float64)
+        if convention.per_second != 1.0:
+            seconds /= convention.per_second
+        if convention.absolute:  # whole seconds first: the difference of close doubles is exact
+            sec, nanosec = divmod(int(stamp_ns), _NS)
+            seconds = (seconds - float(sec)) - nanosec * 1e-9
+    return seconds
 
 
 def _header(msg: Any) -> tuple[str, int]:
@@ -209,23 +291,35 @@ def _header(msg: Any) -> tuple[str, int]:
     return frame_id, stamp_ns
 
 
-def cloud_to_numpy(msg: Any, *, drop_invalid: bool = True, max_points: int = 5_000_000) -> Cloud:
+def cloud_to_numpy(
+    msg: Any,
+    *,
+    drop_invalid: bool = True,
+    max_points: int = 5_000_000,
+    with_times: bool = False,
+) -> Cloud:
     """Reads a PointCloud2 message (rclpy, rosbags or any object with its fields).
 
     Accepts x/y/z as FLOAT32 or FLOAT64, an intensity named ``intensity``, ``i`` or
     ``reflectance`` of any numeric datatype (or none), ignores other fields (``ring``, ``t``,
-    padding), any consistent ``point_step``, organized clouds with row padding, big-endian data.
+    padding) unless asked for the times, any consistent ``point_step``, organized clouds with
+    row padding, big-endian data.
 
     Args:
         msg: the message.
         drop_invalid: drop points with a non-finite or all-zero xyz (counted in ``num_dropped``).
         max_points: clouds declaring more points (``width * height``) are rejected.
+        with_times: also read the per-point time of the first of :data:`TIME_FIELDS` the
+            message has (Ouster ``t``, Velodyne ``time``, Hesai ``timestamp``, Livox
+            ``offset_time``) into ``Cloud.times`` (seconds relative to the header stamp) and
+            ``Cloud.time_field``; without one both stay None.
 
     Returns:
         The cloud; ``N = 0`` (not an error) when every point was dropped.
 
     Raises:
-        CloudFormatError: the layout is inconsistent or unreadable (the message says which part).
+        CloudFormatError: the layout is inconsistent or unreadable (the message says which part),
+            or, ``with_times``, the time field has another datatype than its driver writes.
     """
     frame_id, stamp_ns = _header(msg)
     height = _int_attr(msg, 'height')
@@ -246,7 +340,7 @@ def cloud_to_numpy(msg: Any, *, drop_invalid: bool = True, max_points: int = 5_0
         raise CloudFormatError(
             f'row_step {row_step} < width * point_step = {width} * {point_step}'
         )
-    fields = _read_fields(msg, point_step)
+    fields = _read_fields(msg, point_step, with_times)
     try:
         raw = msg.data
     except AttributeError as err:
@@ -259,7 +353,8 @@ def cloud_to_numpy(msg: Any, *, drop_invalid: bool = True, max_points: int = 5_0
         )
     order = '>' if bool(getattr(msg, 'is_bigendian', False)) else '<'
     intensity_name = next((n for n in INTENSITY_NAMES if n in fields), None)
-    names = ['x', 'y', 'z'] + ([intensity_name] if intensity_name else [])
+    time_name = next((n for n in TIME_FIELDS if n in fields), None) if with_times else None
+    names = ['x', 'y', 'z'] + [n for n in (intensity_name, time_name) if n]
     dtype = np.dtype(
         {
             'names': names,
@@ -275,7 +370,7 @@ def cloud_to_numpy(msg: Any, *, drop_invalid: bool = True, max_points: int = 5_0
     else:
         points = np.zeros(0, dtype=dtype)
     xyz = np.empty((num_raw, 3), dtype=np.float64)
-    intensity = None
+    intensity = times = None
     # Signalling NaNs raise 'invalid' in casts; float64 beyond float32 raises 'over' (-> inf).
     with np.errstate(over='ignore', invalid='ignore'):
         xyz[:, 0] = points['x']
@@ -283,6 +378,8 @@ def cloud_to_numpy(msg: Any, *, drop_invalid: bool = True, max_points: int = 5_0
         xyz[:, 2] = points['z']
         if intensity_name:
             intensity = points[intensity_name].astype(np.float32)
+    if time_name:
+        times = _relative_times(points[time_name], time_name, stamp_ns)
     num_dropped = 0
     if drop_invalid and num_raw:
         with np.errstate(invalid='ignore'):
@@ -291,34 +388,18 @@ def cloud_to_numpy(msg: Any, *, drop_invalid: bool = True, max_points: int = 5_0
             num_dropped = int(num_raw - np.count_nonzero(keep))
             xyz = xyz[keep]
             intensity = intensity[keep] if intensity is not None else None
-    return Cloud(xyz, intensity, frame_id, stamp_ns, num_raw, num_dropped)
+            times = times[keep] if times is not None else None
+    return Cloud(xyz, intensity, frame_id, stamp_ns, num_raw, num_dropped, times, time_name)
 
 
-def _message_classes(msg_type: type | None) -> tuple[type, type, type, type, bool]:
-    """(PointCloud2, PointField, Header, Time, is_rosbags) matching ``msg_type``."""
-    if msg_type is None:
-        from sensor_msgs.msg import PointCloud2 as msg_type  # noqa: N813 (lazy ROS import)
-    if dataclasses.is_dataclass(msg_type):
-        # rosbags: the sibling classes live in the same generated module as msg_type.
-        module = sys.modules.get(msg_type.__module__)
-        names = ('sensor_msgs__msg__PointField', 'std_msgs__msg__Header')
-        names += ('builtin_interfaces__msg__Time',)
-        classes = [getattr(module, name, None) for name in names]
-        if any(c is None for c in classes):
-            from rosbags.typesys import Stores, get_typestore
-
-            types = get_typestore(Stores.ROS2_JAZZY).types
-            classes = [
-                types['sensor_msgs/msg/PointField'],
-                types['std_msgs/msg/Header'],
-                types['builtin_interfaces/msg/Time'],
-            ]
-        return msg_type, classes[0], classes[1], classes[2], True
-    from builtin_interfaces.msg import Time
-    from sensor_msgs.msg import PointField
-    from std_msgs.msg import Header
-
-    return msg_type, PointField, Header, Time, False
+def _message_classes(types: Mapping[str, type]) -> tuple[type, type, type, type]:
+    """(PointCloud2, PointField, Header, Time) of ``types``."""
+    try:
+        return tuple(types[name] for name in MESSAGE_TYPES)  # type: ignore[return-value]
+    except (KeyError, TypeError) as err:
+        raise TypeError(
+            f'types must map each of {MESSAGE_TYPES} to its message class: {err!r}'
+        ) from err
 
 
 def numpy_to_cloud(
@@ -327,7 +408,7 @@ def numpy_to_cloud(
     *,
     frame_id: str,
     stamp_ns: int,
-    msg_type: type | None = None,
+    types: Mapping[str, type],
 ) -> Any:
     """Writes points as a PointCloud2: x, y, z (and intensity) FLOAT32, point_step 16, height 1.
 
@@ -339,14 +420,16 @@ def numpy_to_cloud(
         intensity: ``(N,)`` or None.
         frame_id: ``header.frame_id``.
         stamp_ns: ``header.stamp`` in nanoseconds.
-        msg_type: the PointCloud2 class to build: rclpy's ``sensor_msgs.msg.PointCloud2``
-            (imported lazily when None) or a rosbags ``sensor_msgs__msg__PointCloud2``.
+        types: the message classes to build, by ROS type name (:data:`MESSAGE_TYPES`): rclpy's
+            (``relato_ros.pointcloud.ros_types()``) or a rosbags typestore's ``types``. A
+            dataclass PointCloud2 (rosbags) gets ``data`` as a uint8 array, others as bytes.
 
     Returns:
         The message; ``is_dense`` is True when every value is finite.
 
     Raises:
         CloudFormatError: ``xyz`` is not ``(N, 3)`` or ``intensity`` not ``(N,)``.
+        TypeError: ``types`` lacks one of :data:`MESSAGE_TYPES`.
     """
     xyz = np.asarray(xyz)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
@@ -361,7 +444,8 @@ def numpy_to_cloud(
         packed[:, :3] = xyz
         if intensity is not None:
             packed[:, 3] = intensity
-    cloud_type, field_type, header_type, time_type, is_rosbags = _message_classes(msg_type)
+    cloud_type, field_type, header_type, time_type = _message_classes(types)
+    is_rosbags = dataclasses.is_dataclass(cloud_type)
     names = ('x', 'y', 'z', 'intensity') if intensity is not None else ('x', 'y', 'z')
     fields = [
         field_type(name=name, offset=4 * k, datatype=_FLOAT32, count=1)

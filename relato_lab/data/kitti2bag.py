@@ -472,7 +472,7 @@ def convert(
                 points[:, 3],
                 frame_id=SENSOR_FRAME,
                 stamp_ns=stamp,
-                msg_type=types['sensor_msgs/msg/PointCloud2'],
+                types=types,
             )
             writer.write(
                 cloud_conn, stamp, store.serialize_cdr(msg, 'sensor_msgs/msg/PointCloud2')

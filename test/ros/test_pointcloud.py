@@ -16,6 +16,7 @@ from relato_ros.pointcloud import (
     cloud_to_numpy,
     ns_to_stamp,
     numpy_to_cloud,
+    ros_types,
     stamp_to_ns,
 )
 
@@ -39,6 +40,11 @@ def _classes(flavour: str) -> tuple[type, type, type, type]:
         TYPES['std_msgs/msg/Header'],
         TYPES['builtin_interfaces/msg/Time'],
     )
+
+
+def _types(flavour: str) -> dict[str, type]:
+    """The message classes ``numpy_to_cloud`` builds, by ROS type name."""
+    return dict(ros_types()) if flavour == 'rclpy' else TYPES
 
 
 @pytest.fixture(params=['rclpy', 'rosbags'])
@@ -127,7 +133,7 @@ class TestRoundTrip:
         cloud_type = _classes(flavour)[0]
         msg = numpy_to_cloud(
             xyz, intensity, frame_id='os_sensor', stamp_ns=1_700_000_000_123_456_789,
-            msg_type=cloud_type,
+            types=_types(flavour),
         )  # fmt: skip
         assert isinstance(msg, cloud_type)
         assert (msg.point_step, msg.height, msg.width, msg.row_step) == (16, 1, 500, 8000)
@@ -145,7 +151,7 @@ class TestRoundTrip:
 
     def test_without_intensity(self, flavour, points):
         xyz, _ = points
-        msg = numpy_to_cloud(xyz, frame_id='f', stamp_ns=5, msg_type=_classes(flavour)[0])
+        msg = numpy_to_cloud(xyz, frame_id='f', stamp_ns=5, types=_types(flavour))
         assert msg.point_step == 16 and [f.name for f in msg.fields] == ['x', 'y', 'z']
         cloud = cloud_to_numpy(msg)
         assert cloud.intensity is None
@@ -153,7 +159,7 @@ class TestRoundTrip:
 
     def test_empty(self, flavour):
         msg = numpy_to_cloud(np.zeros((0, 3)), frame_id='f', stamp_ns=0,
-                             msg_type=_classes(flavour)[0])  # fmt: skip
+                             types=_types(flavour))  # fmt: skip
         cloud = cloud_to_numpy(msg)
         assert cloud.xyz.shape == (0, 3) and cloud.num_raw == 0 and cloud.intensity is None
 
@@ -166,7 +172,7 @@ class TestRoundTrip:
     def test_non_finite_input_is_not_dense(self, flavour, points):
         xyz = points[0].copy()
         xyz[3] = np.nan
-        msg = numpy_to_cloud(xyz, frame_id='f', stamp_ns=1, msg_type=_classes(flavour)[0])
+        msg = numpy_to_cloud(xyz, frame_id='f', stamp_ns=1, types=_types(flavour))
         assert not msg.is_dense
         cloud = cloud_to_numpy(msg)
         assert (cloud.num_raw, cloud.num_dropped, len(cloud)) == (500, 1, 499)
@@ -347,9 +353,7 @@ class TestLayouts:
     @pytest.mark.parametrize('kind', ['bytes', 'bytearray', 'array', 'list', 'numpy', 'memview'])
     def test_data_containers(self, points, kind):
         xyz, intensity = points
-        raw = numpy_to_cloud(
-            xyz, intensity, frame_id='f', stamp_ns=0, msg_type=TYPES['sensor_msgs/msg/PointCloud2']
-        )
+        raw = numpy_to_cloud(xyz, intensity, frame_id='f', stamp_ns=0, types=TYPES)
         payload = np.asarray(raw.data, np.uint8)
         raw.data = {
             'bytes': payload.tobytes(),
@@ -367,6 +371,141 @@ class TestLayouts:
         msg = numpy_to_cloud(points[0], frame_id='f', stamp_ns=0)
         assert isinstance(msg.data, array.array)
         np.testing.assert_array_equal(cloud_to_numpy(msg).xyz, points[0])
+
+
+STAMP_NS = 1_700_000_000_123_456_789  # the header stamp of the per-point time messages
+
+
+def _driver_cloud(driver: str, xyz: np.ndarray, rel_s: np.ndarray) -> tuple[dict, int]:
+    """(columns, point_step) of a driver's PointCloud2 layout, points ``rel_s`` s after the stamp.
+
+    Ouster (ouster-ros): ``t`` UINT32 ns since the scan's start; Velodyne (velodyne_pointcloud
+    XYZIRT): ``time`` FLOAT32 s relative to the stamp; Hesai (HesaiLidar_ROS_2.0): ``timestamp``
+    FLOAT64 s since the epoch; Livox: ``offset_time`` UINT32 ns since the frame's start.
+    """
+    n = len(xyz)
+    cols = {'x': (0, F32, xyz[:, 0]), 'y': (4, F32, xyz[:, 1]), 'z': (8, F32, xyz[:, 2])}
+    if driver == 'ouster':
+        cols['intensity'] = (16, F32, np.arange(n) % 255)
+        cols['t'] = (20, U32, np.round(rel_s * 1e9).astype(np.uint32))
+        cols['reflectivity'] = (24, U16, np.arange(n) % 7)
+        cols['ring'] = (26, U16, np.arange(n) % 128)
+        cols['ambient'] = (28, U16, np.arange(n) % 3)
+        cols['range'] = (32, U32, np.arange(n) * 10)
+        return cols, 48
+    if driver == 'velodyne':
+        cols['intensity'] = (16, F32, np.arange(n) % 255)
+        cols['ring'] = (20, U16, np.arange(n) % 64)
+        cols['time'] = (24, F32, rel_s.astype(np.float32))
+        return cols, 32
+    if driver == 'hesai':
+        cols['intensity'] = (12, F32, np.arange(n) % 255)
+        sec, nanosec = divmod(STAMP_NS, 10**9)
+        cols['timestamp'] = (16, F64, sec + (nanosec * 1e-9 + rel_s))
+        cols['ring'] = (24, U16, np.arange(n) % 32)
+        return cols, 32
+    assert driver == 'livox'
+    cols['reflectivity'] = (12, U8, np.arange(n) % 255)
+    cols['tag'] = (13, U8, np.zeros(n))
+    cols['line'] = (14, U8, np.arange(n) % 6)
+    cols['offset_time'] = (16, U32, np.round(rel_s * 1e9).astype(np.uint32))
+    return cols, 20
+
+
+def _serialized_both_ways(columns: dict, point_step: int) -> list[object]:
+    """The cloud serialized to CDR (as recorded in a bag, as sent over DDS), read by both."""
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import PointCloud2
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    msg = build('rosbags', columns, point_step, stamp_ns=STAMP_NS)
+    raw = bytes(store.serialize_cdr(msg, 'sensor_msgs/msg/PointCloud2'))
+    return [
+        store.deserialize_cdr(raw, 'sensor_msgs/msg/PointCloud2'),
+        deserialize_message(raw, PointCloud2),
+    ]
+
+
+class TestPerPointTime:
+    """``with_times=True``: each driver's time field, in seconds relative to the header stamp."""
+
+    # what a field holds is exact in its own unit: whole ns (ouster, livox) and float32 s
+    # (velodyne) are exact in float64 after the scale; hesai's absolute float64 s near 1.7e9
+    # are only good to half an ulp, 2**-23 s (1.2e-7 s): the field as written holds that much
+    @pytest.mark.parametrize(
+        ('driver', 'field', 'atol'),
+        [
+            ('ouster', 't', 0.0),
+            ('velodyne', 'time', 0.0),
+            ('hesai', 'timestamp', 2.0**-22),
+            ('livox', 'offset_time', 0.0),
+        ],
+    )
+    def test_each_drivers_field_from_serialized_messages(self, points, driver, field, atol):
+        xyz = points[0].copy()
+        xyz[[5, 77]] = 0.0  # dropped: their times go with them
+        n = len(xyz)
+        rel_s = np.linspace(0.0, 0.0999, n) if driver != 'velodyne' else np.linspace(-0.1, 0, n)
+        cols, step = _driver_cloud(driver, xyz, rel_s)
+        if driver in ('ouster', 'livox'):
+            expected = cols[field][2].astype(np.float64) / 1e9
+        elif driver == 'velodyne':
+            expected = cols[field][2].astype(np.float64)
+        else:
+            expected = rel_s
+        keep = np.ones(n, bool)
+        keep[[5, 77]] = False
+        for msg in _serialized_both_ways(cols, step):
+            cloud = cloud_to_numpy(msg, with_times=True)
+            assert cloud.time_field == field
+            assert cloud.times.dtype == np.float64 and cloud.times.shape == (n - 2,)
+            np.testing.assert_allclose(cloud.times, expected[keep], rtol=0, atol=atol)
+            np.testing.assert_array_equal(cloud.xyz, xyz[keep])
+            assert cloud.stamp_ns == STAMP_NS
+            all_points = cloud_to_numpy(msg, with_times=True, drop_invalid=False)
+            np.testing.assert_allclose(all_points.times, expected, rtol=0, atol=atol)
+            # not asked: what callers always got, times or not
+            plain = cloud_to_numpy(msg)
+            assert plain.times is None and plain.time_field is None
+            np.testing.assert_array_equal(plain.xyz, cloud.xyz)
+
+    def test_big_endian_ouster(self, flavour, points):
+        xyz = points[0]
+        rel_s = np.linspace(0.0, 0.05, len(xyz))
+        cols, step = _driver_cloud('ouster', xyz, rel_s)
+        cloud = cloud_to_numpy(build(flavour, cols, step, bigendian=True), with_times=True)
+        np.testing.assert_array_equal(cloud.times, cols['t'][2].astype(np.float64) / 1e9)
+
+    def test_no_time_field(self, flavour, points):
+        msg = numpy_to_cloud(points[0], frame_id='f', stamp_ns=3, types=_types(flavour))
+        cloud = cloud_to_numpy(msg, with_times=True)
+        assert cloud.times is None and cloud.time_field is None and len(cloud) == 500
+
+    def test_the_first_convention_wins(self, flavour, points):
+        xyz = points[0]
+        cols, step = _driver_cloud('velodyne', xyz, np.full(len(xyz), -0.25))
+        cols['t'] = (28, U32, np.full(len(xyz), 7))
+        cloud = cloud_to_numpy(build(flavour, cols, step), with_times=True)
+        assert cloud.time_field == 't' and np.all(cloud.times == 7e-9)
+
+    def test_a_wrong_datatype_is_refused_only_when_asked(self, flavour, points):
+        xyz = points[0]
+        cols, step = _driver_cloud('ouster', xyz, np.zeros(len(xyz)))
+        cols['t'] = (20, F32, np.zeros(len(xyz)))
+        msg = build(flavour, cols, step)
+        with pytest.raises(CloudFormatError, match="time field 't' is FLOAT32.*Ouster.*UINT32"):
+            cloud_to_numpy(msg, with_times=True)
+        assert cloud_to_numpy(msg).times is None
+
+    def test_a_duplicate_time_field_is_refused_only_when_asked(self, flavour, points):
+        xyz = points[0]
+        cols, step = _driver_cloud('livox', xyz, np.zeros(len(xyz)))
+        msg = build(flavour, cols, step)
+        msg.fields.append(_classes(flavour)[1](name='offset_time', offset=16, datatype=U32,
+                                               count=1))  # fmt: skip
+        with pytest.raises(CloudFormatError, match="'offset_time' is declared twice"):
+            cloud_to_numpy(msg, with_times=True)
+        assert len(cloud_to_numpy(msg)) == len(xyz)
 
 
 class TestRejections:
@@ -514,11 +653,10 @@ class TestRejections:
 @pytest.mark.data
 def test_kitti_scan_round_trip(kitti00_seq, flavour):
     scan = np.fromfile(kitti00_seq / 'velodyne' / '000000.bin', np.float32).reshape(-1, 4)
-    cloud_type = _classes(flavour)[0]
-    numpy_to_cloud(scan[:10, :3], frame_id='velo', stamp_ns=0, msg_type=cloud_type)  # warm up
+    numpy_to_cloud(scan[:10, :3], frame_id='velo', stamp_ns=0, types=_types(flavour))  # warm up
     start = time.perf_counter()
     msg = numpy_to_cloud(scan[:, :3], scan[:, 3], frame_id='velo', stamp_ns=42,
-                         msg_type=cloud_type)  # fmt: skip
+                         types=_types(flavour))  # fmt: skip
     written = time.perf_counter()
     cloud = cloud_to_numpy(msg)
     done = time.perf_counter()
@@ -566,7 +704,7 @@ def test_rclpy_cdr_read_by_rosbags(points):
     from sensor_msgs.msg import PointCloud2
 
     out = numpy_to_cloud(via_bag.xyz, via_bag.intensity, frame_id='b', stamp_ns=7,
-                         msg_type=TYPES['sensor_msgs/msg/PointCloud2'])  # fmt: skip
+                         types=TYPES)  # fmt: skip
     back = deserialize_message(
         bytes(store.serialize_cdr(out, 'sensor_msgs/msg/PointCloud2')), PointCloud2
     )
