@@ -1,14 +1,24 @@
 """Typed configuration: the one place where relato's defaults live.
 
-Sections mirror the stages of the system (``preprocess``, ``model``, ``pipeline``,
-``tracking``, ``node``).
-The ROS node declares its parameters from these dataclasses (``section.field``), the YAML
-files in ``config/`` use the same names, and nothing else repeats a default.
+Sections mirror the stages of the system and say their lifetime:
+
+* run time (node parameters, ``section.field``): ``preprocess``, ``model`` (the network's
+  run-time settings), ``pipeline`` (which stages, threads, caches), ``hypotheses``, ``refine``,
+  ``verify``, ``fpfh``, ``tracking``, ``node``;
+* ``architecture``: the network's shape, stored in the checkpoint with the weights (at load the
+  checkpoint's values are used; this section serves an untrained network). Offline: not a node
+  parameter;
+* training: relato_lab's ``TrainingConfig`` (``relato_lab/train_config.py``), not here.
+
+The ROS node declares its parameters from these dataclasses, the YAML files in ``config/`` use
+the same names, and nothing else repeats a default. A ``model`` mapping in the old flat layout
+(architecture fields in ``model``, as checkpoints and training YAMLs of before store it) is
+read by moving those fields into ``architecture`` (:func:`split_model`).
 
 Example:
-    >>> cfg = RelatoConfig.from_dict({'pipeline': {'refine': 'gicp'}})
+    >>> cfg = RelatoConfig.from_dict({'pipeline': {'refine': 'point_to_plane'}})
     >>> cfg.pipeline.refine
-    'gicp'
+    'point_to_plane'
 """
 
 from __future__ import annotations
@@ -16,70 +26,55 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, get_args, get_origin, get_type_hints
+from typing import Any, ClassVar, get_args, get_origin, get_type_hints
 
 import yaml
 
 from relato_core.errors import ConfigError
+from relato_core.stage_registry import COARSE_ABILITIES, FALLBACK_NAMES, REFINER_NAMES
 
 __all__ = [
-    'ARCHITECTURE_FIELDS',
-    'TRAINING_FIELDS',
+    'OFFLINE_SECTIONS',
     'PRESETS',
     'PreprocessConfig',
+    'ArchitectureConfig',
     'ModelConfig',
     'PipelineConfig',
+    'HypothesesConfig',
+    'RefineConfig',
+    'VerifyConfig',
+    'FpfhConfig',
     'TrackingConfig',
     'NodeConfig',
     'RelatoConfig',
     'flatten',
     'lifetime',
     'load_config',
+    'split_model',
 ]
 
 
-# Named presets: config overlays by section (data, applied with RelatoConfig.from_dict).
+# Named presets: config overlays by section (data, applied with RelatoConfig.from_dict). The
+# paper's training settings are relato_lab's (relato_lab/train_config.py, TRAINING_PRESETS).
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    # the paper as written (training included)
+    # the paper as written
     'paper': {
         'model': {
             'variant': 'paper',
-            'similarity': 'dot',
-            'temperature': 1.0,
-            'corr_loss': False,
-            'train_yaw_range': 45.0,
             'consistency_sigma': 0.0,
             'robust_iterations': 0,
             'iterations': 1,
-            'refinement': 'paper',
-        }
+        },
+        'architecture': {'similarity': 'dot', 'temperature': 1.0, 'refinement': 'paper'},
     },
 }
 
 
-# Lifetimes of the model section's fields. Architecture: saved in the checkpoint with the
-# weights; at load the checkpoint's values are used (ModelConfig's serve an untrained network).
-# Training: read only by relato_lab's training. Both are offline: not node parameters (see
-# flatten). Every other field is a run-time setting of the network (a node parameter).
-ARCHITECTURE_FIELDS = frozenset(
-    {'scale_to', 'rescale_range', 'fps_points', 'radii', 'max_neighbours', 'widths',
-     'attn_groups', 'middle_points', 'denoise_neighbours', 'similarity', 'temperature',
-     'middle_radius', 'decoder_dim', 'refinement', 'refine_neighbours', 'refine_source'}
-)  # fmt: skip
-TRAINING_FIELDS = frozenset(
-    {'loss_lambda', 'trans_loss_scale', 'corr_loss', 'corr_weight', 'denoise_weight',
-     'corr_distance', 'refine_corr_distance', 'lr', 'adam_betas', 'adam_eps',
-     'train_yaw_range', 'train_tilt', 'train_noise', 'train_dropout', 'train_recentre'}
-)  # fmt: skip
-
-
-def lifetime(section: str, name: str) -> str:
-    """``'architecture'``, ``'training'`` or ``'runtime'`` for the field ``section.name``."""
-    if section == 'model' and name in ARCHITECTURE_FIELDS:
-        return 'architecture'
-    if section == 'model' and name in TRAINING_FIELDS:
-        return 'training'
-    return 'runtime'
+def lifetime(section: str, name: str = '') -> str:
+    """``'architecture'`` (stored in the checkpoint) or ``'runtime'`` (a node parameter) for
+    the section (its fields share it). Training settings are relato_lab's, not a section here."""
+    cls = get_type_hints(RelatoConfig).get(section)
+    return getattr(cls, 'LIFETIME', 'runtime')
 
 
 @dataclass
@@ -106,12 +101,12 @@ class PreprocessConfig:
 
 
 @dataclass
-class ModelConfig:
-    """The ReLaTo network. ``variant='paper'`` is the paper as written; ``'yaw'`` is ours."""
+class ArchitectureConfig:
+    """The network's shape: stored in the checkpoint with the weights, whose values are used at
+    load (these serve an untrained network, ``model.weights: 'none'``, and training)."""
 
-    variant: str = 'yaw'  # 'paper' | 'yaw' (inputs invariant to rotation about z)
-    weights: str = 'default'  # 'default' (shipped), 'none' (untrained) or a path to a .pt
-    device: str = 'cpu'
+    LIFETIME: ClassVar[str] = 'architecture'
+
     scale_to: float = 2.0  # paper: coordinates rescaled into [-scale_to, scale_to]
     rescale_range: float = 60.0  # m mapped to scale_to (one fixed scale; = preprocess.max_range)
     fps_points: list[int] = field(default_factory=lambda: [512, 256])  # paper: 1024->512->256
@@ -120,8 +115,9 @@ class ModelConfig:
     widths: list[int] = field(default_factory=lambda: [32, 48, 64])  # per encoder block
     attn_groups: int = 8  # Ge-Latto attention weights per group of channels (0: per channel)
     middle_points: int = 128  # paper: middle Ge-Latto layer on 128 points after the last FPS
-    top_k: int = 128  # paper K
+    middle_radius: float = 0.8  # rescaled units; the middle Ge-Latto layer on 128 points
     denoise_neighbours: int = 15  # paper P
+    decoder_dim: int = 32  # width of the decoder features used by the denoising
     # 'paper': the paper's denoiser (source points relocated among their P decoder neighbours;
     # a checkpoint without the field is one); 'local': target-side local re-matching after the
     # coarse alignment (ours, issue 15)
@@ -130,157 +126,186 @@ class ModelConfig:
     refine_source: str = 'selected'  # 'local': 'selected' (the K pairs) | 'dense' (all points)
     similarity: str = 'cosine'  # 'dot' (paper) | 'cosine'
     temperature: float = 0.05  # similarity / temperature before the softmaxes (paper: 1, dot)
-    loss_lambda: float = 0.6  # paper lambda
+
+    def validate(self) -> None:
+        _check(len(self.radii) == len(self.fps_points) + 1, 'architecture.radii: one per block')
+        _check(len(self.widths) == len(self.radii), 'architecture.widths: one per encoder block')
+        _check(self.denoise_neighbours >= 1, 'architecture.denoise_neighbours must be >= 1')
+        _check(self.refinement in ('paper', 'local'), "architecture.refinement: 'paper'|'local'")
+        _check(self.refine_neighbours >= 1, 'architecture.refine_neighbours must be >= 1')
+        _check(
+            self.refine_source in ('selected', 'dense'),
+            "architecture.refine_source: 'selected' or 'dense'",
+        )
+        _check(self.similarity in ('dot', 'cosine'), "architecture.similarity: 'dot'|'cosine'")
+        _check(self.temperature > 0.0, 'architecture.temperature must be > 0')
+        _check(self.middle_radius > 0.0, 'architecture.middle_radius must be > 0')
+        _check(
+            self.rescale_range > 0.0 and self.scale_to > 0.0, 'architecture rescaling must be > 0'
+        )
+        _check(
+            self.attn_groups == 0 or all(w % self.attn_groups == 0 for w in self.widths),
+            'architecture.widths must be multiples of architecture.attn_groups',
+        )
+        _check(self.decoder_dim >= 1, 'architecture.decoder_dim must be >= 1')
+
+
+@dataclass
+class ModelConfig:
+    """The ReLaTo network at run time. ``variant='paper'`` is the paper as written (with
+    ``PRESETS['paper']``); ``'yaw'`` is ours."""
+
+    variant: str = 'yaw'  # 'paper' | 'yaw' (inputs invariant to rotation about z)
+    weights: str = 'default'  # 'default' (shipped), 'none' (untrained) or a path to a .pt
+    device: str = 'cpu'
+    top_k: int = 128  # paper K
     threads: int = 1  # torch intra-op threads at inference (0: torch's; 2: 5x slower here)
-    middle_radius: float = 0.8  # rescaled units; the middle Ge-Latto layer on 128 points
-    decoder_dim: int = 32  # width of the decoder features used by the denoising
-    trans_loss_scale: float = 10.0  # m; L_trans = |t_gt - t| / this (metres / 10)
-    corr_loss: bool = True  # ours: per-point correspondence terms from the gt pose (paper: off)
-    corr_weight: float = 1.0  # weight of the correspondence terms
-    denoise_weight: float = 1.0  # weight of the denoising term (ours, with corr_loss)
-    corr_distance: float = 2.0  # m; a pooled point's gt neighbour counts within this
-    refine_corr_distance: float = 3.0  # m; a selected pair's denoising target counts within this
     consistency_sigma: float = 1.0  # m; inference: weight pairs by spatial consistency (0: off)
     robust_iterations: int = 2  # inference: re-solves without pairs off by > robust_inlier
     robust_inlier: float = 1.0  # m
     hypotheses: int = 2  # extra transforms from the next-best consensus clusters (inference)
     hypothesis_inlier: float = 1.5  # m; residual under which a pair is explained by a hypothesis
-    lr: float = 1e-4  # paper; Adam
-    adam_betas: list[float] = field(default_factory=lambda: [0.9, 0.98])  # paper
-    adam_eps: float = 1e-9  # paper
-    train_yaw_range: float = 180.0  # deg; source yaw augmentation (paper: 45)
-    train_tilt: float = 2.0  # deg; roll/pitch jitter
-    train_noise: float = 0.02  # m; Gaussian noise per point
-    train_dropout: float = 0.1  # share of raw points dropped before sampling
-    train_recentre: float = 0.0  # share of pairs whose source is first moved part way (iterations)
     iterations: int = 3  # inference: passes; each re-runs on the source moved by the estimate
     iterate_min_translation: float = 1.0  # m; another pass only if the last one moved this much
 
-    @staticmethod
-    def paper_overrides() -> dict[str, Any]:
-        """The values that make ``variant='paper'`` the paper as written (training included)."""
-        return dict(PRESETS['paper']['model'])
-
     def validate(self) -> None:
         _check(self.variant in ('paper', 'yaw'), "model.variant must be 'paper' or 'yaw'")
-        _check(len(self.radii) == len(self.fps_points) + 1, 'model.radii: one per encoder block')
-        _check(len(self.widths) == len(self.radii), 'model.widths: one per encoder block')
         _check(self.top_k >= 3, 'model.top_k must be >= 3')
-        _check(self.denoise_neighbours >= 1, 'model.denoise_neighbours must be >= 1')
-        _check(self.refinement in ('paper', 'local'), "model.refinement: 'paper' or 'local'")
-        _check(self.refine_neighbours >= 1, 'model.refine_neighbours must be >= 1')
-        _check(
-            self.refine_source in ('selected', 'dense'),
-            "model.refine_source: 'selected' or 'dense'",
-        )
-        _check(self.similarity in ('dot', 'cosine'), "model.similarity: 'dot' or 'cosine'")
-        _check(self.temperature > 0.0, 'model.temperature must be > 0')
-        _check(0.0 <= self.loss_lambda <= 1.0, 'model.loss_lambda must be in [0, 1]')
-        _check(self.middle_radius > 0.0, 'model.middle_radius must be > 0')
-        _check(self.rescale_range > 0.0 and self.scale_to > 0.0, 'model rescaling must be > 0')
-        _check(
-            self.attn_groups == 0 or all(w % self.attn_groups == 0 for w in self.widths),
-            'model.widths must be multiples of model.attn_groups',
-        )
-        _check(self.decoder_dim >= 1, 'model.decoder_dim must be >= 1')
-        _check(self.trans_loss_scale > 0.0, 'model.trans_loss_scale must be > 0')
-        _check(self.corr_distance > 0.0, 'model.corr_distance must be > 0')
-        _check(self.refine_corr_distance > 0.0, 'model.refine_corr_distance must be > 0')
         _check(self.hypotheses >= 0, 'model.hypotheses must be >= 0')
         _check(self.consistency_sigma >= 0.0, 'model.consistency_sigma must be >= 0')
         _check(self.robust_iterations >= 0, 'model.robust_iterations must be >= 0')
         _check(self.robust_inlier > 0.0, 'model.robust_inlier must be > 0')
-        _check(self.lr > 0.0, 'model.lr must be > 0')
-        _check(len(self.adam_betas) == 2, 'model.adam_betas: [beta1, beta2]')
-        _check(0.0 <= self.train_dropout < 1.0, 'model.train_dropout must be in [0, 1)')
-        _check(0.0 <= self.train_recentre <= 1.0, 'model.train_recentre must be in [0, 1]')
         _check(self.iterations >= 1, 'model.iterations must be >= 1')
         _check(self.iterate_min_translation >= 0.0, 'model.iterate_min_translation must be >= 0')
-        _check(self.train_yaw_range >= 0.0, 'model.train_yaw_range must be >= 0')
+
+
+def split_model(
+    values: dict[str, Any],
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """A ``model`` mapping in the old flat layout (one dict of run-time, architecture and
+    training fields: the shipped checkpoints, training YAMLs of before) as
+    ``(model, architecture, other)``: ``other`` holds what is neither (training fields,
+    relato_lab's to read; anything else is the caller's error)."""
+    runtime = {f.name for f in fields(ModelConfig)}
+    shape = {f.name for f in fields(ArchitectureConfig)}
+    model = {k: v for k, v in values.items() if k in runtime}
+    arch = {k: v for k, v in values.items() if k in shape}
+    other = {k: v for k, v in values.items() if k not in runtime and k not in shape}
+    return model, arch, other
 
 
 @dataclass
 class PipelineConfig:
-    """What wraps the network so that the answer can be trusted."""
+    """How the stages are composed and run: which ones, on how many threads, with what caches."""
 
     coarse: str = 'network'  # 'network' | 'fpfh' (classical global) | 'none' (identity/guess)
-    hypotheses: bool = True  # also try the 180-degree flip and next-best consensus clusters
-    max_hypotheses: int = 4
     refine: str = 'gicp'  # 'gicp' (small_gicp) | 'point_to_plane' (open3d) | 'none'
-    refine_max_correspondence: float = 1.0  # m
-    refine_max_iterations: int = 30
-    inlier_distance: float = 0.3  # m; fitness = share of source points within this
-    min_fitness: float = 0.3  # below: success = False
-    max_inlier_rmse: float = 0.25  # m; above: success = False
-    min_points: int = 100  # fewer valid points after preprocessing: success = False
-    min_hypothesis_margin: float = 0.05  # best fitness must beat a distinct rival by this
+    fallback: str = 'fpfh'  # 'fpfh': FPFH + RANSAC when the network's hypotheses fail; 'none'
+    preprocess: bool = True  # False: only drop non-finite/zero points (no range crop, no grid)
     threads: int = 1  # small_gicp OpenMP threads; 2 is ~1.6x slower on a loaded 2-core host
     cold_pair_threads: int = 2  # small_gicp threads, helper-prepared cold pair (core not shared)
     blas_threads: int = 1  # numpy BLAS threads (0: its own); idle ones spin, see runtime.py
     keep_heap: bool = True  # glibc keeps freed memory to reuse (relato_core/runtime.py): faster
-    preprocess: bool = True  # False: only drop non-finite/zero points (no range crop, no grid)
+    cache_clouds: bool = True  # keep the last 2 prepared scans (odometry prepares each once)
+    parallel_prepare: bool = True  # cold pair: one cloud prepared in a helper process (warm_up)
+
+    def validate(self) -> None:
+        _check(self.coarse in COARSE_ABILITIES, f'pipeline.coarse: {"|".join(COARSE_ABILITIES)}')
+        _check(
+            self.refine in REFINER_NAMES,
+            'pipeline.refine: ' + ', '.join(repr(n) for n in REFINER_NAMES),
+        )
+        _check(
+            self.fallback in FALLBACK_NAMES,
+            'pipeline.fallback: ' + ', '.join(repr(n) for n in FALLBACK_NAMES),
+        )
+        _check(self.threads >= 1, 'pipeline.threads must be >= 1')
+        _check(self.blas_threads >= 0, 'pipeline.blas_threads must be >= 0')
+        _check(self.cold_pair_threads >= 1, 'pipeline.cold_pair_threads must be >= 1')
+
+
+@dataclass
+class HypothesesConfig:
+    """Stage 3: the distinct transforms worth refining, and where the network starts."""
+
+    alternatives: bool = True  # also the other estimate, the 180-degree flip, the next-best
     use_refined: bool = True  # False: the network's coarse estimate leads (ablation)
     seed_network: bool = True  # an initial guess (odometry: the prediction) is the first start
     seed_max_rotation_deg: float = 30.0  # ...unless it turns more (then a hypothesis only)
-    verify: bool = True  # False: no fitness/RMSE/ambiguity/degeneracy checks (success = True)
-    refine_schedule: list[float] = field(default_factory=lambda: [2.0])  # m; before the final
-    fine_start_prescore: float = 0.9  # prescore from which a start skips refine_schedule (>1: off)
-    refine_neighbours: int = 10  # neighbours for GICP covariances / plane normals
-    refine_source_points: int = 4000  # GICP's source side is strided down to this (0: all)
+    distinct_rotation_deg: float = 5.0  # hypotheses closer than this (and distinct_translation)
+    distinct_translation: float = 1.0  # m; are the same one
+
+    def validate(self) -> None:
+        _check(self.seed_max_rotation_deg >= 0.0, 'hypotheses.seed_max_rotation_deg must be >= 0')
+        _check(self.distinct_rotation_deg > 0.0, 'hypotheses.distinct_rotation_deg must be > 0')
+        _check(self.distinct_translation > 0.0, 'hypotheses.distinct_translation must be > 0')
+
+
+@dataclass
+class RefineConfig:
+    """Stage 4: a quick fitness ranks the hypotheses; the best few are refined locally."""
+
+    max_hypotheses: int = 4  # at most this many hypotheses are refined
+    max_correspondence: float = 1.0  # m; the schedule's last (finest) step
+    max_iterations: int = 30
+    schedule: list[float] = field(default_factory=lambda: [2.0])  # m; before the final
+    fine_start_prescore: float = 0.9  # prescore from which a start skips the schedule (>1: off)
+    neighbours: int = 10  # neighbours for GICP covariances / plane normals
+    source_points: int = 4000  # GICP's source side is strided down to this (0: all)
     prescore_distance: float = 1.0  # m; quick fitness that ranks hypotheses before refinement
     prescore_keep: float = 0.65  # refine hypotheses whose quick fitness >= this x the best
     min_prescore: float = 0.1  # best quick fitness below this: no overlap, nothing refined
-    distinct_rotation_deg: float = 5.0  # hypotheses closer than this (and distinct_translation)
-    distinct_translation: float = 1.0  # m; are the same one
+
+    def validate(self) -> None:
+        _check(self.max_hypotheses >= 1, 'refine.max_hypotheses must be >= 1')
+        _check(self.max_correspondence > 0, 'refine.max_correspondence must be > 0')
+        _check(all(d > 0 for d in self.schedule), 'refine.schedule: all > 0')
+        _check(self.fine_start_prescore >= 0.0, 'refine.fine_start_prescore must be >= 0')
+        _check(self.neighbours >= 3, 'refine.neighbours must be >= 3')
+        _check(self.source_points >= 0, 'refine.source_points must be >= 0')
+        _check(self.prescore_distance > 0.0, 'refine.prescore_distance must be > 0')
+        _check(0.0 <= self.prescore_keep <= 1.0, 'refine.prescore_keep must be in [0, 1]')
+        _check(0.0 <= self.min_prescore <= 1.0, 'refine.min_prescore must be in [0, 1]')
+
+
+@dataclass
+class VerifyConfig:
+    """Stages 5-6: whether the best hypothesis can be trusted, and its covariance."""
+
+    enabled: bool = True  # False: no fitness/RMSE/ambiguity/degeneracy checks (success = True)
+    min_points: int = 100  # fewer valid points after preprocessing: success = False
+    inlier_distance: float = 0.3  # m; fitness = share of source points within this
+    min_fitness: float = 0.3  # below: success = False
+    max_inlier_rmse: float = 0.25  # m; above: success = False
+    min_hypothesis_margin: float = 0.05  # best fitness must beat a distinct rival by this
     max_degeneracy: float = 1e-2  # weakest/strongest eigenvalue of the scaled Hessian below: fail
-    ransac_max_iterations: int = 100_000  # coarse='fpfh': RANSAC budget (0.999 confidence)
-    fpfh_voxel: float = 1.0  # m; FPFH grid of coarse='fpfh' and the fallback (GICP refines)
-    cache_clouds: bool = True  # keep the last 2 prepared scans (odometry prepares each once)
-    parallel_prepare: bool = True  # cold pair: one cloud prepared in a helper process (warm_up)
-    fallback: str = 'fpfh'  # 'fpfh': FPFH + RANSAC when the network's hypotheses fail; 'none'
     confident_fitness: float = 0.45  # a passing answer below this is checked by the fallback
     max_correction: float = 3.0  # m; ...and so is one refinement moved farther than this
     max_correction_deg: float = 10.0  # ...or turned by more than this
     covariance_scale: float = 5.42  # x s^2 H^-1, NEES-calibrated: tools/calibrate_covariance.py
 
     def validate(self) -> None:
-        from relato_core.stages import COARSE, FALLBACKS, REFINERS  # the registries name them
+        _check(self.min_points >= 3, 'verify.min_points must be >= 3')
+        _check(self.inlier_distance > 0.0, 'verify.inlier_distance must be > 0')
+        _check(0.0 <= self.min_fitness <= 1.0, 'verify.min_fitness must be in [0, 1]')
+        _check(self.max_inlier_rmse > 0.0, 'verify.max_inlier_rmse must be > 0')
+        _check(self.max_degeneracy >= 0.0, 'verify.max_degeneracy must be >= 0')
+        _check(0.0 <= self.confident_fitness <= 1.0, 'verify.confident_fitness in [0, 1]')
+        _check(self.max_correction > 0.0, 'verify.max_correction must be > 0')
+        _check(self.max_correction_deg > 0.0, 'verify.max_correction_deg must be > 0')
+        _check(self.covariance_scale > 0.0, 'verify.covariance_scale must be > 0')
 
-        _check(self.coarse in COARSE, f'pipeline.coarse: {"|".join(COARSE)}')
-        _check(
-            self.refine in REFINERS,
-            'pipeline.refine: ' + ', '.join(repr(n) for n in REFINERS),
-        )
-        _check(self.max_hypotheses >= 1, 'pipeline.max_hypotheses must be >= 1')
-        _check(self.refine_max_correspondence > 0, 'pipeline.refine_max_correspondence > 0')
-        _check(self.inlier_distance > 0.0, 'pipeline.inlier_distance must be > 0')
-        _check(0.0 <= self.min_fitness <= 1.0, 'pipeline.min_fitness must be in [0, 1]')
-        _check(self.max_inlier_rmse > 0.0, 'pipeline.max_inlier_rmse must be > 0')
-        _check(self.min_points >= 3, 'pipeline.min_points must be >= 3')
-        _check(self.threads >= 1, 'pipeline.threads must be >= 1')
-        _check(self.blas_threads >= 0, 'pipeline.blas_threads must be >= 0')
-        _check(self.cold_pair_threads >= 1, 'pipeline.cold_pair_threads must be >= 1')
-        _check(all(d > 0 for d in self.refine_schedule), 'pipeline.refine_schedule: all > 0')
-        _check(self.fine_start_prescore >= 0.0, 'pipeline.fine_start_prescore must be >= 0')
-        _check(self.seed_max_rotation_deg >= 0.0, 'pipeline.seed_max_rotation_deg must be >= 0')
-        _check(self.refine_neighbours >= 3, 'pipeline.refine_neighbours must be >= 3')
-        _check(self.refine_source_points >= 0, 'pipeline.refine_source_points must be >= 0')
-        _check(self.prescore_distance > 0.0, 'pipeline.prescore_distance must be > 0')
-        _check(0.0 <= self.prescore_keep <= 1.0, 'pipeline.prescore_keep must be in [0, 1]')
-        _check(0.0 <= self.min_prescore <= 1.0, 'pipeline.min_prescore must be in [0, 1]')
-        _check(self.distinct_rotation_deg > 0.0, 'pipeline.distinct_rotation_deg must be > 0')
-        _check(self.distinct_translation > 0.0, 'pipeline.distinct_translation must be > 0')
-        _check(self.max_degeneracy >= 0.0, 'pipeline.max_degeneracy must be >= 0')
-        _check(self.ransac_max_iterations >= 1, 'pipeline.ransac_max_iterations must be >= 1')
-        _check(
-            self.fallback in FALLBACKS,
-            'pipeline.fallback: ' + ', '.join(repr(n) for n in FALLBACKS),
-        )
-        _check(self.fpfh_voxel > 0.0, 'pipeline.fpfh_voxel must be > 0')
-        _check(0.0 <= self.confident_fitness <= 1.0, 'pipeline.confident_fitness in [0, 1]')
-        _check(self.max_correction > 0.0, 'pipeline.max_correction must be > 0')
-        _check(self.max_correction_deg > 0.0, 'pipeline.max_correction_deg must be > 0')
-        _check(self.covariance_scale > 0.0, 'pipeline.covariance_scale must be > 0')
+
+@dataclass
+class FpfhConfig:
+    """FPFH + RANSAC: the classical global stage (``pipeline.coarse: fpfh``, the fallback)."""
+
+    voxel: float = 1.0  # m; FPFH grid (GICP refines)
+    ransac_max_iterations: int = 100_000  # RANSAC budget (0.999 confidence)
+
+    def validate(self) -> None:
+        _check(self.voxel > 0.0, 'fpfh.voxel must be > 0')
+        _check(self.ransac_max_iterations >= 1, 'fpfh.ransac_max_iterations must be >= 1')
 
 
 @dataclass
@@ -361,11 +386,16 @@ class TrackingConfig:
 
 @dataclass
 class RelatoConfig:
-    """All sections together."""
+    """All sections together (``architecture`` is offline: see :data:`OFFLINE_SECTIONS`)."""
 
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
+    architecture: ArchitectureConfig = field(default_factory=ArchitectureConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    hypotheses: HypothesesConfig = field(default_factory=HypothesesConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    fpfh: FpfhConfig = field(default_factory=FpfhConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     node: NodeConfig = field(default_factory=NodeConfig)
 
@@ -379,13 +409,25 @@ class RelatoConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> RelatoConfig:
-        """Builds a validated config; unknown sections or keys are errors, not ignored."""
+        """Builds a validated config; unknown sections or keys are errors, not ignored.
+
+        A ``model`` mapping may hold architecture fields (the old flat layout): they are read
+        as ``architecture``'s (:func:`split_model`).
+        """
         data = dict(data or {})
         sections = {f.name: f.type for f in fields(cls)}
         hints = get_type_hints(cls)
         unknown = set(data) - set(sections)
         if unknown:
-            raise ConfigError(f'unknown config section(s): {sorted(unknown)}')
+            hint = ' (training settings: relato train, see relato_lab/train_config.py)'
+            raise ConfigError(
+                f'unknown config section(s): {sorted(unknown)}'
+                + (hint if 'training' in unknown else '')
+            )
+        if isinstance(data.get('model'), dict):
+            data['model'], data['architecture'] = _legacy_model(
+                data['model'], data.get('architecture') or {}
+            )
         kwargs = {}
         for name in sections:
             kwargs[name] = _build_section(hints[name], data.get(name) or {}, name)
@@ -396,6 +438,28 @@ class RelatoConfig:
         data = self.to_dict()
         data[section].update(values)
         return RelatoConfig.from_dict(data)
+
+
+# Sections that are not node parameters: stored in the checkpoint (see lifetime).
+OFFLINE_SECTIONS: tuple[str, ...] = ('architecture',)
+
+
+def _legacy_model(
+    model: dict[str, Any], arch: dict[str, Any]
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(model, architecture)`` with the architecture fields of an old flat ``model`` moved."""
+    model, moved, other = split_model(model)
+    if other:
+        raise ConfigError(
+            f"unknown key(s) in 'model': {sorted(other)} (training settings belong to relato "
+            "train's 'training' section, relato_lab/train_config.py)"
+        )
+    if not isinstance(arch, dict):
+        raise ConfigError("config section 'architecture' must be a mapping")
+    clash = sorted(k for k in set(moved) & set(arch) if moved[k] != arch[k])
+    if clash:
+        raise ConfigError(f"'model' and 'architecture' disagree on {clash}")
+    return model, {**arch, **moved}
 
 
 def load_config(path: str | Path | None = None) -> RelatoConfig:
@@ -421,15 +485,14 @@ def flatten(
     Args:
         cfg: the config.
         sections: only these sections (default: all).
-        offline: also the model's architecture and training fields (see :func:`lifetime`).
+        offline: also the offline sections (``architecture``, see :func:`lifetime`).
     """
     out: dict[str, Any] = {}
     for name, values in cfg.to_dict().items():
         if sections is not None and name not in sections:
             continue
-        for key, value in values.items():
-            if offline or lifetime(name, key) == 'runtime':
-                out[f'{name}.{key}'] = value
+        if offline or lifetime(name) == 'runtime':
+            out.update({f'{name}.{key}': value for key, value in values.items()})
     return out
 
 

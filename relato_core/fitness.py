@@ -13,7 +13,9 @@ import small_gicp
 
 from relato_core.geometry import apply_transform
 
-__all__ = ['kd_tree', 'inlier_fitness', 'stride']
+__all__ = ['SCORE_POINTS', 'kd_tree', 'inlier_fitness', 'stride']
+
+SCORE_POINTS = 6000  # at most this many source points (evenly strided) enter a score
 
 
 def kd_tree(points: np.ndarray, threads: int = 1) -> Any:

@@ -15,7 +15,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -25,6 +25,8 @@ from relato_core.geometry import transform_errors
 from relato_core.protocol import RegistrationResult, failure
 from relato_core.runtime import tune_process
 from relato_core.stages import (
+    Cloud,
+    Coarse,
     ensure_points,
     get_coarse,
     get_covariance,
@@ -34,6 +36,11 @@ from relato_core.stages import (
     get_refine,
     get_verify,
 )
+from relato_core.stages.refine import Refine
+
+if TYPE_CHECKING:
+    from relato_core.model.inference import NetworkEstimator
+    from relato_core.remote import RemotePreparer
 
 __all__ = ['Network', 'Registrar', 'RegistrationResult']
 
@@ -60,7 +67,7 @@ class Network:
         self._estimator = estimator
         self._lock = threading.Lock()
 
-    def __call__(self) -> Any:
+    def __call__(self) -> NetworkEstimator:
         """The loaded :class:`~relato_core.model.inference.NetworkEstimator`.
 
         Raises:
@@ -93,17 +100,18 @@ class Registrar:
         self.refine = get_refine(self.config)
         self.verify = get_verify(self.config, get_covariance(self.config))
         self.fallback = get_fallback(self.config)
+        self.abilities = self.coarse.abilities  # declared by the stage (stage_registry)
         # refine and verify of a cold pair whose source the helper prepared (start_helper)
         wide = self.config.replace('pipeline', threads=max(p.threads, p.cold_pair_threads))
         self._wide = (get_refine(wide), get_verify(wide, get_covariance(wide)))
-        self._helper: Any = None  # RemotePreparer of cold pairs (start_helper)
+        self._helper: RemotePreparer | None = None  # of cold pairs (start_helper)
         self._helper_lock = threading.Lock()
         self._helper_busy = threading.Lock()  # held by the call the helper serves
 
     @property
     def min_points(self) -> int:
         """Scans with fewer valid points are not registered."""
-        return self.config.pipeline.min_points
+        return self.verify.min_points
 
     def register(
         self, source: np.ndarray, target: np.ndarray, initial_guess: np.ndarray | None = None
@@ -144,7 +152,7 @@ class Registrar:
             used = 'helper_cpu' in ms
             refine, verify = self._wide if used and quiet else (self.refine, self.verify)
             with _timed(ms, 'network'):
-                if used and hasattr(self.coarse, 'encode'):
+                if used and self.abilities.can_encode:
                     coarse = self._coarse_in_helper(helper, src, tgt, refine, ms, seed)
                 else:
                     coarse = self.coarse(src, tgt, seed=seed)
@@ -163,7 +171,7 @@ class Registrar:
         ranked = sorted(refined, key=lambda h: (-h.fitness, h.rmse))
         return RegistrationResult(
             transform=verdict.best.transform.copy(),
-            network_transform=coarse.refined if self.config.pipeline.coarse == 'network' else None,
+            network_transform=coarse.refined if self.abilities.needs_network else None,
             coarse_transform=coarse.coarse,
             fitness=verdict.best.fitness,
             inlier_rmse=verdict.best.rmse,
@@ -193,7 +201,7 @@ class Registrar:
         the first registration a user or a benchmark times is not the slow one; with ``helper``
         (and ``pipeline.parallel_prepare``) also starts the preparation process of cold pairs
         and waits for it (:meth:`start_helper`)."""
-        if self.config.pipeline.coarse == 'network':
+        if self.abilities.needs_network:
             self.network().warm_up()
         if helper:
             self.start_helper(wait=True)
@@ -229,9 +237,10 @@ class Registrar:
             helper.close()
 
     def _seed(self, initial_guess: np.ndarray | None) -> np.ndarray | None:
-        """The network's first start: the initial guess (``pipeline.seed_network``) where the
-        network uses it (``NetworkCoarse.first_start``: it moves the source far enough), else
-        ``None``. Not a guess that turns by more than ``pipeline.seed_max_rotation_deg``: an
+        """The network's first start: the initial guess (``hypotheses.seed_network``) where the
+        coarse stage accepts a seed and uses it (``first_start``: it moves the source far
+        enough), else ``None``. Not a guess that turns by more than
+        ``hypotheses.seed_max_rotation_deg``: an
         extrapolated turn that large swings the direction of its translation with any error in
         the turn rate (a scan that spun +90 deg about the sensor while driving straight is
         predicted metres off), and a start metres off costs the network a pass; the guess is
@@ -242,10 +251,11 @@ class Registrar:
         if T.size != 16:
             raise DataError(f'initial_guess must be a (4, 4) matrix, got shape {T.shape}')
         T = T.reshape(4, 4)
-        use = getattr(self.coarse, 'first_start', None)  # the network's; other stages: None
-        p = self.config.pipeline
-        seed = use(T) if p.seed_network and use is not None else None  # None if not finite
-        if seed is None or transform_errors(seed, np.eye(4))[0] > p.seed_max_rotation_deg:
+        h = self.config.hypotheses
+        if not (h.seed_network and self.abilities.accepts_seed):
+            return None
+        seed = self.coarse.first_start(T)  # None if not finite
+        if seed is None or transform_errors(seed, np.eye(4))[0] > h.seed_max_rotation_deg:
             return None
         return seed
 
@@ -258,17 +268,16 @@ class Registrar:
         target on the other core)."""
         if not self.prepare.cached(target):
             return False
-        encoded = getattr(self.coarse, 'encoded', None)
-        return seed is None or encoded is None or encoded(self.prepare(target))
+        return seed is None or self.coarse.encoded(self.prepare(target))
 
     def _prepare_pair(
         self,
         source: np.ndarray,
         target: np.ndarray,
         ms: dict[str, float],
-        helper: Any,
+        helper: RemotePreparer | None,
         seed: np.ndarray | None = None,
-    ) -> tuple[Any, Any, bool]:
+    ) -> tuple[Cloud, Cloud, bool]:
         """Both clouds prepared (and encoded); a pair of two new clouds on both cores.
 
         The target first: in odometry it is the previous call's source, still cached (and
@@ -310,13 +319,13 @@ class Registrar:
 
     def _coarse_in_helper(
         self,
-        helper: Any,
-        src: Any,
-        tgt: Any,
-        refine: Any,
+        helper: RemotePreparer,
+        src: Cloud,
+        tgt: Cloud,
+        refine: Refine,
         ms: dict[str, float],
         seed: np.ndarray | None = None,
-    ) -> Any:
+    ) -> Coarse:
         """The network's estimate of a helper-prepared pair, computed in the helper (it holds
         the source's encoding and gets the target's) while this process builds the refiner's
         side of both clouds (the target's covariances, GICP's source subset): the match and
@@ -337,15 +346,15 @@ class Registrar:
         ms['helper_cpu'] = ms.get('helper_cpu', 0.0) + float(reply.get('cpu_ms', 0.0))
         return network_coarse(reply)
 
-    def _prepared(self, points: np.ndarray) -> Any:
-        """One cloud prepared and, for the network, encoded."""
+    def _prepared(self, points: np.ndarray) -> Cloud:
+        """One cloud prepared and, for a stage that encodes ahead (the network), encoded."""
         cloud = self.prepare(points)
-        if hasattr(self.coarse, 'encode') and len(cloud.points):
+        if self.abilities.can_encode and len(cloud.points):
             self.coarse.encode(cloud)
         return cloud
 
 
-def _submitted(helper: Any, points: np.ndarray, seed: np.ndarray | None = None) -> bool:
+def _submitted(helper: RemotePreparer, points: np.ndarray, seed: np.ndarray | None = None) -> bool:
     """Whether the helper took ``points`` to prepare (and encode at ``seed``; False: it failed,
     prepare them here)."""
     from relato_core.remote import RemoteError

@@ -8,7 +8,6 @@ Example:
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 from dataclasses import dataclass, field
@@ -18,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from relato_core.config import ModelConfig, PreprocessConfig, RelatoConfig, lifetime
+from relato_core.config import ArchitectureConfig, ModelConfig, PreprocessConfig, RelatoConfig
 from relato_core.errors import DataError, WeightsError
 from relato_core.model.network import Encoded, ReLaTo
 from relato_core.model.serialization import configs_of, load_checkpoint
@@ -35,10 +34,6 @@ __all__ = [
 ]
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / 'weights'
-# Fields of the model section that may differ from the training config at inference.
-RUNTIME_FIELDS = tuple(
-    f.name for f in dataclasses.fields(ModelConfig) if lifetime('model', f.name) == 'runtime'
-)
 # Preprocess fields that shape the network's input: they must match the checkpoint's.
 NETWORK_PREPROCESS = ('min_range', 'max_range', 'voxel_size', 'num_random', 'num_points')
 
@@ -93,21 +88,27 @@ def check_preprocess(trained: PreprocessConfig, runtime: PreprocessConfig, path:
 
 
 def load_network(
-    model_cfg: ModelConfig, pre_cfg: PreprocessConfig | None = None
-) -> tuple[ReLaTo, ModelConfig]:
+    model_cfg: ModelConfig,
+    pre_cfg: PreprocessConfig | None = None,
+    architecture: ArchitectureConfig | None = None,
+) -> tuple[ReLaTo, ArchitectureConfig]:
     """The network for ``model_cfg`` with its weights (``default``, ``none`` or a path).
 
-    The architecture comes from the checkpoint's own training config; the runtime fields
-    (device, threads, top_k, hypotheses) come from ``model_cfg``. With ``pre_cfg``, the
-    checkpoint's preprocessing must agree with it (:func:`check_preprocess`).
+    The architecture comes from the checkpoint (``architecture`` serves only an untrained
+    network, ``weights: 'none'``; default: the config's); the run-time settings (device,
+    threads, top_k, hypotheses, ...) are ``model_cfg``'s. With ``pre_cfg``, the checkpoint's
+    preprocessing must agree with it (:func:`check_preprocess`).
+
+    Returns:
+        ``(network, its architecture)``.
 
     Raises:
         WeightsError: missing file, a checkpoint of another variant, weights that do not fit,
             or a preprocessing the network was not trained for.
     """
     if model_cfg.weights == 'none':
-        net = ReLaTo(model_cfg)
-        return net.to(model_cfg.device).eval(), model_cfg
+        arch = architecture or ArchitectureConfig()
+        return ReLaTo(arch, model_cfg).to(model_cfg.device).eval(), arch
     path = (
         default_weights_path(model_cfg.variant)
         if model_cfg.weights == 'default'
@@ -119,21 +120,20 @@ def load_network(
             "(train them with `relato train`, or set model.weights: 'none')"
         )
     data = load_checkpoint(path)
-    trained, trained_pre = configs_of(data)
+    stored = configs_of(data)
     if pre_cfg is not None:
-        check_preprocess(trained_pre, pre_cfg, path)
-    if trained.variant != model_cfg.variant:
+        check_preprocess(stored.preprocess, pre_cfg, path)
+    if stored.model.variant != model_cfg.variant:
         raise WeightsError(
-            f'{path} holds a {trained.variant!r} network, model.variant is {model_cfg.variant!r}'
+            f'{path} holds a {stored.model.variant!r} network, model.variant is '
+            f'{model_cfg.variant!r}'
         )
-    runtime = {name: getattr(model_cfg, name) for name in RUNTIME_FIELDS}
-    cfg = dataclasses.replace(trained, **runtime)
-    net = ReLaTo(cfg)
+    net = ReLaTo(stored.architecture, model_cfg)
     try:
         net.load_state_dict(data['state_dict'])
     except (RuntimeError, KeyError) as err:
         raise WeightsError(f'{path} does not fit the network its config describes: {err}') from err
-    return net.to(cfg.device).eval(), cfg
+    return net.to(model_cfg.device).eval(), stored.architecture
 
 
 class NetworkEstimator:
@@ -145,7 +145,8 @@ class NetworkEstimator:
     so it is encoded once. Thread-safe (one estimator may serve several pipelines).
 
     Args:
-        cfg: the whole configuration (``model`` and ``preprocess`` sections are used).
+        cfg: the whole configuration (``model``, ``preprocess`` and, for an untrained
+            network, ``architecture`` are used).
         cache_size: encodings kept (0 disables the cache).
 
     Raises:
@@ -158,7 +159,10 @@ class NetworkEstimator:
             torch.set_num_threads(self.cfg.model.threads)
         if self.cfg.pipeline.keep_heap:
             keep_heap()  # process-wide: the encoder's temporaries reuse the heap (once)
-        self.net, self.model_cfg = load_network(self.cfg.model, self.cfg.preprocess)
+        self.model_cfg = self.cfg.model
+        self.net, self.architecture = load_network(
+            self.cfg.model, self.cfg.preprocess, self.cfg.architecture
+        )
         self.device = torch.device(self.model_cfg.device)
         self.cache_size = cache_size
         self._cache_lock = threading.Lock()

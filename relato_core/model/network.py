@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from relato_core.config import ModelConfig
+from relato_core.config import ArchitectureConfig, ModelConfig
 from relato_core.model.encoder import Encoder, Level, input_features, take
 from relato_core.model.pooling import (
     bilateral_consensus,
@@ -189,14 +189,20 @@ class ReLaTo(nn.Module):
     """The network.
 
     Args:
-        cfg: the model section of the configuration.
+        architecture: its shape (what a checkpoint stores with the weights).
+        model: the run-time settings (variant, K, robust solve, hypotheses); default: the
+            config's defaults.
     """
 
-    def __init__(self, cfg: ModelConfig) -> None:
+    def __init__(self, architecture: ArchitectureConfig, model: ModelConfig | None = None) -> None:
         super().__init__()
-        cfg.validate()
-        self.cfg = cfg
-        self.yaw = cfg.variant == 'yaw'
+        model = model or ModelConfig()
+        architecture.validate()
+        model.validate()
+        self.architecture = architecture
+        self.model_cfg = model
+        self.yaw = model.variant == 'yaw'
+        cfg = architecture
         self.encoder = Encoder(
             in_dim=2 if self.yaw else 3,
             widths=cfg.widths,
@@ -221,7 +227,7 @@ class ReLaTo(nn.Module):
     @property
     def scale(self) -> float:
         """Metres per rescaled unit."""
-        return self.cfg.rescale_range / self.cfg.scale_to
+        return self.architecture.rescale_range / self.architecture.scale_to
 
     def _frame(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Rescaled ``(B, N, 3)`` and the centre ``(B, 3)`` (metres) it was taken about."""
@@ -268,7 +274,7 @@ class ReLaTo(nn.Module):
         Args:
             src: ``(B, N, 3)`` source points in metres.
             tgt: ``(B, N, 3)`` target points in metres.
-            top_k: overrides ``cfg.top_k`` (the K ablation).
+            top_k: overrides ``model.top_k`` (the K ablation).
             structure: of ``cat([src, tgt])`` (:meth:`structure`, up to rigid motions of each
                 cloud); computed when ``None``.
 
@@ -302,11 +308,11 @@ class ReLaTo(nn.Module):
         What an intermediate pass of the estimator needs (only its coarse transform moves the
         source for the next pass); :meth:`match` goes on from it.
         """
-        cfg = self.cfg
+        arch = self.architecture
         ps, pt = src_enc.levels[-2], tgt_enc.levels[-2]
-        logits = similarity(ps.feats, pt.feats, cfg.similarity, cfg.temperature)
+        logits = similarity(ps.feats, pt.feats, arch.similarity, arch.temperature)
         consensus = bilateral_consensus(logits)
-        src_idx, tgt_idx, weights = top_k_pairs(consensus, top_k or cfg.top_k)
+        src_idx, tgt_idx, weights = top_k_pairs(consensus, top_k or self.model_cfg.top_k)
         x_sel, y_sel = take(ps.points, src_idx), take(pt.points, tgt_idx)  # (B, K, 3)
         coarse = self._solve(x_sel, y_sel, weights)
         return Pooled(logits, consensus, src_idx, tgt_idx, weights, x_sel, y_sel, coarse)
@@ -318,7 +324,7 @@ class ReLaTo(nn.Module):
     def _solve(self, src: torch.Tensor, tgt: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         """The weighted SVD of pairs ``(B, K, 3)`` (rescaled units); at inference the robust
         one (spatial consistency, re-solves without outliers) when the config asks for it."""
-        cfg = self.cfg
+        cfg = self.model_cfg
         if self.training or not (cfg.consistency_sigma > 0 or cfg.robust_iterations > 0):
             return solve(src, tgt, weights)
         sigma, inlier = cfg.consistency_sigma / self.scale, cfg.robust_inlier / self.scale
@@ -335,7 +341,7 @@ class ReLaTo(nn.Module):
 
         ``pooled``: this pair's :meth:`pool` (computed when ``None``).
         """
-        cfg = self.cfg
+        cfg = self.model_cfg
         xs, B = src_enc.xy, src_enc.xy.shape[0]
         cs, ct = src_enc.centre, tgt_enc.centre
         pt = tgt_enc.levels[-2]
@@ -401,8 +407,7 @@ class ReLaTo(nn.Module):
         / ``rematch_points`` ``(B, S, 3)`` (source points and their re-matched targets, rescaled
         units), ``rematch_weights (B, S)``, ``theta (B, S, P)``.
         """
-        cfg = self.cfg
-        if cfg.refine_source == 'dense':
+        if self.architecture.refine_source == 'dense':
             pts, feats, base = src_enc.xy, src_enc.dec, torch.ones_like(src_enc.xy[..., 0])
         else:
             ps = src_enc.levels[-2]

@@ -3,16 +3,17 @@
 ``prepare -> coarse -> hypotheses -> refine -> verify (covariance) -> fallback``, and
 ``tracking`` (scan-to-local-map, for odometry: it runs before all of them); the
 :class:`~relato_core.registrar.Registrar` composes them. The switchable ones are chosen by name
-from a registry dict (:data:`COARSE`, :data:`REFINERS`, :data:`FALLBACKS`), and config
-validation takes the allowed names from those registries.
+from a registry dict (:data:`COARSE`, :data:`REFINERS`, :data:`FALLBACKS`) keyed by the names
+of :mod:`relato_core.stage_registry`, which config validation reads (without importing a
+stage) and which says what each coarse stage can do (:class:`CoarseStage` declares it).
 """
 
-from relato_core.stages.coarse import COARSE, Coarse, get_coarse
+from relato_core.stages.coarse import COARSE, Coarse, CoarseStage, get_coarse
 from relato_core.stages.covariance import get_covariance
-from relato_core.stages.fallback import FALLBACKS, get_fallback
+from relato_core.stages.fallback import FALLBACKS, FallbackStage, get_fallback
 from relato_core.stages.hypotheses import Hypothesis, get_hypotheses
 from relato_core.stages.prepare import Cloud, ensure_points, get_preparer
-from relato_core.stages.refine import REFINERS, SCORE_POINTS, get_refine
+from relato_core.stages.refine import REFINERS, SCORE_POINTS, LocalRefiner, get_refine
 from relato_core.stages.tracking import LocalMapTracker, get_tracking
 from relato_core.stages.verify import Verdict, get_verify
 
@@ -23,8 +24,11 @@ __all__ = [
     'SCORE_POINTS',
     'Cloud',
     'Coarse',
+    'CoarseStage',
+    'FallbackStage',
     'Hypothesis',
     'LocalMapTracker',
+    'LocalRefiner',
     'Verdict',
     'ensure_points',
     'get_coarse',

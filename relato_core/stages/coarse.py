@@ -2,9 +2,10 @@
 
 ``network``: the ReLaTo network's coarse and refined transforms and its next-best candidates;
 ``fpfh``: FPFH + RANSAC (:mod:`relato_core.classical`); ``none``: nothing (identity or the
-initial guess). Chosen by ``pipeline.coarse`` from :data:`COARSE`. Each is called as
+initial guess). Chosen by ``pipeline.coarse`` from :data:`COARSE`; what each can do is
+declared (:class:`CoarseStage`, :mod:`relato_core.stage_registry`). Each is called as
 ``stage(src, tgt, seed=None)``: ``seed``, an optional start (the initial guess, with
-``pipeline.seed_network``), only tells the network where its first pass starts; the estimate
+``hypotheses.seed_network``), only tells the network where its first pass starts; the estimate
 is still global (its later passes correct a wrong start), and the other stages ignore it.
 """
 
@@ -12,20 +13,27 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 
-from relato_core.config import RelatoConfig
+from relato_core.config import FpfhConfig, RelatoConfig
+from relato_core.stage_registry import CoarseAbilities, coarse_abilities
 from relato_core.stages.prepare import Cloud
+
+if TYPE_CHECKING:
+    from relato_core.model.inference import NetworkEstimator
+    from relato_core.model.network import Encoded
 
 __all__ = [
     'COARSE',
     'Coarse',
+    'CoarseStage',
     'NetworkCoarse',
     'FpfhCoarse',
     'NoCoarse',
     'get_coarse',
+    'get_fpfh',
     'network_coarse',
 ]
 
@@ -41,13 +49,51 @@ class Coarse:
     labels: tuple[str, str] = ('refined', 'coarse')  # names of (refined, coarse) hypotheses
 
 
+class CoarseStage(Protocol):
+    """A coarse stage: its declared :class:`~relato_core.stage_registry.CoarseAbilities` say
+    which of the methods below do anything (a caller asks ``abilities``, never the type)."""
+
+    abilities: ClassVar[CoarseAbilities]
+
+    def __call__(self, src: Cloud, tgt: Cloud, seed: np.ndarray | None = None) -> Coarse:
+        """The global estimate (``seed``: the first pass's start, ``accepts_seed`` only)."""
+        ...
+
+    def encode(self, cloud: Cloud, seed: np.ndarray | None = None) -> Encoded | None:
+        """``can_encode``: the cloud encoded ahead of the call (else ``None``)."""
+        ...
+
+    def first_start(self, start: np.ndarray) -> np.ndarray | None:
+        """``accepts_seed``: where the first pass starts for ``start`` (else ``None``)."""
+        ...
+
+    def encoded(self, cloud: Cloud) -> bool:
+        """Whether the cloud's own encoding is ready (``True`` where nothing encodes)."""
+        ...
+
+
+class _Classical:
+    """The methods of a coarse stage that neither encodes nor starts from a seed."""
+
+    def encode(self, cloud: Cloud, seed: np.ndarray | None = None) -> Encoded | None:
+        return None
+
+    def first_start(self, start: np.ndarray) -> np.ndarray | None:
+        return None
+
+    def encoded(self, cloud: Cloud) -> bool:
+        return True
+
+
 class NetworkCoarse:
     """The network's estimate. ``network()`` returns the shared, loaded estimator."""
 
-    def __init__(self, network: Callable[[], Any]) -> None:
+    abilities: ClassVar[CoarseAbilities] = coarse_abilities('network')
+
+    def __init__(self, network: Callable[[], NetworkEstimator]) -> None:
         self.network = network
 
-    def encode(self, cloud: Cloud, seed: np.ndarray | None = None) -> Any:
+    def encode(self, cloud: Cloud, seed: np.ndarray | None = None) -> Encoded | None:
         """Encodes one prepared cloud ahead of :meth:`__call__` (the estimator caches it),
         moved by ``seed`` where the network starts there (a source; see
         :meth:`~relato_core.model.inference.NetworkEstimator.seed`).
@@ -60,8 +106,7 @@ class NetworkCoarse:
         return self.network().encode(cloud.prepared, seed)[0]
 
     def first_start(self, start: np.ndarray) -> np.ndarray | None:
-        """``start`` where the network's first pass would start there, else ``None`` (the
-        registrar asks for it by this name; ``FpfhCoarse.seed`` is RANSAC's random seed)."""
+        """``start`` where the network's first pass would start there, else ``None``."""
         return self.network().seed(start)
 
     def encoded(self, cloud: Cloud) -> bool:
@@ -85,57 +130,66 @@ def network_coarse(est: Any) -> Coarse:
     )
 
 
-class FpfhCoarse:
-    """FPFH + RANSAC on the refiner's clouds (re-gridded when ``voxel`` is coarser)."""
+class FpfhCoarse(_Classical):
+    """FPFH + RANSAC on the refiner's clouds (re-gridded when ``fpfh.voxel`` is coarser than
+    the refiner's grid ``grid``; ``seed``: RANSAC's random seed)."""
 
-    def __init__(self, voxel: float, grid: float, max_iterations: int, seed: int) -> None:
-        self.voxel = voxel
-        self.downsample = voxel > grid
-        self.max_iterations = max_iterations
+    abilities: ClassVar[CoarseAbilities] = coarse_abilities('fpfh')
+
+    def __init__(self, config: FpfhConfig, grid: float, seed: int) -> None:
+        self.config = config
+        self.downsample = config.voxel > grid
         self.seed = seed
 
     def __call__(self, src: Cloud, tgt: Cloud, seed: np.ndarray | None = None) -> Coarse:
         from relato_core.classical import fpfh_cloud, ransac_fpfh
 
-        s, s_f = fpfh_cloud(src.points, self.voxel, downsample=self.downsample)
-        t, t_f = fpfh_cloud(tgt.points, self.voxel, downsample=self.downsample)
-        T, _ = ransac_fpfh(s, s_f, t, t_f, self.voxel, self.max_iterations, 0.999, self.seed)
+        voxel = self.config.voxel
+        s, s_f = fpfh_cloud(src.points, voxel, downsample=self.downsample)
+        t, t_f = fpfh_cloud(tgt.points, voxel, downsample=self.downsample)
+        iterations = self.config.ransac_max_iterations
+        T, _ = ransac_fpfh(s, s_f, t, t_f, voxel, iterations, 0.999, self.seed)
         return Coarse(coarse=T, refined=T, labels=('fpfh', 'fpfh'))
 
 
-class NoCoarse:
+class NoCoarse(_Classical):
     """No global estimate: the hypotheses are the initial guess (or the identity)."""
+
+    abilities: ClassVar[CoarseAbilities] = coarse_abilities('none')
 
     def __call__(self, src: Cloud, tgt: Cloud, seed: np.ndarray | None = None) -> Coarse:
         return Coarse()
 
 
-def _network(config: RelatoConfig, network: Callable[[], Any]) -> NetworkCoarse:
+Network = Callable[[], 'NetworkEstimator']  # the shared estimator, loaded on first call
+
+
+def _network(config: RelatoConfig, network: Network) -> CoarseStage:
     return NetworkCoarse(network)
 
 
-def _fpfh(config: RelatoConfig, network: Callable[[], Any]) -> FpfhCoarse:
+def _fpfh(config: RelatoConfig, network: Network) -> CoarseStage:
     return get_fpfh(config)
 
 
-def _none(config: RelatoConfig, network: Callable[[], Any]) -> NoCoarse:
+def _none(config: RelatoConfig, network: Network) -> CoarseStage:
     return NoCoarse()
 
 
 def get_fpfh(config: RelatoConfig) -> FpfhCoarse:
-    """FPFH + RANSAC as ``pipeline.fpfh_voxel`` and ``ransac_max_iterations`` set it."""
-    p, pre = config.pipeline, config.preprocess
-    return FpfhCoarse(p.fpfh_voxel, pre.refine_voxel_size, p.ransac_max_iterations, pre.seed)
+    """FPFH + RANSAC of the ``fpfh`` section on the refiner's grid."""
+    pre = config.preprocess
+    return FpfhCoarse(config.fpfh, pre.refine_voxel_size, pre.seed)
 
 
-# pipeline.coarse -> factory(config, network)
-COARSE: dict[str, Callable[[RelatoConfig, Callable[[], Any]], Any]] = {
+# pipeline.coarse -> factory(config, network); the names and abilities: stage_registry
+COARSE: dict[str, Callable[[RelatoConfig, Network], CoarseStage]] = {
     'network': _network,
     'fpfh': _fpfh,
     'none': _none,
 }
 
 
-def get_coarse(config: RelatoConfig, network: Callable[[], Any]) -> Any:
+def get_coarse(config: RelatoConfig, network: Network) -> CoarseStage:
     """The coarse stage named by ``pipeline.coarse`` (``network`` loads the estimator lazily)."""
     return COARSE[config.pipeline.coarse](config, network)

@@ -2,7 +2,7 @@
 
 Point-to-plane Hessian and residual variance over the inliers at ``inlier_distance``, from the
 target's plane normals, the same for either refiner (:mod:`relato_core.covariance` holds the
-mathematics), times ``pipeline.covariance_scale`` (NEES-calibrated by
+mathematics), times ``verify.covariance_scale`` (NEES-calibrated by
 ``tools/calibrate_covariance.py``: the raw ``s^2 H^-1`` is over-confident).
 """
 
@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from relato_core import covariance as cov
-from relato_core.config import RelatoConfig
+from relato_core.config import RelatoConfig, VerifyConfig
 from relato_core.geometry import apply_transform
 from relato_core.stages.hypotheses import Hypothesis
 from relato_core.stages.prepare import Cloud
@@ -22,10 +22,10 @@ __all__ = ['Covariance', 'get_covariance']
 class Covariance:
     """Fills ``h.hessian``/``h.residual_variance`` and returns the ``(6, 6)`` covariance."""
 
-    def __init__(self, inlier_distance: float, threads: int, scale: float = 1.0) -> None:
-        self.inlier_distance = inlier_distance
+    def __init__(self, config: VerifyConfig, threads: int) -> None:
+        self.inlier_distance = config.inlier_distance
+        self.scale = config.covariance_scale
         self.threads = threads
-        self.scale = scale
 
     def __call__(self, h: Hypothesis, src: Cloud, tgt: Cloud) -> np.ndarray:
         if tgt.usable:
@@ -49,6 +49,5 @@ class Covariance:
 
 
 def get_covariance(config: RelatoConfig) -> Covariance:
-    """The covariance stage (``pipeline.inlier_distance``, ``threads``, ``covariance_scale``)."""
-    p = config.pipeline
-    return Covariance(p.inlier_distance, p.threads, p.covariance_scale)
+    """The covariance stage (``verify.inlier_distance``, ``covariance_scale``; its threads)."""
+    return Covariance(config.verify, config.pipeline.threads)

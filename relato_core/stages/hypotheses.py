@@ -2,7 +2,7 @@
 
 The coarse stage's lead (refined) estimate, its other (coarse) one, the 180-degree flip of the
 lead about the source's z axis, the network's candidates and the initial guess; two closer than
-``distinct_rotation_deg`` and ``distinct_translation`` are one.
+``hypotheses.distinct_rotation_deg`` and ``distinct_translation`` are one.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relato_core.config import RelatoConfig
+from relato_core.config import HypothesesConfig, RelatoConfig
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.stages.coarse import Coarse
 
@@ -35,11 +35,12 @@ class Hypothesis:
 
 
 class Distinct:
-    """Whether two transforms are the same hypothesis (closer than both thresholds)."""
+    """Whether two transforms are the same hypothesis (closer than both thresholds of the
+    ``hypotheses`` section)."""
 
-    def __init__(self, rotation_deg: float, translation: float) -> None:
-        self.rotation_deg = rotation_deg
-        self.translation = translation
+    def __init__(self, config: HypothesesConfig) -> None:
+        self.rotation_deg = config.distinct_rotation_deg
+        self.translation = config.distinct_translation
 
     def same(self, A: np.ndarray, B: np.ndarray) -> bool:
         re, te = transform_errors(A, B)
@@ -49,10 +50,10 @@ class Distinct:
 class Hypotheses:
     """Builds the hypotheses of one call."""
 
-    def __init__(self, all_of_them: bool, use_refined: bool, distinct: Distinct) -> None:
-        self.all = all_of_them
-        self.use_refined = use_refined
-        self.distinct = distinct
+    def __init__(self, config: HypothesesConfig) -> None:
+        self.all = config.alternatives
+        self.use_refined = config.use_refined
+        self.distinct = Distinct(config)
 
     def __call__(self, coarse: Coarse, initial_guess: np.ndarray | None) -> list[Hypothesis]:
         lead, other = coarse.refined, coarse.coarse
@@ -80,12 +81,6 @@ class Hypotheses:
         return out
 
 
-def get_distinct(config: RelatoConfig) -> Distinct:
-    p = config.pipeline
-    return Distinct(p.distinct_rotation_deg, p.distinct_translation)
-
-
 def get_hypotheses(config: RelatoConfig) -> Hypotheses:
-    """The hypotheses stage (``pipeline.hypotheses``, ``use_refined``, ``distinct_*``)."""
-    p = config.pipeline
-    return Hypotheses(p.hypotheses, p.use_refined, get_distinct(config))
+    """The hypotheses stage of the ``hypotheses`` section."""
+    return Hypotheses(config.hypotheses)

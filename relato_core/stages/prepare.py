@@ -16,9 +16,10 @@ from typing import Any
 import numpy as np
 import small_gicp
 
-from relato_core.config import PreprocessConfig, RelatoConfig
+from relato_core.config import PipelineConfig, PreprocessConfig, RelatoConfig
 from relato_core.errors import DataError
 from relato_core.preprocess import PreparedCloud, preprocess, valid_points
+from relato_core.stage_registry import coarse_abilities
 
 __all__ = ['Cloud', 'Preparer', 'ensure_points', 'get_preparer']
 
@@ -101,28 +102,21 @@ class Preparer:
 
     Args:
         pre: the preprocess section.
-        filtered: ``False``: only drop non-finite/zero points (no range crop, no grid).
-        need_net: whether the network's input is made too.
-        neighbours: neighbours for covariances and normals.
-        threads: small_gicp threads.
-        cache: keep the last two prepared clouds.
+        pipeline: the pipeline section (``preprocess``: ``False`` only drops non-finite/zero
+            points, no range crop, no grid; ``coarse``: whether the network's input is made
+            too; ``threads``: small_gicp's; ``cache_clouds``: keep the last two).
+        neighbours: neighbours for covariances and normals (``refine.neighbours``).
     """
 
-    def __init__(
-        self,
-        pre: PreprocessConfig,
-        filtered: bool,
-        need_net: bool,
-        neighbours: int,
-        threads: int,
-        cache: bool,
-    ) -> None:
-        self.filtered = filtered
-        self.pre = pre if filtered else replace(pre, min_range=0.0, max_range=1e9, voxel_size=0.0)
-        self.need_net = need_net
+    def __init__(self, pre: PreprocessConfig, pipeline: PipelineConfig, neighbours: int) -> None:
+        self.filtered = pipeline.preprocess
+        self.pre = (
+            pre if self.filtered else replace(pre, min_range=0.0, max_range=1e9, voxel_size=0.0)
+        )
+        self.need_net = coarse_abilities(pipeline.coarse).needs_network
         self.neighbours = neighbours
-        self.threads = threads
-        self.cache = cache
+        self.threads = pipeline.threads
+        self.cache = pipeline.cache_clouds
         self._lock = threading.Lock()
         self._clouds: dict[tuple, Cloud] = {}  # fingerprint -> prepared cloud (at most 2)
 
@@ -210,15 +204,7 @@ class Preparer:
 
 def get_preparer(config: RelatoConfig) -> Preparer:
     """The prepare stage of ``config`` (``preprocess`` section, ``pipeline.preprocess``)."""
-    p = config.pipeline
-    return Preparer(
-        config.preprocess,
-        filtered=p.preprocess,
-        need_net=p.coarse == 'network',
-        neighbours=p.refine_neighbours,
-        threads=p.threads,
-        cache=p.cache_clouds,
-    )
+    return Preparer(config.preprocess, config.pipeline, config.refine.neighbours)
 
 
 def _fingerprint(points: np.ndarray) -> tuple:

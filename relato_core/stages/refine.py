@@ -4,7 +4,7 @@ A hypothesis is refined only while its quick fitness is at least ``prescore_keep
 best quick fitness reached so far (before or after refinement): a rival that could make the
 answer ambiguous is always refined, a hopeless one is not. The local method is chosen by
 ``pipeline.refine`` from :data:`REFINERS`: GICP (small_gicp), point-to-plane ICP (open3d) or
-none; each runs the coarse-to-fine schedule ``refine_schedule + [refine_max_correspondence]``,
+none; each runs the coarse-to-fine schedule ``refine.schedule + [refine.max_correspondence]``,
 or only its last step from a start that is already close (quick fitness >= ``fine_start_prescore``:
 the coarse steps then only repeat what the fine one does, ~1.6 ms a GICP on a KITTI pair).
 """
@@ -12,37 +12,54 @@ the coarse steps then only repeat what the fine one does, ~1.6 ms a GICP on a KI
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import small_gicp
 
-from relato_core.config import RelatoConfig
-from relato_core.fitness import inlier_fitness, stride
+from relato_core.config import RefineConfig, RelatoConfig
+from relato_core.fitness import SCORE_POINTS, inlier_fitness, stride
 from relato_core.geometry import transform_errors
 from relato_core.stages.hypotheses import Hypothesis
 from relato_core.stages.prepare import Cloud
 
-__all__ = ['REFINERS', 'SCORE_POINTS', 'Gicp', 'PointToPlane', 'Refine', 'get_refine']
+__all__ = [
+    'REFINERS',
+    'SCORE_POINTS',
+    'Gicp',
+    'LocalRefiner',
+    'PointToPlane',
+    'Refine',
+    'get_refine',
+]
 
-SCORE_POINTS = 6000  # at most this many source points (evenly strided) enter a score
+
+class LocalRefiner(Protocol):
+    """A local method: ``T`` refined on a pair (``fine``: the schedule's last step only)."""
+
+    def __call__(
+        self, T: np.ndarray, src: Cloud, tgt: Cloud, fine: bool = False
+    ) -> np.ndarray: ...
+
+    def prepare(self, src: Cloud, threads: int | None = None) -> None:
+        """Makes what it needs of the source ahead of a call (nothing for some methods)."""
+        ...
+
+
+def _schedule(config: RefineConfig) -> list[float]:
+    """The coarse-to-fine correspondence distances: ``schedule + [max_correspondence]``."""
+    return [*config.schedule, config.max_correspondence]
 
 
 class Gicp:
-    """small_gicp GICP; the source side strided down to ``source_points`` (0: all)."""
+    """small_gicp GICP of the ``refine`` section; the source side strided down to
+    ``source_points`` (0: all)."""
 
-    def __init__(
-        self,
-        schedule: list[float],
-        iterations: int,
-        source_points: int,
-        neighbours: int,
-        threads: int,
-    ) -> None:
-        self.schedule = schedule
-        self.iterations = iterations
-        self.source_points = source_points
-        self.neighbours = neighbours
+    def __init__(self, config: RefineConfig, threads: int) -> None:
+        self.schedule = _schedule(config)
+        self.iterations = config.max_iterations
+        self.source_points = config.source_points
+        self.neighbours = config.neighbours
         self.threads = threads
 
     def source(self, src: Cloud, threads: int | None = None) -> Any:
@@ -58,6 +75,11 @@ class Gicp:
             small_gicp.estimate_covariances(sub, tree, self.neighbours, num_threads=n)
             src.sub = sub
         return src.sub
+
+    def prepare(self, src: Cloud, threads: int | None = None) -> None:
+        """GICP's source subset with its covariances (:meth:`source`)."""
+        if src.usable:
+            self.source(src, threads)
 
     def __call__(self, T: np.ndarray, src: Cloud, tgt: Cloud, fine: bool = False) -> np.ndarray:
         """``T`` refined by the schedule (``fine``: its last, finest step only)."""
@@ -80,9 +102,12 @@ class Gicp:
 class PointToPlane:
     """open3d point-to-plane ICP against the target's small_gicp normals."""
 
-    def __init__(self, schedule: list[float], iterations: int) -> None:
-        self.schedule = tuple(schedule)
-        self.iterations = iterations
+    def __init__(self, config: RefineConfig) -> None:
+        self.schedule = tuple(_schedule(config))
+        self.iterations = config.max_iterations
+
+    def prepare(self, src: Cloud, threads: int | None = None) -> None:
+        """Nothing: open3d builds its side in the call."""
 
     def __call__(self, T: np.ndarray, src: Cloud, tgt: Cloud, fine: bool = False) -> np.ndarray:
         """``T`` refined by the schedule (``fine``: its last, finest step only)."""
@@ -97,28 +122,21 @@ class PointToPlane:
         return refine_point_to_plane(s, t, T, schedule, self.iterations)
 
 
-def _gicp(config: RelatoConfig) -> Gicp:
-    p = config.pipeline
-    return Gicp(
-        _schedule(config),
-        p.refine_max_iterations,
-        p.refine_source_points,
-        p.refine_neighbours,
-        p.threads,
-    )
+def _gicp(config: RelatoConfig) -> LocalRefiner | None:
+    return Gicp(config.refine, config.pipeline.threads)
 
 
-def _point_to_plane(config: RelatoConfig) -> PointToPlane:
-    return PointToPlane(_schedule(config), config.pipeline.refine_max_iterations)
+def _point_to_plane(config: RelatoConfig) -> LocalRefiner | None:
+    return PointToPlane(config.refine)
 
 
-def _none(config: RelatoConfig) -> None:
+def _none(config: RelatoConfig) -> LocalRefiner | None:
     return None
 
 
-# pipeline.refine -> factory(config) of a local method f(T, src, tgt, fine=False) -> T (None: no
-# refinement); ``fine``: the start is close, run the schedule's last step only
-REFINERS: dict[str, Callable[[RelatoConfig], Any]] = {
+# pipeline.refine -> factory(config) of a local method (None: no refinement); names:
+# relato_core.stage_registry.REFINER_NAMES
+REFINERS: dict[str, Callable[[RelatoConfig], LocalRefiner | None]] = {
     'gicp': _gicp,
     'point_to_plane': _point_to_plane,
     'none': _none,
@@ -126,29 +144,34 @@ REFINERS: dict[str, Callable[[RelatoConfig], Any]] = {
 
 
 class Refine:
-    """Ranks, refines and scores hypotheses with one local method."""
+    """Ranks, refines and scores hypotheses with one local method.
+
+    Args:
+        local: the local method (``None``: hypotheses are scored as they start).
+        config: the ``refine`` section.
+        inlier_distance: m; the fitness of the answer (``verify.inlier_distance``).
+        basin_deg: a start this close (and within the schedule's first distance) to a solution
+            already found lands on it (twice ``hypotheses.distinct_rotation_deg``).
+        threads: small_gicp threads of the scores.
+    """
 
     def __init__(
         self,
-        local: Callable[[np.ndarray, Cloud, Cloud], np.ndarray] | None,
-        prescore_distance: float,
-        prescore_keep: float,
-        min_prescore: float,
-        max_hypotheses: int,
+        local: LocalRefiner | None,
+        config: RefineConfig,
         inlier_distance: float,
-        basin: tuple[float, float],
+        basin_deg: float,
         threads: int,
-        fine_start: float = float('inf'),
     ) -> None:
         self.local = local
-        self.prescore_distance = prescore_distance
-        self.prescore_keep = prescore_keep
-        self.min_prescore = min_prescore
-        self.max_hypotheses = max_hypotheses
+        self.prescore_distance = config.prescore_distance
+        self.prescore_keep = config.prescore_keep
+        self.min_prescore = config.min_prescore
+        self.max_hypotheses = config.max_hypotheses
         self.inlier_distance = inlier_distance
-        self.basin = basin  # (degrees, metres): a start this close lands on the same solution
+        self.basin = (basin_deg, _schedule(config)[0])  # (degrees, metres)
         self.threads = threads
-        self.fine_start = fine_start  # a quick fitness from which the fine step alone refines
+        self.fine_start = config.fine_start_prescore  # the fine step alone refines from this
 
     def __call__(self, hyps: list[Hypothesis], src: Cloud, tgt: Cloud) -> list[Hypothesis]:
         """The refined hypotheses, best quick-score first (at most ``max_hypotheses``)."""
@@ -186,9 +209,8 @@ class Refine:
         """Makes what the local method needs of the source ahead of :meth:`__call__` (GICP's
         strided subset with its covariances), e.g. while the network runs elsewhere (then on
         ``threads``: the other core is busy)."""
-        make = getattr(self.local, 'source', None)
-        if make is not None and src.usable:
-            make(src, threads)
+        if self.local is not None:
+            self.local.prepare(src, threads)
 
     def _score(self, pts: np.ndarray, tgt: Cloud, T: np.ndarray, d: float) -> tuple[float, float]:
         return inlier_fitness(pts, tgt.tree, T, d, self.threads)
@@ -198,22 +220,12 @@ class Refine:
         return bool(re < self.basin[0] and te < self.basin[1])
 
 
-def _schedule(config: RelatoConfig) -> list[float]:
-    p = config.pipeline
-    return [*p.refine_schedule, p.refine_max_correspondence]
-
-
 def get_refine(config: RelatoConfig) -> Refine:
-    """The refine stage: the ``pipeline.refine`` method and its ranking settings."""
-    p = config.pipeline
+    """The refine stage: the ``pipeline.refine`` method and the ``refine`` section."""
     return Refine(
-        REFINERS[p.refine](config),
-        p.prescore_distance,
-        p.prescore_keep,
-        p.min_prescore,
-        p.max_hypotheses,
-        p.inlier_distance,
-        (2.0 * p.distinct_rotation_deg, _schedule(config)[0]),
-        p.threads,
-        p.fine_start_prescore,
+        REFINERS[config.pipeline.refine](config),
+        config.refine,
+        config.verify.inlier_distance,
+        2.0 * config.hypotheses.distinct_rotation_deg,
+        config.pipeline.threads,
     )

@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from relato_core import covariance as cov
-from relato_core.config import RelatoConfig
+from relato_core.config import RelatoConfig, VerifyConfig
 from relato_core.geometry import transform_errors
-from relato_core.stages.hypotheses import Distinct, Hypothesis, get_distinct
+from relato_core.stages.hypotheses import Distinct, Hypothesis
 from relato_core.stages.prepare import Cloud
 
 __all__ = ['Verdict', 'Verify', 'get_verify']
@@ -38,33 +38,28 @@ class Verdict:
 
 
 class Verify:
-    """The trust checks of one configuration (``enabled=False``: every answer passes)."""
+    """The trust checks of the ``verify`` section (``enabled: false``: every answer passes).
+
+    Args:
+        covariance: the covariance stage.
+        distinct: when a rival is another answer (the ``hypotheses`` section's).
+        config: the ``verify`` section.
+    """
 
     def __init__(
         self,
         covariance: Callable[[Hypothesis, Cloud, Cloud], np.ndarray],
         distinct: Distinct,
-        enabled: bool,
-        min_points: int,
-        min_fitness: float,
-        max_inlier_rmse: float,
-        min_margin: float,
-        max_degeneracy: float,
-        confident_fitness: float = 0.0,
-        max_correction: float = float('inf'),
-        max_correction_deg: float = float('inf'),
+        config: VerifyConfig,
     ) -> None:
         self.covariance = covariance
         self.distinct = distinct
-        self.enabled = enabled
-        self.min_points = min_points
-        self.min_fitness = min_fitness
-        self.max_inlier_rmse = max_inlier_rmse
-        self.min_margin = min_margin
-        self.max_degeneracy = max_degeneracy
-        self.confident_fitness = confident_fitness
-        self.max_correction = max_correction
-        self.max_correction_deg = max_correction_deg
+        self.config = config
+
+    @property
+    def min_points(self) -> int:
+        """Scans with fewer valid points are not registered."""
+        return self.config.min_points
 
     def too_few(self, src: Cloud, tgt: Cloud) -> str | None:
         """The reason registration cannot be attempted, or ``None``."""
@@ -79,17 +74,18 @@ class Verify:
         ranked = sorted(refined, key=lambda h: (-h.fitness, h.rmse))
         best = ranked[0]
         covariance = self.covariance(best, src, tgt)
-        if not self.enabled:
+        c = self.config
+        if not c.enabled:
             return Verdict(best, covariance, True, 'ok (verification off)')
         reasons: dict[str, str] = {}
-        if best.fitness < self.min_fitness:
-            reasons['low_fitness'] = f'low fitness {best.fitness:.3f} < {self.min_fitness}'
-        if best.rmse > self.max_inlier_rmse:
-            reasons['high_rmse'] = f'high inlier RMSE {best.rmse:.3f} m > {self.max_inlier_rmse}'
+        if best.fitness < c.min_fitness:
+            reasons['low_fitness'] = f'low fitness {best.fitness:.3f} < {c.min_fitness}'
+        if best.rmse > c.max_inlier_rmse:
+            reasons['high_rmse'] = f'high inlier RMSE {best.rmse:.3f} m > {c.max_inlier_rmse}'
         for rival in ranked[1:]:
             if self.distinct.same(rival.transform, best.transform):
                 continue
-            if rival.fitness > best.fitness - self.min_margin:
+            if rival.fitness > best.fitness - c.min_hypothesis_margin:
                 reasons['ambiguous'] = (
                     f'ambiguous: {rival.label} scores {rival.fitness:.3f} vs '
                     f'{best.label} {best.fitness:.3f}'
@@ -98,9 +94,9 @@ class Verify:
         unbacked = self._unbacked_correction(best)
         if unbacked:
             reasons['unconfirmed'] = unbacked
-        if best.hessian is not None and self.max_degeneracy > 0.0:
+        if best.hessian is not None and c.max_degeneracy > 0.0:
             ratio, weak = cov.degeneracy(best.hessian, src.length)
-            if ratio < self.max_degeneracy:
+            if ratio < c.max_degeneracy:
                 axis = _AXES[int(np.argmax(np.abs(weak)))]
                 reasons['degenerate'] = (
                     f'degenerate geometry: weakest direction ~{axis} ({ratio:.1e})'
@@ -118,14 +114,15 @@ class Verify:
         only a confident fitness (``confident_fitness``) lets it pass. The network's answer
         gets the same test from the fallback stage.
         """
-        if best.label not in ('guess', 'identity') or best.fitness >= self.confident_fitness:
+        c = self.config
+        if best.label not in ('guess', 'identity') or best.fitness >= c.confident_fitness:
             return None
         re, te = transform_errors(best.transform, best.init)
-        if re <= self.max_correction_deg and te <= self.max_correction:
+        if re <= c.max_correction_deg and te <= c.max_correction:
             return None
         return (
             f'unconfirmed: refinement moved the {best.label} {te:.1f} m, {re:.1f} deg (beyond '
-            f'max_correction) to a fitness of only {best.fitness:.3f} < {self.confident_fitness}'
+            f'max_correction) to a fitness of only {best.fitness:.3f} < {c.confident_fitness}'
         )
 
 
@@ -133,17 +130,4 @@ def get_verify(
     config: RelatoConfig, covariance: Callable[[Hypothesis, Cloud, Cloud], np.ndarray]
 ) -> Verify:
     """The verify stage of ``config`` around a covariance stage."""
-    p = config.pipeline
-    return Verify(
-        covariance,
-        get_distinct(config),
-        p.verify,
-        p.min_points,
-        p.min_fitness,
-        p.max_inlier_rmse,
-        p.min_hypothesis_margin,
-        p.max_degeneracy,
-        p.confident_fitness,
-        p.max_correction,
-        p.max_correction_deg,
-    )
+    return Verify(covariance, Distinct(config.hypotheses), config.verify)
