@@ -28,7 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         'the live node vs KISS-ICP and GenZ-ICP per scan rate (issue 12)',
     ),
     'kitti2bag': ('relato_lab.data.kitti2bag', 'convert a KITTI sequence to a ROS 2 bag'),
-    'replay': ('relato_ros.replay', 'replay a bag through the live node and score it'),
+    'replay': ('relato_lab.replay.cli', 'replay a bag through the live node and score it'),
     'score': ('relato_lab.scoring', 'score an output bag against ground truth'),
 }
 NEEDS_ROS = frozenset({'replay'})

@@ -6,7 +6,7 @@ optional added yaw per scan):
 1. the scans are written as a bag (:func:`relato_lab.data.kitti2bag.convert`, dense-ICP
    reference ground truth);
 2. the bag is replayed at its recorded pace through a freshly started ``registration_node``
-   (:func:`relato_ros.replay.replay`, default parameters plus ``--param``): the node drops
+   (:func:`relato_lab.replay.replay`, default parameters plus ``--param``): the node drops
    what it cannot keep up with, so "scans with odometry" is what a robot would get;
 3. KISS-ICP 1.3 and GenZ-ICP run in this process on the same scans (no deskew, 100 m range;
    their latency is their compute time per scan, they never drop a scan);
@@ -155,8 +155,8 @@ def _node_counters(out_bag: Path) -> dict[str, int]:
 def run_case(case: Case, data_root: Path, out: Path, params: list[str], progress: bool) -> dict:
     """Converts, replays and scores one case; returns its row (all methods)."""
     from relato_lab.data.kitti2bag import convert
+    from relato_lab.replay import replay
     from relato_lab.scoring import score_bags, score_trajectory, write_report
-    from relato_ros.replay import replay
 
     seq_dir = data_root / DATASETS[case.dataset]
     if not seq_dir.is_dir():

@@ -124,7 +124,7 @@ class NodeProcess:
     """The installed registration_node in its own process group."""
 
     def __init__(self, params: list[str], log: Path, remap: str | None = None) -> None:
-        from relato_ros.replay import find_node_executable
+        from relato_lab.replay import find_node_executable
 
         cmd = [str(find_node_executable()), '--ros-args']
         if remap:

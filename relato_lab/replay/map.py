@@ -2,9 +2,9 @@
 
 Each scan ``k`` (sensor frame) goes into the odom frame by the node's odometry and the mounting:
 ``p_odom = T_odom_base_k @ T_base_sensor @ p_sensor``. The scans are voxel-downsampled one by one,
-then all together (a centroid per occupied voxel), so memory stays small for long drives. A
-crisp map (thin walls, single poles) says the odometry is consistent; a smeared one (doubled
-walls, fans of poles) says it drifts or jumps.
+then all together (relato_core's ``voxel_downsample``: a centroid per occupied voxel), so memory
+stays small for long drives. A crisp map (thin walls, single poles) says the odometry is
+consistent; a smeared one (doubled walls, fans of poles) says it drifts or jumps.
 
 * ``map.ply``: binary little-endian PLY, ``x y z`` float32 and ``red green blue`` coloured by
   height (what the PNG shows), readable by open3d, CloudCompare, MeshLab, Foxglove.
@@ -12,7 +12,8 @@ walls, fans of poles) says it drifts or jumps.
   height, the sensor's path by the odometry and, when the bag has it, the ground truth (anchored
   at the first scan) on top.
 
-Pure numpy + matplotlib: no ROS needed.
+Pure numpy + matplotlib: no ROS needed, except for :func:`write_run_map` (the map of a
+recorded run: odometry messages, the clouds, the mounting from ``/tf_static``).
 """
 
 from __future__ import annotations
@@ -20,10 +21,12 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from relato_core.errors import DataError
+from relato_core.geometry.neighbours import voxel_downsample
 
 __all__ = [
     'MapResult',
@@ -31,9 +34,9 @@ __all__ = [
     'height_colors',
     'read_ply',
     'render_top_view',
-    'voxel_downsample',
     'write_map',
     'write_ply',
+    'write_run_map',
 ]
 
 DEFAULT_VOXEL_M = 0.2
@@ -61,28 +64,6 @@ class MapResult:
         }
 
 
-def voxel_downsample(xyz: np.ndarray, voxel: float) -> np.ndarray:
-    """One point per occupied voxel: the centroid of its points.
-
-    Args:
-        xyz: ``(N, 3)`` points.
-        voxel: edge length (m); ``<= 0`` returns the points unchanged.
-
-    Returns:
-        ``(M, 3)`` float64, ``M <= N``, in the order of the voxels' first appearance.
-    """
-    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
-    if voxel <= 0 or len(xyz) == 0:
-        return xyz
-    keys = np.floor(xyz / voxel).astype(np.int64)
-    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    counts = np.bincount(inverse).astype(np.float64)
-    out = np.stack([np.bincount(inverse, weights=xyz[:, i]) for i in range(3)], axis=1)
-    out /= counts[:, None]
-    return out[np.argsort(first, kind='stable')]
-
-
 def accumulate(
     scans: Iterable[tuple[np.ndarray, np.ndarray]],
     voxel: float = DEFAULT_VOXEL_M,
@@ -92,7 +73,7 @@ def accumulate(
 
     Args:
         scans: ``(xyz (N, 3) in the sensor frame, T_map_sensor (4, 4))`` per scan.
-        voxel: voxel edge (m).
+        voxel: voxel edge (m, ``>= 0``; 0: no downsampling).
         max_range: points farther than this from their sensor are dropped.
 
     Returns:
@@ -292,3 +273,95 @@ def write_map(
     ply = write_ply(out_dir / 'map.ply', points, height_colors(points[:, 2]))
     png = render_top_view(out_dir / 'map.png', points, path_xy, ground_truth_xy, title, voxel)
     return MapResult(ply=ply, png=png, num_scans=used, num_points=len(points), voxel_m=voxel)
+
+
+def write_run_map(
+    out_dir: str | Path,
+    bag: Path,
+    scans: list[tuple[int, bytes]],
+    odometry: list[tuple[int, bytes]],
+    tf_static: list[tuple[int, bytes]],
+    mount: list[float] | None,
+    store: Any,
+    voxel: float = DEFAULT_VOXEL_M,
+) -> MapResult | None:
+    """``map.ply`` + ``map.png`` of a replay: the scans that got an odometry, in ``odom``.
+
+    ``T_odom_sensor = T_odom_base @ T_base_sensor``: the mounting from the input's
+    ``/tf_static`` (as the node takes it), else ``mount``.
+
+    Args:
+        out_dir: the run's folder.
+        bag: the input bag (its ``/ground_truth`` is drawn, anchored at the first scan).
+        scans: ``(header stamp ns, serialized PointCloud2)`` as replayed.
+        odometry: ``(header stamp ns, serialized nav_msgs/Odometry)`` the node published.
+        tf_static: ``(log time, serialized TFMessage)`` of the input's ``/tf_static``.
+        mount: the ``base_link -> sensor`` x y z roll pitch yaw given to the node, or None.
+        store: the rosbags typestore the messages are deserialized with.
+        voxel: map voxel (m).
+
+    Returns:
+        What was written; None when no scan has an odometry (nothing to map).
+
+    Raises:
+        DataError, ValueError, OSError: the ground truth or the files could not be read or
+            written.
+    """
+    from relato_core.geometry.transforms import xyzrpy_to_transform
+    from relato_lab.scoring import read_odometry
+    from relato_ros.pointcloud import CloudFormatError, cloud_to_numpy
+    from relato_ros.tf import StaticTfBuffer, TfLookupError
+
+    poses, base = {}, 'base_link'
+    for stamp, raw in odometry:
+        msg = store.deserialize_cdr(raw, 'nav_msgs/msg/Odometry')
+        poses.setdefault(stamp, _pose(msg.pose.pose.position, msg.pose.pose.orientation))
+        base = msg.child_frame_id or base
+    registered = [(stamp, raw) for stamp, raw in scans if stamp in poses]
+    if not registered:
+        return None
+    static = StaticTfBuffer()
+    for _t, raw in tf_static:
+        static.add_message(store.deserialize_cdr(raw, 'tf2_msgs/msg/TFMessage'))
+    T_base_sensor = np.eye(4)
+    if mount is not None:
+        T_base_sensor = np.asarray(xyzrpy_to_transform(np.asarray(mount)), np.float64)
+    frame = store.deserialize_cdr(registered[0][1], 'sensor_msgs/msg/PointCloud2').header.frame_id
+    if frame == base:
+        T_base_sensor = np.eye(4)
+    else:
+        try:
+            T_base_sensor = static.lookup(base, frame)
+        except TfLookupError:
+            pass
+    sensor = {stamp: poses[stamp] @ T_base_sensor for stamp, _raw in registered}  # T_odom_sensor
+
+    def clouds():  # one at a time: a long drive never sits in memory
+        for stamp, raw in registered:
+            try:
+                cloud = cloud_to_numpy(store.deserialize_cdr(raw, 'sensor_msgs/msg/PointCloud2'))
+            except CloudFormatError:
+                continue
+            yield cloud.xyz, sensor[stamp]
+
+    path_xy = np.array([T[:2, 3] for T in sensor.values()])
+    gt = read_odometry(bag, '/ground_truth')
+    gt_by_stamp = dict(zip(gt.stamps_ns.tolist(), gt.poses, strict=True))
+    first = next((s for s in sensor if s in gt_by_stamp), None)
+    gt_xy = None
+    if first is not None:  # the ground truth anchored at the first registered scan
+        anchor = sensor[first] @ np.linalg.inv(gt_by_stamp[first])
+        gt_xy = np.array([(anchor @ T)[:2, 3] for T in gt.poses])
+    name = f'{bag.parent.name}/{bag.name}' if bag.parent.name else bag.name
+    title = f'{name}: {len(registered)} registered scans, map voxel {voxel:g} m'
+    return write_map(out_dir, clouds(), path_xy, gt_xy, voxel=voxel, title=title)
+
+
+def _pose(p: Any, q: Any) -> np.ndarray:
+    """``(4, 4)`` of a ``geometry_msgs`` position and orientation."""
+    from relato_core.geometry.transforms import matrix_from_quaternion
+
+    T = np.eye(4)
+    T[:3, :3] = matrix_from_quaternion(np.array([q.x, q.y, q.z, q.w], dtype=np.float64))
+    T[:3, 3] = [p.x, p.y, p.z]
+    return T

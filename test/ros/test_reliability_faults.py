@@ -308,7 +308,7 @@ NODE_ARGS = [f'{k}:={str(v).lower() if isinstance(v, bool) else v}' for k, v in 
 
 
 def _start_node(log: Path) -> subprocess.Popen:
-    from relato_ros.replay import find_node_executable
+    from relato_lab.replay import find_node_executable
 
     cmd = [str(find_node_executable()), '--ros-args']
     for arg in NODE_ARGS:
@@ -383,7 +383,7 @@ def test_faulty_bag_through_relato_replay(kitti, tmp_path, other_domain):
     from rosbags.rosbag2 import Reader
 
     from relato_lab.data.kitti2bag import typestore
-    from relato_ros.replay import replay
+    from relato_lab.replay import replay
 
     scans, ref = kitti
     bag = write_bag(tmp_path / 'faulty', scans, FAULTY)

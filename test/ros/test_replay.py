@@ -24,8 +24,8 @@ import pytest
 from relato_lab.cli import main as cli_main
 from relato_lab.data.kitti import KittiSequence
 from relato_lab.data.kitti2bag import convert, read_summary
+from relato_lab.replay import DONE_COUNTERS, find_node_executable, replay
 from relato_lab.scoring import read_odometry, score_bags
-from relato_ros.replay import DONE_COUNTERS, find_node_executable, replay
 
 pytestmark = [pytest.mark.ros, pytest.mark.data]
 
@@ -156,7 +156,7 @@ def test_replay_rejects_bad_input(kitti00_seq: Path, tmp_path: Path) -> None:
     from rosbags.rosbag2 import Writer
 
     from relato_core.errors import DataError
-    from relato_ros.replay import ReplayError
+    from relato_lab.replay import ReplayError
 
     empty = tmp_path / 'empty'
     with Writer(empty, version=8):
@@ -171,6 +171,8 @@ def test_replay_rejects_bad_input(kitti00_seq: Path, tmp_path: Path) -> None:
         replay(bag, tmp_path / 'c', params=['pipeline.coarse=fpfh'], progress=False)
     with pytest.raises(ReplayError, match="--rate must be 'fast' or 'recorded'"):
         replay(bag, tmp_path / 'd', rate='slow', progress=False)
+    with pytest.raises(ReplayError, match='--map-voxel must be >= 0'):
+        replay(bag, tmp_path / 'g', map_voxel=-0.1, progress=False)
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv('ROS_DOMAIN_ID', '240')
         with pytest.raises(ReplayError, match='ROS_DOMAIN_ID'):

@@ -1,4 +1,8 @@
-"""The replay's map (relato_ros.replay_map): voxels, accumulation, PLY, PNG; crisp vs smeared."""
+"""The replay's map (relato_lab.replay.map): voxels, accumulation, PLY, PNG; crisp vs smeared.
+
+The map's voxels are relato_core's ``voxel_downsample`` (no copy of its own): checked here for
+what the map needs of them.
+"""
 
 from __future__ import annotations
 
@@ -8,19 +12,17 @@ import numpy as np
 import pytest
 
 from relato_core.errors import DataError
+from relato_core.geometry.neighbours import voxel_downsample
 from relato_core.geometry.transforms import rot_z, xyzrpy_to_transform
-from relato_ros.replay import _ScanClock
-from relato_ros.replay_map import (
-    accumulate,
-    height_colors,
-    read_ply,
-    voxel_downsample,
-    write_map,
-    write_ply,
-)
+from relato_lab.replay import map as replay_map
+from relato_lab.replay.bag import ScanClock
+from relato_lab.replay.map import accumulate, height_colors, read_ply, write_map, write_ply
 
 
 class TestVoxelDownsample:
+    def test_the_map_uses_the_core_voxels(self):
+        assert replay_map.voxel_downsample is voxel_downsample
+
     def test_centroid_per_voxel(self):
         xyz = np.array([[0.1, 0.1, 0.1], [0.3, 0.1, 0.1], [1.5, 0.0, 0.0], [1.7, 0.2, 0.0]])
         out = voxel_downsample(xyz, 1.0)
@@ -79,7 +81,7 @@ def test_write_map_files_and_an_empty_map(tmp_path: Path):
 
 
 def test_scan_clock_maps_arrival_onto_the_stamps():
-    clock = _ScanClock({1_000_000_000: 10.0, 2_000_000_000: 20.0, 3_000_000_000: 22.0})
+    clock = ScanClock({1_000_000_000: 10.0, 2_000_000_000: 20.0, 3_000_000_000: 22.0})
     assert clock(10.0) == 1_000_000_000
     assert clock(15.0) == 1_500_000_000  # halfway between two published scans
     assert clock(21.0) == 2_500_000_000

@@ -20,9 +20,9 @@ import pytest
 
 from relato_lab.cli import main as cli_main
 from relato_lab.data.kitti2bag import convert
+from relato_lab.replay import find_node_executable
+from relato_lab.replay.map import read_ply
 from relato_lab.scoring import score_bags
-from relato_ros.replay import find_node_executable
-from relato_ros.replay_map import read_ply
 
 pytestmark = [pytest.mark.ros, pytest.mark.data]
 mcap_reader = pytest.importorskip('mcap.reader')

@@ -265,7 +265,7 @@ def _set_parameter(client_node: Node, name: str, value: bool) -> None:
 def test_live_node_publishes_tf_per_odometry_and_takes_the_mount_from_tf_static(
     kitti00_seq, tmp_path
 ):
-    from relato_ros.replay import find_node_executable
+    from relato_lab.replay import find_node_executable
 
     try:
         exe = find_node_executable()

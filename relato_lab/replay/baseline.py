@@ -1,0 +1,103 @@
+"""KISS-ICP on the replayed bag's scans, in this process: the baseline scored beside relato.
+
+``deskew`` off (the bag's clouds carry no per-point times), ``max_range`` 100 m, KISS-ICP's own
+voxel rule. Its "latency" is its compute time per scan. :func:`append_kiss` adds its odometry to
+the replay's output bag as ``/kiss_icp/odom``, so that ``relato score`` scores both.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from relato_lab.replay.bag import storage_plugin
+
+__all__ = ['append_kiss', 'run_kiss_icp']
+
+
+def run_kiss_icp(bag: str | Path) -> tuple[Any, list[float]]:
+    """KISS-ICP over the bag's scans, in this process (:func:`append_kiss` records it).
+
+    Args:
+        bag: the input bag.
+
+    Returns:
+        ``(Trajectory of KISS-ICP poses, per-scan compute times in ms)``.
+    """
+    from kiss_icp.config import KISSConfig
+    from kiss_icp.kiss_icp import KissICP
+    from rosbags.rosbag2 import Reader
+
+    from relato_lab.data.kitti2bag import typestore
+    from relato_lab.scoring import Trajectory
+    from relato_ros.pointcloud import cloud_to_numpy
+
+    config = KISSConfig()
+    config.data.deskew = False
+    config.data.max_range = 100.0
+    config.mapping.voxel_size = config.data.max_range / 100.0  # kiss_icp's own default rule
+    kiss = KissICP(config)
+    store = typestore()
+    stamps, poses, times = [], [], []
+    with Reader(Path(bag)) as reader:
+        conns = [c for c in reader.connections if c.msgtype == 'sensor_msgs/msg/PointCloud2']
+        for conn, _t, raw in reader.messages(connections=conns):
+            cloud = cloud_to_numpy(store.deserialize_cdr(raw, conn.msgtype))
+            t = time.perf_counter()
+            # empty timestamps: zero per-point stamps make KISS-ICP abort the process
+            kiss.register_frame(np.ascontiguousarray(cloud.xyz), timestamps=np.array([]))
+            times.append(1e3 * (time.perf_counter() - t))
+            stamps.append(cloud.stamp_ns)
+            poses.append(kiss.last_pose.copy())
+    traj = Trajectory.from_poses(stamps, np.stack(poses), 'odom', 'velodyne')
+    return traj, times
+
+
+def append_kiss(out_bag: Path, traj: Any, times_ms: list[float]) -> None:
+    """Rewrites ``out_bag`` with ``/kiss_icp/odom`` added (rosbags writers cannot append).
+
+    The bag is copied into ``out_bag.tmp`` with the new topic merged in time order (the same
+    storage, its metadata with KISS-ICP's compute times added), then renamed over it.
+    """
+    from rosbags.rosbag2 import Reader, Writer
+
+    from relato_lab.data.kitti2bag import odometry_msg, typestore
+    from relato_lab.scoring import REPLAY_METADATA_KEY, read_custom_data
+
+    store = typestore()
+    tmp = out_bag.with_name(out_bag.name + '.tmp')
+    info = read_custom_data(out_bag, REPLAY_METADATA_KEY) or {}
+    info['kiss-icp'] = {'latencies_ms': times_ms, 'note': 'in-process compute time per scan'}
+    storage = 'mcap' if any(out_bag.glob('*.mcap')) else 'sqlite3'
+    with (
+        Reader(out_bag) as reader,
+        Writer(tmp, version=8, storage_plugin=storage_plugin(storage)) as writer,
+    ):
+        conns = {}
+        for c in reader.connections:
+            conns[c.id] = writer.add_connection(
+                c.topic,
+                c.msgtype,
+                typestore=store,
+                offered_qos_profiles=c.ext.offered_qos_profiles,
+            )
+        kconn = writer.add_connection('/kiss_icp/odom', 'nav_msgs/msg/Odometry', typestore=store)
+        zero = (np.zeros(3), np.zeros(3))
+        kiss = []
+        for stamp, T in zip(traj.stamps_ns, traj.poses, strict=True):
+            msg = odometry_msg(store.types, int(stamp), T, zero)
+            msg.header.frame_id, msg.child_frame_id = 'kiss_odom', 'velodyne'
+            kiss.append((int(stamp), kconn, store.serialize_cdr(msg, 'nav_msgs/msg/Odometry')))
+        # both streams are in time order: merged, the bag stays one ordered timeline
+        recorded = ((t, conns[conn.id], raw) for conn, t, raw in reader.messages())
+        for t, conn, raw in heapq.merge(recorded, kiss, key=lambda e: e[0]):
+            writer.write(conn, t, raw)
+        writer.set_custom_data(REPLAY_METADATA_KEY, json.dumps(info))
+    shutil.rmtree(out_bag)
+    tmp.rename(out_bag)
