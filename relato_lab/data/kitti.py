@@ -6,6 +6,9 @@ A sequence folder looks like KITTI's odometry layout::
     sequences/NN/calib.txt             P0..P3 and Tr (velodyne -> camera 0), 3x4 row-major
     sequences/NN/times.txt             one timestamp (s) per frame
     sequences/NN/poses.txt             optional: camera-0 poses, 3x4 row-major per frame
+    sequences/NN/point_times/NNNNNN.npy  optional: float32 (N,) s of each point after the
+                                       scan's stamp (simulated rolling scans; KITTI has none)
+    sequences/NN/sensor.json           optional: the sensor model of a simulated sequence
 
 A KITTI raw drive with only ``velodyne/0000000000.bin ...`` is read too (identity ``Tr``, no
 poses). Frame ids come from the file names, so gaps (``0..10, 15``) are kept.
@@ -20,6 +23,7 @@ Example:
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -28,6 +32,8 @@ import numpy as np
 from relato_core.errors import DataError
 
 __all__ = [
+    'POINT_TIMES_DIR',
+    'SENSOR_FILE',
     'KittiSequence',
     'ReferencePair',
     'load_cloud',
@@ -41,6 +47,8 @@ ReferencePair = tuple[int, int, np.ndarray, float, float]
 """``(i, j, T_i_j (4, 4), fitness, rmse)`` from ``reference_pairs_icp.txt``."""
 
 _CLOUD_SUFFIXES = ('.bin', '.npy', '.pcd', '.ply')
+POINT_TIMES_DIR = 'point_times'  # per-point time sidecars, next to velodyne/
+SENSOR_FILE = 'sensor.json'  # the simulator's sensor description
 _COMMENT_NUMBERS = re.compile(r'fitness\s+([-+0-9.eE]+).*?rmse\s+([-+0-9.eE]+)')
 
 
@@ -251,6 +259,7 @@ class KittiSequence:
         times: ``(F,)`` timestamps of all frames in ``times.txt``, or ``None``.
         poses_cam: ``(F, 4, 4)`` camera-0 poses indexed by frame id, or ``None``.
         calib: every entry of ``calib.txt`` (empty without it).
+        sensor_info: ``sensor.json`` (a simulated sequence's sensor model), or ``None``.
     """
 
     def __init__(self, path: str | Path) -> None:
@@ -279,6 +288,13 @@ class KittiSequence:
             self.poses_cam = read_poses(poses_path)
             if len(self.poses_cam) == 0:
                 self.poses_cam = None
+        self.sensor_info: dict | None = None
+        sensor_path = self.path / SENSOR_FILE
+        if sensor_path.is_file():
+            try:
+                self.sensor_info = json.loads(sensor_path.read_text())
+            except (OSError, ValueError) as err:
+                raise DataError(f'{sensor_path}: not readable JSON ({err})') from err
 
     @staticmethod
     def _read_times(path: Path) -> np.ndarray | None:
@@ -326,6 +342,29 @@ class KittiSequence:
             ``(N, 4)`` float32 x, y, z, reflectance.
         """
         return _load_bin(self.scan_path(frame))
+
+    def point_times(self, frame: int) -> np.ndarray | None:
+        """Per-point times of one scan, s after its stamp, or None without a sidecar.
+
+        Returns:
+            ``(N,)`` float32, one per point of ``scan(frame)``.
+
+        Raises:
+            DataError: unreadable sidecar, or not one time per point.
+        """
+        path = self.path / POINT_TIMES_DIR / f'{self.scan_path(frame).stem}.npy'
+        if not path.is_file():
+            return None
+        try:
+            times = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as err:
+            raise DataError(f'cannot read {path}: {err}') from err
+        points = self.scan_path(frame).stat().st_size // 16
+        if times.shape != (points,) or times.dtype.kind != 'f':
+            raise DataError(
+                f'{path}: expected ({points},) float times, got {times.shape} {times.dtype}'
+            )
+        return times.astype(np.float32, copy=False)
 
     def pose_cam(self, frame: int) -> np.ndarray:
         """Camera-0 pose ``(4, 4)`` of ``frame`` as in ``poses.txt``.

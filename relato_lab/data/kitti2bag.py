@@ -3,7 +3,12 @@
 Pure Python with ``rosbags`` (no ROS installation, no rclpy). The bag holds:
 
 - ``--topic`` (default ``/points``): ``sensor_msgs/PointCloud2``, x, y, z, intensity FLOAT32,
-  ``point_step`` 16, ``frame_id`` ``velodyne``, one message per scan.
+  ``point_step`` 16, ``frame_id`` ``velodyne``, one message per scan. A scan with per-point
+  times (``point_times/NNNNNN.npy``, written by ``relato synth`` with rolling acquisition) gets
+  them as a fifth field at offset 16 (``point_step`` 20), in the convention of the sensor's
+  driver (``sensor.json``'s ``time_field``): Velodyne ``time`` FLOAT32 seconds relative to the
+  stamp, Ouster ``t`` UINT32 nanoseconds since the scan's start (the stamp). Real KITTI has no
+  per-point times, so its clouds have no time field.
 - ``/ground_truth``: ``nav_msgs/Odometry`` of the velodyne in a ``world`` frame that is the
   velodyne frame of the first scan written (so the first pose is the identity). KITTI gives
   camera-0 poses ``P``; the velodyne pose is ``inv(Tr) @ inv(P_first) @ P_k @ Tr`` with ``Tr``
@@ -70,6 +75,7 @@ __all__ = [
     'STORAGES',
     'TF_STATIC_TOPIC',
     'BagSummary',
+    'cloud_with_times',
     'configure',
     'convert',
     'ground_truth_poses',
@@ -95,6 +101,8 @@ GT_SOURCES = ('poses', 'reference')
 _NS = 1_000_000_000
 _RAW_PERIOD_S = 0.1  # frame spacing without times.txt (KITTI's 10 Hz)
 _BAG_VERSION = 8  # rosbag2 metadata version that Jazzy's ros2 bag reads
+# per-point time field -> (numpy dtype, PointField datatype, units per second)
+_TIME_LAYOUTS = {'time': ('<f4', 7, 1.0), 't': ('<u4', 6, 1e9)}
 
 
 @dataclass
@@ -116,6 +124,7 @@ class BagSummary:
         num_points: points written in total.
         mount: ``base_link -> velodyne`` [x, y, z, roll, pitch, yaw].
         ground_truth: ``'poses'``, ``'reference'`` or ``'none'``.
+        time_field: the per-point time field written (``'time'``, ``'t'``) or None.
     """
 
     path: str
@@ -132,6 +141,7 @@ class BagSummary:
     num_points: int = 0
     mount: list[float] = field(default_factory=lambda: [0.0] * 6)
     ground_truth: str = 'poses'
+    time_field: str | None = None
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -348,6 +358,77 @@ def _stamps_ns(seq: KittiSequence, frames: list[int], epoch_s: float) -> list[in
     return stamps
 
 
+def _time_field(seq: KittiSequence) -> str:
+    """The driver's time field for ``seq`` (``sensor.json``; Velodyne ``time`` without one)."""
+    name = (seq.sensor_info or {}).get('time_field') or 'time'
+    if name not in _TIME_LAYOUTS:
+        raise DataError(f'{seq.path}: time_field {name!r} is not one of {sorted(_TIME_LAYOUTS)}')
+    return name
+
+
+def cloud_with_times(
+    types: dict[str, type],
+    xyz: np.ndarray,
+    intensity: np.ndarray,
+    times: np.ndarray,
+    time_field: str,
+    stamp_ns: int,
+) -> Any:
+    """A PointCloud2 (rosbags classes) with x, y, z, intensity FLOAT32 and a per-point time.
+
+    Args:
+        types: a rosbags typestore's ``types``.
+        xyz: ``(N, 3)``.
+        intensity: ``(N,)``.
+        times: ``(N,)`` seconds after the stamp.
+        time_field: ``'time'`` (Velodyne: FLOAT32 s relative to the stamp) or ``'t'`` (Ouster:
+            UINT32 ns since the scan's start, which is the stamp).
+        stamp_ns: the header stamp.
+
+    Returns:
+        The message: ``point_step`` 20, the time field at offset 16, ``height`` 1.
+
+    Raises:
+        DataError: an unknown field, or times an Ouster ``t`` cannot hold (before the stamp).
+    """
+    if time_field not in _TIME_LAYOUTS:
+        raise DataError(f'time field {time_field!r} is not one of {sorted(_TIME_LAYOUTS)}')
+    dtype_str, datatype, per_second = _TIME_LAYOUTS[time_field]
+    times = np.asarray(times, dtype=np.float64)
+    num = len(xyz)
+    if times.shape != (num,) or np.shape(intensity) != (num,):
+        raise DataError(f'{num} points need ({num},) times and intensities')
+    if time_field == 't' and num and (times.min() < 0 or times.max() * per_second >= 2**32):
+        raise DataError('Ouster t counts ns since the scan start: times must be in [0, 4.29) s')
+    names = ('x', 'y', 'z', 'intensity', time_field)
+    packed = np.zeros(num, dtype=[(n, '<f4') for n in names[:4]] + [(time_field, dtype_str)])
+    with np.errstate(over='ignore', invalid='ignore'):
+        for axis, name in enumerate('xyz'):
+            packed[name] = xyz[:, axis]
+        packed['intensity'] = intensity
+    if time_field == 't':
+        packed['t'] = np.round(times * per_second).astype(np.uint32)
+    else:
+        packed[time_field] = times
+    field_type = types['sensor_msgs/msg/PointField']
+    fields = [
+        field_type(name=name, offset=4 * k, datatype=7 if k < 4 else datatype, count=1)
+        for k, name in enumerate(names)
+    ]
+    xyzi = np.stack([packed[n] for n in names[:4]], axis=1)
+    return types['sensor_msgs/msg/PointCloud2'](
+        header=types['std_msgs/msg/Header'](stamp=_stamp(types, stamp_ns), frame_id=SENSOR_FRAME),
+        height=1,
+        width=num,
+        fields=fields,
+        is_bigendian=False,
+        point_step=packed.itemsize,
+        row_step=packed.itemsize * num,
+        data=packed.view(np.uint8).reshape(-1),
+        is_dense=bool(np.isfinite(xyzi).all()),
+    )
+
+
 def convert(
     sequence_dir: str | Path,
     out: str | Path,
@@ -410,6 +491,7 @@ def convert(
         gt = ground_truth_poses(seq, frames, yaw_per_scan_deg, ground_truth)
     mount = [0.0] * 6 if mount is None else [float(v) for v in mount]
     mount_T = _mount_matrix(mount)
+    time_field = _time_field(seq) if seq.point_times(frames[0]) is not None else None
     store = typestore()
     types = store.types
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
@@ -428,6 +510,7 @@ def convert(
         has_ground_truth=gt is not None,
         mount=mount,
         ground_truth=ground_truth if gt is not None else 'none',
+        time_field=time_field,
     )
     latched = Qos(
         QosHistory.KEEP_LAST,
@@ -467,13 +550,19 @@ def convert(
             xyz = points[:, :3]
             if yaw_per_scan_deg:
                 xyz = xyz.astype(np.float64) @ rot_z_deg(k * yaw_per_scan_deg)[:3, :3].T
-            msg = numpy_to_cloud(
-                xyz,
-                points[:, 3],
-                frame_id=SENSOR_FRAME,
-                stamp_ns=stamp,
-                types=types,
-            )
+            times = seq.point_times(frame)
+            if (times is None) != (time_field is None):
+                raise DataError(f'{seq.path}: frame {frame} has per-point times, others not')
+            if times is not None:
+                msg = cloud_with_times(types, xyz, points[:, 3], times, time_field, stamp)
+            else:
+                msg = numpy_to_cloud(
+                    xyz,
+                    points[:, 3],
+                    frame_id=SENSOR_FRAME,
+                    stamp_ns=stamp,
+                    types=types,
+                )
             writer.write(
                 cloud_conn, stamp, store.serialize_cdr(msg, 'sensor_msgs/msg/PointCloud2')
             )

@@ -1,4 +1,4 @@
-"""A KITTI-like Velodyne HDL-64E simulator over procedural street scenes.
+"""A KITTI-like spinning-lidar simulator over procedural street scenes (HDL-64E by default).
 
 One ``Scene`` is built along a trajectory (a street that follows the path: ground with a gentle
 slope, curbs and sidewalks, facades with recesses, parked cars, poles, signs, trees, bushes,
@@ -11,6 +11,19 @@ coordinates (x forward, y left, z up) into it. ``poses.txt`` holds camera-0 pose
 KITTI's real ``Tr`` exactly like KITTI: ``P_k = Tr @ inv(T_w_velo_0) @ T_w_velo_k @ inv(Tr)``, so
 ``inv(Tr) @ inv(P_i) @ P_j @ Tr`` is the simulated motion ``T_i_j``.
 
+Sensors: ``relato_lab.data.sensors`` (``SENSORS``: HDL-64E, HDL-32E, VLP-16, Ouster OS0/OS1/OS2).
+
+Rolling acquisition (``rolling=True``): every column of a scan fires at its own time within
+the revolution (``LidarModel.column_times``: clockwise from the scan's start azimuth, one
+revolution in ``1 / rotation_hz`` s) and the sensor moves along the trajectory meanwhile (its
+pose interpolated at each column's time). As a driver does, every point is written in the sensor
+frame *at its own firing time* (the scan is distorted by the motion); the scan's stamp, its pose
+in ``poses.txt`` and the reference of the per-point times are the scan's start (frame ``k`` at
+``k / hz``). ``simulate_sequence`` then writes each scan's per-point times next to it:
+``point_times/NNNNNN.npy``, float32 seconds after the stamp, one per point of
+``velodyne/NNNNNN.bin``, and ``sensor.json`` (the model and the conventions).
+Without it (the default of the Python API) every point of a scan is taken at its stamp.
+
 Example:
     >>> sim = SceneSimulator(seed=3, trajectory='drive', frames=50)  # doctest: +SKIP
     >>> scan_i, scan_j, T_i_j = sim.pair(10, 15)  # doctest: +SKIP
@@ -19,6 +32,7 @@ Example:
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,17 +41,22 @@ import numpy as np
 
 from relato_core.errors import DataError
 from relato_core.geometry import rot_z
-from relato_lab.data.kitti import read_poses, write_poses
+from relato_lab.data.kitti import POINT_TIMES_DIR, SENSOR_FILE, read_poses, write_poses
+from relato_lab.data.sensors import HDL64E, SENSORS, LidarModel, sensor_model
 
 __all__ = [
     'HDL64E',
     'KITTI_TR',
     'KITTI_P',
+    'SENSORS',
+    'LidarModel',
     'Scene',
     'SceneSimulator',
     'TRAJECTORIES',
     'make_trajectory',
     'poses_from_kitti_file',
+    'sensor_info',
+    'sensor_model',
     'simulate_sequence',
     'write_calib',
 ]
@@ -87,68 +106,6 @@ KITTI_P = {
 }
 
 TRAJECTORIES = ('straight', 'turns', 'spin', 'drive')
-
-
-def _hdl64e_elevations() -> np.ndarray:
-    # Upper block: 32 lasers +2.0 .. -8.33 deg (~1/3 deg apart); lower block: 32 lasers
-    # -8.83 .. -24.9 deg (~1/2 deg apart), as the HDL-64E data sheet and KITTI's rings show.
-    return np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)])
-
-
-@dataclass(frozen=True)
-class HDL64E:
-    """The sensor model (physical constants of a Velodyne HDL-64E as mounted on KITTI's car).
-
-    Attributes:
-        elevations_deg: ``(64,)`` beam elevations, top first.
-        azimuth_steps: firings per beam and revolution. KITTI's own scans have 0.172 deg
-            azimuth steps (~2080 per ring, ~120k points), so that is the default; 4000
-            (0.09 deg) doubles the density.
-        max_range: m; farther hits are lost.
-        min_range: m; nearer hits are lost.
-        range_noise: m; Gaussian range noise (sigma), scaled per material.
-        dropout: probability that a return is lost (grows with range and per material).
-        height: m; sensor height above the ground.
-        threads: Embree threads (0: all cores).
-    """
-
-    elevations_deg: tuple[float, ...] = tuple(_hdl64e_elevations().tolist())
-    azimuth_steps: int = 2083
-    max_range: float = 120.0
-    min_range: float = 1.5
-    range_noise: float = 0.02
-    dropout: float = 0.05
-    height: float = 1.73
-    threads: int = 0
-
-    def __post_init__(self) -> None:
-        if len(self.elevations_deg) < 1 or self.azimuth_steps < 8:
-            raise DataError('HDL64E needs beams and at least 8 azimuth steps')
-        if not 0 <= self.dropout < 1 or self.range_noise < 0 or self.max_range <= 0:
-            raise DataError('HDL64E: dropout in [0, 1), range_noise >= 0, max_range > 0')
-
-    @property
-    def num_rays(self) -> int:
-        """Rays per revolution (beams x azimuth steps)."""
-        return len(self.elevations_deg) * self.azimuth_steps
-
-    def directions(self, phase: float = 0.0) -> np.ndarray:
-        """Unit ray directions in the sensor frame, ring-major (top ring first), azimuth CCW.
-
-        Args:
-            phase: azimuth offset of the first firing, radians.
-
-        Returns:
-            ``(num_rays, 3)`` float32.
-        """
-        elev = np.radians(np.asarray(self.elevations_deg, dtype=np.float64))
-        az = phase + np.arange(self.azimuth_steps) * (2 * np.pi / self.azimuth_steps)
-        ce, se = np.cos(elev)[:, None], np.sin(elev)[:, None]
-        dirs = np.empty((len(elev), self.azimuth_steps, 3), dtype=np.float32)
-        dirs[..., 0] = ce * np.cos(az)
-        dirs[..., 1] = ce * np.sin(az)
-        dirs[..., 2] = se
-        return dirs.reshape(-1, 3)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -250,6 +207,63 @@ class _Terrain:
         return np.array([self.a, self.b]) + self.c * np.cos(arg)[:, None] * np.array(self.w)
 
 
+def _vehicle_path(
+    kind: str,
+    frames: int,
+    hz: float,
+    speed: float,
+    seed: int,
+    spin_rate: float,
+    sensor_height: float,
+    margin_s: float = 0.0,
+) -> Callable[[np.ndarray], np.ndarray]:
+    """The vehicle's pose as a function of time: ``times (K,)`` s -> ``(K, 4, 4)`` ``T_w_velo``.
+
+    Generated paths cover ``(frames - 1) / hz + margin_s`` seconds (the margin: the last scan's
+    revolution under rolling acquisition); a pose file covers what it holds.
+    """
+    if frames < 1 or hz <= 0:
+        raise DataError('frames must be >= 1 and hz > 0')
+    if kind not in TRAJECTORIES:
+        if not Path(kind).is_file():
+            raise DataError(
+                f'unknown trajectory {kind!r}: neither one of {TRAJECTORIES} nor a file'
+            )
+        cam = read_poses(kind)
+        return lambda times: _resample_kitti_poses(cam, times, kind)
+    rng = np.random.default_rng([seed, 0])
+    terrain = _Terrain.random(rng)
+    duration = float((frames - 1) / hz) + margin_s
+    path_t, state = _planar_path(kind, duration, speed, spin_rate, rng)
+
+    def vehicle_at(times: np.ndarray) -> np.ndarray:
+        x = np.interp(times, path_t, state[:, 0])
+        y = np.interp(times, path_t, state[:, 1])
+        yaw = np.interp(times, path_t, state[:, 2])
+        xy = np.stack([x, y], axis=1)
+        z = terrain.height(xy) + sensor_height
+        slope = np.sum(terrain.gradient(xy) * np.stack([np.cos(yaw), np.sin(yaw)], 1), axis=1)
+        vehicle = np.tile(np.eye(4), (len(times), 1, 1))
+        fwd = np.stack([np.cos(yaw), np.sin(yaw), slope], axis=1)
+        fwd /= np.linalg.norm(fwd, axis=1, keepdims=True)
+        left = np.stack([-np.sin(yaw), np.cos(yaw), np.zeros(len(times))], axis=1)
+        vehicle[:, :3, 0] = fwd
+        vehicle[:, :3, 1] = left
+        vehicle[:, :3, 2] = np.cross(fwd, left)
+        vehicle[:, :3, 3] = np.stack([x, y, z], axis=1)
+        return vehicle
+
+    return vehicle_at
+
+
+def _rot_z_many(angles: np.ndarray) -> np.ndarray:
+    """``(K, 4, 4)`` rotations about z by ``angles`` (K,) radians."""
+    out = np.tile(np.eye(4), (len(angles), 1, 1))
+    c, s = np.cos(angles), np.sin(angles)
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = c, -s, s, c
+    return out
+
+
 def make_trajectory(
     kind: str,
     frames: int,
@@ -279,33 +293,15 @@ def make_trajectory(
     Raises:
         DataError: unknown kind, unreadable pose file, or too few poses in it.
     """
-    if frames < 1 or hz <= 0:
-        raise DataError('frames must be >= 1 and hz > 0')
-    times = np.arange(frames) / hz
-    if kind not in TRAJECTORIES:
-        if not Path(kind).is_file():
-            raise DataError(
-                f'unknown trajectory {kind!r}: neither one of {TRAJECTORIES} nor a file'
-            )
-        vehicle = poses_from_kitti_file(kind, times)
-    else:
-        rng = np.random.default_rng([seed, 0])
-        terrain = _Terrain.random(rng)
-        path_t, state = _planar_path(kind, float(times[-1]), speed, spin_rate, rng)
-        x = np.interp(times, path_t, state[:, 0])
-        y = np.interp(times, path_t, state[:, 1])
-        yaw = np.interp(times, path_t, state[:, 2])
-        xy = np.stack([x, y], axis=1)
-        z = terrain.height(xy) + sensor_height
-        slope = np.sum(terrain.gradient(xy) * np.stack([np.cos(yaw), np.sin(yaw)], 1), axis=1)
-        vehicle = np.tile(np.eye(4), (frames, 1, 1))
-        fwd = np.stack([np.cos(yaw), np.sin(yaw), slope], axis=1)
-        fwd /= np.linalg.norm(fwd, axis=1, keepdims=True)
-        left = np.stack([-np.sin(yaw), np.cos(yaw), np.zeros(frames)], axis=1)
-        vehicle[:, :3, 0] = fwd
-        vehicle[:, :3, 1] = left
-        vehicle[:, :3, 2] = np.cross(fwd, left)
-        vehicle[:, :3, 3] = np.stack([x, y, z], axis=1)
+    vehicle_at = _vehicle_path(kind, frames, hz, speed, seed, spin_rate, sensor_height)
+    return _frame_poses(vehicle_at, frames, hz, yaw_per_scan)
+
+
+def _frame_poses(
+    vehicle_at: Callable[[np.ndarray], np.ndarray], frames: int, hz: float, yaw_per_scan: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(sensor, vehicle)`` poses ``(frames, 4, 4)`` at the scans' stamps ``k / hz``."""
+    vehicle = vehicle_at(np.arange(frames) / hz)
     extra = np.stack([rot_z(np.radians(yaw_per_scan) * k) for k in range(frames)])
     return vehicle @ extra, vehicle
 
@@ -327,18 +323,29 @@ def poses_from_kitti_file(
     Raises:
         DataError: unreadable file, or the times run past its end.
     """
+    return _resample_kitti_poses(read_poses(path), times, path, Tr, file_hz)
+
+
+def _resample_kitti_poses(
+    cam: np.ndarray,
+    times: np.ndarray,
+    path: str | Path,
+    Tr: np.ndarray = KITTI_TR,
+    file_hz: float = 10.0,
+) -> np.ndarray:
+    """``poses_from_kitti_file`` on poses already read (``cam`` ``(F, 4, 4)``)."""
     from scipy.spatial.transform import Rotation, Slerp
 
-    cam = read_poses(path)
     if len(cam) < 2:
         raise DataError(f'{path}: needs at least 2 poses')
     Tr_inv = np.linalg.inv(Tr)
     velo = Tr_inv @ np.linalg.inv(cam[0]) @ cam @ Tr
     index = np.asarray(times, dtype=np.float64) * file_hz
-    if index[-1] > len(cam) - 1 + 1e-9:
+    if index.max() > len(cam) - 1 + 1e-9:
         raise DataError(
             f'{path}: {len(cam)} poses at {file_hz} Hz cover {(len(cam) - 1) / file_hz:.1f} s, '
-            f'{index[-1] / file_hz:.1f} s requested (fewer frames or a higher --hz)'
+            f'{index.max() / file_hz:.1f} s requested (fewer frames or a higher --hz; rolling '
+            'acquisition needs one scan period more)'
         )
     # re-orthonormalize (Tr's rows are rounded) before interpolating rotations
     u, _, vt = np.linalg.svd(velo[:, :3, :3])
@@ -806,22 +813,47 @@ class Scene:
             'normals': result['primitive_normals'].numpy(),
         }
 
-    def scan(self, pose: np.ndarray, sensor: HDL64E, rng: np.random.Generator) -> np.ndarray:
-        """Simulate one revolution at ``pose``.
+    def scan(
+        self,
+        pose: np.ndarray,
+        sensor: LidarModel,
+        rng: np.random.Generator,
+        motion: Callable[[np.ndarray], np.ndarray] | None = None,
+        return_times: bool = False,
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """Simulate one revolution whose stamp (start) is at ``pose``.
 
         Args:
-            pose: ``(4, 4)`` ``T_w_velo``.
+            pose: ``(4, 4)`` ``T_w_velo`` at the scan's stamp.
             sensor: the sensor model.
             rng: noise, dropout and firing phase.
+            motion: rolling acquisition: ``times (C,)`` s after the stamp -> ``(C, 4, 4)``
+                sensor poses then, in the sensor frame at the stamp; every column is cast from
+                its own pose. None: every ray from ``pose`` (the scan takes no time).
+            return_times: also return each point's firing time.
 
         Returns:
-            ``(N, 4)`` float32 x, y, z (sensor frame), reflectance in [0, 1].
+            ``(N, 4)`` float32 x, y, z (sensor frame at each point's firing time), reflectance in
+            [0, 1]; with ``return_times`` also ``(N,)`` float32 seconds after the stamp (zeros
+            without ``motion``).
         """
         pose = np.asarray(pose, dtype=np.float64)
         phase = rng.uniform(0.0, 2 * np.pi / sensor.azimuth_steps)
         local = sensor.directions(phase)
-        world = local @ pose[:3, :3].T.astype(np.float32)
-        origins = np.broadcast_to(pose[:3, 3].astype(np.float32), world.shape)
+        columns = sensor.azimuth_steps
+        column_times = np.zeros(columns)
+        if motion is None:
+            world = local @ pose[:3, :3].T.astype(np.float32)
+            origins = np.broadcast_to(pose[:3, 3].astype(np.float32), world.shape)
+        else:
+            column_times = sensor.column_times(phase)
+            at = pose @ np.asarray(motion(column_times), dtype=np.float64)  # (C, 4, 4)
+            rings = len(sensor.elevations_deg)
+            rot = at[:, :3, :3].astype(np.float32)
+            world = np.einsum('cij,rcj->rci', rot, local.reshape(rings, columns, 3))
+            world = np.ascontiguousarray(world.reshape(-1, 3))
+            origins = np.broadcast_to(at[None, :, :3, 3].astype(np.float32), (rings, columns, 3))
+            origins = origins.reshape(-1, 3)
         hit = self.cast(origins, world, sensor.threads)
         t = hit['t_hit']
         ok = np.isfinite(t) & (t < sensor.max_range) & (t > sensor.min_range)
@@ -843,6 +875,8 @@ class Scene:
         out = np.empty((len(idx), 4), dtype=np.float32)
         out[:, :3] = local[idx] * r[:, None]
         out[:, 3] = np.round(np.clip(refl, 0.0, 0.99), 2)
+        if return_times:
+            return out, column_times[idx % columns].astype(np.float32)
         return out
 
 
@@ -903,14 +937,16 @@ class SceneSimulator:
         seed: scene, trajectory and noise seed (deterministic: same seed, same bytes).
         trajectory: ``'straight' | 'turns' | 'spin' | 'drive'`` or a KITTI pose file.
         frames: scans along the trajectory.
-        hz: scan rate.
+        hz: scan rate (stamps ``k / hz``; a scan itself takes ``sensor.period``).
         speed: m/s of generated trajectories.
-        yaw_per_scan: extra sensor yaw per scan, degrees.
-        sensor: the sensor model (``HDL64E()`` by default).
+        yaw_per_scan: extra sensor yaw per scan, degrees (continuous in time when rolling).
+        sensor: the sensor model (``HDL64E()`` by default; see ``SENSORS``).
         spin_rate: deg/s of the ``'spin'`` trajectory.
+        rolling: rolling acquisition for the trajectory's scans (``scan``, ``pair``,
+            ``random_pairs``; ``scan_at`` stays instantaneous).
 
     Attributes:
-        poses: ``(frames, 4, 4)`` sensor poses ``T_w_velo``.
+        poses: ``(frames, 4, 4)`` sensor poses ``T_w_velo`` at the scans' stamps.
         scene: the ``Scene``.
     """
 
@@ -922,44 +958,85 @@ class SceneSimulator:
         hz: float = 10.0,
         speed: float = 8.0,
         yaw_per_scan: float = 0.0,
-        sensor: HDL64E | None = None,
+        sensor: LidarModel | None = None,
         spin_rate: float = 36.0,
+        rolling: bool = False,
     ) -> None:
         self.seed = int(seed)
         self.sensor = sensor or HDL64E()
         self.hz = float(hz)
-        self.poses, vehicle = make_trajectory(
+        self.rolling = bool(rolling)
+        self.yaw_per_scan = float(yaw_per_scan)
+        self._vehicle_at = _vehicle_path(
             str(trajectory),
             frames,
             hz,
             speed,
             self.seed,
-            yaw_per_scan,
             spin_rate,
             self.sensor.height,
+            self.sensor.period if self.rolling else 0.0,
         )
+        self.poses, vehicle = _frame_poses(self._vehicle_at, frames, hz, yaw_per_scan)
+        if self.rolling:  # the last revolution must be on the trajectory too
+            self._vehicle_at(np.array([(frames - 1) / hz + self.sensor.period]))
         self.scene = Scene(vehicle, self.seed, self.sensor.height)
 
     def __len__(self) -> int:
         return len(self.poses)
 
+    def poses_at(self, times: np.ndarray) -> np.ndarray:
+        """Sensor poses ``(K, 4, 4)`` ``T_w_velo`` at ``times`` (K,) s (scan ``k``'s stamp is
+        ``k / hz``), interpolated along the trajectory."""
+        times = np.asarray(times, dtype=np.float64)
+        yaw = np.radians(self.yaw_per_scan) * times * self.hz
+        return self._vehicle_at(times) @ _rot_z_many(yaw)
+
+    def motion_during(self, k: int, times: np.ndarray) -> np.ndarray:
+        """Poses ``(C, 4, 4)`` of the sensor ``times`` (C,) s after scan ``k``'s stamp, in the
+        sensor frame at that stamp (the truth that deskewing scan ``k`` needs)."""
+        return np.linalg.inv(self.poses[k]) @ self.poses_at(int(k) / self.hz + times)
+
+    def _rng(self, key: int | tuple[int, ...] | None) -> np.random.Generator:
+        keys = () if key is None else (key,) if isinstance(key, int) else tuple(key)
+        return np.random.default_rng([self.seed, 2, *keys] if key is not None else None)
+
+    def _motion(
+        self, k: int, turn: np.ndarray | None = None
+    ) -> Callable[[np.ndarray], np.ndarray] | None:
+        if not self.rolling:
+            return None
+        if turn is None:
+            return lambda times: self.motion_during(k, times)
+        return lambda times: turn.T @ self.motion_during(k, times) @ turn
+
     def scan_at(
         self, pose_velo: np.ndarray, key: int | tuple[int, ...] | None = None
     ) -> np.ndarray:
-        """Scan ``(N, 4)`` float32 from sensor pose ``T_w_velo`` (4, 4).
+        """Instantaneous scan ``(N, 4)`` float32 from sensor pose ``T_w_velo`` (4, 4).
 
         Args:
             pose_velo: where the sensor is.
             key: noise stream (non-negative ints); the same key gives the same scan
                 (``None``: fresh noise).
         """
-        keys = () if key is None else (key,) if isinstance(key, int) else tuple(key)
-        rng = np.random.default_rng([self.seed, 2, *keys] if key is not None else None)
-        return self.scene.scan(pose_velo, self.sensor, rng)
+        return self.scene.scan(pose_velo, self.sensor, self._rng(key))
 
     def scan(self, k: int) -> np.ndarray:
-        """Scan ``(N, 4)`` at trajectory frame ``k`` (deterministic)."""
+        """Scan ``(N, 4)`` at trajectory frame ``k`` (deterministic; rolling if asked for)."""
+        if self.rolling:
+            return self.scan_with_times(k)[0]
         return self.scan_at(self.poses[k], key=int(k))
+
+    def scan_with_times(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Scan ``k`` ``(N, 4)`` and each point's time ``(N,)`` float32, s after its stamp.
+
+        The times are zeros without rolling acquisition. ``scan_at(poses[k], key=k)`` is the
+        instantaneous scan with the same firing phase and noise stream.
+        """
+        rng = self._rng(int(k))
+        out = self.scene.scan(self.poses[k], self.sensor, rng, self._motion(k), True)
+        return out  # type: ignore[return-value]
 
     def relative(self, i: int, j: int) -> np.ndarray:
         """``T_i_j`` (4, 4): maps scan ``j`` into scan ``i``."""
@@ -971,12 +1048,13 @@ class SceneSimulator:
         """Scans ``i`` and ``j`` (the latter with the sensor turned by ``yaw_deg``) and ``T_i_j``.
 
         Returns:
-            ``(scan_i (N, 4), scan_j (M, 4), T_i_j (4, 4))``.
+            ``(scan_i (N, 4), scan_j (M, 4), T_i_j (4, 4))`` (poses at the stamps).
         """
-        pose_j = self.poses[j] @ rot_z(np.radians(yaw_deg))
+        turn = rot_z(np.radians(yaw_deg))
+        pose_j = self.poses[j] @ turn
         key_j = int(j) if yaw_deg == 0.0 else (int(j), round((yaw_deg % 360.0) * 1e4))
-        scan_j = self.scan_at(pose_j, key=key_j)
-        return self.scan(i), scan_j, np.linalg.inv(self.poses[i]) @ pose_j
+        scan_j = self.scene.scan(pose_j, self.sensor, self._rng(key_j), self._motion(j, turn))
+        return self.scan(i), scan_j, np.linalg.inv(self.poses[i]) @ pose_j  # type: ignore
 
     def random_pairs(
         self,
@@ -1000,10 +1078,11 @@ class SceneSimulator:
             if j == i:
                 continue
             yaw = rng.uniform(-max_yaw_deg, max_yaw_deg) if max_yaw_deg > 0 else 0.0
-            pose_j = self.poses[j] @ rot_z(np.radians(yaw))
-            scan_i = self.scene.scan(self.poses[i], self.sensor, rng)
-            scan_j = self.scene.scan(pose_j, self.sensor, rng)
-            yield scan_i, scan_j, np.linalg.inv(self.poses[i]) @ pose_j
+            turn = rot_z(np.radians(yaw))
+            pose_j = self.poses[j] @ turn
+            scan_i = self.scene.scan(self.poses[i], self.sensor, rng, self._motion(i))
+            scan_j = self.scene.scan(pose_j, self.sensor, rng, self._motion(j, turn))
+            yield scan_i, scan_j, np.linalg.inv(self.poses[i]) @ pose_j  # type: ignore[misc]
 
 
 def write_calib(path: str | Path, Tr: np.ndarray = KITTI_TR) -> None:
@@ -1011,6 +1090,32 @@ def write_calib(path: str | Path, Tr: np.ndarray = KITTI_TR) -> None:
     lines = [f'{key}: ' + ' '.join(f'{v:.12e}' for v in vals) for key, vals in KITTI_P.items()]
     lines.append('Tr: ' + ' '.join(f'{v:.12e}' for v in np.asarray(Tr)[:3, :4].ravel()))
     Path(path).write_text('\n'.join(lines) + '\n')
+
+
+def sensor_info(sensor: LidarModel, rolling: bool) -> dict:
+    """What ``sensor.json`` says about a simulated sequence (the model and its conventions)."""
+    return {
+        'sensor': sensor.name,
+        'vendor': sensor.vendor,
+        'source': sensor.source,
+        'beams': len(sensor.elevations_deg),
+        'elevations_deg': [round(e, 6) for e in sensor.elevations_deg],
+        'azimuth_steps': sensor.azimuth_steps,
+        'rotation_hz': sensor.rotation_hz,
+        'start_azimuth_deg': sensor.start_azimuth_deg,
+        'clockwise': sensor.clockwise,
+        'min_range': sensor.min_range,
+        'max_range': sensor.max_range,
+        'range_noise': sensor.range_noise,
+        'rolling': rolling,
+        'time_field': sensor.time_field,
+        'stamp': 'scan start',
+        'point_times': (
+            f'{POINT_TIMES_DIR}/NNNNNN.npy: float32 (N,) s after the stamp, one per point'
+            if rolling
+            else None
+        ),
+    }
 
 
 def simulate_sequence(
@@ -1023,12 +1128,15 @@ def simulate_sequence(
     sequence: str = '00',
     speed: float = 8.0,
     progress: bool | Callable[[int], None] = True,
-    sensor: HDL64E | None = None,
+    sensor: LidarModel | None = None,
+    rolling: bool = False,
 ) -> Path:
     """Simulate a sequence and write it in KITTI odometry layout.
 
     Writes ``out_dir/sequences/<sequence>/velodyne/NNNNNN.bin``, ``poses.txt`` (camera 0,
-    3x4, relative to the first frame), ``calib.txt`` and ``times.txt``.
+    3x4, relative to the first frame, at the scans' stamps), ``calib.txt``, ``times.txt``,
+    ``sensor.json`` and, with ``rolling``, ``point_times/NNNNNN.npy`` (float32 s after the
+    stamp, one per point of the scan).
 
     Args:
         out_dir: the dataset root.
@@ -1040,12 +1148,15 @@ def simulate_sequence(
         sequence: the sequence folder name.
         speed: m/s of generated trajectories.
         progress: ``True`` for a tqdm bar, ``False`` for none, or a callback per scan.
-        sensor: the sensor model.
+        sensor: the sensor model (``HDL64E()`` by default).
+        rolling: rolling acquisition (see the module docstring).
 
     Returns:
         The sequence folder.
     """
-    sim = SceneSimulator(seed, trajectory, frames, hz, speed, yaw_per_scan, sensor)
+    sim = SceneSimulator(
+        seed, trajectory, frames, hz, speed, yaw_per_scan, sensor, rolling=rolling
+    )
     seq_dir = Path(out_dir) / 'sequences' / sequence
     velodyne = seq_dir / 'velodyne'
     velodyne.mkdir(parents=True, exist_ok=True)
@@ -1054,6 +1165,10 @@ def simulate_sequence(
     rel = np.linalg.inv(sim.poses[0]) @ sim.poses
     write_poses(seq_dir / 'poses.txt', KITTI_TR @ rel @ Tr_inv)
     (seq_dir / 'times.txt').write_text(''.join(f'{k / hz:.6e}\n' for k in range(frames)))
+    (seq_dir / SENSOR_FILE).write_text(json.dumps(sensor_info(sim.sensor, rolling), indent=1))
+    point_times = seq_dir / POINT_TIMES_DIR
+    if rolling:
+        point_times.mkdir(exist_ok=True)
     indices: Iterator[int] = iter(range(frames))
     bar = None
     if progress is True:
@@ -1061,7 +1176,12 @@ def simulate_sequence(
 
         bar = tqdm(total=frames, unit='scan', desc=f'synth {sequence}')
     for k in indices:
-        sim.scan(k).tofile(velodyne / f'{k:06d}.bin')
+        if rolling:
+            points, times = sim.scan_with_times(k)
+            np.save(point_times / f'{k:06d}.npy', times)
+        else:
+            points = sim.scan(k)
+        points.tofile(velodyne / f'{k:06d}.bin')
         if bar is not None:
             bar.update(1)
         elif callable(progress):

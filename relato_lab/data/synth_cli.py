@@ -1,7 +1,14 @@
 """``relato synth OUT --frames N --seed S``: write a simulated KITTI odometry sequence.
 
+``--sensor`` picks the lidar (``relato_lab.data.sensors.SENSORS``: hdl64, the default, hdl32,
+vlp16, os0-32, os1-64, os1-64-gen1, os1-128, os2-128). Rolling acquisition is on (each column
+at its own time within the revolution, the sensor moving meanwhile; per-point times in
+``point_times/``); ``--no-rolling`` takes every scan at one instant, the simulator's output
+before rolling acquisition existed (byte for byte, for the same options).
+
 Example:
     relato synth /tmp/sim --frames 100 --seed 3 --trajectory drive --hz 10
+    relato synth /tmp/vlp --sensor vlp16 --frames 20 --trajectory turns --speed 15
     relato synth /tmp/sim --frames 50 --trajectory ../shared/data/kitti_odometry_00/poses/00.txt
 """
 
@@ -33,22 +40,41 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--speed', type=float, default=8.0, help='m/s of generated trajectories')
     parser.add_argument('--sequence', default='00', help='sequence folder name')
     parser.add_argument(
+        '--sensor',
+        default='hdl64',
+        choices=sorted(_sensor_names()),
+        help='lidar model (datasheet beams, columns, ranges, noise); default hdl64 (KITTI)',
+    )
+    parser.add_argument(
         '--azimuth-steps',
         type=int,
         default=None,
-        help='firings per beam and revolution (default: KITTI-like 2083, 0.17 deg)',
+        help="columns per revolution (default: the sensor's, e.g. 2083 for hdl64, 1024 Ouster)",
+    )
+    parser.add_argument(
+        '--no-rolling',
+        dest='rolling',
+        action='store_false',
+        help='every scan at one instant (no motion within a scan, no per-point times)',
     )
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
 
 
+def _sensor_names() -> list[str]:
+    from relato_lab.data.sensors import SENSORS
+
+    return list(SENSORS)
+
+
 def run(args: argparse.Namespace) -> int:
     """Simulate and write the sequence; prints where it went and the scan rate."""
-    from relato_lab.data.synth import HDL64E, TRAJECTORIES, simulate_sequence
+    from relato_lab.data.synth import TRAJECTORIES, sensor_model, simulate_sequence
 
     trajectory = args.trajectory
     if trajectory not in TRAJECTORIES and not Path(trajectory).is_file():
         raise DataError(f'--trajectory: {trajectory!r} is neither {TRAJECTORIES} nor a file')
-    sensor = HDL64E() if args.azimuth_steps is None else HDL64E(azimuth_steps=args.azimuth_steps)
+    overrides = {} if args.azimuth_steps is None else {'azimuth_steps': args.azimuth_steps}
+    sensor = sensor_model(args.sensor, **overrides)
     start = time.perf_counter()
     seq_dir = simulate_sequence(
         args.out,
@@ -61,7 +87,12 @@ def run(args: argparse.Namespace) -> int:
         speed=args.speed,
         progress=not args.quiet,
         sensor=sensor,
+        rolling=args.rolling,
     )
     elapsed = time.perf_counter() - start
-    print(f'wrote {args.frames} scans to {seq_dir} in {elapsed:.1f} s (scene build included)')
+    mode = 'rolling' if args.rolling else 'instantaneous'
+    print(
+        f'wrote {args.frames} scans ({sensor.name}, {mode}) to {seq_dir} in {elapsed:.1f} s '
+        '(scene build included)'
+    )
     return 0
