@@ -34,6 +34,7 @@ from relato_core.errors import ConfigError
 from relato_core.stage_registry import COARSE_ABILITIES, FALLBACK_NAMES, REFINER_NAMES
 
 __all__ = [
+    'MOVED',
     'OFFLINE_SECTIONS',
     'PRESETS',
     'PreprocessConfig',
@@ -47,6 +48,7 @@ __all__ = [
     'TrackingConfig',
     'NodeConfig',
     'RelatoConfig',
+    'build_section',
     'flatten',
     'lifetime',
     'load_config',
@@ -430,7 +432,7 @@ class RelatoConfig:
             )
         kwargs = {}
         for name in sections:
-            kwargs[name] = _build_section(hints[name], data.get(name) or {}, name)
+            kwargs[name] = build_section(hints[name], data.get(name) or {}, name)
         return cls(**kwargs).validate()
 
     def replace(self, section: str, **values: Any) -> RelatoConfig:
@@ -439,6 +441,29 @@ class RelatoConfig:
         data[section].update(values)
         return RelatoConfig.from_dict(data)
 
+
+# The pipeline section's fields of before and where they are now (for the error messages).
+MOVED: dict[str, str] = {
+    'pipeline.hypotheses': 'hypotheses.alternatives',
+    **{f'pipeline.{k}': f'hypotheses.{k}'
+       for k in ('use_refined', 'seed_network', 'seed_max_rotation_deg',
+                 'distinct_rotation_deg', 'distinct_translation')},
+    'pipeline.max_hypotheses': 'refine.max_hypotheses',
+    'pipeline.refine_max_correspondence': 'refine.max_correspondence',
+    'pipeline.refine_max_iterations': 'refine.max_iterations',
+    'pipeline.refine_schedule': 'refine.schedule',
+    'pipeline.refine_neighbours': 'refine.neighbours',
+    'pipeline.refine_source_points': 'refine.source_points',
+    **{f'pipeline.{k}': f'refine.{k}'
+       for k in ('fine_start_prescore', 'prescore_distance', 'prescore_keep', 'min_prescore')},
+    'pipeline.verify': 'verify.enabled',
+    **{f'pipeline.{k}': f'verify.{k}'
+       for k in ('min_points', 'inlier_distance', 'min_fitness', 'max_inlier_rmse',
+                 'min_hypothesis_margin', 'max_degeneracy', 'confident_fitness',
+                 'max_correction', 'max_correction_deg', 'covariance_scale')},
+    'pipeline.fpfh_voxel': 'fpfh.voxel',
+    'pipeline.ransac_max_iterations': 'fpfh.ransac_max_iterations',
+}  # fmt: skip
 
 # Sections that are not node parameters: stored in the checkpoint (see lifetime).
 OFFLINE_SECTIONS: tuple[str, ...] = ('architecture',)
@@ -496,14 +521,23 @@ def flatten(
     return out
 
 
-def _build_section(cls: type, values: dict[str, Any], name: str) -> Any:
+def build_section(cls: type, values: dict[str, Any], name: str) -> Any:
+    """The section ``cls`` (a dataclass) of ``values``, each coerced to its field's type (not
+    yet validated).
+
+    Raises:
+        ConfigError: not a mapping, an unknown key or a value of the wrong type.
+    """
     if not isinstance(values, dict):
         raise ConfigError(f'config section {name!r} must be a mapping')
     hints = get_type_hints(cls)
     known = {f.name for f in fields(cls)}
     unknown = set(values) - known
     if unknown:
-        raise ConfigError(f'unknown key(s) in {name!r}: {sorted(unknown)}')
+        moved = [f'{name}.{k} -> {MOVED[f"{name}.{k}"]}' for k in sorted(unknown)
+                 if f'{name}.{k}' in MOVED]  # fmt: skip
+        hint = f' (moved: {", ".join(moved)})' if moved else ''
+        raise ConfigError(f'unknown key(s) in {name!r}: {sorted(unknown)}{hint}')
     kwargs = {k: _coerce(hints[k], v, f'{name}.{k}') for k, v in values.items()}
     return cls(**kwargs)
 

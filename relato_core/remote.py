@@ -363,7 +363,7 @@ class RemoteRegistrar(_Child):
     @property
     def min_points(self) -> int:
         """Scans with fewer valid points are not registered (as the local registrar)."""
-        return self.config.pipeline.min_points
+        return self.config.verify.min_points
 
     def register(
         self, source: np.ndarray, target: np.ndarray, initial_guess: np.ndarray | None = None

@@ -277,7 +277,8 @@ def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Ru
         for section, values in ABLATIONS.get(name, {}).items():
             data[section].update(values)
         if name == 'relato_paper':
-            data['model'].update(PRESETS['paper']['model'])
+            for section, values in PRESETS['paper'].items():
+                data[section].update(values)
         if not warm:  # cold: both scans prepared inside the call
             data['pipeline']['cache_clouds'] = False
         method = make_method('relato' if name in ABLATIONS else name, RelatoConfig.from_dict(data))

@@ -1,7 +1,7 @@
 """Run checkpoints and shipped weights (the format lives in ``model/serialization.py``).
 
 Shipped weights are a run checkpoint without its optimizer state, plus a sibling ``.yaml``
-holding the same model/preprocess configs and the training metadata.
+holding the same configs (model, architecture, training, preprocess) and the training metadata.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from relato_core.model.serialization import (
     configs_of,
     load_checkpoint,
     save_checkpoint,
+    stored_sections,
 )
 
 __all__ = ['FORMAT', 'save_checkpoint', 'load_checkpoint', 'export_weights', 'configs_of']
@@ -30,8 +31,11 @@ def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
     tmp = out.with_suffix(out.suffix + '.tmp')
     torch.save(data, tmp)
     tmp.replace(out)
+    model, architecture, training = stored_sections(data)
     side = {
-        'model': data['model_config'],
+        'model': model,
+        'architecture': architecture,
+        'training': training,
         'preprocess': data['preprocess_config'],
         'iteration': data['iteration'],
         'meta': data['meta'],

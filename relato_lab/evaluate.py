@@ -257,8 +257,12 @@ def run(args: argparse.Namespace) -> int:
     title = (
         f'variant {args.variant}, weights {args.weights}, K {est.model_cfg.top_k}, '
         f'robust solve {"on" if robust else "off"}, passes <= {est.model_cfg.iterations}, '
-        f'refinement {est.model_cfg.refinement}'
-        + (f' ({est.model_cfg.refine_source})' if est.model_cfg.refinement == 'local' else '')
+        f'refinement {est.architecture.refinement}'
+        + (
+            f' ({est.architecture.refine_source})'
+            if est.architecture.refinement == 'local'
+            else ''
+        )
     )
     bands = summarise_bands(rows, edges)
     print(format_table(summary, title))

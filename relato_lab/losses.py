@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import torch
 
-from relato_core.config import ModelConfig
 from relato_core.geometry import knn
+from relato_lab.train_config import TrainingConfig
 
 __all__ = [
     'pose_loss', 'correspondence_loss', 'refinement_loss', 'rematch_loss', 'total_loss'
@@ -141,14 +141,14 @@ def rematch_loss(
 
 
 def total_loss(
-    out: dict[str, torch.Tensor], T_gt: torch.Tensor, cfg: ModelConfig
+    out: dict[str, torch.Tensor], T_gt: torch.Tensor, cfg: TrainingConfig
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The training objective and its terms (floats, for the log).
 
     Args:
         out: the network's output dict.
         T_gt: ``(B, 4, 4)`` ground-truth ``T_tgt_src`` (metres).
-        cfg: model config (``loss_lambda``, ``trans_loss_scale``, ``corr_*``).
+        cfg: the training config (``loss_lambda``, ``trans_loss_scale``, ``corr_*``).
 
     Returns:
         ``(loss, terms)``.

@@ -31,7 +31,7 @@ def _relato(config: RelatoConfig) -> Registration:
 def _peer(module: str, cls: str) -> Callable[[RelatoConfig], Registration]:
     def build(config: RelatoConfig) -> Registration:
         peer = getattr(importlib.import_module(f'relato_lab.peers.{module}'), cls)
-        return peer(inlier_distance=config.pipeline.inlier_distance)
+        return peer(verify=config.verify)
 
     return build
 

@@ -31,7 +31,7 @@ import torch
 import torch.distributed as dist
 import yaml
 
-from relato_core.config import ModelConfig, PreprocessConfig, RelatoConfig, load_config
+from relato_core.config import PRESETS, RelatoConfig
 from relato_core.errors import ConfigError, DataError, RelatoError, WeightsError
 from relato_core.geometry import transform_errors
 from relato_core.model.network import ReLaTo, Structure
@@ -39,6 +39,12 @@ from relato_core.model.serialization import configs_of
 from relato_lab.checkpoints import load_checkpoint, save_checkpoint
 from relato_lab.data.pairs import PairCache, build_cache, parse_steps, sample_batch
 from relato_lab.losses import total_loss
+from relato_lab.train_config import (
+    TRAINING_PRESETS,
+    RunConfigs,
+    TrainingConfig,
+    read_training_yaml,
+)
 
 __all__ = [
     'configure', 'run', 'resolve_model_config', 'validate', 'freeze_encoder', 'Trainer',
@@ -171,30 +177,36 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--no-progress', action='store_true')
 
 
-def resolve_model_config(args: argparse.Namespace) -> tuple[ModelConfig, PreprocessConfig]:
-    """Model/preprocess configs from defaults, the variant preset, ``--config`` and flags."""
-    base = load_config(args.config) if args.config else RelatoConfig()
-    model = dataclasses.asdict(base.model)
+def resolve_model_config(args: argparse.Namespace) -> RunConfigs:
+    """The run's configs from defaults, the variant preset, ``--config`` and flags."""
+    base, training = read_training_yaml(args.config) if args.config else (RelatoConfig(), None)
+    data = base.to_dict()
+    train = (training or TrainingConfig()).to_dict()
     if args.variant == 'paper':
-        model.update(ModelConfig.paper_overrides())
-    model['variant'] = args.variant
-    for key, value in (
-        ('train_yaw_range', args.yaw_range),
-        ('lr', args.lr),
-        ('widths', args.widths),
-        ('corr_loss', args.corr_loss),
-        ('denoise_weight', args.denoise_weight),
-        ('loss_lambda', getattr(args, 'loss_lambda', None)),
-        ('refine_corr_distance', getattr(args, 'refine_corr_distance', None)),
-        ('train_recentre', getattr(args, 'recentre', None)),
-        *_refinement_overrides(args).items(),
-    ):
-        if value is not None:
-            model[key] = value
-    cfg = RelatoConfig.from_dict(
-        {'model': model, 'preprocess': dataclasses.asdict(base.preprocess)}
-    )
-    return cfg.model, cfg.preprocess
+        for section, values in PRESETS['paper'].items():
+            data[section].update(values)
+        train.update(TRAINING_PRESETS['paper'])
+    data['model']['variant'] = args.variant
+    train.update(_training_overrides(args))
+    if args.widths is not None:
+        data['architecture']['widths'] = args.widths
+    data['architecture'].update(_refinement_overrides(args))
+    cfg = RelatoConfig.from_dict({k: data[k] for k in ('model', 'architecture', 'preprocess')})
+    return RunConfigs(cfg.architecture, cfg.model, TrainingConfig.from_dict(train), cfg.preprocess)
+
+
+def _training_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The training fields set by the flags."""
+    out = {
+        'train_yaw_range': args.yaw_range,
+        'lr': args.lr,
+        'corr_loss': args.corr_loss,
+        'denoise_weight': args.denoise_weight,
+        'loss_lambda': getattr(args, 'loss_lambda', None),
+        'refine_corr_distance': getattr(args, 'refine_corr_distance', None),
+        'train_recentre': getattr(args, 'recentre', None),
+    }
+    return {k: v for k, v in out.items() if v is not None}
 
 
 def _refinement_overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -229,30 +241,20 @@ def _load_init_state(net: ReLaTo, state: dict[str, torch.Tensor]) -> list[str]:
     return list(res.missing_keys)
 
 
-def _init_configs(
-    data: dict[str, Any], args: argparse.Namespace
-) -> tuple[ModelConfig, PreprocessConfig]:
+def _init_configs(data: dict[str, Any], args: argparse.Namespace) -> RunConfigs:
     """The architecture of ``--init`` weights with this run's training fields."""
-    model_cfg, pre_cfg = configs_of(data)
-    if model_cfg.variant != args.variant:
+    stored = configs_of(data)
+    if stored.model.variant != args.variant:
         raise ConfigError(
-            f'--init holds a {model_cfg.variant!r} network, --variant is {args.variant!r}'
+            f'--init holds a {stored.model.variant!r} network, --variant is {args.variant!r}'
         )
-    overrides = {
-        key: value
-        for key, value in (
-            ('train_yaw_range', args.yaw_range),
-            ('lr', args.lr),
-            ('corr_loss', args.corr_loss),
-            ('denoise_weight', args.denoise_weight),
-            ('loss_lambda', getattr(args, 'loss_lambda', None)),
-            ('refine_corr_distance', getattr(args, 'refine_corr_distance', None)),
-            ('train_recentre', getattr(args, 'recentre', None)),
-            *_refinement_overrides(args).items(),
-        )
-        if value is not None
-    }
-    return dataclasses.replace(model_cfg, weights='default', **overrides), pre_cfg
+    training = {**stored.training, **_training_overrides(args)}
+    return RunConfigs(
+        dataclasses.replace(stored.architecture, **_refinement_overrides(args)),
+        dataclasses.replace(stored.model, weights='default'),
+        TrainingConfig.from_dict(training),
+        stored.preprocess,
+    )
 
 
 def freeze_encoder(net: ReLaTo) -> None:
@@ -436,14 +438,22 @@ class Trainer:
         init = getattr(args, 'init', None)
         if args.resume:
             data = load_checkpoint(self.out / 'last.pt')
-            self.model_cfg, self.pre_cfg = configs_of(data)
+            stored = configs_of(data)
+            configs = RunConfigs(
+                stored.architecture,
+                stored.model,
+                TrainingConfig.from_dict(stored.training),
+                stored.preprocess,
+            )
         elif init:
             data = load_checkpoint(init)
-            self.model_cfg, self.pre_cfg = _init_configs(data, args)
+            configs = _init_configs(data, args)
         else:
-            self.model_cfg, self.pre_cfg = resolve_model_config(args)
-        self.net = ReLaTo(self.model_cfg)
-        cfg = self.model_cfg
+            configs = resolve_model_config(args)
+        self.arch, self.model_cfg = configs.architecture, configs.model
+        self.train_cfg, self.pre_cfg = configs.training, configs.preprocess
+        self.net = ReLaTo(self.arch, self.model_cfg)
+        cfg = self.train_cfg
         self.opt = torch.optim.Adam(
             self.net.parameters(), lr=cfg.lr, betas=tuple(cfg.adam_betas), eps=cfg.adam_eps
         )
@@ -462,11 +472,11 @@ class Trainer:
                 ('recentre', 'train_recentre'),
             ):
                 if getattr(args, key, None) is not None:
-                    self.model_cfg = dataclasses.replace(
-                        self.model_cfg, **{field: getattr(args, key)}
+                    self.train_cfg = dataclasses.replace(
+                        self.train_cfg, **{field: getattr(args, key)}
                     )
             if args.lr is not None:  # e.g. a lower rate for the last stretch
-                self.model_cfg = dataclasses.replace(self.model_cfg, lr=args.lr)
+                self.train_cfg = dataclasses.replace(self.train_cfg, lr=args.lr)
                 for group in self.opt.param_groups:
                     group['lr'] = args.lr
         elif init:
@@ -497,6 +507,8 @@ class Trainer:
                 yaml.safe_dump(
                     {
                         'model': dataclasses.asdict(self.model_cfg),
+                        'architecture': dataclasses.asdict(self.arch),
+                        'training': dataclasses.asdict(self.train_cfg),
                         'preprocess': dataclasses.asdict(self.pre_cfg),
                         'run': {
                             k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()
@@ -532,7 +544,7 @@ class Trainer:
             steps,
             self.pre_cfg,
             self.args.variants,
-            self.model_cfg.train_dropout,
+            self.train_cfg.train_dropout,
             seed,
             poses,
         )
@@ -551,7 +563,7 @@ class Trainer:
 
     def _val_set(self, cache: PairCache, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rng = np.random.default_rng(12345)
-        cfg = self.model_cfg
+        cfg = self.train_cfg
         return sample_batch(cache, n, rng, cfg.train_yaw_range, cfg.train_tilt, cfg.train_noise)
 
     def _checkpoint(self, name: str, started: float, extra: dict[str, Any]) -> None:
@@ -576,6 +588,7 @@ class Trainer:
             self.iteration,
             self.opt if name == 'last.pt' else None,
             meta,
+            training=self.train_cfg,
         )
 
     def _share(self, started: float, budget_s: float, end_iter: float) -> float:
@@ -590,7 +603,7 @@ class Trainer:
     def _scheduled_lr(self, share: float, done: int) -> float:
         """``lr * (lr_final / lr) ** share`` (constant without ``--lr-final``), times the
         linear warm-up over the first ``--warmup`` iterations of this run."""
-        lr, final = self.model_cfg.lr, getattr(self.args, 'lr_final', None)
+        lr, final = self.train_cfg.lr, getattr(self.args, 'lr_final', None)
         if final:
             lr = lr * (final / lr) ** share
         warm = getattr(self.args, 'warmup', 0)
@@ -600,7 +613,7 @@ class Trainer:
 
     def _scheduled_yaw(self, share: float) -> float:
         """The source yaw range (deg): the curriculum's, else the config's."""
-        full, start = self.model_cfg.train_yaw_range, getattr(self.args, 'yaw_start', None)
+        full, start = self.train_cfg.train_yaw_range, getattr(self.args, 'yaw_start', None)
         if start is None:
             return full
         ramp = max(1e-9, getattr(self.args, 'yaw_ramp', 0.5))
@@ -611,7 +624,7 @@ class Trainer:
 
         ``yaw``: source yaw range (deg) of this batch (default: the config's).
         """
-        args, cfg, dev = self.args, self.model_cfg, self.dist.device
+        args, cfg, dev = self.args, self.train_cfg, self.dist.device
         src, tgt, T, keys = sample_batch(
             self.train_cache,
             args.batch,

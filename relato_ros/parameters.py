@@ -1,11 +1,11 @@
 """ROS parameters derived from the core's typed config (``section.field``), validated on set.
 
-There is no list of parameters here: every run-time field of
+There is no list of parameters here: every field of the run-time sections of
 :class:`relato_core.config.RelatoConfig` becomes one parameter named ``section.field``
-(``node.odom_frame``, ``pipeline.min_fitness``, ``model.variant``), its default is the
+(``node.odom_frame``, ``verify.min_fitness``, ``model.variant``), its default is the
 dataclass default, its description is the comment next to the field in
-``relato_core/config.py``. The model's architecture (stored in the checkpoint) and
-training fields (relato_lab) are offline settings, not parameters (``config.lifetime``). A
+``relato_core/config.py``. The network's architecture (stored in the checkpoint) and the
+training settings (relato_lab) are offline, not parameters (``config.lifetime``). A
 params file uses the same names, nested::
 
     registration_node:
@@ -29,7 +29,7 @@ from dataclasses import fields
 from functools import lru_cache
 from typing import Any, get_type_hints
 
-from relato_core.config import RelatoConfig, flatten, lifetime
+from relato_core.config import MOVED, ArchitectureConfig, RelatoConfig, flatten, lifetime
 from relato_core.errors import ConfigError
 
 __all__ = [
@@ -103,12 +103,12 @@ def parameter_specs() -> tuple[ParameterSpec, ...]:
     specs = []
     section_types = get_type_hints(RelatoConfig)
     for section in SECTIONS:
+        if lifetime(section) != 'runtime':
+            continue  # the architecture (checkpoint): offline only
         cls = section_types[section]
         hints = get_type_hints(cls)
         comments = _field_comments(cls)
         for f in fields(cls):
-            if lifetime(section, f.name) != 'runtime':
-                continue  # architecture (checkpoint) and training (relato_lab): offline only
             name = f'{section}.{f.name}'
             type_name = _type_name(hints[f.name]).replace('typing.', '')
             specs.append(ParameterSpec(name, defaults[name], type_name, comments.get(f.name, '')))
@@ -156,16 +156,30 @@ def apply_changes(current: RelatoConfig, changes: dict[str, Any]) -> RelatoConfi
         section, _, key = name.partition('.')
         if section not in SECTIONS:
             continue
-        if name in values and name not in runtime:
-            kind = lifetime(section, key)
-            where = 'it comes with the weights' if kind == 'architecture' else 'relato train'
-            raise ConfigError(f'{name} is not a node parameter ({kind} setting: {where})')
-        if name not in values:
-            raise ConfigError(f'unknown parameter {name!r}')
+        if name not in runtime:
+            _not_a_parameter(name, section, key, name in values)
         if value is None:
             raise ConfigError(f'parameter {name!r} cannot be unset')
         values[name] = value
     return config_from_flat(values)
+
+
+def _not_a_parameter(name: str, section: str, key: str, offline: bool) -> None:
+    """Raises why ``name`` is no node parameter: an offline section's field, a name the
+    ``model`` section held before (architecture or training), or unknown.
+
+    Raises:
+        ConfigError: always.
+    """
+    weights = 'architecture setting: it comes with the weights'
+    if offline:
+        raise ConfigError(f'{name} is not a node parameter ({weights})')
+    if name in MOVED:
+        raise ConfigError(f'unknown parameter {name!r} (now {MOVED[name]})')
+    if section == 'model' and key in {f.name for f in fields(ArchitectureConfig)}:
+        raise ConfigError(f'{name} is not a node parameter ({weights}: architecture.{key})')
+    hint = " (training settings are relato train's, not node parameters)"
+    raise ConfigError(f'unknown parameter {name!r}' + (hint if section == 'model' else ''))
 
 
 def changed_sections(old: RelatoConfig, new: RelatoConfig) -> set[str]:

@@ -14,7 +14,6 @@ from relato_core.stages.fallback import FALLBACKS, FallbackStage, get_fallback
 from relato_core.stages.hypotheses import Hypothesis, get_hypotheses
 from relato_core.stages.prepare import Cloud, ensure_points, get_preparer
 from relato_core.stages.refine import REFINERS, SCORE_POINTS, LocalRefiner, get_refine
-from relato_core.stages.tracking import LocalMapTracker, get_tracking
 from relato_core.stages.verify import Verdict, get_verify
 
 __all__ = [
@@ -27,7 +26,6 @@ __all__ = [
     'CoarseStage',
     'FallbackStage',
     'Hypothesis',
-    'LocalMapTracker',
     'LocalRefiner',
     'Verdict',
     'ensure_points',
@@ -37,6 +35,5 @@ __all__ = [
     'get_hypotheses',
     'get_preparer',
     'get_refine',
-    'get_tracking',
     'get_verify',
 ]

@@ -4,7 +4,8 @@ A peer takes two raw clouds ``(N, 3+)`` in metres and answers like the pipeline 
 :class:`~relato_core.protocol.RegistrationResult`. The base class cleans the input (non-finite
 and all-zero points), times the method's own work, and scores the answer with the pipeline's
 fitness (:func:`relato_core.fitness.inlier_fitness`) on 0.5 m voxel grids of both clouds, with
-the pipeline's thresholds, so that ``success`` means the same thing for every method.
+the pipeline's thresholds (the ``verify`` section: ``inlier_distance``, ``min_fitness``,
+``max_inlier_rmse``), so that ``success`` means the same thing for every method.
 
 Example:
     >>> reg = make_method('icp')  # doctest: +SKIP
@@ -19,26 +20,16 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from relato_core.config import VerifyConfig
 from relato_core.covariance import UNKNOWN_COVARIANCE
 from relato_core.errors import DataError
 from relato_core.fitness import inlier_fitness, kd_tree
 from relato_core.geometry import voxel_downsample
 from relato_core.protocol import RegistrationResult
 
-__all__ = [
-    'PairRegistrar',
-    'as_xyz',
-    'inlier_score',
-    'SCORE_VOXEL',
-    'INLIER_DISTANCE',
-    'MIN_FITNESS',
-    'MAX_RMSE',
-]
+__all__ = ['PairRegistrar', 'as_xyz', 'inlier_score', 'SCORE_VOXEL']
 
 SCORE_VOXEL = 0.5  # m; both clouds are voxelised before scoring (same as the pipeline's refiner)
-INLIER_DISTANCE = 0.3  # m; the pipeline's default inlier distance
-MIN_FITNESS = 0.3  # the pipeline's default thresholds, so that success means the same thing
-MAX_RMSE = 0.25
 
 
 def as_xyz(points: np.ndarray, min_points: int = 3) -> np.ndarray:
@@ -85,12 +76,16 @@ class PairRegistrar(ABC):
 
     Subclasses implement :meth:`_align` on clean ``(N, 3)`` float64 clouds and may report their
     own convergence; the base class times it and scores the answer.
+
+    Args:
+        verify: the pipeline's ``verify`` section (default: its defaults), whose thresholds
+            say whether an answer succeeded.
     """
 
     name: str = 'base'
 
-    def __init__(self, inlier_distance: float = INLIER_DISTANCE) -> None:
-        self.inlier_distance = inlier_distance
+    def __init__(self, verify: VerifyConfig | None = None) -> None:
+        self.verify = verify or VerifyConfig()
 
     @abstractmethod
     def _align(self, source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -127,9 +122,10 @@ class PairRegistrar(ABC):
             voxel_downsample(src, SCORE_VOXEL),
             voxel_downsample(tgt, SCORE_VOXEL),
             T,
-            self.inlier_distance,
+            self.verify.inlier_distance,
         )
-        ok = bool(converged and fitness >= MIN_FITNESS and rmse <= MAX_RMSE)
+        v = self.verify
+        ok = bool(converged and fitness >= v.min_fitness and rmse <= v.max_inlier_rmse)
         return RegistrationResult(
             transform=T,
             network_transform=None,

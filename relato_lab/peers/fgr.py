@@ -12,6 +12,7 @@ import numpy as np
 import open3d as o3d
 
 from relato_core.classical import fpfh_cloud
+from relato_core.config import VerifyConfig
 from relato_lab.peers.base import PairRegistrar
 
 __all__ = ['FastGlobalRegistration']
@@ -24,7 +25,7 @@ class FastGlobalRegistration(PairRegistrar):
 
     name = 'fgr'
 
-    def __init__(self, voxel: float = 0.5, **kwargs: float) -> None:
+    def __init__(self, voxel: float = 0.5, **kwargs: VerifyConfig | None) -> None:
         super().__init__(**kwargs)
         self.voxel = voxel
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from relato_core.classical import fpfh_cloud, ransac_fpfh, refine_point_to_plane
+from relato_core.config import VerifyConfig
 from relato_lab.peers.base import PairRegistrar
 
 __all__ = ['FpfhRansac']
@@ -30,7 +31,7 @@ class FpfhRansac(PairRegistrar):
         confidence: float = 0.999,
         refine: bool = True,
         seed: int = 0,
-        **kwargs: float,
+        **kwargs: VerifyConfig | None,
     ) -> None:
         super().__init__(**kwargs)
         self.voxel = voxel

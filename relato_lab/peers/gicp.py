@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import small_gicp
 
+from relato_core.config import VerifyConfig
 from relato_lab.peers.base import PairRegistrar
 
 __all__ = ['SmallGICP']
@@ -27,7 +28,7 @@ class SmallGICP(PairRegistrar):
         max_correspondence: float = 1.0,
         max_iterations: int = 30,
         threads: int = 2,
-        **kwargs: float,
+        **kwargs: VerifyConfig | None,
     ) -> None:
         super().__init__(**kwargs)
         self.voxel = voxel

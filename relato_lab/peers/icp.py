@@ -11,6 +11,7 @@ import numpy as np
 import open3d as o3d
 
 from relato_core.classical import to_o3d
+from relato_core.config import VerifyConfig
 from relato_lab.peers.base import PairRegistrar
 
 __all__ = ['PointToPlaneICP']
@@ -29,7 +30,7 @@ class PointToPlaneICP(PairRegistrar):
         normal_radius: float = 1.0,
         max_correspondence: float = 1.0,
         max_iterations: int = 50,
-        **kwargs: float,
+        **kwargs: VerifyConfig | None,
     ) -> None:
         super().__init__(**kwargs)
         self.voxel = voxel

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from relato_core.config import VerifyConfig
 from relato_lab.peers.base import PairRegistrar
 
 __all__ = ['KissICPPair']
@@ -30,7 +31,7 @@ class KissICPPair(PairRegistrar):
         min_range: float = 0.0,
         voxel: float | None = None,
         threads: int = 2,
-        **kwargs: float,
+        **kwargs: VerifyConfig | None,
     ) -> None:
         super().__init__(**kwargs)
         self.max_range = max_range

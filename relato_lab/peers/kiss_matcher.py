@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from relato_core.config import VerifyConfig
 from relato_core.geometry import make_transform
 from relato_lab.peers.base import PairRegistrar
 
@@ -21,7 +22,7 @@ class KissMatcher(PairRegistrar):
 
     name = 'kiss_matcher'
 
-    def __init__(self, voxel: float = 0.3, **kwargs: float) -> None:
+    def __init__(self, voxel: float = 0.3, **kwargs: VerifyConfig | None) -> None:
         super().__init__(**kwargs)
         self.voxel = voxel
 

@@ -2,7 +2,7 @@
 
 NEES ``e^T C^-1 e`` of the relative poses (``e = log(T_true^-1 T_est)``, the source-frame
 perturbation the covariance is for) has mean 6 for a consistent 6-DOF estimate. The factor
-``pipeline.covariance_scale`` comes from ``tools/calibrate_covariance.py`` on the seed-0 and -1
+``verify.covariance_scale`` comes from ``tools/calibrate_covariance.py`` on the seed-0 and -1
 drives; this checks it at 10 Hz (the most over-confident rate) on another scene (seed 2), with a
 generous band: the raw ``s^2 H^-1`` (over-confident ~5-10x) fails it.
 """
@@ -29,7 +29,7 @@ def drive() -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
 def _nees(drive, scale: float | None) -> np.ndarray:
     cfg = RelatoConfig().replace('pipeline', coarse='none', threads=1)  # GICP from identity
     if scale is not None:
-        cfg = cfg.replace('pipeline', covariance_scale=scale)
+        cfg = cfg.replace('verify', covariance_scale=scale)
     registrar = Registrar(cfg)
     values = []
     for source, target, T_true in drive:
@@ -57,5 +57,5 @@ def test_nees_on_a_simulated_drive_is_consistent(drive):
     assert 6.0 / 3.0 < shipped.mean() < 6.0 * 3.0, np.round(shipped, 1)
     inside = (shipped >= CHI2_6_BAND[0]) & (shipped <= CHI2_6_BAND[1])
     assert inside.mean() >= 0.6, np.round(shipped, 1)
-    raw = shipped * RelatoConfig().pipeline.covariance_scale  # NEES scales with 1/factor
+    raw = shipped * RelatoConfig().verify.covariance_scale  # NEES scales with 1/factor
     assert raw.mean() > 6.0 * 3.0, 'the raw covariance passes too: the check has no teeth'

@@ -10,18 +10,20 @@ import numpy as np
 import pytest
 import torch
 
-from relato_core.config import ModelConfig, RelatoConfig
+from relato_core.config import PRESETS, RelatoConfig
 from relato_core.errors import WeightsError
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.model.inference import NetworkEstimator, load_network
 from relato_core.model.network import ReLaTo, Structure
 from relato_core.model.serialization import save_checkpoint
 from relato_lab.losses import total_loss
+from relato_lab.train_config import TRAINING_PRESETS, TrainingConfig
 
 N = 256
 
 
-def tiny(variant: str = 'yaw', **kw) -> ModelConfig:
+def tiny(variant: str = 'yaw', **kw) -> RelatoConfig:
+    """A tiny network's config (``model`` and ``architecture``; ``kw``: fields of either)."""
     base = dict(
         variant=variant,
         fps_points=[128, 64],
@@ -34,10 +36,21 @@ def tiny(variant: str = 'yaw', **kw) -> ModelConfig:
         denoise_neighbours=6,
         decoder_dim=16,
     )
+    data = {'model': base, 'architecture': {}}
     if variant == 'paper':
-        base.update(ModelConfig.paper_overrides())
+        for section, values in PRESETS['paper'].items():
+            data[section].update(values)
     base.update(kw)
-    return RelatoConfig.from_dict({'model': base}).model
+    return RelatoConfig.from_dict(data)
+
+
+def net_of(cfg: RelatoConfig) -> ReLaTo:
+    return ReLaTo(cfg.architecture, cfg.model)
+
+
+def training(variant: str = 'yaw', **kw) -> TrainingConfig:
+    values = dict(TRAINING_PRESETS['paper']) if variant == 'paper' else {}
+    return TrainingConfig.from_dict({**values, **kw})
 
 
 def scene(n: int = N, seed: int = 0) -> np.ndarray:
@@ -75,7 +88,7 @@ class TestForward:
     @pytest.mark.parametrize('batch', [1, 2])
     def test_shapes_and_finite(self, variant: str, batch: int) -> None:
         cfg = tiny(variant)
-        net = ReLaTo(cfg).eval()
+        net = net_of(cfg).eval()
         src, tgt, _ = pair()
         src, tgt = src.expand(batch, -1, -1), tgt.expand(batch, -1, -1)
         out = net(src, tgt)
@@ -93,7 +106,7 @@ class TestForward:
 
     @pytest.mark.parametrize('variant', ['yaw', 'paper'])
     def test_permutation_invariance(self, variant: str) -> None:
-        net = ReLaTo(tiny(variant)).eval()
+        net = net_of(tiny(variant)).eval()
         src, tgt, _ = pair()
         g = torch.Generator().manual_seed(3)
         ps, pt = torch.randperm(N, generator=g), torch.randperm(N, generator=g)
@@ -109,12 +122,11 @@ class TestForward:
         # diagonal. Honest: this needs the training, it is not true of random weights. Only
         # the yaw variant (cosine similarity): with the paper's raw dot product, 25 steps
         # leave a few large-norm "hub" features winning every row.
-        cfg = tiny('yaw', lr=3e-3)
-        net = ReLaTo(cfg).train()
-        opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+        net, train = net_of(tiny('yaw')).train(), training(lr=3e-3)
+        opt = torch.optim.Adam(net.parameters(), lr=train.lr)
         for step in range(25):
             src, tgt, T = pair(yaw_deg=20.0 * step, seed=10 + step % 3)
-            loss, _ = total_loss(net(src, tgt), T, cfg)
+            loss, _ = total_loss(net(src, tgt), T, train)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -134,7 +146,7 @@ class TestForward:
     def test_structure_reused_under_rigid_motion(self, variant: str) -> None:
         # Training computes FPS/neighbourhoods once per cached cloud and reuses them under
         # every rigid augmentation: the result must equal a fresh pass.
-        net = ReLaTo(tiny(variant)).eval()
+        net = net_of(tiny(variant)).eval()
         src, tgt, _ = pair()
         parts = net.structure(torch.cat([src, tgt])).split()
         A = torch.from_numpy(rot_z(0.7)[:3, :3] @ rot_z(0.0)[:3, :3]).float()
@@ -148,20 +160,37 @@ class TestForward:
 
 class TestYawInvariance:
     def test_features_unchanged_under_z_rotation(self) -> None:
-        net = ReLaTo(tiny('yaw')).eval()
+        """A quarter turn ((x, y) -> (-y, x)) is exact in float32: every distance is the same
+        number, so FPS picks the same points bit for bit and the features must agree."""
+        net = net_of(tiny('yaw')).eval()
         src, _, _ = pair()
-        R = torch.from_numpy(rot_z(1.234)[:3, :3]).float()
+        quarter = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
         with torch.no_grad():
             scale = 30.0
             a_levels, a_dec = net.embed(src / scale)
-            b_levels, b_dec = net.embed((src @ R.T) / scale)
+            b_levels, b_dec = net.embed((src @ quarter.T) / scale)
         for la, lb in zip(a_levels, b_levels, strict=True):
             assert torch.equal(la.idx, lb.idx)
             assert torch.allclose(la.feats, lb.feats, atol=1e-4)
         assert torch.allclose(a_dec, b_dec, atol=1e-4)
 
+    def test_features_unchanged_under_any_yaw_on_the_same_sampling(self) -> None:
+        """Any other yaw rounds the coordinates, so FPS may break a near-tie differently (it
+        depends on the CPU's kernels); on the same sampling (the structure of the unrotated
+        cloud, valid under a rigid motion) the features must agree."""
+        net = net_of(tiny('yaw')).eval()
+        src, _, _ = pair()
+        R = torch.from_numpy(rot_z(1.234)[:3, :3]).float()
+        with torch.no_grad():
+            a = net.encode(src)
+            b = net.encode(src @ R.T, structure=net.structure(src))
+        # float32 features of unit scale: 1e-4 is ~1000 ulps
+        assert torch.allclose(a.dec, b.dec, atol=1e-4)
+        for la, lb in zip(a.levels, b.levels, strict=True):
+            assert torch.allclose(la.feats, lb.feats, atol=1e-4)
+
     def test_output_follows_the_rotation(self) -> None:
-        net = ReLaTo(tiny('yaw')).eval()
+        net = net_of(tiny('yaw')).eval()
         src, tgt, _ = pair()
         A = rot_z(2.5)
         a = net(src, tgt)
@@ -175,13 +204,12 @@ class TestTraining:
     def test_gradients_reach_the_encoder_through_the_top_k_weights(self) -> None:
         # Pose loss on the coarse estimate only: the selected points are fixed coordinates, so
         # the only path from the encoder to the loss is the consensus weights.
-        cfg = tiny('paper', loss_lambda=1.0)
-        net = ReLaTo(cfg).train()
+        net, train = net_of(tiny('paper')).train(), training('paper', loss_lambda=1.0)
         src, tgt, T = pair()
         out = net(src, tgt)
         assert not out['src_selected'].requires_grad
         assert out['weights'].requires_grad
-        loss, _ = total_loss(out, T, cfg)
+        loss, _ = total_loss(out, T, train)
         loss.backward()
         grad = net.encoder.stem[0].weight.grad
         assert grad is not None and torch.isfinite(grad).all() and grad.abs().sum() > 0
@@ -191,15 +219,14 @@ class TestTraining:
     def test_tiny_model_overfits_one_pair(self) -> None:
         # "Loss" here is the paper's pose loss; the total (with our correspondence terms) is
         # checked to fall too, by 5x: its cross-entropy keeps a floor over similar neighbours.
-        cfg = tiny('yaw', lr=5e-3)
-        net = ReLaTo(cfg).train()
-        opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, betas=tuple(cfg.adam_betas))
+        net, train = net_of(tiny('yaw')).train(), training(lr=5e-3)
+        opt = torch.optim.Adam(net.parameters(), lr=train.lr, betas=tuple(train.adam_betas))
         src, tgt, T = pair(yaw_deg=100.0)
-        lam = cfg.loss_lambda
+        lam = train.loss_lambda
         start = time.monotonic()
         pose, total = [], []
         while len(pose) < 200:  # about 10 s on one free core; bounded by steps, not time
-            loss, terms = total_loss(net(src, tgt), T, cfg)
+            loss, terms = total_loss(net(src, tgt), T, train)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -218,10 +245,10 @@ class TestTraining:
 class TestWeights:
     def test_save_load_round_trip(self, tmp_path) -> None:
         cfg = tiny('yaw')
-        net = ReLaTo(cfg).eval()
-        path = save_checkpoint(tmp_path / 'w.pt', net, cfg, RelatoConfig().preprocess, 7)
-        loaded, loaded_cfg = load_network(dataclasses.replace(cfg, weights=str(path)))
-        assert loaded_cfg.widths == cfg.widths
+        net = net_of(cfg).eval()
+        path = save_checkpoint(tmp_path / 'w.pt', net, cfg.model, RelatoConfig().preprocess, 7)
+        loaded, arch = load_network(dataclasses.replace(cfg.model, weights=str(path)))
+        assert arch == cfg.architecture == loaded.architecture
         src, tgt, _ = pair()
         a, b = net(src, tgt), loaded(src, tgt)
         assert torch.equal(a['refined'], b['refined'])
@@ -230,9 +257,9 @@ class TestWeights:
         cfg = tiny('yaw')
         pre = {'num_random': 600, 'num_points': 256, 'voxel_size': 0.2}
         trained_pre = RelatoConfig.from_dict({'preprocess': pre}).preprocess
-        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, trained_pre)
+        path = save_checkpoint(tmp_path / 'w.pt', net_of(cfg), cfg.model, trained_pre)
         full = RelatoConfig.from_dict(
-            {'model': {**dataclasses.asdict(cfg), 'weights': str(path)}, 'preprocess': pre}
+            {'model': {**dataclasses.asdict(cfg.model), 'weights': str(path)}, 'preprocess': pre}
         )
         est = NetworkEstimator(full)
         src, tgt, _ = pair()
@@ -249,7 +276,7 @@ class TestWeights:
     def test_encode_once_equals_the_siamese_pass(self) -> None:
         """In odometry a scan is encoded once; matching cached encodings changes nothing."""
         for variant in ('yaw', 'paper'):
-            net = ReLaTo(tiny(variant)).eval()
+            net = net_of(tiny(variant)).eval()
             src, tgt, _ = pair()
             with torch.inference_mode():
                 whole = net(src, tgt)
@@ -261,9 +288,9 @@ class TestWeights:
         cfg = tiny('yaw')
         pre = {'num_random': 600, 'num_points': 256, 'voxel_size': 0.2}
         trained_pre = RelatoConfig.from_dict({'preprocess': pre}).preprocess
-        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, trained_pre)
+        path = save_checkpoint(tmp_path / 'w.pt', net_of(cfg), cfg.model, trained_pre)
         full = RelatoConfig.from_dict(
-            {'model': {**dataclasses.asdict(cfg), 'weights': str(path)}, 'preprocess': pre}
+            {'model': {**dataclasses.asdict(cfg.model), 'weights': str(path)}, 'preprocess': pre}
         )
         est = NetworkEstimator(full, cache_size=2)
         clouds = [est.prepare(scene(seed=s)) for s in range(3)]
@@ -279,10 +306,10 @@ class TestWeights:
         cfg = tiny('yaw')
         pre = {'num_random': 600, 'num_points': 256, 'voxel_size': 0.2}
         trained_pre = RelatoConfig.from_dict({'preprocess': pre}).preprocess
-        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, trained_pre)
+        path = save_checkpoint(tmp_path / 'w.pt', net_of(cfg), cfg.model, trained_pre)
 
         def estimator(**model) -> NetworkEstimator:
-            full = {**dataclasses.asdict(cfg), 'weights': str(path), **model}
+            full = {**dataclasses.asdict(cfg.model), 'weights': str(path), **model}
             return NetworkEstimator(RelatoConfig.from_dict({'model': full, 'preprocess': pre}))
 
         src, tgt, _ = pair()
@@ -310,22 +337,26 @@ class TestWeights:
         np.testing.assert_allclose(lazy.refined, one.refined, atol=1e-6)
 
     def test_missing_weights(self, tmp_path) -> None:
-        cfg = dataclasses.replace(tiny('yaw'), weights=str(tmp_path / 'none.pt'))
+        cfg = dataclasses.replace(tiny('yaw').model, weights=str(tmp_path / 'none.pt'))
         with pytest.raises(WeightsError, match='no weights'):
             load_network(cfg)
 
     def test_variant_mismatch(self, tmp_path) -> None:
         cfg = tiny('yaw')
-        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, RelatoConfig().preprocess)
+        path = save_checkpoint(
+            tmp_path / 'w.pt', net_of(cfg), cfg.model, RelatoConfig().preprocess
+        )
         with pytest.raises(WeightsError, match="holds a 'yaw' network"):
-            load_network(dataclasses.replace(tiny('paper'), weights=str(path)))
+            load_network(dataclasses.replace(tiny('paper').model, weights=str(path)))
 
     def test_preprocess_other_than_the_checkpoints_is_refused(self, tmp_path) -> None:
         cfg = tiny('yaw')
-        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, RelatoConfig().preprocess)
+        path = save_checkpoint(
+            tmp_path / 'w.pt', net_of(cfg), cfg.model, RelatoConfig().preprocess
+        )
         full = RelatoConfig.from_dict(
             {
-                'model': {**dataclasses.asdict(cfg), 'weights': str(path)},
+                'model': {**dataclasses.asdict(cfg.model), 'weights': str(path)},
                 'preprocess': {'num_points': 512},
             }
         )
@@ -336,13 +367,15 @@ class TestWeights:
         bad = tmp_path / 'bad.pt'
         torch.save({'hello': 1}, bad)
         with pytest.raises(WeightsError, match='not a relato checkpoint'):
-            load_network(dataclasses.replace(tiny('yaw'), weights=str(bad)))
+            load_network(dataclasses.replace(tiny('yaw').model, weights=str(bad)))
 
     def test_state_dict_mismatch(self, tmp_path) -> None:
         cfg = tiny('yaw')
-        path = save_checkpoint(tmp_path / 'w.pt', ReLaTo(cfg), cfg, RelatoConfig().preprocess)
+        path = save_checkpoint(
+            tmp_path / 'w.pt', net_of(cfg), cfg.model, RelatoConfig().preprocess
+        )
         data = torch.load(path, weights_only=False)
         data['state_dict'].pop(next(iter(data['state_dict'])))
         torch.save(data, path)
         with pytest.raises(WeightsError, match='does not fit'):
-            load_network(dataclasses.replace(cfg, weights=str(path)))
+            load_network(dataclasses.replace(cfg.model, weights=str(path)))

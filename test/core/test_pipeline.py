@@ -16,7 +16,7 @@ from relato_core.model.inference import default_weights_path
 from relato_core.registrar import Registrar, RegistrationResult
 from relato_lab.data.kitti import KittiSequence, load_cloud
 
-FPFH = {'pipeline': {'coarse': 'fpfh', 'ransac_max_iterations': 30_000}}
+FPFH = {'pipeline': {'coarse': 'fpfh'}, 'fpfh': {'ransac_max_iterations': 30_000}}
 
 
 def _need_weights() -> None:
@@ -107,7 +107,7 @@ def test_initial_guess_alone_is_refined(seq, refs):
 
 @pytest.mark.data
 def test_a_close_start_skips_the_coarse_refinement_steps(seq, refs, monkeypatch):
-    """``pipeline.fine_start_prescore``: a start that already overlaps the target is refined by
+    """``refine.fine_start_prescore``: a start that already overlaps the target is refined by
     the schedule's last (finest) step only; a poor start runs the whole coarse-to-fine schedule.
     Both end at the reference."""
     import relato_core.stages.refine as refine
@@ -120,7 +120,9 @@ def test_a_close_start_skips_the_coarse_refinement_steps(seq, refs, monkeypatch)
         return align(*args, **kwargs)
 
     monkeypatch.setattr(refine.small_gicp, 'align', spy)
-    cfg = RelatoConfig.from_dict({'pipeline': {'coarse': 'none', 'hypotheses': False}})
+    cfg = RelatoConfig.from_dict(
+        {'pipeline': {'coarse': 'none'}, 'hypotheses': {'alternatives': False}}
+    )
     reg = Registrar(cfg)
     truth = refs[(0, 1)]
     poor = truth.copy()
@@ -132,7 +134,7 @@ def test_a_close_start_skips_the_coarse_refinement_steps(seq, refs, monkeypatch)
         re, te = transform_errors(res.transform, truth)
         assert res.success and re < 0.3 and te < 0.1, name
         steps[name] = list(distances)
-    schedule = [*cfg.pipeline.refine_schedule, cfg.pipeline.refine_max_correspondence]
+    schedule = [*cfg.refine.schedule, cfg.refine.max_correspondence]
     assert steps == {'close': schedule[-1:], 'poor': schedule}
 
 
@@ -301,7 +303,7 @@ def test_a_start_near_the_answer_saves_the_network_its_extra_passes(seq, refs):
 
 @pytest.mark.data
 def test_a_seeded_pair_is_right_through_the_helper_and_here_and_without_seeding(seq, refs):
-    """The initial guess is the network's first start (``pipeline.seed_network``) in both
+    """The initial guess is the network's first start (``hypotheses.seed_network``) in both
     paths: the source encoded at the guess in the helper process or here; and a seeded pair
     whose target is prepared but not encoded as it is (odometry: the last pair was seeded too)
     sends its source to the helper. With ``seed_network: false`` the guess is a hypothesis
@@ -311,7 +313,7 @@ def test_a_seeded_pair_is_right_through_the_helper_and_here_and_without_seeding(
     guess = _near(truth, 0.6, 3.0)
     par = Registrar()
     here = Registrar(RelatoConfig().replace('pipeline', parallel_prepare=False))
-    unseeded = Registrar(RelatoConfig().replace('pipeline', seed_network=False))
+    unseeded = Registrar(RelatoConfig().replace('hypotheses', seed_network=False))
     scan5, scan10, scan15 = seq.scan(5), seq.scan(10), seq.scan(15)
     try:
         assert par.start_helper(wait=True), 'the preparation process did not start'
@@ -408,7 +410,11 @@ def test_stages_switch_off():
     rng = np.random.default_rng(2)
     cloud = rng.uniform(-20, 20, (3000, 3))
     cfg = RelatoConfig.from_dict(
-        {'pipeline': {'coarse': 'none', 'refine': 'none', 'verify': False, 'hypotheses': False}}
+        {
+            'pipeline': {'coarse': 'none', 'refine': 'none'},
+            'verify': {'enabled': False},
+            'hypotheses': {'alternatives': False},
+        }
     )
     res = Registrar(cfg).register(cloud, cloud)
     assert res.success and np.allclose(res.transform, np.eye(4))

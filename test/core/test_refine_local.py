@@ -16,16 +16,15 @@ import numpy as np
 import pytest
 import torch
 
-from relato_core.config import ModelConfig, RelatoConfig
+from relato_core.config import PRESETS, ModelConfig, RelatoConfig
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.model.inference import load_network
-from relato_core.model.network import ReLaTo
 from relato_core.model.refinement import Denoiser, LocalRematcher
 from relato_core.model.serialization import load_checkpoint, save_checkpoint
 from relato_lab.losses import rematch_loss, total_loss
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_model import pair, tiny  # noqa: E402
+from test_model import net_of, pair, tiny, training  # noqa: E402
 from test_train_ddp import TINY, _toy_cache  # noqa: E402
 
 
@@ -38,8 +37,8 @@ def _threads():
 @pytest.mark.parametrize('source', ['selected', 'dense'])
 def test_shapes_and_coarse_untouched(source: str) -> None:
     """Same encoder weights: the coarse estimate is the paper head's; the outputs have shapes."""
-    paper = ReLaTo(tiny()).eval()
-    local = ReLaTo(tiny(refinement='local', refine_source=source, refine_neighbours=5)).eval()
+    paper = net_of(tiny()).eval()
+    local = net_of(tiny(refinement='local', refine_source=source, refine_neighbours=5)).eval()
     state = {k: v for k, v in paper.state_dict().items() if not k.startswith('denoiser.')}
     missing = local.load_state_dict(state, strict=False).missing_keys
     assert missing and all(k.startswith('rematcher.') for k in missing)
@@ -123,10 +122,10 @@ def test_rematch_loss_is_zero_at_the_truth_and_masks_unseen_points() -> None:
 
 
 def test_total_loss_uses_the_rematch_term_and_trains_the_head() -> None:
-    net = ReLaTo(tiny(refinement='local')).train()
+    net = net_of(tiny(refinement='local')).train()
     src, tgt, T = pair(20.0)
     out = net(src, tgt)
-    loss, terms = total_loss(out, T, net.cfg)
+    loss, terms = total_loss(out, T, training())
     assert 'denoise' in terms and math.isfinite(terms['denoise'])
     loss.backward()
     assert net.rematcher.mlp[0].weight.grad.abs().sum() > 0
@@ -136,14 +135,16 @@ def test_checkpoint_without_the_field_loads_as_the_paper_denoiser(tmp_path: Path
     """Weights saved before the field existed: ``refinement`` missing -> the paper's head,
     with the same refined estimate as before."""
     cfg = tiny()
-    net = ReLaTo(cfg).eval()
-    path = save_checkpoint(tmp_path / 'old.pt', net, cfg, RelatoConfig().preprocess)
-    data = load_checkpoint(path)
+    net = net_of(cfg).eval()
+    path = save_checkpoint(tmp_path / 'old.pt', net, cfg.model, cfg.preprocess)
+    data = load_checkpoint(path)  # as written then: one flat model config, no such fields
+    flat = {**data['model_config'], **data.pop('architecture_config')}
     for key in ('refinement', 'refine_neighbours', 'refine_source'):
-        del data['model_config'][key]
+        del flat[key]
+    data['model_config'] = flat
     torch.save(data, path)
-    loaded, loaded_cfg = load_network(dataclasses.replace(cfg, weights=str(path)))
-    assert loaded_cfg.refinement == 'paper'
+    loaded, arch = load_network(dataclasses.replace(cfg.model, weights=str(path)))
+    assert arch.refinement == 'paper'
     assert isinstance(loaded.denoiser, Denoiser)
     src, tgt, _ = pair(10.0)
     with torch.no_grad():
@@ -151,14 +152,14 @@ def test_checkpoint_without_the_field_loads_as_the_paper_denoiser(tmp_path: Path
 
 
 def test_shipped_yaw_weights_load() -> None:
-    net, cfg = load_network(ModelConfig(variant='yaw'))
-    assert cfg.refinement in ('paper', 'local')
-    assert hasattr(net, 'rematcher' if cfg.refinement == 'local' else 'denoiser')
+    net, arch = load_network(ModelConfig(variant='yaw'))
+    assert arch.refinement in ('paper', 'local')
+    assert hasattr(net, 'rematcher' if arch.refinement == 'local' else 'denoiser')
 
 
 def test_paper_preset_keeps_the_paper_denoiser() -> None:
-    assert ModelConfig.paper_overrides()['refinement'] == 'paper'
-    assert isinstance(ReLaTo(tiny('paper')).denoiser, Denoiser)
+    assert PRESETS['paper']['architecture']['refinement'] == 'paper'
+    assert isinstance(net_of(tiny('paper')).denoiser, Denoiser)
 
 
 def test_freeze_encoder_trains_decoder_and_head_only(tmp_path: Path) -> None:
@@ -166,9 +167,10 @@ def test_freeze_encoder_trains_decoder_and_head_only(tmp_path: Path) -> None:
 
     data = tmp_path / 'toy.npz'
     _toy_cache(data)
-    cfg = RelatoConfig.from_dict({'model': dict(TINY)}).model
+    shape = {k: v for k, v in TINY.items() if k not in ('lr', 'adam_eps', 'top_k')}
+    cfg = RelatoConfig.from_dict({'architecture': shape, 'model': {'top_k': TINY['top_k']}})
     init = save_checkpoint(
-        tmp_path / 'init.pt', ReLaTo(cfg), cfg, RelatoConfig().preprocess
+        tmp_path / 'init.pt', net_of(cfg), cfg.model, cfg.preprocess
     )  # a 'paper'-head checkpoint; training adds the local head
     parser = argparse.ArgumentParser()
     configure(parser)
@@ -188,7 +190,7 @@ def test_freeze_encoder_trains_decoder_and_head_only(tmp_path: Path) -> None:
     assert all(torch.equal(before[k], after[k]) for k in enc)
     assert any(not torch.equal(before[k], after[k]) for k in rest if k.startswith('decoder.'))
     assert any(not torch.equal(before[k], after[k]) for k in rest if k.startswith('rematcher.'))
-    assert trainer.model_cfg.refinement == 'local'
+    assert trainer.arch.refinement == 'local'
 
 
 def test_freeze_encoder_needs_weights(tmp_path: Path) -> None:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from relato_core.config import ModelConfig, RelatoConfig
+from relato_core.config import ArchitectureConfig, ModelConfig, RelatoConfig
 from relato_core.model.attention import GeLatto, PackedHood
 from relato_core.model.network import Encoded, ReLaTo
 from relato_core.model.pooling import consistency_scores
@@ -65,7 +65,7 @@ def test_the_encoder_gives_the_same_encoding_packed_or_not(monkeypatch) -> None:
     import relato_core.model.attention as attention
 
     torch.manual_seed(5)
-    net = ReLaTo(ModelConfig(variant='yaw', refinement='local')).eval()
+    net = ReLaTo(ArchitectureConfig(refinement='local'), ModelConfig(variant='yaw')).eval()
     pts = torch.randn(1, 1024, 3) * torch.tensor([15.0, 15.0, 1.0])
     with torch.inference_mode():
         packed = net.encode(pts)
@@ -90,7 +90,7 @@ def test_in_place_consistency_equals_the_differentiable_one() -> None:
 
 def test_an_encoding_survives_the_trip_through_numpy() -> None:
     torch.manual_seed(2)
-    net = ReLaTo(ModelConfig(refinement='local')).eval()
+    net = ReLaTo(ArchitectureConfig(refinement='local')).eval()
     pts = torch.randn(1, 256, 3) * 10.0
     with torch.inference_mode():
         enc = net.encode(pts)
@@ -110,7 +110,7 @@ def test_a_cold_pair_builds_the_small_gicp_side_of_its_target_only() -> None:
     res = reg.register(source, target)
     src, tgt = reg.prepare(source), reg.prepare(target)  # the cached clouds of the call
     assert res.success
-    assert len(src.points) > cfg.pipeline.refine_source_points  # GICP takes a strided subset
+    assert len(src.points) > cfg.refine.source_points  # GICP takes a strided subset
     assert tgt._gicp is not None and src._gicp is None  # ~9 ms a scan not spent
     assert src.usable and src.gicp is not None  # built on demand (odometry: the next target)
     reg.close()
@@ -183,9 +183,8 @@ def test_the_passes_before_the_last_skip_the_refinement_and_change_no_answer(mon
     (``ReLaTo.pool``); the answer is the one of a full ``match`` on every pass."""
     from relato_core.model.inference import NetworkEstimator
 
-    cfg = RelatoConfig().replace(
-        'model', weights='none', refinement='local', iterations=3, iterate_min_translation=0.0
-    )
+    cfg = RelatoConfig().replace('architecture', refinement='local')
+    cfg = cfg.replace('model', weights='none', iterations=3, iterate_min_translation=0.0)
     torch.manual_seed(6)
     est = NetworkEstimator(cfg)
     refinements = []

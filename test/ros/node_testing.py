@@ -35,7 +35,7 @@ os.environ.setdefault(
 # FPFH + RANSAC as the global stage: no network weights needed, any yaw, ~1-3 s per pair here.
 FAST_PARAMS = {
     'pipeline.coarse': 'fpfh',
-    'pipeline.ransac_max_iterations': 20000,
+    'fpfh.ransac_max_iterations': 20000,
     'preprocess.refine_voxel_size': 0.8,
 }
 

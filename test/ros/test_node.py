@@ -174,7 +174,7 @@ def test_reset_restarts_at_identity(system, seq):
 
 def test_parameter_changes_validated_and_applied(system, seq):
     node, client = system
-    results = node.set_parameters([Parameter('pipeline.min_fitness', value=5.0)])
+    results = node.set_parameters([Parameter('verify.min_fitness', value=5.0)])
     assert not results[0].successful and 'min_fitness' in results[0].reason
     results = node.set_parameters([Parameter('node.base_frame', value='odom')])
     assert not results[0].successful and 'differ' in results[0].reason

@@ -26,7 +26,7 @@ os.environ.setdefault('ROS_DOMAIN_ID', str(random.randint(101, 200)))
 def test_specs_are_exactly_the_config_fields():
     names = [s.name for s in parameter_specs()]
     assert names == list(flatten(RelatoConfig()))
-    assert {'node.odom_frame', 'pipeline.min_fitness', 'model.variant'} <= set(names)
+    assert {'node.odom_frame', 'verify.min_fitness', 'model.variant'} <= set(names)
     defaults = flatten(RelatoConfig())
     for spec in parameter_specs():
         assert spec.default == defaults[spec.name]
@@ -40,12 +40,22 @@ def test_specs_are_exactly_the_config_fields():
 def test_architecture_and_training_settings_are_not_node_parameters():
     names = {s.name for s in parameter_specs()}
     assert 'model.top_k' in names and 'model.weights' in names
+    assert not {n for n in names if n.startswith('architecture.')}
     assert not {'model.widths', 'model.temperature', 'model.lr', 'model.train_noise'} & names
     cfg = RelatoConfig().validate()
-    with pytest.raises(ConfigError, match=r'model.lr is not a node parameter \(training'):
+    with pytest.raises(ConfigError, match=r"unknown parameter 'model.lr' \(training settings"):
         apply_changes(cfg, {'model.lr': 1e-3})
     with pytest.raises(ConfigError, match=r'model.widths is not a node parameter \(architecture'):
         apply_changes(cfg, {'model.widths': [16, 16, 16]})
+    with pytest.raises(ConfigError, match=r'architecture.widths is not a node parameter'):
+        apply_changes(cfg, {'architecture.widths': [16, 16, 16]})
+
+
+def test_a_parameter_of_before_names_its_new_section():
+    cfg = RelatoConfig().validate()
+    with pytest.raises(ConfigError, match=r"'pipeline.min_fitness' \(now verify.min_fitness\)"):
+        apply_changes(cfg, {'pipeline.min_fitness': 0.5})
+    assert apply_changes(cfg, {'pipeline.coarse': 'fpfh'}).pipeline.coarse == 'fpfh'
 
 
 def test_parameter_table_lists_every_parameter():
@@ -57,13 +67,13 @@ def test_parameter_table_lists_every_parameter():
 
 def test_apply_changes_validates_the_whole_config():
     cfg = RelatoConfig().validate()
-    new = apply_changes(cfg, {'pipeline.min_fitness': 0.5, 'node.max_scan_age': 2})
-    assert new.pipeline.min_fitness == 0.5
+    new = apply_changes(cfg, {'verify.min_fitness': 0.5, 'node.max_scan_age': 2})
+    assert new.verify.min_fitness == 0.5
     assert new.node.max_scan_age == 2.0 and isinstance(new.node.max_scan_age, float)
-    assert changed_sections(cfg, new) == {'pipeline', 'node'}
+    assert changed_sections(cfg, new) == {'verify', 'node'}
     assert apply_changes(cfg, {'use_sim_time': True}) == cfg  # not ours: ignored
     with pytest.raises(ConfigError, match='min_fitness must be in'):
-        apply_changes(cfg, {'pipeline.min_fitness': 2.0})
+        apply_changes(cfg, {'verify.min_fitness': 2.0})
     with pytest.raises(ConfigError, match='odom_frame must differ'):
         apply_changes(cfg, {'node.base_frame': 'odom'})
     with pytest.raises(ConfigError, match='must be a number'):
@@ -132,7 +142,7 @@ def test_declared_on_a_real_node_with_descriptors(ros_context):
         assert cfg.node.max_scan_age == 3.0
         assert cfg.node.sensor_extrinsic == [1.0, 0.0, 1.5, 0.0, 0.0, 0.5]
         assert cfg.pipeline == RelatoConfig().pipeline
-        (descriptor,) = node.describe_parameters(['pipeline.min_fitness'])
+        (descriptor,) = node.describe_parameters(['verify.min_fitness'])
         assert descriptor.description.startswith('(float)')
         assert node.get_parameter('model.variant').value == RelatoConfig().model.variant
     finally:
@@ -154,7 +164,8 @@ def test_params_file_overrides(ros_context, tmp_path):
         '  ros__parameters:\n'
         '    node: {odom_frame: my_odom, base_frame: my_base, on_failure: constant_velocity,\n'
         '           sensor_extrinsic: [0, 0, 1, 0, 0, 0]}\n'
-        '    pipeline: {min_fitness: 0.4, coarse: fpfh}\n'
+        '    pipeline: {coarse: fpfh}\n'
+        '    verify: {min_fitness: 0.4}\n'
     )
     ctx = ros_context(['--ros-args', '--params-file', str(path)])
     cfg, node = _declared(ctx)
@@ -162,7 +173,7 @@ def test_params_file_overrides(ros_context, tmp_path):
         assert (cfg.node.odom_frame, cfg.node.base_frame) == ('my_odom', 'my_base')
         assert cfg.node.on_failure == 'constant_velocity'
         assert cfg.node.sensor_extrinsic == [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
-        assert cfg.pipeline.min_fitness == 0.4 and cfg.pipeline.coarse == 'fpfh'
+        assert cfg.verify.min_fitness == 0.4 and cfg.pipeline.coarse == 'fpfh'
     finally:
         node.destroy_node()
 
