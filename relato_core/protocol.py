@@ -2,7 +2,10 @@
 
 A method is anything with ``register(source, target, initial_guess=None)`` returning a
 :class:`RegistrationResult`; the benchmark, the ``relato register`` command, the node's service
-and the odometry use nothing else.
+and the odometry use nothing else. What the odometry needs beyond that is declared here too:
+:class:`ClosableRegistration` (a registrar holding a process or a helper, such as the
+cross-check's) and :class:`OdometryRegistration` (the global path's: its input floor and
+priming).
 """
 
 from __future__ import annotations
@@ -14,7 +17,13 @@ import numpy as np
 
 from relato_core.covariance import UNKNOWN_COVARIANCE
 
-__all__ = ['Registration', 'RegistrationResult', 'failure']
+__all__ = [
+    'ClosableRegistration',
+    'OdometryRegistration',
+    'Registration',
+    'RegistrationResult',
+    'failure',
+]
 
 
 @dataclass
@@ -56,6 +65,37 @@ class Registration(Protocol):
         self, source: np.ndarray, target: np.ndarray, initial_guess: np.ndarray | None = None
     ) -> RegistrationResult:
         """``T_target_source`` for two ``(N, 3+)`` clouds (m)."""
+        ...
+
+
+@runtime_checkable
+class ClosableRegistration(Registration, Protocol):
+    """A registration method that holds resources (a child process, a helper) until closed.
+
+    ``relato_core.registrar.Registrar`` and ``relato_core.remote.RemoteRegistrar`` are.
+    """
+
+    def close(self) -> None:
+        """Releases them; a later ``register`` may start them again."""
+        ...
+
+
+@runtime_checkable
+class OdometryRegistration(Registration, Protocol):
+    """What the odometry's global path needs of a registrar (``Registrar``)."""
+
+    @property
+    def min_points(self) -> int:
+        """Scans with fewer valid points are not registered."""
+        ...
+
+    def prime(self, points: np.ndarray) -> None:
+        """Prepares ``(N, 3+)`` points now, so that a later pair with them as its target finds
+        that work done (the odometry calls it while the next scan is awaited).
+
+        Raises:
+            DataError: not an ``(N, 3+)`` array.
+        """
         ...
 
 

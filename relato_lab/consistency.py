@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from relato_core.odometry import se3_log
+from relato_core.geometry.se3 import se3_log
 
 __all__ = ['CHI2_6_BAND', 'CHI2_6_MEDIAN', 'nees']
 

@@ -50,14 +50,16 @@ from std_srvs.srv import Trigger
 from relato_core.config import RelatoConfig
 from relato_core.errors import ConfigError, RelatoError
 from relato_core.geometry.transforms import xyzrpy_to_transform
-from relato_core.odometry import OdometryUpdate, Status, to_base_frame
-from relato_core.registrar import Registrar
-from relato_core.tracking_odometry import (
+from relato_core.odometry import (
+    OdometryUpdate,
+    Status,
     TrackingOdometry,
     get_crosscheck,
     get_odometry,
     global_config,
+    to_base_frame,
 )
+from relato_core.registrar import Registrar
 from relato_interfaces.srv import RegisterClouds
 from relato_ros.diagnostics import NodeStats, diagnostics_msg
 from relato_ros.executor import PoolExecutor

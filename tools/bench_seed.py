@@ -30,8 +30,8 @@ sys.path.insert(0, str(ROOT))
 
 from relato_core.config import RelatoConfig  # noqa: E402
 from relato_core.geometry import transform_errors  # noqa: E402
+from relato_core.odometry import global_config  # noqa: E402
 from relato_core.registrar import Registrar  # noqa: E402
-from relato_core.tracking_odometry import global_config  # noqa: E402
 from relato_lab.data.kitti import KittiSequence  # noqa: E402
 from relato_lab.scoring import RE_THRESHOLD_DEG, TE_THRESHOLD_M  # noqa: E402
 

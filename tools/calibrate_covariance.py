@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from relato_core.config import RelatoConfig
-from relato_core.odometry import se3_log
+from relato_core.geometry.se3 import se3_log
 from relato_lab.consistency import CHI2_6_BAND, CHI2_6_MEDIAN, nees
 
 RATES = {1: '10 Hz', 2: '5 Hz', 5: '2 Hz', 10: '1 Hz'}

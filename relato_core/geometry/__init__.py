@@ -1,4 +1,5 @@
-"""relato_core.geometry: rigid transforms, Procrustes, metrics, sampling and neighbours."""
+"""relato_core.geometry: rigid transforms, SE(3) twists, Procrustes, metrics, sampling and
+neighbours."""
 
 from relato_core.geometry.metrics import rotation_error_deg, transform_errors, translation_error
 from relato_core.geometry.neighbours import (
@@ -11,6 +12,15 @@ from relato_core.geometry.neighbours import (
 )
 from relato_core.geometry.procrustes import WeightedProcrustes, weighted_procrustes
 from relato_core.geometry.sampling import farthest_point_sampling, random_subsample
+from relato_core.geometry.se3 import (
+    adjoint,
+    hat,
+    is_rigid,
+    orthonormalize,
+    rigid_inverse,
+    se3_exp,
+    se3_log,
+)
 from relato_core.geometry.transforms import (
     apply_transform,
     compose,
@@ -46,4 +56,11 @@ __all__ = [
     'voxel_downsample',
     'range_mask',
     'finite_mask',
+    'se3_log',
+    'se3_exp',
+    'adjoint',
+    'hat',
+    'rigid_inverse',
+    'orthonormalize',
+    'is_rigid',
 ]

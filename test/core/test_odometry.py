@@ -6,23 +6,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relato_core.config import NodeConfig, RelatoConfig
+from relato_core.config import NodeConfig, RelatoConfig, TrackingConfig
 from relato_core.geometry.metrics import transform_errors
+from relato_core.geometry.se3 import adjoint, se3_exp, se3_log
 from relato_core.geometry.transforms import rot_z, xyzrpy_to_transform
-from relato_core.odometry import (
-    Status,
-    adjoint,
-    se3_exp,
-    se3_log,
-    to_base_frame,
-)
+from relato_core.odometry import OdometryUpdate, Status, TrackingOdometry, to_base_frame
 from relato_core.registrar import Registrar
-from relato_core.tracking_odometry import TrackingOdometry, TrackingSettings
 from relato_lab.data.kitti import KittiSequence
 
 # FPFH + RANSAC as the global stage: no network weights needed, still any yaw.
 FAST = {
-    'pipeline': {'coarse': 'fpfh', 'ransac_max_iterations': 20000},
+    'pipeline': {'coarse': 'fpfh'},
+    'fpfh': {'ransac_max_iterations': 20000},
     'preprocess': {'refine_voxel_size': 0.8},
 }
 
@@ -33,7 +28,7 @@ def _ns(seconds: float) -> int:
 
 def _scan_to_scan(registrar: Registrar, node_cfg: NodeConfig) -> TrackingOdometry:
     """The node's odometry with tracking off: every scan registered onto the previous one."""
-    return TrackingOdometry(registrar, node_cfg, settings=TrackingSettings(enabled=False))
+    return TrackingOdometry(registrar, node_cfg, config=TrackingConfig(enabled=False))
 
 
 @pytest.fixture(scope='module')
@@ -92,8 +87,6 @@ class TestBaseFrame:
             P = np.linalg.inv(E) @ B @ E  # T_odom_sensor as the odometry reports it
             P_prev = np.linalg.inv(E) @ B_prev @ E
             inc = np.linalg.inv(P_prev) @ P
-            from relato_core.odometry import OdometryUpdate
-
             cov = np.diag([1e-4, 2e-4, 3e-4, 1e-6, 2e-6, 3e-6])
             update = OdometryUpdate(
                 status=Status.OK,
@@ -116,8 +109,6 @@ class TestBaseFrame:
             B_prev = B
 
     def test_identity_mounting_changes_nothing(self):
-        from relato_core.odometry import OdometryUpdate
-
         P = xyzrpy_to_transform(np.array([3.0, 1.0, 0.0, 0.0, 0.0, 2.0]))
         u = OdometryUpdate(Status.OK, 'ok', P, P, np.eye(6), np.ones(6), 1, 'b', dt=1.0)
         base = to_base_frame(u, np.eye(4))

@@ -13,12 +13,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relato_core.config import NodeConfig, RelatoConfig
+from relato_core.config import NodeConfig, RelatoConfig, TrackingConfig
 from relato_core.geometry.metrics import transform_errors
 from relato_core.geometry.transforms import apply_transform, inverse_transform, rot_z
-from relato_core.odometry import Status
+from relato_core.odometry import Status, TrackingOdometry
 from relato_core.registrar import Registrar
-from relato_core.tracking_odometry import TrackingOdometry, TrackingSettings
 from relato_lab.data.kitti import KittiSequence
 
 # A pose error above these, reported with success=True, is a wrong pose published as good.
@@ -173,7 +172,7 @@ def chain(ref: dict, i: int, j: int) -> np.ndarray:
 
 def _scan_to_scan(registrar: Registrar, node_cfg: NodeConfig) -> TrackingOdometry:
     """The node's odometry with tracking off: every scan registered onto the previous one."""
-    return TrackingOdometry(registrar, node_cfg, settings=TrackingSettings(enabled=False))
+    return TrackingOdometry(registrar, node_cfg, config=TrackingConfig(enabled=False))
 
 
 def make_odometry(**node: object) -> TrackingOdometry:

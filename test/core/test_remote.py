@@ -11,9 +11,9 @@ import pytest
 
 from relato_core.config import RelatoConfig
 from relato_core.errors import DataError
+from relato_core.odometry import CrossChecker, get_crosscheck
 from relato_core.registrar import Registrar
 from relato_core.remote import RemoteError, RemotePreparer, RemoteRegistrar
-from relato_core.tracking_odometry import CrossChecker, get_crosscheck
 from relato_lab.data.kitti import KittiSequence
 
 _START_S = 180.0  # generous: a cold interpreter importing torch on a loaded 2-core host

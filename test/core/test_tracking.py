@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relato_core.errors import DataError
+from relato_core.config import RelatoConfig, TrackingConfig
+from relato_core.errors import ConfigError, DataError
 from relato_core.geometry import rot_z, transform_errors
-from relato_core.stages.tracking import AdaptiveThreshold, LocalMapTracker
+from relato_core.odometry import AdaptiveThreshold, LocalMapTracker, get_tracking
 from relato_lab.data.kitti import KittiSequence, read_reference_pairs
 
 
@@ -20,7 +21,7 @@ def seq00(kitti00_seq):
 
 def _track(seq, pairs, frames, start_delta=None):
     """Tracks ``frames`` with constant velocity; returns per-scan results and increments."""
-    tracker = LocalMapTracker()
+    tracker = get_tracking(RelatoConfig())
     pose, delta = np.eye(4), np.eye(4) if start_delta is None else start_delta
     results, increments = [], []
     for k, f in enumerate(frames):
@@ -63,7 +64,7 @@ def test_two_hz_tracks_once_the_motion_is_known(seq00) -> None:
 def test_a_wrong_prediction_is_not_trusted(seq00) -> None:
     """Tracking from 90 degrees off lands somewhere, and verification says it is not right."""
     seq, pairs = seq00
-    tracker = LocalMapTracker()
+    tracker = get_tracking(RelatoConfig())
     tracker.integrate(tracker.prepare(seq.scan(0)), np.eye(4))
     scan = tracker.prepare(seq.scan(1))
     res = tracker.track(scan, pairs[(0, 1)] @ rot_z(np.pi / 2))
@@ -76,7 +77,7 @@ def test_a_wrong_prediction_is_not_trusted(seq00) -> None:
 def test_a_corrupted_map_is_not_trusted(seq00) -> None:
     """A map built at a wrong pose (a confidently wrong past) makes tracking fail its checks."""
     seq, pairs = seq00
-    tracker = LocalMapTracker()
+    tracker = get_tracking(RelatoConfig())
     first = tracker.prepare(seq.scan(0))
     wrong = rot_z(np.radians(40.0))
     wrong[:3, 3] = [3.0, -2.0, 0.0]
@@ -86,7 +87,7 @@ def test_a_corrupted_map_is_not_trusted(seq00) -> None:
 
 
 def test_empty_map_and_bad_scans() -> None:
-    tracker = LocalMapTracker()
+    tracker = get_tracking(RelatoConfig())
     rng = np.random.default_rng(0)
     pts = rng.uniform(-30, 30, (5000, 3))
     scan = tracker.prepare(pts)
@@ -96,8 +97,11 @@ def test_empty_map_and_bad_scans() -> None:
         tracker.prepare(np.zeros((3, 3)))
     with pytest.raises(DataError, match='too few points'):
         tracker.prepare(np.full((100, 3), np.nan))
-    with pytest.raises(ValueError, match='max_range'):
-        LocalMapTracker(min_range=10.0, max_range=5.0)
+    shared = {'neighbours': 10, 'inlier_distance': 0.3, 'max_degeneracy': 1e-2, 'threads': 1}
+    with pytest.raises(ConfigError, match='max_range'):
+        LocalMapTracker(TrackingConfig(max_range=5.0), min_range=10.0, **shared)
+    with pytest.raises(ConfigError, match='voxel_size'):  # the section's own checks
+        LocalMapTracker(TrackingConfig(voxel_size=0.0), min_range=2.0, **shared)
 
 
 def test_adaptive_threshold_as_kiss_icp() -> None:

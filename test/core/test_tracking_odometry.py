@@ -5,12 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relato_core.config import NodeConfig, RelatoConfig
+from relato_core.config import NodeConfig, RelatoConfig, TrackingConfig
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.model.inference import NetworkEstimator
-from relato_core.odometry import Status
+from relato_core.odometry import Path, Status, TrackingOdometry
 from relato_core.registrar import Registrar
-from relato_core.tracking_odometry import Path, TrackingOdometry, TrackingSettings
 from relato_lab.data.kitti import KittiSequence
 
 _WAIT_S = 120.0  # generous: the cross-check runs on a loaded 2-core host
@@ -33,9 +32,9 @@ def registrars() -> tuple[Registrar, Registrar]:
     return Registrar(cfg, network=est), Registrar(cfg, network=est)
 
 
-def _odometry(registrars, **settings) -> TrackingOdometry:
+def _odometry(registrars, **tracking) -> TrackingOdometry:
     main, check = registrars
-    return TrackingOdometry(main, NodeConfig(), settings=TrackingSettings(**settings),
+    return TrackingOdometry(main, NodeConfig(), config=TrackingConfig(**tracking),
                             crosscheck_registrar=check)  # fmt: skip
 
 

@@ -24,8 +24,8 @@ from rclpy.parameter import Parameter  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
 from relato_core.geometry.metrics import transform_errors  # noqa: E402
+from relato_core.geometry.se3 import adjoint, se3_log  # noqa: E402
 from relato_core.geometry.transforms import rot_z, xyzrpy_to_transform  # noqa: E402
-from relato_core.odometry import adjoint, se3_log  # noqa: E402
 from relato_lab.data.kitti import KittiSequence  # noqa: E402
 from relato_ros.transforms_msg import transform_msg_to_matrix  # noqa: E402
 

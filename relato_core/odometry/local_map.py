@@ -4,17 +4,17 @@ The map is small_gicp's ``GaussianVoxelMap`` (one Gaussian per voxel, VGICP; lea
 used voxels are dropped), chosen by measurement over KISS-ICP's ``VoxelHashMap`` on KITTI 00 and
 the raw drive (docs/notes/issue12.md): as accurate or better at the same voxel size and
 ~1.5x faster than rebuilding a KD-tree over the hash map's points each scan. The correspondence
-distance adapts as in KISS-ICP (Vizzo et al., RA-L 2023, ``threshold.py``): ``3 sigma`` with
-``sigma`` the RMS of past model deviations (prediction vs. result) that exceeded ``min_motion``.
+distance adapts as in KISS-ICP (:class:`~relato_core.odometry.threshold.AdaptiveThreshold`).
 
 Each result is verified before it is trusted: fitness and inlier RMSE against the previous
 trusted scan (the same honest score as the pair pipeline), degeneracy of the point-to-plane
 Hessian, and the size of the correction the refinement made to the prediction (a large
 correction means the prediction was outside the refiner's basin, where a wrong minimum is
-possible). The tracker takes plain scalars; :func:`get_tracking` builds it from the config.
+possible). The tracker takes its config section (``tracking``) and the few values it shares
+with the pair pipeline; :func:`get_tracking` builds it from the whole config.
 
 Example:
-    >>> tracker = LocalMapTracker()  # doctest: +SKIP
+    >>> tracker = get_tracking(RelatoConfig())  # doctest: +SKIP
     >>> scan = tracker.prepare(points)  # doctest: +SKIP
     >>> result = tracker.track(scan, T_odom_predicted)  # doctest: +SKIP
     >>> if result.success: tracker.integrate(scan, result.transform)  # doctest: +SKIP
@@ -30,43 +30,22 @@ import numpy as np
 import small_gicp
 
 from relato_core import covariance as cov
-from relato_core.config import RelatoConfig
-from relato_core.errors import DataError
+from relato_core.config import RelatoConfig, TrackingConfig
+from relato_core.errors import ConfigError, DataError
+from relato_core.fitness import SCORE_POINTS, stride
 from relato_core.geometry import transform_errors
+from relato_core.geometry.se3 import rigid_inverse
+from relato_core.odometry.threshold import AdaptiveThreshold
 
-__all__ = ['AdaptiveThreshold', 'LocalMapTracker', 'TrackScan', 'TrackResult', 'get_tracking']
+__all__ = ['LocalMapTracker', 'TrackResult', 'TrackScan', 'get_tracking']
 
-_SCORE_POINTS = 6000  # at most this many source points (evenly strided) enter the score
-
-
-class AdaptiveThreshold:
-    """KISS-ICP's adaptive correspondence threshold (``sigma``; use ``3 sigma`` as distance).
-
-    Args:
-        initial: sigma (m) before any motion has been seen.
-        min_motion: deviations whose model error (m) is at most this are not counted.
-        max_range: m; turns a rotation error into metres (``2 r sin(theta / 2)``).
-    """
-
-    def __init__(self, initial: float = 2.0, min_motion: float = 0.1, max_range: float = 100.0):
-        self.initial, self.min_motion, self.max_range = initial, min_motion, max_range
-        self.reset()
-
-    def reset(self) -> None:
-        self._sse, self._count = 0.0, 0
-
-    @property
-    def sigma(self) -> float:
-        return self.initial if self._count == 0 else float(np.sqrt(self._sse / self._count))
-
-    def update(self, deviation: np.ndarray) -> None:
-        """Counts one ``(4, 4)`` deviation ``inv(prediction) @ result``."""
-        cos = np.clip((np.trace(deviation[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-        theta = float(np.arccos(cos))
-        error = float(np.linalg.norm(deviation[:3, 3])) + 2.0 * self.max_range * np.sin(theta / 2)
-        if error > self.min_motion:
-            self._sse += error * error
-            self._count += 1
+# The refiner's own constants (not settings): VGICP iterations, the adaptive threshold's sigma
+# before any motion and the model error it ignores, the floor of the correspondence distance.
+_MAX_ITERATIONS = 30
+_INITIAL_SIGMA = 2.0  # m
+_MIN_MOTION = 0.1  # m
+_MIN_CORRESPONDENCE = 0.5  # m
+_LRU_CLEAR_CYCLE = 10
 
 
 @dataclass
@@ -124,67 +103,45 @@ class LocalMapTracker:
     """Refines predicted poses against a local voxel map of recent trusted scans, in ``odom``.
 
     Args:
-        voxel_size: m, the map's voxels.
-        source_voxel: m, the grid a new scan is downsampled to before refinement.
-        min_range: m, points nearer than this are dropped (the vehicle).
-        max_range: m, points farther are dropped; also the KISS-ICP threshold's lever arm.
-        neighbours: per point, for covariances and normals.
-        max_iterations: of VGICP.
-        initial_threshold: m, sigma before the motion model has been seen.
-        min_motion: m, see :class:`AdaptiveThreshold`.
-        min_correspondence: m, the correspondence distance is never below this.
-        map_horizon: insertions after which an unused voxel is dropped (LRU).
-        inlier_distance: m, fitness radius.
-        min_fitness: below: not trusted.
-        max_rmse: m, above: not trusted.
-        max_degeneracy: ratio below: degenerate, not trusted (0 disables).
-        max_correction: m, the refinement moved the prediction farther: not trusted.
-        max_correction_deg: deg, ... or turned it more.
-        threads: OpenMP threads of small_gicp.
+        config: the ``tracking`` section (``voxel_size``, ``source_voxel``, ``max_range`` (also
+            the KISS-ICP threshold's lever arm), ``map_horizon``, ``min_fitness``,
+            ``max_rmse``, ``max_correction``, ``max_correction_deg``); validated here.
+        min_range: m, points nearer than this are dropped (the vehicle; ``preprocess``'s).
+        neighbours: per point, for covariances and normals (the pair refiner's).
+        inlier_distance: m, fitness radius (the pair verification's).
+        max_degeneracy: ratio below: degenerate, not trusted (0 disables; the verification's).
+        threads: OpenMP threads of small_gicp (``pipeline.threads``).
+
+    Raises:
+        ConfigError: an invalid section, or ``config.max_range`` not beyond ``min_range``.
     """
 
     def __init__(
         self,
-        voxel_size: float = 1.0,
-        source_voxel: float = 0.5,
-        min_range: float = 2.0,
-        max_range: float = 100.0,
-        neighbours: int = 10,
-        max_iterations: int = 30,
-        initial_threshold: float = 2.0,
-        min_motion: float = 0.1,
-        min_correspondence: float = 0.5,
-        map_horizon: int = 100,
-        inlier_distance: float = 0.3,
-        min_fitness: float = 0.35,
-        max_rmse: float = 0.25,
-        max_degeneracy: float = 1e-2,
-        max_correction: float = 1.5,
-        max_correction_deg: float = 5.0,
-        threads: int = 1,
+        config: TrackingConfig,
+        *,
+        min_range: float,
+        neighbours: int,
+        inlier_distance: float,
+        max_degeneracy: float,
+        threads: int,
     ) -> None:
-        if voxel_size <= 0.0 or source_voxel <= 0.0:
-            raise ValueError('voxel sizes must be > 0')
-        if max_range <= min_range:
-            raise ValueError('max_range must exceed min_range')
-        self.voxel_size, self.source_voxel = voxel_size, source_voxel
-        self.min_range, self.max_range = min_range, max_range
-        self.neighbours, self.max_iterations = neighbours, max_iterations
-        self.min_correspondence, self.map_horizon = min_correspondence, map_horizon
-        self.inlier_distance = inlier_distance
-        self.min_fitness, self.max_rmse = min_fitness, max_rmse
-        self.max_degeneracy = max_degeneracy
-        self.max_correction, self.max_correction_deg = max_correction, max_correction_deg
-        self.threads = threads
-        self.threshold = AdaptiveThreshold(initial_threshold, min_motion, max_range)
+        config.validate()
+        if config.max_range <= min_range:
+            raise ConfigError(
+                f'tracking.max_range ({config.max_range} m) must exceed min_range ({min_range} m)'
+            )
+        self.config = config
+        self.min_range, self.neighbours, self.threads = min_range, neighbours, threads
+        self.inlier_distance, self.max_degeneracy = inlier_distance, max_degeneracy
+        self.threshold = AdaptiveThreshold(_INITIAL_SIGMA, _MIN_MOTION, config.max_range)
         self.reset()
 
     # -- state ------------------------------------------------------------------------------
 
     def reset(self) -> None:
         """Empties the map and forgets the motion statistics."""
-        self._map = small_gicp.GaussianVoxelMap(self.voxel_size)
-        self._map.set_lru(horizon=self.map_horizon, clear_cycle=10)
+        self._map = self._new_map()
         self._last: tuple[TrackScan, np.ndarray] | None = None  # previous trusted scan, pose
         self.threshold.reset()
         self.insertions = 0
@@ -200,8 +157,7 @@ class LocalMapTracker:
 
     def re_anchor(self, scans: list[tuple[TrackScan, np.ndarray]]) -> None:
         """Rebuilds the map from ``(scan, T_odom_sensor)`` pairs (oldest first); keeps sigma."""
-        self._map = small_gicp.GaussianVoxelMap(self.voxel_size)
-        self._map.set_lru(horizon=self.map_horizon, clear_cycle=10)
+        self._map = self._new_map()
         self._last = None
         for scan, pose in scans:
             self._insert(scan, pose)
@@ -224,10 +180,12 @@ class LocalMapTracker:
         if len(xyz) < self.neighbours:
             raise DataError(f'too few points for tracking: {len(xyz)} finite')
         # the grid first, the range band on its (~10x fewer) points
-        cloud = small_gicp.voxelgrid_sampling(xyz, self.source_voxel, num_threads=self.threads)
+        cloud = small_gicp.voxelgrid_sampling(
+            xyz, self.config.source_voxel, num_threads=self.threads
+        )
         pts = cloud.points()[:, :3]
         r2 = np.einsum('ij,ij->i', pts, pts)
-        keep = (r2 >= self.min_range**2) & (r2 <= self.max_range**2)
+        keep = (r2 >= self.min_range**2) & (r2 <= self.config.max_range**2)
         if not keep.all():
             cloud = small_gicp.PointCloud(np.ascontiguousarray(pts[keep]))
         if cloud.size() < self.neighbours:
@@ -256,13 +214,20 @@ class LocalMapTracker:
         """Refines a pose from elsewhere (the global path) without the correction check."""
         return self._refine(scan, initial, distance, check_correction=False)
 
-    def integrate(self, scan: TrackScan, pose: np.ndarray, prediction: np.ndarray | None = None):
+    def integrate(
+        self, scan: TrackScan, pose: np.ndarray, prediction: np.ndarray | None = None
+    ) -> None:
         """Inserts a trusted scan at ``pose`` and counts ``inv(prediction) @ pose`` for sigma."""
         if prediction is not None:
-            self.threshold.update(_inverse(prediction) @ pose)
+            self.threshold.update(rigid_inverse(prediction) @ pose)
         self._insert(scan, pose)
 
     # -- internals --------------------------------------------------------------------------
+
+    def _new_map(self) -> Any:
+        voxel_map = small_gicp.GaussianVoxelMap(self.config.voxel_size)
+        voxel_map.set_lru(horizon=self.config.map_horizon, clear_cycle=_LRU_CLEAR_CYCLE)
+        return voxel_map
 
     def _insert(self, scan: TrackScan, pose: np.ndarray) -> None:
         self._map.insert(scan.cloud, np.asarray(pose, np.float64))
@@ -286,13 +251,13 @@ class LocalMapTracker:
             self._map,
             scan.cloud,
             initial,
-            max_correspondence_distance=max(distance, self.min_correspondence),
+            max_correspondence_distance=max(distance, _MIN_CORRESPONDENCE),
             num_threads=self.threads,
-            max_iterations=self.max_iterations,
+            max_iterations=_MAX_ITERATIONS,
         )
         T = np.asarray(res.T_target_source, np.float64)
         t1 = time.perf_counter()
-        bound = self.max_correction if max_correction is None else max_correction
+        bound = self.config.max_correction if max_correction is None else max_correction
         out = self._verify(scan, T, initial, check_correction, bool(res.converged), bound)
         out.timings = {'align': 1e3 * (t1 - t0), 'verify': 1e3 * (time.perf_counter() - t1)}
         return out
@@ -303,9 +268,10 @@ class LocalMapTracker:
     ) -> TrackResult:  # fmt: skip
         """Scores ``T`` against the previous trusted scan (its plane normals and KD-tree)."""
         assert self._last is not None
+        c = self.config
         ref, ref_pose = self._last
-        T_ref = _inverse(ref_pose) @ T  # this scan in the reference scan's frame
-        pts = scan.points[:: max(1, int(np.ceil(len(scan.points) / _SCORE_POINTS)))]
+        T_ref = rigid_inverse(ref_pose) @ T  # this scan in the reference scan's frame
+        pts = stride(scan.points, SCORE_POINTS)  # the pair pipeline's score sample
         moved = pts @ T_ref[:3, :3].T + T_ref[:3, 3]
         idx, sq = ref.tree.batch_knn_search(moved, 1, num_threads=self.threads)
         d2 = sq[:, 0]
@@ -323,24 +289,24 @@ class LocalMapTracker:
             H = cov.point_to_plane_hessian(pts[inl], normals, T_ref)
             out.covariance = cov.covariance_from_hessian(H, float(np.sum(r**2) / (len(r) - 6)))
             out.degeneracy = cov.degeneracy(H, scan.length)[0]
-        if out.fitness < self.min_fitness:
-            reasons['low_fitness'] = f'low fitness {out.fitness:.3f} < {self.min_fitness}'
-        margins.append(out.fitness / self.min_fitness - 1.0 if self.min_fitness > 0 else 1.0)
-        if out.rmse > self.max_rmse:
-            reasons['high_rmse'] = f'high inlier RMSE {out.rmse:.3f} m > {self.max_rmse}'
-        margins.append(1.0 - out.rmse / self.max_rmse)
+        if out.fitness < c.min_fitness:
+            reasons['low_fitness'] = f'low fitness {out.fitness:.3f} < {c.min_fitness}'
+        margins.append(out.fitness / c.min_fitness - 1.0 if c.min_fitness > 0 else 1.0)
+        if out.rmse > c.max_rmse:
+            reasons['high_rmse'] = f'high inlier RMSE {out.rmse:.3f} m > {c.max_rmse}'
+        margins.append(1.0 - out.rmse / c.max_rmse)
         if self.max_degeneracy > 0.0:
             if out.degeneracy < self.max_degeneracy:
                 reasons['degenerate'] = f'degenerate geometry ({out.degeneracy:.1e})'
             margins.append(out.degeneracy / self.max_degeneracy - 1.0)
         if check_correction:
             re, te = out.correction
-            if re > self.max_correction_deg or te > bound:
+            if re > c.max_correction_deg or te > bound:
                 reasons['large_correction'] = (
                     f'refinement moved the prediction {te:.2f} m / {re:.1f} deg '
-                    f'(> {bound} m / {self.max_correction_deg} deg)'
+                    f'(> {bound} m / {c.max_correction_deg} deg)'
                 )
-            margins.append(min(1.0 - te / bound, 1.0 - re / self.max_correction_deg))
+            margins.append(min(1.0 - te / bound, 1.0 - re / c.max_correction_deg))
         if not converged:
             reasons['not_converged'] = 'refinement did not converge'
         out.reasons = list(reasons)
@@ -350,28 +316,14 @@ class LocalMapTracker:
         return out
 
 
-def _inverse(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
-
-
 def get_tracking(config: RelatoConfig) -> LocalMapTracker:
-    """The tracker of ``config.tracking`` (range floor and threads from the other sections)."""
-    t = config.tracking
+    """The tracker of ``config.tracking``, with the range floor, the neighbours, the fitness
+    radius, the degeneracy bound and the threads of the pair pipeline's sections."""
     return LocalMapTracker(
-        voxel_size=t.voxel_size,
-        source_voxel=t.source_voxel,
+        config.tracking,
         min_range=config.preprocess.min_range,
-        max_range=t.max_range,
-        neighbours=config.pipeline.refine_neighbours,
-        map_horizon=t.map_horizon,
-        inlier_distance=config.pipeline.inlier_distance,
-        min_fitness=t.min_fitness,
-        max_rmse=t.max_rmse,
-        max_degeneracy=config.pipeline.max_degeneracy,
-        max_correction=t.max_correction,
-        max_correction_deg=t.max_correction_deg,
+        neighbours=config.refine.neighbours,
+        inlier_distance=config.verify.inlier_distance,
+        max_degeneracy=config.verify.max_degeneracy,
         threads=config.pipeline.threads,
     )

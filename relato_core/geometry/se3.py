@@ -1,0 +1,132 @@
+"""SE(3) in numpy float64: the body-twist algebra and rigid-transform checks of the odometry.
+
+Twists are ordered ``(v, w)``: ``(vx, vy, vz, wx, wy, wz)``. Transforms are ``(4, 4)``. These are
+the exact, single-transform forms the odometry integrates with (``relato_core.geometry.
+transforms`` holds the batched torch ones).
+
+Example:
+    >>> xi = se3_log(T)  # doctest: +SKIP
+    >>> np.allclose(se3_exp(xi), T)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+__all__ = ['hat', 'se3_log', 'se3_exp', 'adjoint', 'rigid_inverse', 'orthonormalize', 'is_rigid']
+
+
+def hat(w: np.ndarray) -> np.ndarray:
+    """The ``(3, 3)`` skew matrix of ``w`` ``(3,)``: ``hat(w) @ x = cross(w, x)``."""
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """The twist ``(v, w)`` with ``exp(twist) = T`` (rotation angle in ``[0, pi]``).
+
+    Args:
+        T: ``(4, 4)`` rigid transform.
+
+    Returns:
+        ``(6,)`` float64 ``(vx, vy, vz, wx, wy, wz)``.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    theta = float(np.arccos(cos))
+    if theta < 1e-8:
+        w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+    elif np.pi - theta < 1e-4:
+        # near 180 degrees the antisymmetric part vanishes: the axis from R + I
+        M = (R + np.eye(3)) / 2.0
+        k = int(np.argmax(np.diag(M)))
+        axis = M[:, k] / np.sqrt(max(M[k, k], 1e-12))
+        axis /= np.linalg.norm(axis)
+        w_s = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+        if np.dot(axis, w_s) < 0:
+            axis = -axis
+        w = axis * theta
+    else:
+        w_s = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+        w = w_s * theta / (2.0 * np.sin(theta))
+    W = hat(w)
+    if theta < 1e-8:
+        V_inv = np.eye(3) - 0.5 * W
+    else:
+        half = theta / 2.0
+        coef = (1.0 - half * np.cos(half) / np.sin(half)) / theta**2
+        V_inv = np.eye(3) - 0.5 * W + coef * (W @ W)
+    return np.concatenate([V_inv @ t, w])
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """The transform of a twist ``(v, w)`` (inverse of :func:`se3_log`).
+
+    Args:
+        xi: ``(6,)``.
+
+    Returns:
+        ``(4, 4)`` float64.
+    """
+    xi = np.asarray(xi, dtype=np.float64)
+    v, w = xi[:3], xi[3:]
+    theta = float(np.linalg.norm(w))
+    W = hat(w)
+    if theta < 1e-8:
+        R = np.eye(3) + W
+        V = np.eye(3) + 0.5 * W
+    else:
+        a = np.sin(theta) / theta
+        b = (1.0 - np.cos(theta)) / theta**2
+        c = (theta - np.sin(theta)) / theta**3
+        R = np.eye(3) + a * W + b * (W @ W)
+        V = np.eye(3) + b * W + c * (W @ W)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = V @ v
+    return T
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """The ``(6, 6)`` adjoint of ``T`` ``(4, 4)`` for twists ordered ``(v, w)``.
+
+    ``T @ exp(xi) @ inv(T) = exp(adjoint(T) @ xi)``.
+    """
+    R, t = T[:3, :3], T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[:3, 3:] = hat(t) @ R
+    A[3:, 3:] = R
+    return A
+
+
+def rigid_inverse(T: np.ndarray) -> np.ndarray:
+    """``inv(T)`` of a ``(4, 4)`` rigid transform, as ``(R^T, -R^T t)`` (float64)."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """``T`` ``(4, 4)`` with its rotation block projected onto SO(3) (the nearest rotation,
+    by SVD); the translation is kept."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = T.copy()
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return out
+
+
+def is_rigid(T: Any, atol: float = 1e-4) -> bool:
+    """Whether ``T`` is a finite ``(4, 4)`` transform whose rotation block is a proper rotation
+    (orthonormal within ``atol``, determinant > 0)."""
+    try:
+        T = np.asarray(T, dtype=np.float64)
+    except (TypeError, ValueError):
+        return False
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        return False
+    R = T[:3, :3]
+    return bool(np.allclose(R.T @ R, np.eye(3), atol=atol) and np.linalg.det(R) > 0.0)

@@ -1,0 +1,537 @@
+"""Odometry that tracks against a local map and calls the global registrar when it must.
+
+Each scan is registered (as the source) onto the previous trusted scan or the map (the target,
+called the *reference*); the pose of the new scan is ``T_odom_curr = T_odom_ref @ T_ref_curr``.
+Poses are of the sensor: ``odom`` is the sensor's frame at the first scan (after a reset); the
+ROS node turns them into poses of the vehicle's base
+(:func:`~relato_core.odometry.base_frame.to_base_frame`).
+
+Per scan:
+
+1. **Predict** ``T_odom_curr`` with the constant-velocity (body twist) model.
+2. **Track** (the default path): refine the prediction against the local voxel map of recent
+   trusted scans (:class:`~relato_core.odometry.local_map.LocalMapTracker`) and verify it
+   (fitness, RMSE, degeneracy, size of the correction). A pass is published at once.
+3. **Global** path, when tracking fails its checks, after a cross-check disagreed, or when the
+   predicted motion is beyond what local refinement reaches (``max_predicted_*``): the registrar
+   (network + hypotheses + FPFH fallback) registers the scan onto the previous trusted scan, the
+   answer is refined against the local map, and the map is re-anchored on these two scans.
+   At start (no motion model yet) and after a gap the scan is tracked from the extrapolated
+   prediction first: only a pass is kept, and it is cross-checked by the network at once.
+4. **Cross-check** (:mod:`relato_core.odometry.crosscheck`): every ``crosscheck_every``-th
+   tracked scan, the first after a start or gap, and any tracked scan whose verification margin
+   is below ``crosscheck_margin`` is registered globally off the scan path. When its trusted
+   answer disagrees with the tracked increment, the trajectory after that scan is corrected once
+   and the next scan is re-localised through the global path (counted: ``relocalised``).
+5. **Idle** (``idle()``, called by the node while the next scan is awaited): after a first scan
+   or a global answer the registrar prepares and encodes that scan as it is, the target of the
+   next pair, which then likely takes the global path too.
+
+``tracking.enabled: false`` gives scan-to-scan global odometry (every scan through step 3).
+
+What is never integrated: a scan whose input is unusable (empty, non-finite, too few points,
+a stamp that does not advance, a different ``frame_id``) and a registration that is not
+trusted. On a failed registration ``node.on_failure`` chooses
+
+* ``skip``: nothing is published; the reference stays, so the next scan is registered onto it;
+* ``constant_velocity``: a pose predicted from the last trusted body twist is returned with
+  status ``held`` and the covariance inflated by ``node.failure_covariance_scale``; it is not
+  used as a reference either.
+
+After ``node.max_consecutive_failures`` consecutive rejections of usable scans the reference is
+replaced by the current scan (its pose is the constant-velocity prediction), so that odometry
+recovers from a scene change, a new ``frame_id`` or a bag that loops back in time.
+
+Example:
+    >>> odom = get_odometry(cfg, Registrar(global_config(cfg)), None)  # doctest: +SKIP
+    >>> update = odom.process(points, stamp_ns, 'velodyne')  # doctest: +SKIP
+    >>> update.status, update.path  # 'ok', 'tracking'  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from relato_core.config import NodeConfig, RelatoConfig, TrackingConfig
+from relato_core.errors import DataError, RelatoError
+from relato_core.geometry import transform_errors
+from relato_core.geometry.se3 import is_rigid, orthonormalize, rigid_inverse, se3_exp, se3_log
+from relato_core.odometry.checks import resolve_min_points, trusted, usable_points
+from relato_core.odometry.covariance import clean_covariance, fallback_covariance
+from relato_core.odometry.crosscheck import CrossCheck, CrossChecker, close_quietly
+from relato_core.odometry.local_map import LocalMapTracker, TrackResult, TrackScan, get_tracking
+from relato_core.odometry.updates import Path, Status, TrackedUpdate, tracked_update
+from relato_core.protocol import ClosableRegistration, OdometryRegistration, RegistrationResult
+
+__all__ = ['TrackingOdometry', 'get_odometry', 'global_config']
+
+_NS = 1e-9
+# A scan later than this many times the last trusted interval is after a gap: the constant-
+# velocity guess is then also retried without (see TrackingOdometry._global).
+_GAP_FACTOR = 1.5
+# Trusted scans remembered for re-anchoring and cross-check corrections.
+_HISTORY = 8
+# The global answer refined against the local map is kept when it stays this close (deg, m).
+_REFINED_BASIN = (2.0, 0.5)
+# What a registrar may raise for a scan that it cannot register (the scan is then rejected).
+_REGISTRATION_ERRORS = (RelatoError, np.linalg.LinAlgError, ValueError, RuntimeError)
+
+
+@dataclass(frozen=True)
+class _Stamp:
+    stamp_ns: int
+    frame_id: str
+
+
+@dataclass
+class _Scan:
+    """The scan being processed."""
+
+    points: np.ndarray  # (N, 3) finite, sensor frame
+    prepared: TrackScan | None  # for the tracker (None: too sparse to track)
+    stamp_ns: int
+    frame_id: str
+
+
+@dataclass
+class _Trusted:
+    """A trusted scan: the reference, or one remembered in the history."""
+
+    points: np.ndarray  # (N, 3) sensor frame
+    scan: TrackScan | None
+    stamp_ns: int
+    frame_id: str
+    pose: np.ndarray  # (4, 4) T_odom_sensor
+    covariance: np.ndarray = field(default_factory=fallback_covariance)
+
+
+@dataclass
+class _Answer:
+    """A trusted increment of the current scan, from one path."""
+
+    increment: np.ndarray  # (4, 4) T_ref_curr
+    covariance: np.ndarray  # (6, 6)
+    path: Path  # TRACKING; GLOBAL or FALLBACK (these re-anchor the map)
+    track: TrackResult | None  # the tracker's result, when it ran
+    result: RegistrationResult | None = None  # the global path's
+    predicted: np.ndarray | None = None  # tracking: the predicted T_odom_curr (for sigma)
+    force_check: bool = False  # tracking: cross-check this scan whatever the count
+    relocalised: bool = False  # global: after a cross-check disagreed
+    global_reason: str = ''
+
+
+class TrackingOdometry:
+    """Tracking-first odometry over a local map, with a global registrar and a cross-check.
+
+    Args:
+        registrar: the global path (``relato_core.registrar.Registrar``).
+        node_cfg: ``on_failure``, ``failure_covariance_scale``, ``max_consecutive_failures``.
+        tracker: the local-map tracker (default: :func:`get_tracking` of ``config`` and the
+            other sections' defaults).
+        config: the ``tracking`` section (default: its defaults); validated here.
+        crosscheck_registrar: a second registrar for the cross-check thread (None: no
+            cross-check).
+        min_points: see :func:`~relato_core.odometry.checks.resolve_min_points`.
+    """
+
+    def __init__(
+        self,
+        registrar: OdometryRegistration,
+        node_cfg: NodeConfig,
+        tracker: LocalMapTracker | None = None,
+        config: TrackingConfig | None = None,
+        crosscheck_registrar: ClosableRegistration | None = None,
+        min_points: int | None = None,
+    ) -> None:
+        self.config = config if config is not None else TrackingConfig()
+        self.config.validate()
+        self._registrar = registrar
+        self._cfg = node_cfg
+        self.tracker = tracker or get_tracking(RelatoConfig(tracking=self.config))
+        self._min_points = resolve_min_points(registrar, min_points)
+        self.checker = (
+            CrossChecker(
+                crosscheck_registrar,
+                self.config.crosscheck_rotation_deg,
+                self.config.crosscheck_translation,
+            )
+            if crosscheck_registrar is not None
+            else None
+        )
+        self.counts = dict.fromkeys(
+            ('tracking', 'global', 'fallback', 'tracking_rejected', 'relocalised'), 0
+        )
+        self._epoch = 0
+        self.reset()
+
+    # -- state ------------------------------------------------------------------------------
+
+    def reset(self, pose: np.ndarray | None = None) -> None:
+        """Forgets the map, the reference, the velocity; the next scan is ``first``."""
+        self._epoch += 1  # cross-checks still running belong to the past
+        self._reference: _Trusted | None = None
+        self._history: collections.deque[_Trusted] = collections.deque(maxlen=_HISTORY)
+        self._pose0 = np.eye(4) if pose is None else np.asarray(pose, np.float64).copy()
+        self._twist = np.zeros(6)
+        self._has_motion = False  # a trusted increment exists (the motion model is known)
+        self._last_dt = 0.0
+        self._last_stamp_ns: int | None = None
+        self._failures = 0
+        self._tracked_since_check = 0
+        self._relocalise = ''  # why the next scan must take the global path
+        self._prime: np.ndarray | None = None  # the next pair's target, to prime (idle())
+        self.tracker.reset()
+
+    def reconfigure(
+        self,
+        registrar: OdometryRegistration | None,
+        node_cfg: NodeConfig,
+        crosscheck: ClosableRegistration | None = None,
+    ) -> None:
+        """Swaps the global registrar (and the cross-check's) and/or the node settings, keeping
+        the map and the pose."""
+        if crosscheck is not None and self.checker is not None:
+            self.checker.registrar = crosscheck  # read once per job
+        elif crosscheck is not None:  # no cross-check to give it to: end its child process
+            close_quietly(crosscheck)
+        if registrar is not None:
+            self._registrar = registrar
+            self._min_points = resolve_min_points(registrar, None)
+        self._cfg = node_cfg
+
+    def close(self) -> None:
+        """Stops the cross-check thread."""
+        if self.checker is not None:
+            self.checker.close()
+
+    @property
+    def registrar(self) -> OdometryRegistration:
+        return self._registrar
+
+    @property
+    def has_reference(self) -> bool:
+        return self._reference is not None
+
+    @property
+    def pose(self) -> np.ndarray:
+        return (self._reference.pose if self._reference else self._pose0).copy()
+
+    @property
+    def twist(self) -> np.ndarray:
+        return self._twist.copy()
+
+    @property
+    def consecutive_failures(self) -> int:
+        return self._failures
+
+    def predict(self, stamp_ns: int) -> np.ndarray:
+        """Constant-velocity T_ref_curr at ``stamp_ns`` (identity without a reference)."""
+        if self._reference is None:
+            return np.eye(4)
+        dt = (int(stamp_ns) - self._reference.stamp_ns) * _NS
+        return se3_exp(self._twist * dt) if dt > 0.0 else np.eye(4)
+
+    # -- one scan ---------------------------------------------------------------------------
+
+    def process(self, points: np.ndarray, stamp_ns: int, frame_id: str) -> TrackedUpdate:
+        """One scan: track, else the global path; see the module docstring.
+
+        Args:
+            points: ``(N, 3+)`` sensor frame, metres.
+            stamp_ns: the scan's stamp.
+            frame_id: the scan's frame.
+
+        Never raises for bad input (see :class:`~relato_core.odometry.updates.Status`).
+        """
+        stamp_ns = int(stamp_ns)
+        self._collect_crosschecks()
+        try:
+            xyz = usable_points(points, self._min_points)
+        except DataError as err:
+            return self._skip(str(err), stamp_ns, frame_id)
+        scan = _Scan(xyz, self._prepare(xyz), stamp_ns, frame_id)
+        ref = self._reference
+        if ref is None:
+            return self._first(scan)
+        if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:
+            kind = 'duplicate' if stamp_ns == self._last_stamp_ns else 'non-monotonic'
+            reason = f'{kind} stamp {stamp_ns} ns (last {self._last_stamp_ns} ns)'
+            return self._reject(reason, scan, registration_failed=False)
+        if frame_id != ref.frame_id:
+            self._last_stamp_ns = stamp_ns
+            reason = f'frame_id changed from {ref.frame_id!r} to {frame_id!r}'
+            return self._reject(reason, scan, registration_failed=False)
+        self._last_stamp_ns = stamp_ns
+        dt = (stamp_ns - ref.stamp_ns) * _NS
+        predicted = self.predict(stamp_ns)  # T_ref_curr
+        gap = self._has_motion and dt > _GAP_FACTOR * self._last_dt
+        reason = self._global_reason(predicted)
+        track = None
+        if not reason and scan.prepared is not None:
+            bound = None if self._has_motion else self.config.start_correction
+            track = self.tracker.track(scan.prepared, ref.pose @ predicted, bound)
+            if track.success:
+                check = gap or not self._has_motion or track.margin < self.config.crosscheck_margin
+                answer = _Answer(
+                    rigid_inverse(ref.pose) @ track.transform,
+                    track.covariance,
+                    Path.TRACKING,
+                    track,
+                    predicted=ref.pose @ predicted,
+                    force_check=check,
+                )
+                return self._accept(scan, answer)
+            self.counts['tracking_rejected'] += 1
+            reason = f'tracking not trusted: {track.message}'
+        return self._global(scan, predicted, reason, track)
+
+    def idle(self) -> bool:
+        """Work the next scan may need, done while it is awaited (the node calls this when no
+        scan is waiting). After a first scan (start, reset) or a global answer the registrar
+        prepares and encodes the scan as it is: it is the target of the next pair, which then
+        likely takes the global path too (no velocity known yet; a low rate, a fast turn), and
+        finds that work done (~40 ms; nothing to do where the pair already encoded it).
+
+        Returns:
+            Whether a scan was primed. Never raises: a failure leaves the work to the pair.
+        """
+        points, self._prime = self._prime, None
+        if points is None:
+            return False
+        try:
+            self._registrar.prime(points)
+        except _REGISTRATION_ERRORS:
+            return False
+        return True
+
+    # -- paths ------------------------------------------------------------------------------
+
+    def _global_reason(self, predicted: np.ndarray) -> str:
+        c = self.config
+        if not c.enabled:
+            return 'tracking disabled'
+        if self._relocalise:
+            return self._relocalise
+        if self.tracker.empty:
+            return 'no local map'
+        re, te = transform_errors(predicted, np.eye(4))
+        if re > c.max_predicted_rotation_deg or te > c.max_predicted_translation:
+            return (
+                f'predicted motion {te:.2f} m / {re:.1f} deg is beyond local refinement '
+                f'({c.max_predicted_translation} m / {c.max_predicted_rotation_deg} deg)'
+            )
+        return ''
+
+    def _global(
+        self, scan: _Scan, predicted: np.ndarray, reason: str, track: TrackResult | None
+    ) -> TrackedUpdate:
+        ref = self._reference
+        assert ref is not None
+        relocalised = bool(self._relocalise)
+        guess = predicted if self._has_motion else None
+        try:
+            # the constant-velocity prediction is one more hypothesis for the registrar
+            result = self._registrar.register(scan.points, ref.points, initial_guess=guess)
+            dt = (scan.stamp_ns - ref.stamp_ns) * _NS
+            if guess is not None and not trusted(result) and dt > _GAP_FACTOR * self._last_dt:
+                # After a gap the extrapolated guess is the least reliable part (the vehicle may
+                # have stopped): without a global stage it would be the only start. Once more
+                # without it before calling the scan a failure.
+                retry = self._registrar.register(scan.points, ref.points, initial_guess=None)
+                if trusted(retry):
+                    result = retry
+        except _REGISTRATION_ERRORS as err:
+            why = f'{reason}; global registration raised {type(err).__name__}: {err}'
+            return self._reject(why, scan, True, track=track)
+        if not result.success:
+            why = f'{reason}; global registration not trusted: {result.message}'
+            return self._reject(why, scan, True, result, track)
+        increment = np.asarray(result.transform, np.float64)
+        if not is_rigid(increment):
+            why = f'{reason}; the registrar returned an invalid transform'
+            return self._reject(why, scan, True, result, track)
+        covariance = clean_covariance(result.covariance)
+        if scan.prepared is not None and not relocalised and not self.tracker.empty:
+            # the global answer refined against the local map, kept when it verifies and stays
+            # within the global answer's basin
+            refined = self.tracker.refine(scan.prepared, ref.pose @ increment)
+            inc = rigid_inverse(ref.pose) @ refined.transform
+            re, te = transform_errors(inc, increment)
+            if refined.success and re < _REFINED_BASIN[0] and te < _REFINED_BASIN[1]:
+                increment, covariance = inc, refined.covariance
+        path = Path.FALLBACK if 'fallback' in result.timings else Path.GLOBAL
+        if relocalised:
+            self.counts['relocalised'] += 1
+        answer = _Answer(increment, covariance, path, track, result=result,
+                         relocalised=relocalised, global_reason=reason)  # fmt: skip
+        return self._accept(scan, answer)
+
+    def _first(self, scan: _Scan) -> TrackedUpdate:
+        self._reference = _Trusted(
+            scan.points, scan.prepared, scan.stamp_ns, scan.frame_id, self._pose0.copy()
+        )
+        self._prime = scan.points  # the first pair's target (idle())
+        self._history.append(self._reference)
+        if scan.prepared is not None:
+            self.tracker.integrate(scan.prepared, self._pose0)
+        self._last_stamp_ns = scan.stamp_ns
+        self._failures = 0
+        return tracked_update(Status.FIRST, 'first scan: origin of odom', scan, None,
+                              pose=self._pose0, twist=np.zeros(6), path=Path.FIRST)  # fmt: skip
+
+    def _accept(self, scan: _Scan, answer: _Answer) -> TrackedUpdate:
+        """Integrates a trusted answer: the scan becomes the reference (and enters the map)."""
+        ref = self._reference
+        assert ref is not None
+        dt = (scan.stamp_ns - ref.stamp_ns) * _NS
+        # projected back onto SE(3): the increment is taken with a rigid inverse, and rounding
+        # in a non-orthonormal pose would compound through it (x3 per scan, measured)
+        pose = orthonormalize(ref.pose @ answer.increment)
+        increment = rigid_inverse(ref.pose) @ pose
+        covariance = clean_covariance(answer.covariance)
+        self._twist = se3_log(increment) / dt
+        self._has_motion = True
+        self._last_dt = dt
+        self._failures = 0
+        self._relocalise = ''
+        new = _Trusted(scan.points, scan.prepared, scan.stamp_ns, scan.frame_id, pose, covariance)
+        re_anchor = answer.path is not Path.TRACKING  # a global answer
+        if scan.prepared is not None:
+            if re_anchor:  # the map may hold what made tracking fail: rebuild it on the answer
+                pairs = [(ref.scan, ref.pose)] if ref.scan is not None else []
+                self.tracker.re_anchor(pairs)
+                self.tracker.integrate(scan.prepared, pose)
+            else:
+                self.tracker.integrate(scan.prepared, pose, answer.predicted)
+        self._reference = new
+        # after a global answer the next pair is likely global too (a low rate, a fast turn):
+        # its target, this scan, is primed while that pair is awaited (a seeded pair encoded
+        # this scan at its seed only)
+        self._prime = scan.points if re_anchor else None
+        self._history.append(new)
+        self.counts[answer.path.value] += 1
+        check = False
+        if answer.path is Path.TRACKING and self.checker is not None:
+            self._tracked_since_check += 1
+            every = self.config.crosscheck_every
+            if answer.force_check or (every > 0 and self._tracked_since_check >= every):
+                self.checker.submit(scan.points, ref.points, increment, scan.stamp_ns, self._epoch)
+                self._tracked_since_check = 0
+                check = True
+        return tracked_update(
+            Status.OK,
+            'ok',
+            scan,
+            ref,
+            pose=pose,
+            twist=self._twist,
+            increment=increment,
+            covariance=covariance,
+            dt=dt,
+            result=answer.result if answer.result is not None else answer.track,
+            track=answer.track,
+            path=answer.path,
+            crosscheck=check,
+            relocalised=answer.relocalised,
+            global_reason=answer.global_reason,
+        )
+
+    # -- cross-check outcomes ---------------------------------------------------------------
+
+    def _collect_crosschecks(self) -> None:
+        if self.checker is None:
+            return
+        for check in self.checker.results(self._epoch):
+            if check.agreed is False:
+                self._apply_disagreement(check)
+
+    def _apply_disagreement(self, check: CrossCheck) -> None:
+        """Corrects the trajectory after the checked scan; the next scan goes global."""
+        history = list(self._history)
+        idx = next((i for i, t in enumerate(history) if t.stamp_ns == check.stamp_ns), None)
+        if idx is not None and idx > 0 and check.answer is not None:
+            prev, checked = history[idx - 1], history[idx]
+            correction = (prev.pose @ check.answer) @ rigid_inverse(checked.pose)
+            for t in history[idx:]:
+                t.pose = orthonormalize(correction @ t.pose)
+        self._relocalise = f'cross-check disagreed ({check.message})'
+        ref = self._reference
+        if ref is not None and ref.scan is not None:
+            self.tracker.re_anchor([(ref.scan, ref.pose)])
+
+    # -- failures ---------------------------------------------------------------------------
+
+    def _prepare(self, xyz: np.ndarray) -> TrackScan | None:
+        try:
+            return self.tracker.prepare(xyz)
+        except DataError:
+            return None  # too sparse to track: the global path decides
+
+    def _skip(self, reason: str, stamp_ns: int, frame_id: str) -> TrackedUpdate:
+        return tracked_update(Status.SKIPPED, reason, _Stamp(stamp_ns, frame_id),
+                              self._reference, pose=self.pose, twist=self._twist,
+                              consecutive_failures=self._failures)  # fmt: skip
+
+    def _reject(
+        self,
+        reason: str,
+        scan: _Scan,
+        registration_failed: bool,
+        result: RegistrationResult | None = None,
+        track: TrackResult | None = None,
+    ) -> TrackedUpdate:
+        """A usable scan not integrated: counted toward replacing the reference."""
+        ref = self._reference
+        assert ref is not None
+        self._failures += 1
+        failures = self._failures
+        dt = (scan.stamp_ns - ref.stamp_ns) * _NS
+        predicted = self.predict(scan.stamp_ns)
+        held_pose = ref.pose @ predicted
+        inflated = ref.covariance * self._cfg.failure_covariance_scale
+        replaced = failures >= self._cfg.max_consecutive_failures
+        if replaced:
+            self._reference = _Trusted(
+                scan.points, scan.prepared, scan.stamp_ns, scan.frame_id, held_pose, inflated
+            )
+            self._history.append(self._reference)
+            self.tracker.re_anchor(
+                [(scan.prepared, held_pose)] if scan.prepared is not None else []
+            )
+            self._has_motion = False  # the velocity is unknown again
+            self._twist = np.zeros(6)
+            self._last_stamp_ns = scan.stamp_ns
+            self._failures = 0
+            reason = (
+                f'{reason}; {failures} consecutive failures: reference replaced by this scan '
+                '(pose held at the constant-velocity prediction)'
+            )
+        if registration_failed and self._cfg.on_failure == 'constant_velocity':
+            status, pose, increment = Status.HELD, held_pose, predicted
+        else:
+            status = Status.FAILED if registration_failed else Status.SKIPPED
+            pose, increment = ref.pose, np.eye(4)
+        return tracked_update(status, reason, scan, ref, pose=pose, twist=self._twist,
+                              increment=increment, covariance=inflated, dt=dt, result=result,
+                              track=track, consecutive_failures=failures,
+                              reference_replaced=replaced)  # fmt: skip
+
+
+def global_config(config: RelatoConfig) -> RelatoConfig:
+    """The odometry's global-path registrar config: the fallback checks a passing answer only
+    below ``tracking.confident_fitness`` (the answer is verified again against the local map
+    and the previous scan; ``verify.confident_fitness`` stays the pair service's)."""
+    return config.replace('verify', confident_fitness=config.tracking.confident_fitness)
+
+
+def get_odometry(
+    config: RelatoConfig,
+    registrar: OdometryRegistration,
+    crosscheck: ClosableRegistration | None,
+) -> TrackingOdometry:
+    """The odometry of ``config`` (``tracking`` and ``node`` sections) over ``registrar``."""
+    return TrackingOdometry(registrar, config.node, get_tracking(config), config.tracking,
+                            crosscheck)  # fmt: skip
