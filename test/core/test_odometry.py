@@ -11,7 +11,9 @@ from relato_core.geometry.metrics import transform_errors
 from relato_core.geometry.se3 import adjoint, se3_exp, se3_log
 from relato_core.geometry.transforms import rot_z, xyzrpy_to_transform
 from relato_core.odometry import OdometryUpdate, Status, TrackingOdometry, to_base_frame
+from relato_core.protocol import ClosableRegistration, OdometryRegistration
 from relato_core.registrar import Registrar
+from relato_core.remote import RemoteRegistrar
 from relato_lab.data.kitti import KittiSequence
 
 # FPFH + RANSAC as the global stage: no network weights needed, still any yaw.
@@ -55,6 +57,16 @@ def _yawed(seq: KittiSequence, frame: int, yaw: float) -> np.ndarray:
     """Scan ``frame`` seen by a sensor turned by ``yaw``: points in frame k' = Rz(yaw) p."""
     xyz = seq.scan(frame)[:, :3].astype(np.float64)
     return xyz @ rot_z(yaw)[:3, :3].T
+
+
+def test_registrars_declare_what_the_odometry_needs(registrar) -> None:
+    assert isinstance(registrar, OdometryRegistration)  # the global path: min_points, prime
+    assert isinstance(registrar, ClosableRegistration)
+    remote = RemoteRegistrar(registrar.config, start=False)  # the cross-check's (no child yet)
+    try:
+        assert isinstance(remote, ClosableRegistration)
+    finally:
+        remote.close()
 
 
 class TestLie:

@@ -120,3 +120,13 @@ def test_adaptive_threshold_as_kiss_icp() -> None:
     th.reset()
     th.update(turn)
     assert th.sigma == pytest.approx(200.0 * np.sin(np.radians(0.5)))
+
+
+def test_the_tracker_takes_its_section_and_the_pair_pipelines_values() -> None:
+    cfg = RelatoConfig().replace('refine', neighbours=12).replace('tracking', voxel_size=0.8)
+    tracker = get_tracking(cfg)
+    assert tracker.config == cfg.tracking and tracker.config.voxel_size == 0.8
+    assert tracker.neighbours == 12 and tracker.min_range == cfg.preprocess.min_range
+    assert tracker.inlier_distance == cfg.verify.inlier_distance
+    assert tracker.max_degeneracy == cfg.verify.max_degeneracy
+    assert tracker.threads == cfg.pipeline.threads
