@@ -227,3 +227,68 @@ def test_cli(kitti00_seq: Path, tmp_path: Path, capsys) -> None:
     assert 'k * 90 deg' in out
     assert cli_main([*argv, '--no-progress']) == 1  # exists already
     assert 'exists already' in capsys.readouterr().err  # one line on stderr
+
+
+def _raw_points(msg) -> np.ndarray:
+    """The message's points as a structured array, read from its own field table."""
+    codes = {6: '<u4', 7: '<f4'}
+    dtype = np.dtype(
+        {
+            'names': [f.name for f in msg.fields],
+            'formats': [codes[f.datatype] for f in msg.fields],
+            'offsets': [f.offset for f in msg.fields],
+            'itemsize': msg.point_step,
+        }
+    )
+    return np.frombuffer(np.asarray(msg.data, dtype=np.uint8).tobytes(), dtype=dtype)
+
+
+@pytest.mark.parametrize(
+    ('sensor', 'field', 'datatype'), [('vlp16', 'time', 7), ('os0-32', 't', 6)]
+)
+def test_simulated_rolling_scans_carry_the_drivers_time_field(
+    tmp_path: Path, sensor: str, field: str, datatype: int
+) -> None:
+    from relato_core.pointcloud2 import cloud_to_numpy
+    from relato_lab.data.synth import sensor_model, simulate_sequence
+
+    model = sensor_model(sensor, azimuth_steps=400, threads=1)
+    seq_dir = simulate_sequence(tmp_path / 'sim', 3, seed=1, trajectory='turns', speed=15.0,
+                                sensor=model, rolling=True, progress=False)  # fmt: skip
+    seq = KittiSequence(seq_dir)
+    summary = convert(seq_dir, tmp_path / 'bag', progress=False, yaw_per_scan_deg=10.0)
+    assert summary.time_field == field and read_summary(tmp_path / 'bag')['time_field'] == field
+    store = typestore()
+    with Reader(tmp_path / 'bag') as reader:
+        conns = [c for c in reader.connections if c.topic == '/points']
+        msgs = [store.deserialize_cdr(raw, c.msgtype) for c, _, raw in reader.messages(conns)]
+    assert len(msgs) == 3
+    for k, msg in enumerate(msgs):
+        assert [f.name for f in msg.fields] == ['x', 'y', 'z', 'intensity', field]
+        assert [f.datatype for f in msg.fields] == [7, 7, 7, 7, datatype]
+        assert msg.fields[4].offset == 16 and msg.point_step == 20 and msg.is_dense
+        points, times = seq.scan(k), seq.point_times(k)
+        raw = _raw_points(msg)
+        assert len(raw) == len(points) == len(times)
+        np.testing.assert_array_equal(raw['intensity'], points[:, 3])
+        np.testing.assert_allclose(raw['z'], points[:, 2])  # the spin turns x, y only
+        if field == 't':  # Ouster: uint32 ns since the scan's start (the stamp)
+            np.testing.assert_array_equal(raw['t'], np.round(times.astype(float) * 1e9))
+            assert raw['t'].max() < 100_000_000
+        else:  # Velodyne: float32 s relative to the stamp
+            np.testing.assert_array_equal(raw['time'], times)
+        # the project's reader gets the same times back
+        cloud = cloud_to_numpy(msg, with_times=True, drop_invalid=False)
+        assert cloud.time_field == field
+        np.testing.assert_allclose(cloud.times, times, rtol=0, atol=1e-8)
+
+
+def test_time_sidecars_must_be_on_every_scan(tmp_path: Path) -> None:
+    seq = _fake_sequence(tmp_path, frames=3)
+    (seq / 'point_times').mkdir()
+    np.save(seq / 'point_times' / '000000.npy', np.zeros(500, np.float32))
+    with pytest.raises(DataError, match='per-point times, others not'):
+        convert(seq, tmp_path / 'bag', progress=False)
+    (seq / 'sensor.json').write_text('{"time_field": "timestamp"}')
+    with pytest.raises(DataError, match="time_field 'timestamp'"):
+        convert(seq, tmp_path / 'bag2', progress=False)

@@ -1,4 +1,5 @@
-"""The HDL-64E simulator: sensor pattern, determinism, pose/scan agreement, KITTI layout, CLI."""
+"""The simulator: sensor pattern, determinism, pose/scan agreement, KITTI layout, CLI, rolling
+acquisition."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from relato_lab.cli import main as relato_main
 from relato_lab.data.kitti import KittiSequence
 from relato_lab.data.synth import (
     HDL64E,
+    SENSORS,
     SceneSimulator,
     make_trajectory,
     simulate_sequence,
@@ -198,3 +200,93 @@ class TestCli:
         assert relato_main(['synth', str(tmp_path), '--trajectory', 'nope.txt']) == 1
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith('relato synth: error:') and 'neither' in err[0]
+
+
+class TestRolling:
+    """Rolling acquisition: each column at its own time, the sensor moving meanwhile."""
+
+    def test_sequence_layout_times_and_ground_truth(self, tmp_path: Path) -> None:
+        import json
+
+        from relato_lab.data.synth import sensor_model
+
+        vlp = sensor_model('vlp16', azimuth_steps=600, threads=1)
+        options = dict(frames=3, seed=4, trajectory='turns', speed=15.0, progress=False)
+        rolling = simulate_sequence(tmp_path / 'r', sensor=vlp, rolling=True, **options)
+        static = simulate_sequence(tmp_path / 's', sensor=vlp, **options)
+        # the ground truth is the poses at the stamps either way
+        assert (rolling / 'poses.txt').read_bytes() == (static / 'poses.txt').read_bytes()
+        assert not (static / 'point_times').exists()
+        info = json.loads((rolling / 'sensor.json').read_text())
+        assert info['sensor'] == 'vlp16' and info['rolling'] and info['time_field'] == 'time'
+        assert info['stamp'] == 'scan start' and info['beams'] == 16
+        seq = KittiSequence(rolling)
+        assert seq.sensor_info == info and KittiSequence(static).point_times(0) is None
+        for k in range(3):
+            times = seq.point_times(k)
+            assert times is not None and times.dtype == np.float32
+            assert times.shape == (len(seq.scan(k)),)
+            assert 0.0 <= times.min() and times.max() < 0.1 and np.ptp(times) > 0.099
+            assert seq.scan(k).tobytes() != KittiSequence(static).scan(k).tobytes()
+        # 15 m/s: the scan's last columns are 1.5 m ahead of its first (x forward)
+        sim = SceneSimulator(4, 'turns', 3, speed=15.0, sensor=vlp, rolling=True)
+        np.testing.assert_array_equal(sim.scan(1), seq.scan(1))
+        M = sim.motion_during(1, np.array([0.0, 0.05, 0.0999]))
+        np.testing.assert_allclose(M[0], np.eye(4), atol=1e-9)
+        assert np.linalg.norm(M[2, :3, 3]) == pytest.approx(1.5, abs=0.02)
+        (rolling / 'point_times' / '000001.npy').write_bytes(b'garbage')
+        with pytest.raises(DataError, match='cannot read'):
+            seq.point_times(1)
+        np.save(rolling / 'point_times' / '000001.npy', np.zeros(3, np.float32))
+        with pytest.raises(DataError, match='float times'):
+            seq.point_times(1)
+
+    def test_static_mode_and_pairs(self) -> None:
+        from relato_lab.data.synth import sensor_model
+
+        os0 = sensor_model('os0-32', azimuth_steps=256, threads=1)
+        sim = SceneSimulator(2, 'spin', 4, hz=10, sensor=os0, rolling=True, yaw_per_scan=10.0)
+        still = SceneSimulator(2, 'spin', 4, hz=10, sensor=os0, yaw_per_scan=10.0)
+        np.testing.assert_array_equal(still.poses, sim.poses)
+        points, times = still.scan_with_times(1)
+        assert not times.any() and np.array_equal(points, still.scan(1))
+        points, times = sim.scan_with_times(1)
+        assert times.max() > 0.09
+        # turning at 36 + 100 deg/s: the scan's last column 13.6 deg on
+        M = sim.motion_during(1, np.array([0.1]))[0]
+        assert np.degrees(np.arctan2(M[1, 0], M[0, 0])) == pytest.approx(13.6, abs=0.05)
+        scan_i, scan_j, T = sim.pair(0, 2, yaw_deg=30.0)
+        assert len(scan_i) > 1000 and len(scan_j) > 1000
+        np.testing.assert_array_equal(scan_j, sim.pair(0, 2, yaw_deg=30.0)[1])
+        scan_i, scan_j, T = next(sim.random_pairs(np.random.default_rng(0), max_yaw_deg=45.0))
+        assert len(scan_i) > 1000 and T.shape == (4, 4)
+
+    def test_rolling_needs_the_trajectory_past_the_last_stamp(
+        self, kitti00: Path, tmp_path: Path
+    ) -> None:
+        poses = tmp_path / 'poses.txt'
+        poses.write_text(''.join((kitti00 / 'poses' / '00.txt').read_text().splitlines(True)[:5]))
+        SceneSimulator(0, poses, frames=5, sensor=HDL64E(azimuth_steps=64))
+        with pytest.raises(DataError, match='rolling'):
+            SceneSimulator(0, poses, frames=5, sensor=HDL64E(azimuth_steps=64), rolling=True)
+        SceneSimulator(0, poses, frames=4, sensor=HDL64E(azimuth_steps=64), rolling=True)
+
+    def test_cli_sensor_and_rolling(self, tmp_path: Path) -> None:
+        from relato_lab.data.synth import sensor_model
+
+        common = ['--frames', '2', '--seed', '1', '--azimuth-steps', '300', '--quiet']
+        assert relato_main(['synth', str(tmp_path / 'a'), '--sensor', 'vlp16', *common]) == 0
+        seq = KittiSequence(tmp_path / 'a' / 'sequences' / '00')
+        assert seq.sensor_info['sensor'] == 'vlp16' and seq.point_times(1) is not None
+        r = np.linalg.norm(seq.scan(1)[:, :3], axis=1)
+        elevation = np.degrees(np.arcsin(seq.scan(1)[:, 2] / r))
+        assert elevation.max() == pytest.approx(15.0, abs=0.01)
+        args = ['synth', str(tmp_path / 'b'), '--sensor', 'vlp16', '--no-rolling', *common]
+        assert relato_main(args) == 0
+        seq_b = KittiSequence(tmp_path / 'b' / 'sequences' / '00')
+        assert seq_b.point_times(1) is None and not seq_b.sensor_info['rolling']
+        vlp = sensor_model('vlp16', azimuth_steps=300)
+        assert vlp.elevations_deg == SENSORS['vlp16'].elevations_deg
+        np.testing.assert_array_equal(
+            seq_b.scan(1), SceneSimulator(1, 'drive', 2, sensor=vlp).scan(1)
+        )
