@@ -72,9 +72,9 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 
-def lifetime(section: str, name: str = '') -> str:
-    """``'architecture'`` (stored in the checkpoint) or ``'runtime'`` (a node parameter) for
-    the section (its fields share it). Training settings are relato_lab's, not a section here."""
+def lifetime(section: str) -> str:
+    """``'architecture'`` (stored in the checkpoint) or ``'runtime'`` (node parameters) for the
+    fields of ``section``. Training settings are relato_lab's, not a section here."""
     cls = get_type_hints(RelatoConfig).get(section)
     return getattr(cls, 'LIFETIME', 'runtime')
 

@@ -1,8 +1,8 @@
 """relato_core.stages: one file per registration stage, each built by ``get_X(config)``.
 
-``prepare -> coarse -> hypotheses -> refine -> verify (covariance) -> fallback``, and
-``tracking`` (scan-to-local-map, for odometry: it runs before all of them); the
-:class:`~relato_core.registrar.Registrar` composes them. The switchable ones are chosen by name
+``prepare -> coarse -> hypotheses -> refine -> verify (covariance) -> fallback``; the
+:class:`~relato_core.registrar.Registrar` composes them (the odometry's scan-to-local-map
+tracking is :mod:`relato_core.odometry`'s). The switchable ones are chosen by name
 from a registry dict (:data:`COARSE`, :data:`REFINERS`, :data:`FALLBACKS`) keyed by the names
 of :mod:`relato_core.stage_registry`, which config validation reads (without importing a
 stage) and which says what each coarse stage can do (:class:`CoarseStage` declares it).
