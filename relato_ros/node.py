@@ -117,10 +117,10 @@ def build_registrars(cfg: RelatoConfig) -> tuple[Registrar, Registrar]:
     odometry's cached reference cloud); one set of weights in memory.
 
     Raises:
-        WeightsError: ``pipeline.coarse == 'network'`` and the weights cannot be loaded.
+        WeightsError: the coarse stage needs the network and the weights cannot be loaded.
     """
     odometry = Registrar(global_config(cfg))
-    if cfg.pipeline.coarse == 'network':
+    if odometry.abilities.needs_network:
         odometry.network()  # load now: a bad checkpoint fails the parameter change, not a scan
     return odometry, Registrar(cfg, network=odometry.network)
 

@@ -1,5 +1,5 @@
 """Benchmark (not a test): the network's first pass started at the odometry's prediction
-(``pipeline.seed_network``) against the same registrar without it, paired.
+(``hypotheses.seed_network``) against the same registrar without it, paired.
 
 Usage:
     OMP_NUM_THREADS=1 python tools/bench_seed.py [--data ../shared/data] [--steps 5,10] [--helper]
@@ -62,7 +62,7 @@ def main() -> None:
         raise SystemExit(f'no KITTI sequences under {args.data} (see ../shared/data/README.md)')
     regs = {}
     for name, on in SETTINGS:
-        cfg = global_config(RelatoConfig().replace('pipeline', seed_network=on))
+        cfg = global_config(RelatoConfig().replace('hypotheses', seed_network=on))
         regs[name] = Registrar(cfg)
         regs[name].warm_up(helper=args.helper)  # default: as the node's odometry registrar
     rows: dict[str, list[tuple]] = {name: [] for name, _ in SETTINGS}

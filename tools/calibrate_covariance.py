@@ -6,7 +6,7 @@ Usage (prints the tables and the factor; ``--json`` also writes them)::
         [--synth-frames 41] [--synth-seeds 0 1] [--coarse network] [--json out.json]
 
 For every pair it registers the source onto the target with the node's pipeline (the config
-defaults, ``pipeline.covariance_scale`` set to 1: the raw ``s^2 H^-1``), and for the trusted
+defaults, ``verify.covariance_scale`` set to 1: the raw ``s^2 H^-1``), and for the trusted
 answers (``success``) computes the normalised estimation error squared
 ``NEES = e^T C^-1 e`` with ``e = log(T_true^-1 T_est)`` (``x, y, z, roll, pitch, yaw``, the
 source-frame perturbation the covariance is for). A consistent 6-DOF estimate has mean NEES 6
@@ -21,7 +21,7 @@ The factor: for each rate of the simulated drives (exact truth) ``median(NEES_ra
 median(chi2(6))`` (the median, so that a few answers far in the tail do not set it); the
 largest of them is ``covariance_scale``, so that no measured rate stays over-confident (the
 danger for a filter that fuses it); the others become somewhat under-confident. That is what
-``pipeline.covariance_scale`` ships with. The tables then show the NEES of the calibrated
+``verify.covariance_scale`` ships with. The tables then show the NEES of the calibrated
 covariance (raw NEES / factor) per data set and rate. The KITTI reference pairs are not
 consistent with each other at this level (chains of five step-1 pairs against the step-5 pair:
 5-25 mm, ~0.1 deg): their NEES bounds the error from above, it does not calibrate.
@@ -159,10 +159,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument('--coarse', default=None, help='pipeline.coarse (default: the config)')
     parser.add_argument('--json', type=Path, default=None)
     args = parser.parse_args(argv)
-    cfg = RelatoConfig().replace('pipeline', covariance_scale=1.0)
+    cfg = RelatoConfig().replace('verify', covariance_scale=1.0)
     if args.coarse:
         cfg = cfg.replace('pipeline', coarse=args.coarse)
-    shipped = RelatoConfig().pipeline.covariance_scale
+    shipped = RelatoConfig().verify.covariance_scale
     print(f'pipeline.coarse={cfg.pipeline.coarse}; raw covariance (covariance_scale=1)')
     rows = measure(synth_pairs(args.synth_frames, args.synth_seeds), cfg)
     rows += measure(kitti_pairs(args.data), cfg)
@@ -171,7 +171,7 @@ def main(argv: list[str] | None = None) -> None:
     print_table('raw s^2 H^-1 (covariance_scale = 1)', table(rows, 1.0))
     print_table(f'calibrated (covariance_scale = {k:.1f}, derived here)', table(rows, k))
     if abs(shipped - k) > 1e-9:
-        print_table(f'as shipped (pipeline.covariance_scale = {shipped:g})', table(rows, shipped))
+        print_table(f'as shipped (verify.covariance_scale = {shipped:g})', table(rows, shipped))
     print('\nper rate, median NEES_raw / median chi2(6) on the simulated drives: ' + ', '.join(
         f'{RATES[s]} {f:.2f}' for s, f in per_rate.items()))  # fmt: skip
     print(f'covariance_scale = {k:.2f} (the largest); shipped: {shipped:g}')

@@ -34,7 +34,7 @@ def local_config(**pipeline: object) -> RelatoConfig:
 
 
 def fpfh_config() -> RelatoConfig:
-    return local_config(coarse='fpfh', ransac_max_iterations=20000)
+    return local_config(coarse='fpfh').replace('fpfh', ransac_max_iterations=20000)
 
 
 # --- degenerate scenes (numpy geometry, sensor at the origin, z up) --------------------------

@@ -41,7 +41,8 @@ registration_node:
       base_frame: vehicle
       sensor_extrinsic: {EXTRINSIC}
       diagnostics_period: 0.5
-    pipeline: {{coarse: fpfh, ransac_max_iterations: 20000}}
+    pipeline: {{coarse: fpfh}}
+    fpfh: {{ransac_max_iterations: 20000}}
     preprocess: {{refine_voxel_size: 0.8}}
 """
 
@@ -132,7 +133,7 @@ def test_installed_node_end_to_end(node_process, client, kitti00_seq):
     # a breaking parameter change is refused, with the reason, over the parameter service
     set_params = client.node.create_client(SetParameters, '/registration_node/set_parameters')
     request = SetParameters.Request(
-        parameters=[Parameter('pipeline.min_fitness', value=5.0).to_parameter_msg()]
+        parameters=[Parameter('verify.min_fitness', value=5.0).to_parameter_msg()]
     )
     (result,) = client.call(set_params, request).results
     assert not result.successful and 'min_fitness' in result.reason
