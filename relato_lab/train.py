@@ -161,6 +161,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument('--threads', type=int, default=1)
     parser.add_argument(
+        '--dtype',
+        choices=('float32', 'float64'),
+        default='float32',
+        help='float64: parameters and inputs in double precision (slow; for checks of the '
+        "training loop's arithmetic that must not depend on the CPU's float rounding)",
+    )
+    parser.add_argument(
         '--device',
         choices=('auto', 'cpu', 'cuda'),
         default='auto',
@@ -274,14 +281,15 @@ def _median_errors(
     T: np.ndarray,
     batch: int,
     device: torch.device | str = 'cpu',
+    dtype: torch.dtype = torch.float32,
 ) -> dict[str, float]:
     errs: dict[str, list[np.ndarray]] = {'coarse': [], 'refined': []}
     net.eval()
     with torch.inference_mode():
         for s in range(0, len(src), batch):
             out = net(
-                torch.from_numpy(src[s : s + batch]).to(device),
-                torch.from_numpy(tgt[s : s + batch]).to(device),
+                torch.from_numpy(src[s : s + batch]).to(device, dtype),
+                torch.from_numpy(tgt[s : s + batch]).to(device, dtype),
             )
             gt = torch.from_numpy(T[s : s + batch])
             for key in errs:
@@ -303,8 +311,9 @@ def validate(
 ) -> dict[str, float]:
     """Median RE (deg) / TE (m), coarse and refined, over a fixed validation set."""
     was = net.training
+    dtype = next(net.parameters()).dtype
     try:
-        return _median_errors(net, *val, batch, device)
+        return _median_errors(net, *val, batch, device, dtype)
     finally:
         net.train(was)
 
@@ -490,7 +499,8 @@ class Trainer:
             if not (args.resume or init):
                 raise ConfigError('--freeze-encoder needs trained weights (--init or --resume)')
             freeze_encoder(self.net)
-        self.net.to(self.dist.device)
+        self.dtype = getattr(torch, getattr(args, 'dtype', 'float32'))
+        self.net.to(self.dist.device, self.dtype)
         _move_optimizer(self.opt, self.dist.device)
         self.model: torch.nn.Module = self.net
         if self.dist.world > 1:
@@ -557,7 +567,7 @@ class Trainer:
         flat = torch.from_numpy(cache.clouds.reshape(-1, *cache.clouds.shape[2:]))
         out: list[Structure] = []
         for s in range(0, len(flat), chunk):
-            part = self.net.structure(flat[s : s + chunk].to(self.dist.device))
+            part = self.net.structure(flat[s : s + chunk].to(self.dist.device, self.dtype))
             out += part.split()
         return out
 
@@ -641,7 +651,9 @@ class Trainer:
             [self.structures[k] for k in keys[:, 0]] + [self.structures[k] for k in keys[:, 1]]
         )
         out = self.model(
-            torch.from_numpy(src).to(dev), torch.from_numpy(tgt).to(dev), structure=structure
+            torch.from_numpy(src).to(dev, self.dtype),
+            torch.from_numpy(tgt).to(dev, self.dtype),
+            structure=structure,
         )
         loss, terms = total_loss(out, torch.from_numpy(T).to(dev), cfg)
         self.opt.zero_grad(set_to_none=True)

@@ -53,7 +53,8 @@ class TestTransformErrors:
         assert re.shape == te.shape == (batch,)
         for b in range(batch):
             r1, t1 = transform_errors(Ta[b], Tb[b])
-            assert abs(float(r1) - re[b]) < 1e-12 and abs(float(t1) - te[b]) < 1e-12
+            # float64 (measured equal; 1e-9 deg / m allows another summation grouping)
+            assert abs(float(r1) - re[b]) < 1e-9 and abs(float(t1) - te[b]) < 1e-9
         re_t, te_t = transform_errors(torch.from_numpy(Ta), torch.from_numpy(Tb))
         np.testing.assert_allclose(re_t.numpy(), re)
         np.testing.assert_allclose(te_t.numpy(), te)

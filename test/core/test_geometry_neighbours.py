@@ -143,13 +143,13 @@ class TestVoxelDownsample:
         np.testing.assert_allclose(voxel_downsample(p, 1.0), [[0.15, 0.15, 0.15], [5, 5, 5]])
         assert voxel_downsample(p, 0.0).shape == (3, 3)
 
-    def test_large_cloud_is_fast(self) -> None:
-        import time
-
+    def test_large_cloud_is_vectorised(self, profile_events) -> None:
+        """No Python work per point or per voxel: the profiler's event count of a 120k-point
+        cloud (~100k voxels) stays that of a handful of numpy calls."""
         p = np.random.default_rng(1).uniform(-80, 80, (120000, 4)).astype(np.float32)
-        t0 = time.perf_counter()
-        out = voxel_downsample(p, 0.3)
-        assert time.perf_counter() - t0 < 2.0 and len(out) <= len(p)
+        out, events = profile_events(voxel_downsample, p, 0.3)
+        assert len(out) <= len(p) and len(out) > 50000
+        assert events < 1000, events
 
     def test_exception(self) -> None:
         with pytest.raises(ConfigError, match='voxel must be'):

@@ -69,7 +69,9 @@ class TestWeightedProcrustes:
         for b in range(2):
             keep = inlier[b]
             T_in, _ = weighted_procrustes(src[b, keep][None], tgt[b, keep][None], w[b, keep][None])
-            torch.testing.assert_close(T_all[b], T_in[0], atol=1e-12, rtol=0)
+            # float64 sums over 60 vs 40 points (other groupings): measured <= 7e-15 over 20
+            # seeds, any ATEN_CPU_CAPABILITY; a non-zero weight on a 1e3 m outlier moves T by m
+            torch.testing.assert_close(T_all[b], T_in[0], atol=1e-10, rtol=0)
 
     def test_scale_invariance_of_weights(self) -> None:
         src, tgt, _ = _problem(1, 40, 0.1, 5)
@@ -105,7 +107,8 @@ class TestWeightedProcrustes:
         for b in range(batch):
             T_1, v_1 = weighted_procrustes(src[b], tgt[b], w[b])  # unbatched form
             assert T_1.shape == (4, 4)
-            torch.testing.assert_close(T_b[b], T_1, atol=1e-12, rtol=0)
+            # the same sums batched or not: measured equal; 1e-10 allows another grouping
+            torch.testing.assert_close(T_b[b], T_1, atol=1e-10, rtol=0)
             assert bool(v_b[b]) == bool(v_1)
 
     def test_degenerate_inputs_are_flagged_and_finite(self) -> None:

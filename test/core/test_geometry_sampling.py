@@ -27,6 +27,25 @@ def _fps_reference(p: np.ndarray, n: int, start: int = 0) -> list[int]:
     return chosen
 
 
+def _assert_fps_sequence(p: np.ndarray, idx: np.ndarray, start: int | None = None) -> float:
+    """``idx`` is a farthest-point sequence of ``p``: each pick is (to float32 rounding) the
+    point farthest from those before it. Exact index equality between two implementations
+    holds only without near-ties, and which way a near-tie breaks depends on the arithmetic's
+    order (FMA or not, the CPU's vector units); this property does not. Returns the final
+    covering radius (m)."""
+    q = np.asarray(p, np.float64)[:, :3]
+    idx = np.asarray(idx)
+    assert len(np.unique(idx)) == len(idx)
+    if start is not None:
+        assert idx[0] == start
+    dist = ((q - q[idx[0]]) ** 2).sum(1)
+    for k in idx[1:]:
+        # a float32 squared distance of a <= 80 m cloud rounds by <= ~1e-3 m^2 (6e-8 relative)
+        assert dist[k] >= dist.max() * (1 - 1e-5) - 1e-6, (int(k), dist[k], dist.max())
+        dist = np.minimum(dist, ((q - q[k]) ** 2).sum(1))
+    return float(np.sqrt(dist.max()))
+
+
 class TestFarthestPointSampling:
     def test_smoke_numpy(self) -> None:
         p = np.random.default_rng(0).uniform(-30, 30, (3000, 4)).astype(np.float32)
@@ -37,10 +56,18 @@ class TestFarthestPointSampling:
     def test_matches_reference_definition(self) -> None:
         p = np.random.default_rng(1).normal(size=(500, 3))
         ref = _fps_reference(p, 64)
+        _assert_fps_sequence(p, np.array(ref), start=0)  # the checker agrees with the definition
+        # float64 end to end: the same picks as the definition
         assert farthest_point_sampling(p, 64, dtype=np.float64).tolist() == ref
         pt = torch.from_numpy(p)
-        assert farthest_point_sampling(pt, 64).tolist() == ref
-        assert farthest_point_sampling(pt, 64, backend='torch').tolist() == ref
+        for got in (
+            farthest_point_sampling(pt, 64),
+            farthest_point_sampling(pt, 64, backend='torch'),
+        ):
+            _assert_fps_sequence(p, np.asarray(got), start=0)
+        # and the checker can fail: a random subset is no FPS sequence
+        with pytest.raises(AssertionError):
+            _assert_fps_sequence(p, np.random.default_rng(2).permutation(500)[:64])
 
     def test_spread_over_cloud(self) -> None:
         p = np.random.default_rng(2).uniform(0, 50, (20000, 3))
@@ -64,7 +91,9 @@ class TestFarthestPointSampling:
         q = farthest_point_sampling(p, 1024, backend='quick')
         assert q.dtype == np.int64 and len(np.unique(q)) == 1024
         exact = farthest_point_sampling(p, 1024, start=int(q[0]), backend='native')
-        assert np.array_equal(q, exact)
+        r_quick = _assert_fps_sequence(p, q)
+        r_exact = _assert_fps_sequence(p, exact, start=int(q[0]))
+        assert r_quick == pytest.approx(r_exact, rel=1e-3)  # the same covering
         assert np.array_equal(q, farthest_point_sampling(p, 1024, backend='quick'))  # fixed
 
     def test_native_equals_numpy_loop(self) -> None:
@@ -72,9 +101,9 @@ class TestFarthestPointSampling:
         for start in (0, 5, 7167):
             a = farthest_point_sampling(p, 1024, start=start, backend='native')
             assert a[0] == start and a.dtype == np.int64
-            assert np.array_equal(
-                a, farthest_point_sampling(p, 1024, start=start, backend='numpy')
-            )
+            b = farthest_point_sampling(p, 1024, start=start, backend='numpy')
+            r_a = _assert_fps_sequence(p, a, start=start)
+            assert r_a == pytest.approx(_assert_fps_sequence(p, b, start=start), rel=1e-3)
 
     def test_native_is_one_call_not_a_loop(self) -> None:
         """No Python-level work per sample on the default path (the GIL convoy's cause)."""

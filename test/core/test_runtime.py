@@ -164,18 +164,31 @@ def test_the_bounded_tree_ball_query_equals_the_dense_one(radius: float) -> None
     assert torch.equal(mask, dense_mask) and torch.equal(idx, dense_idx)
 
 
+_PEAK_PROBE = """
+import mmap, sys
+import numpy as np
+from relato_lab.benchmark import _PeakRss
+with _PeakRss() as mem:
+    block = mmap.mmap(-1, 64 << 20)  # fresh pages (not the kept heap), then touched
+    np.frombuffer(block, np.uint8)[::4096] = 1
+    block.close()
+print(mem.mib, mem._thread is None)
+"""
+
+
 def test_the_benchmark_reads_a_calls_peak_memory_without_a_sampler() -> None:
-    import mmap
+    """In a fresh interpreter, where nothing else allocates while the call runs (in the suite's
+    process another test's threads could), so the bounds hold by construction: the 64 MiB
+    touched, plus the interpreter's few MiB (measured 64.1)."""
+    import subprocess
 
-    from relato_lab.benchmark import _PeakRss
-
-    with _PeakRss() as mem:
-        block = mmap.mmap(-1, 64 << 20)  # fresh pages (not the kept heap), then touched
-        np.frombuffer(block, np.uint8)[::4096] = 1
-        block.close()
-    assert 48.0 < mem.mib < 80.0
+    out = subprocess.run(
+        [sys.executable, '-c', _PEAK_PROBE], capture_output=True, text=True, check=True
+    ).stdout.split()
+    mib, kernel = float(out[0]), out[1] == 'True'
+    assert 60.0 < mib < 80.0, mib
     if sys.platform.startswith('linux'):
-        assert mem._thread is None  # the kernel's high-water mark, reset before the call
+        assert kernel  # the kernel's high-water mark, reset before the call
 
 
 def test_the_passes_before_the_last_skip_the_refinement_and_change_no_answer(monkeypatch) -> None:
@@ -207,6 +220,9 @@ def test_the_passes_before_the_last_skip_the_refinement_and_change_no_answer(mon
             full = net.match(net.encode(torch.from_numpy(pts.astype(np.float32))[None]), tgt_enc)
             step, last = full['coarse'][0].double().numpy(), moved
             moved = step @ moved
-    np.testing.assert_allclose(out.coarse, moved, atol=1e-9)
-    np.testing.assert_allclose(out.refined, full['refined'][0].double().numpy() @ last, atol=1e-9)
+    # Float32 network: 1e-6 is a few ulps of an 8 m translation (measured: 0, the same kernels
+    # in the same order, under ATEN_CPU_CAPABILITY default/avx2, 1 and 2 threads); a pass too
+    # many or too few moves the answer by metres.
+    np.testing.assert_allclose(out.coarse, moved, atol=1e-6)
+    np.testing.assert_allclose(out.refined, full['refined'][0].double().numpy() @ last, atol=1e-6)
     assert len(out.candidates) == full['candidates'].shape[1]

@@ -91,12 +91,16 @@ def test_thresholds() -> None:
 
 def test_ate_alignment_removes_a_global_rotation() -> None:
     gt = _drive(30)
-    turned = Trajectory(gt.stamps_ns, rot_z_deg(0.0) @ gt.poses)
+    # The whole path turned 37 deg about its first pose (a heading error at the start): scoring
+    # expresses both from their first pose, which does not undo this; the alignment must.
+    R = rot_z_deg(37.0)
+    turned = Trajectory(gt.stamps_ns, R @ gt.poses @ np.linalg.inv(R))
     # the same relative motion, but the estimate drifts: 1 degree per scan more turn
     drift = _drive(30, yaw_step_deg=3.0)
     s_same = score_trajectory('same', turned, gt)
     s_drift = score_trajectory('drift', Trajectory(gt.stamps_ns, drift.poses), gt)
-    assert s_same.ate_rmse_m == pytest.approx(0, abs=1e-6)
+    assert s_same.ate_rmse_unaligned_m > 3.0  # the frames really differ...
+    assert s_same.ate_rmse_m == pytest.approx(0, abs=1e-6)  # ...and alignment removes it
     assert s_drift.ate_rmse_m > 0.5 and s_drift.ate_rmse_unaligned_m >= s_drift.ate_rmse_m
     assert s_drift.success_rate == 1.0  # 1 degree per scan is within the thresholds
 

@@ -3,10 +3,16 @@
 A tiny network on a toy pair cache trains 3 steps of a global batch of 4 pairs, once in one
 process and once as 2 DDP ranks of 2 pairs each. Both runs must log the same losses and end
 with the same parameters (the ranks draw the same seeded pair stream, take their halves, and
-DDP averages their gradients); training must have moved the parameters far more than the two
-runs differ. The model config uses ``adam_eps = 1e-6``: a few biases in front of softmaxes have
-an exactly zero gradient, and with the paper's ``1e-9`` Adam blows the float rounding noise of
-those zeros up into full-size steps that differ between any two summation orders.
+DDP averages their gradients).
+
+Both runs train in float64 (``--dtype float64``). In float32 the comparison depended on the
+CPU: a few biases in front of softmaxes have a gradient that is zero in exact arithmetic, so
+what the two summation orders leave there is rounding noise, and Adam (which divides by the
+gradient's own size) turns that noise into steps of ~lr whose sign differs between kernels
+(AVX2 vs AVX-512: 3e-3 apart after 3 steps, as large as the training's own motion). In float64
+that noise is ~1e-16, far below ``adam_eps`` (1e-6), so those steps are ~1e-13 and the two runs
+agree to rounding whatever the vector units. A DDP that did not average the ranks' gradients
+(or ranks that took the same half) would differ by ~lr, 1e-3, six orders above the bound.
 """
 
 from __future__ import annotations
@@ -41,9 +47,8 @@ TINY = dict(
     top_k=32,
     denoise_neighbours=6,
     decoder_dim=16,
-    lr=1e-3,
-    adam_eps=1e-6,
 )
+TRAINING = dict(lr=1e-3, adam_eps=1e-6)
 
 
 def _toy_cache(path: Path) -> None:
@@ -67,7 +72,7 @@ def _train(prefix: list[str], out: Path, data: Path, config: Path) -> None:
     cmd = prefix + [
         '-m', 'relato_lab', 'train',
         '--data', str(data), '--val-data', str(data), '--config', str(config),
-        '--iters', '3', '--batch', '4', '--threads', '1', '--device', 'cpu',
+        '--iters', '3', '--batch', '4', '--threads', '1', '--device', 'cpu', '--dtype', 'float64',
         '--no-progress', '--val-every', '1000', '--out', str(out),
         '--trajectories', str(data.parent),  # a Path argument, recorded in config.yaml
     ]  # fmt: skip
@@ -87,7 +92,7 @@ def test_two_processes_train_like_one(tmp_path: Path) -> None:
         pytest.skip('this torch build has no gloo backend')
     data, config = tmp_path / 'cache.npz', tmp_path / 'tiny.yaml'
     _toy_cache(data)
-    config.write_text(yaml.safe_dump({'model': TINY}))
+    config.write_text(yaml.safe_dump({'model': TINY, 'training': TRAINING}))
     one, two = tmp_path / 'one', tmp_path / 'two'
     _train([sys.executable], one, data, config)
     torchrun = [sys.executable, '-m', 'torch.distributed.run', '--standalone']
@@ -96,12 +101,17 @@ def test_two_processes_train_like_one(tmp_path: Path) -> None:
     a, b = load_checkpoint(one / 'last.pt'), load_checkpoint(two / 'last.pt')
     assert a['iteration'] == b['iteration'] == 3
     assert b['meta']['world_size'] == 2
-    np.testing.assert_allclose(_losses(two), _losses(one), rtol=1e-4)
-    cfg, _ = configs_of(a)
+    # The logged losses are rank means of float64 sums: equal to rounding (measured ~1e-16).
+    np.testing.assert_allclose(_losses(two), _losses(one), rtol=1e-9)
+    stored = configs_of(a)
     torch.manual_seed(0)  # the runs' seed: the same initial parameters
-    start = ReLaTo(cfg).state_dict()
+    start = ReLaTo(stored.architecture, stored.model).double().state_dict()
     diff = max((a['state_dict'][k] - b['state_dict'][k]).abs().max().item() for k in start)
     moved = max((a['state_dict'][k] - start[k]).abs().max().item() for k in start)
-    assert diff < 5e-4, diff
-    assert moved > 20 * diff, (moved, diff)
+    # 3 Adam steps move the most-moved parameter by ~3 * lr = 3e-3; the two runs' parameters
+    # differ by float64 rounding only (measured 4e-14 under ATEN_CPU_CAPABILITY=avx2, 4e-13
+    # under default: Adam scales the ~1e-16 noise of the zero-gradient biases by lr / eps):
+    # 1e-9 has >= 2500x headroom over that and is 1e6 below a real mismatch (~lr).
+    assert moved > 1e-3, moved
+    assert diff < 1e-9, diff
     assert (two / 'curves.png').is_file() and (one / 'curves.png').is_file()

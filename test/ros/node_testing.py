@@ -386,3 +386,31 @@ def gated_worker(node: Any) -> Iterator[WorkerGate]:
         gate.open()
         if node._odometry is gate:  # noqa: SLF001 - a rebuild inside the block replaced it
             node._odometry = inner  # noqa: SLF001
+
+
+@contextmanager
+def parameters_restored(node: Any) -> Iterator[None]:
+    """Whatever the body sets, the node's parameters are as before afterwards (a module-scoped
+    node is shared by its tests: one test's ``set_parameters`` must not reach the next)."""
+    before = {name: p.value for name, p in node.get_parameters_by_prefix('').items()}
+    try:
+        yield
+    finally:
+        from rclpy.parameter import Parameter
+
+        now = node.get_parameters_by_prefix('')
+        changed = [Parameter(n, value=v) for n, v in before.items() if now[n].value != v]
+        if changed:
+            result = node.set_parameters_atomically(changed)
+            assert result.successful, f'could not restore {[p.name for p in changed]}: {result}'
+
+
+def shared_node_parameters(request: Any) -> Iterator[None]:
+    """The body of an autouse fixture: restores the module's ``system`` node's parameters
+    after each test that used it (tests that do not use it start no node)."""
+    if 'system' not in request.fixturenames:
+        yield
+        return
+    node = request.getfixturevalue('system')[0]
+    with parameters_restored(node):
+        yield

@@ -39,7 +39,9 @@ def node():
 
 
 @contextmanager
-def _spun(node, threads: int, release: threading.Event) -> Iterator[threading.Thread]:
+def _spun(
+    node, threads: int, release: threading.Event
+) -> Iterator[tuple[threading.Thread, PoolExecutor]]:
     """A PoolExecutor of ``threads`` spinning ``node`` on a thread; ``release`` is set (the
     test's callbacks stop waiting) before it is shut down."""
     executor = PoolExecutor(num_threads=threads, context=node.context)
@@ -47,11 +49,25 @@ def _spun(node, threads: int, release: threading.Event) -> Iterator[threading.Th
     thread = threading.Thread(target=executor.spin, daemon=True)
     thread.start()
     try:
-        yield thread
+        yield thread, executor
     finally:
         release.set()
         executor.shutdown(timeout_sec=5.0)
         thread.join(timeout=5.0)
+
+
+def _until(condition, what: str, timeout: float = 10.0) -> None:
+    """Waits for a state of the executor (not for a time): fails after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, f'never: {what}'
+        time.sleep(0.005)
+
+
+def _handed_over(executor: PoolExecutor) -> int:
+    """Callbacks submitted to the pool and not finished (the executor's own count)."""
+    with executor._running_lock:  # noqa: SLF001 - the state the tests wait for
+        return len(executor._running)  # noqa: SLF001
 
 
 def _thread_cpu_s(thread: threading.Thread) -> float:
@@ -69,12 +85,14 @@ def test_a_callback_waiting_for_a_pool_thread_does_not_spin_the_executor(node) -
 
     a = node.create_guard_condition(slow, MutuallyExclusiveCallbackGroup())
     b = node.create_guard_condition(done_b.set, MutuallyExclusiveCallbackGroup())
-    with _spun(node, 1, release) as thread:
+    with _spun(node, 1, release) as (thread, executor):
         a.trigger()
         assert busy.wait(10.0)
         b.trigger()  # ready, but the only pool thread is taken until `release`
-        time.sleep(0.2)  # the hand-over of b is under way
+        _until(lambda: _handed_over(executor) == 2, 'b handed over to the pool')
         cpu0 = _thread_cpu_s(thread)
+        # the window's length only sets how much a busy loop would burn (~0.6 s); a thread
+        # that waits uses ~0 s in it, however loaded the machine
         time.sleep(0.6)
         spun = _thread_cpu_s(thread) - cpu0
         assert not done_b.is_set()
@@ -167,10 +185,15 @@ def test_shutdown_waits_for_the_callbacks_under_way_and_starts_no_more(node) -> 
     a.trigger()
     assert busy.wait(10.0)
     b.trigger()  # handed over, waiting for the only pool thread
-    time.sleep(0.2)
-    threading.Timer(0.3, release.set).start()
+    _until(lambda: _handed_over(executor) == 2, 'b handed over to the pool')
+
+    def release_once_stopping() -> None:  # a is released only after shutdown has begun
+        _until(executor._stopping.is_set, 'shutdown begun')  # noqa: SLF001
+        release.set()
+
+    threading.Thread(target=release_once_stopping, daemon=True).start()
     assert executor.shutdown(timeout_sec=10.0)
     assert finished_a.is_set()  # shutdown returned after the callback under way
     thread.join(timeout=5.0)
-    time.sleep(0.2)  # a callback started late would have run by now
+    executor._pool.shutdown(wait=True)  # noqa: SLF001 - every pool thread has ended: b had its chance
     assert not thread.is_alive() and not errors and not ran_b.is_set()

@@ -13,6 +13,7 @@ from node_testing import (
     pose_matrix,
     running_node,
     settle,
+    shared_node_parameters,
     stamp_of,
     wait_counts,
     yawed,
@@ -46,6 +47,12 @@ PARAMS = {
 @pytest.fixture(scope='module')
 def seq(kitti00_seq) -> KittiSequence:
     return KittiSequence(kitti00_seq)
+
+
+@pytest.fixture(autouse=True)
+def _parameters_restored(request):
+    """Each test gets the shared node's parameters back as the module set them."""
+    yield from shared_node_parameters(request)
 
 
 @pytest.fixture(scope='module')

@@ -651,7 +651,7 @@ class TestRejections:
 
 
 @pytest.mark.data
-def test_kitti_scan_round_trip(kitti00_seq, flavour):
+def test_kitti_scan_round_trip(kitti00_seq, flavour, profile_events):
     scan = np.fromfile(kitti00_seq / 'velodyne' / '000000.bin', np.float32).reshape(-1, 4)
     numpy_to_cloud(scan[:10, :3], frame_id='velo', stamp_ns=0, types=_types(flavour))  # warm up
     start = time.perf_counter()
@@ -664,7 +664,9 @@ def test_kitti_scan_round_trip(kitti00_seq, flavour):
         f'\nKITTI 00/000000 ({len(scan)} points, {flavour}): write {1e3 * (written - start):.1f} '
         f'ms, read {1e3 * (done - written):.1f} ms, round trip {1e3 * (done - start):.1f} ms'
     )
-    assert done - start < 0.5
+    # vectorised, not a loop per point (a count, not a clock: the timings above are printed)
+    _, events = profile_events(cloud_to_numpy, msg)
+    assert events < 2000, events
     nonzero = np.any(scan[:, :3] != 0, axis=1)
     assert cloud.num_raw == len(scan) and cloud.num_dropped == int((~nonzero).sum())
     np.testing.assert_array_equal(cloud.xyz, scan[nonzero, :3].astype(np.float64))

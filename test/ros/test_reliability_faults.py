@@ -42,6 +42,7 @@ from node_testing import (
     pose_matrix,
     running_node,
     settle,
+    shared_node_parameters,
     stamp_of,
     wait_waiting_scan,
 )
@@ -116,6 +117,12 @@ def read_bag(path: Path) -> list[bytes]:
 
     with Reader(path) as reader:
         return [raw for _, _, raw in reader.messages()]
+
+
+@pytest.fixture(autouse=True)
+def _parameters_restored(request):
+    """Each test gets the shared node's parameters back as the module set them."""
+    yield from shared_node_parameters(request)
 
 
 @pytest.fixture(scope='module')
