@@ -26,7 +26,6 @@ from typing import Any
 import numpy as np
 
 from relato_core.errors import DataError
-from relato_core.geometry.neighbours import voxel_downsample
 
 __all__ = [
     'MapResult',
@@ -79,6 +78,9 @@ def accumulate(
     Returns:
         ``(points (M, 3) float64 in the map frame, number of scans used)``.
     """
+    # on first use: relato_core.geometry loads torch, and `relato replay --help` stays fast
+    from relato_core.geometry.neighbours import voxel_downsample
+
     parts, used = [], 0
     for xyz, T in scans:
         xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)

@@ -14,14 +14,16 @@ import pytest
 from relato_core.errors import DataError
 from relato_core.geometry.neighbours import voxel_downsample
 from relato_core.geometry.transforms import rot_z, xyzrpy_to_transform
-from relato_lab.replay import map as replay_map
 from relato_lab.replay.bag import ScanClock
 from relato_lab.replay.map import accumulate, height_colors, read_ply, write_map, write_ply
 
 
 class TestVoxelDownsample:
     def test_the_map_uses_the_core_voxels(self):
-        assert replay_map.voxel_downsample is voxel_downsample
+        xyz = np.random.default_rng(5).uniform(-30, 30, size=(5000, 3))
+        points, used = accumulate([(xyz, np.eye(4))], voxel=1.5, max_range=1e9)
+        once = voxel_downsample(xyz, 1.5)
+        assert used == 1 and np.array_equal(points, voxel_downsample(once, 1.5))
 
     def test_centroid_per_voxel(self):
         xyz = np.array([[0.1, 0.1, 0.1], [0.3, 0.1, 0.1], [1.5, 0.0, 0.0], [1.7, 0.2, 0.0]])
