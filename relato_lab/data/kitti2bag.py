@@ -84,6 +84,7 @@ __all__ = [
     'rot_z_deg',
     'run',
     'select_frames',
+    'sequence_folder',
     'typestore',
 ]
 
@@ -358,6 +359,23 @@ def _stamps_ns(seq: KittiSequence, frames: list[int], epoch_s: float) -> list[in
     return stamps
 
 
+def sequence_folder(path: str | Path) -> Path:
+    """``path`` itself when it holds ``velodyne/``, else its only ``sequences/NN`` (a dataset
+    root as ``relato synth`` writes it).
+
+    Raises:
+        DataError: neither, or a root with several sequences (name one).
+    """
+    path = Path(path)
+    if (path / 'velodyne').is_dir() or not (path / 'sequences').is_dir():
+        return path
+    found = sorted(p for p in (path / 'sequences').iterdir() if (p / 'velodyne').is_dir())
+    if len(found) != 1:
+        names = [p.name for p in found]
+        raise DataError(f'{path}: {len(found)} sequences {names}; give sequences/NN')
+    return found[0]
+
+
 def _time_field(seq: KittiSequence) -> str:
     """The driver's time field for ``seq`` (``sensor.json``; Velodyne ``time`` without one)."""
     name = (seq.sensor_info or {}).get('time_field') or 'time'
@@ -447,8 +465,9 @@ def convert(
     """Writes a KITTI sequence as a ROS 2 bag (see the module docstring for the layout).
 
     Args:
-        sequence_dir: ``sequences/NN`` (velodyne/, calib.txt, times.txt, poses.txt) or a raw
-            drive (velodyne/ only: no ground truth, 0.1 s spacing).
+        sequence_dir: ``sequences/NN`` (velodyne/, calib.txt, times.txt, poses.txt), a raw
+            drive (velodyne/ only: no ground truth, 0.1 s spacing), or a dataset root with one
+            ``sequences/NN``.
         out: the bag folder to create (must not exist).
         topic: PointCloud2 topic.
         every: write every N-th frame.
@@ -483,7 +502,7 @@ def convert(
         raise DataError(f'--storage must be one of {STORAGES}, got {storage!r}')
     if not topic.startswith('/'):
         topic = '/' + topic
-    seq = KittiSequence(sequence_dir)
+    seq = KittiSequence(sequence_folder(sequence_dir))
     frames, missing = select_frames(seq, start, end, every)
     stamps = _stamps_ns(seq, frames, epoch_s)
     gt = None
@@ -597,7 +616,11 @@ def read_summary(bag: str | Path) -> dict[str, Any] | None:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``relato kitti2bag`` arguments."""
-    parser.add_argument('sequence', type=Path, help='KITTI sequences/NN folder (or a raw drive)')
+    parser.add_argument(
+        'sequence',
+        type=Path,
+        help='KITTI sequences/NN folder, a raw drive, or a root with one sequences/NN',
+    )
     parser.add_argument('out', type=Path, help='bag folder to create')
     parser.add_argument('--topic', default=DEFAULT_TOPIC, help='PointCloud2 topic')
     parser.add_argument('--every', type=int, default=1, help='write every N-th frame')
@@ -659,6 +682,11 @@ def run(args: argparse.Namespace) -> int:
     )
     if summary.missing:
         print(f'kitti2bag: skipped {len(summary.missing)} missing frame(s): {summary.missing}')
+    if summary.time_field:
+        meaning = {'time': 'Velodyne, FLOAT32 s', 't': 'Ouster, UINT32 ns'}[summary.time_field]
+        print(
+            f'kitti2bag: per-point time field {summary.time_field!r} ({meaning} after the stamp)'
+        )
     if summary.yaw_per_scan_deg:
         print(f'kitti2bag: scan k rotated by k * {summary.yaw_per_scan_deg:g} deg about z')
     if summary.has_ground_truth:

@@ -206,7 +206,8 @@ def test_frame_selection_and_errors(tmp_path: Path) -> None:
     with pytest.raises(DataError, match='--storage'):
         convert(seq_dir, tmp_path / 'x', storage='bag', progress=False)
     with pytest.raises(DataError, match='no velodyne'):
-        convert(tmp_path, tmp_path / 'y', progress=False)
+        convert(tmp_path / 'sequences', tmp_path / 'y', progress=False)
+    assert convert(tmp_path, tmp_path / 'z', progress=False).frames == [0, 1, 3, 4]  # the root
 
 
 def test_raw_drive_without_poses(raw22: Path, tmp_path: Path) -> None:
@@ -256,7 +257,9 @@ def test_simulated_rolling_scans_carry_the_drivers_time_field(
     seq_dir = simulate_sequence(tmp_path / 'sim', 3, seed=1, trajectory='turns', speed=15.0,
                                 sensor=model, rolling=True, progress=False)  # fmt: skip
     seq = KittiSequence(seq_dir)
-    summary = convert(seq_dir, tmp_path / 'bag', progress=False, yaw_per_scan_deg=10.0)
+    # the dataset root as relato synth writes it: its one sequence
+    summary = convert(tmp_path / 'sim', tmp_path / 'bag', progress=False, yaw_per_scan_deg=10.0)
+    assert summary.sequence == str(seq_dir.resolve())
     assert summary.time_field == field and read_summary(tmp_path / 'bag')['time_field'] == field
     store = typestore()
     with Reader(tmp_path / 'bag') as reader:
@@ -285,6 +288,9 @@ def test_simulated_rolling_scans_carry_the_drivers_time_field(
 
 def test_time_sidecars_must_be_on_every_scan(tmp_path: Path) -> None:
     seq = _fake_sequence(tmp_path, frames=3)
+    (tmp_path / 'sequences' / '08' / 'velodyne').mkdir(parents=True)
+    with pytest.raises(DataError, match=r"2 sequences \['07', '08'\]"):
+        convert(tmp_path, tmp_path / 'bag0', progress=False)
     (seq / 'point_times').mkdir()
     np.save(seq / 'point_times' / '000000.npy', np.zeros(500, np.float32))
     with pytest.raises(DataError, match='per-point times, others not'):
