@@ -221,7 +221,9 @@ def _ouster(name: str, beams: int, vfov_deg: float, **kw: object) -> LidarModel:
 
 
 # name -> model. Ranges are the datasheet's for an 80 % Lambertian target; range_noise is the
-# datasheet's 1-sigma precision (accuracy for Velodyne).
+# datasheet's 1-sigma precision (accuracy for Velodyne). The Ouster Rev 6/7 ranges and
+# precisions below are as recalled from those datasheets, not re-checked against the PDFs (the
+# first-generation OS-1 values are: 0.8-120 m, +/- 1.5 cm at SNR > 250, 33.2 deg / 45 deg).
 SENSORS: dict[str, LidarModel] = {
     # Velodyne HDL-64E S2 (KITTI): 64 lasers +2.0 .. -24.9 deg, 0.17 deg at 10 Hz, 120 m, 2 cm.
     'hdl64': HDL64E(),
