@@ -46,6 +46,8 @@ __all__ = [
     'VerifyConfig',
     'FpfhConfig',
     'TrackingConfig',
+    'DeskewConfig',
+    'DESKEW_SOURCES',
     'NodeConfig',
     'RelatoConfig',
     'build_section',
@@ -386,6 +388,26 @@ class TrackingConfig:
         _check(self.crosscheck_translation > 0.0, 'tracking.crosscheck_translation > 0')
 
 
+DESKEW_SOURCES = ('auto', 'field', 'azimuth')
+
+
+@dataclass
+class DeskewConfig:
+    """Motion compensation of each scan before registration (issue 24): every point moved into
+    the sensor frame at the scan's stamp with the last constant-velocity motion."""
+
+    enabled: bool = True  # False: scans are registered as they arrive
+    source: str = 'auto'  # 'auto'/'field': the time field (t, time, timestamp, offset_time) when
+    # the cloud has one ('field' warns when it has none) | 'azimuth': times from the azimuth
+    max_span: float = 1.0  # s; times outside +/- this of the stamp (or spread wider): no deskew
+    azimuth_period: float = 0.1  # s per revolution for source 'azimuth' (clockwise, from -x)
+
+    def validate(self) -> None:
+        _check(self.source in DESKEW_SOURCES, f'deskew.source must be one of {DESKEW_SOURCES}')
+        _check(self.max_span > 0.0, 'deskew.max_span must be > 0')
+        _check(self.azimuth_period > 0.0, 'deskew.azimuth_period must be > 0')
+
+
 @dataclass
 class RelatoConfig:
     """All sections together (``architecture`` is offline: see :data:`OFFLINE_SECTIONS`)."""
@@ -399,6 +421,7 @@ class RelatoConfig:
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     fpfh: FpfhConfig = field(default_factory=FpfhConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    deskew: DeskewConfig = field(default_factory=DeskewConfig)
     node: NodeConfig = field(default_factory=NodeConfig)
 
     def validate(self) -> RelatoConfig:

@@ -11,6 +11,7 @@ One module per concept:
   tracked scans off the scan path (:func:`get_crosscheck`);
 * :mod:`~relato_core.odometry.updates`: what it answers (:class:`Status`, :class:`Path`,
   :class:`OdometryUpdate`, :class:`TrackedUpdate`, built by :func:`tracked_update`);
+* :mod:`~relato_core.odometry.motion`: deskewing a scan to its stamp (:func:`compensate`);
 * :mod:`~relato_core.odometry.checks`: usable scans, trusted registrations;
 * :mod:`~relato_core.odometry.covariance`: the origin's, the fallback, cleaning;
 * :mod:`~relato_core.odometry.base_frame`: :func:`to_base_frame` (sensor -> vehicle base).
@@ -32,6 +33,7 @@ from relato_core.odometry.crosscheck import (
     get_crosscheck,
 )
 from relato_core.odometry.local_map import LocalMapTracker, TrackResult, TrackScan, get_tracking
+from relato_core.odometry.motion import Compensation, compensate
 from relato_core.odometry.threshold import AdaptiveThreshold
 from relato_core.odometry.tracking import TrackingOdometry, get_odometry, global_config
 from relato_core.odometry.updates import OdometryUpdate, Path, Status, TrackedUpdate
@@ -39,6 +41,7 @@ from relato_core.odometry.updates import OdometryUpdate, Path, Status, TrackedUp
 __all__ = [
     'AdaptiveThreshold',
     'BaseOdometry',
+    'Compensation',
     'CrossCheck',
     'CrossChecker',
     'LocalMapTracker',
@@ -49,6 +52,7 @@ __all__ = [
     'TrackScan',
     'TrackedUpdate',
     'TrackingOdometry',
+    'compensate',
     'crosscheck_config',
     'get_crosscheck',
     'get_odometry',

@@ -8,6 +8,11 @@ ROS node turns them into poses of the vehicle's base
 
 Per scan:
 
+0. **Deskew** (the ``deskew`` section, :mod:`~relato_core.odometry.motion`): with per-point
+   times (the cloud's time field, or from the azimuth) and a known motion, every point is moved
+   into the sensor frame at the stamp with the last trusted body twist; the pose answered is the
+   pose at the stamp. Times that cannot be the scan's leave it as it is (``deskew_skipped``,
+   the reason in ``last_deskew``).
 1. **Predict** ``T_odom_curr`` with the constant-velocity (body twist) model.
 2. **Track** (the default path): refine the prediction against the local voxel map of recent
    trusted scans (:class:`~relato_core.odometry.local_map.LocalMapTracker`) and verify it
@@ -55,7 +60,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from relato_core.config import NodeConfig, RelatoConfig, TrackingConfig
+from relato_core.config import DeskewConfig, NodeConfig, RelatoConfig, TrackingConfig
 from relato_core.errors import DataError, RelatoError
 from relato_core.geometry import transform_errors
 from relato_core.geometry.se3 import is_rigid, orthonormalize, rigid_inverse, se3_exp, se3_log
@@ -63,6 +68,7 @@ from relato_core.odometry.checks import resolve_min_points, trusted, usable_poin
 from relato_core.odometry.covariance import clean_covariance, fallback_covariance
 from relato_core.odometry.crosscheck import CrossCheck, CrossChecker, close_quietly
 from relato_core.odometry.local_map import LocalMapTracker, TrackResult, TrackScan, get_tracking
+from relato_core.odometry.motion import Compensation, compensate
 from relato_core.odometry.updates import Path, Status, TrackedUpdate, tracked_update
 from relato_core.protocol import ClosableRegistration, OdometryRegistration, RegistrationResult
 
@@ -135,6 +141,7 @@ class TrackingOdometry:
         crosscheck_registrar: a second registrar for the cross-check thread (None: no
             cross-check).
         min_points: see :func:`~relato_core.odometry.checks.resolve_min_points`.
+        deskew: the ``deskew`` section (default: its defaults); validated here.
     """
 
     def __init__(
@@ -145,9 +152,13 @@ class TrackingOdometry:
         config: TrackingConfig | None = None,
         crosscheck_registrar: ClosableRegistration | None = None,
         min_points: int | None = None,
+        deskew: DeskewConfig | None = None,
     ) -> None:
         self.config = config if config is not None else TrackingConfig()
         self.config.validate()
+        self.deskew = deskew if deskew is not None else DeskewConfig()
+        self.deskew.validate()
+        self.last_deskew = Compensation(np.zeros((0, 3)), False)  # the last scan's
         self._registrar = registrar
         self._cfg = node_cfg
         self.tracker = tracker or get_tracking(RelatoConfig(tracking=self.config))
@@ -162,8 +173,9 @@ class TrackingOdometry:
             else None
         )
         self.counts = dict.fromkeys(
-            ('tracking', 'global', 'fallback', 'tracking_rejected', 'relocalised'), 0
-        )
+            ('tracking', 'global', 'fallback', 'tracking_rejected', 'relocalised', 'deskewed',
+             'deskew_skipped'), 0
+        )  # fmt: skip
         self._epoch = 0
         self.reset()
 
@@ -183,6 +195,8 @@ class TrackingOdometry:
         self._tracked_since_check = 0
         self._relocalise = ''  # why the next scan must take the global path
         self._prime: np.ndarray | None = None  # the next pair's target, to prime (idle())
+        self._first_raw: tuple[np.ndarray, np.ndarray | None] | None = None  # (points, times)
+        self._raw: tuple[np.ndarray, np.ndarray | None] | None = None  # the scan's, as given
         self.tracker.reset()
 
     def reconfigure(
@@ -190,9 +204,13 @@ class TrackingOdometry:
         registrar: OdometryRegistration | None,
         node_cfg: NodeConfig,
         crosscheck: ClosableRegistration | None = None,
+        deskew: DeskewConfig | None = None,
     ) -> None:
-        """Swaps the global registrar (and the cross-check's) and/or the node settings, keeping
-        the map and the pose."""
+        """Swaps the global registrar (and the cross-check's) and/or the node and deskew
+        settings, keeping the map and the pose."""
+        if deskew is not None:
+            deskew.validate()
+            self.deskew = deskew
         if crosscheck is not None and self.checker is not None:
             self.checker.registrar = crosscheck  # read once per job
         elif crosscheck is not None:  # no cross-check to give it to: end its child process
@@ -236,18 +254,32 @@ class TrackingOdometry:
 
     # -- one scan ---------------------------------------------------------------------------
 
-    def process(self, points: np.ndarray, stamp_ns: int, frame_id: str) -> TrackedUpdate:
-        """One scan: track, else the global path; see the module docstring.
+    def process(
+        self,
+        points: np.ndarray,
+        stamp_ns: int,
+        frame_id: str,
+        times: np.ndarray | None = None,
+    ) -> TrackedUpdate:
+        """One scan: deskew, track, else the global path; see the module docstring.
 
         Args:
-            points: ``(N, 3+)`` sensor frame, metres.
+            points: ``(N, 3+)`` sensor frame, metres, each point where it was measured.
             stamp_ns: the scan's stamp.
             frame_id: the scan's frame.
+            times: ``(N,)`` seconds of each point relative to the stamp (the cloud's time
+                field), or None.
 
-        Never raises for bad input (see :class:`~relato_core.odometry.updates.Status`).
+        Never raises for bad input (see :class:`~relato_core.odometry.updates.Status`); bad
+        times only leave the scan undeskewed (``last_deskew.reason``).
         """
         stamp_ns = int(stamp_ns)
         self._collect_crosschecks()
+        raw = points
+        self._raw = (raw, times)  # deskewed again with the scan's own motion (_accept)
+        points = self._compensate(points, times, stamp_ns, frame_id)
+        if self._reference is None:  # the first scan: deskewed once its motion is known
+            self._first_raw = (raw, times)
         try:
             xyz = usable_points(points, self._min_points)
         except DataError as err:
@@ -274,6 +306,7 @@ class TrackingOdometry:
             bound = None if self._has_motion else self.config.start_correction
             track = self.tracker.track(scan.prepared, ref.pose @ predicted, bound)
             if track.success:
+                scan, track = self._redeskew(raw, times, scan, track, dt, bound)
                 check = gap or not self._has_motion or track.margin < self.config.crosscheck_margin
                 answer = _Answer(
                     rigid_inverse(ref.pose) @ track.transform,
@@ -306,6 +339,110 @@ class TrackingOdometry:
         except _REGISTRATION_ERRORS:
             return False
         return True
+
+    def _redeskew(
+        self,
+        raw: np.ndarray,
+        times: np.ndarray | None,
+        scan: _Scan,
+        track: TrackResult,
+        dt: float,
+        bound: float | None,
+    ) -> tuple[_Scan, TrackResult]:
+        """The scan deskewed again with the motion it was just tracked with, and tracked again.
+
+        Deskewed with the previous increment's twist alone, an error in that twist shifts this
+        scan's pose by half of it, which the next twist carries on (an oscillation that does
+        not die out); the scan's own increment closes that loop.
+        """
+        ref = self._reference
+        if ref is None or dt <= 0.0 or not self.deskew.enabled:
+            return scan, track
+        twist = se3_log(rigid_inverse(ref.pose) @ track.transform) / dt
+        out = compensate(raw, times, twist, self.deskew)
+        if not out.deskewed:
+            self._note_skipped(out)
+            return scan, track
+        try:
+            xyz = usable_points(out.points, self._min_points)
+        except DataError:
+            return scan, track
+        prepared = self._prepare(xyz)
+        if prepared is None:
+            return scan, track
+        self._deskew_first(ref, twist)  # the first motion: the map's origin scan too
+        again = self.tracker.track(prepared, track.transform, bound)
+        if not again.success:
+            return scan, track
+        if not self.last_deskew.deskewed:
+            self.counts['deskewed'] += 1
+        self.last_deskew = out
+        return _Scan(xyz, prepared, scan.stamp_ns, scan.frame_id), again
+
+    def _note_skipped(self, out: Compensation) -> None:
+        """Counts bad times found once the first motion is known (once per scan)."""
+        if out.reason and not self.last_deskew.reason:
+            self.last_deskew = out
+            self.counts['deskew_skipped'] += 1
+
+    def _deskewed_with(self, scan: _Scan, twist: np.ndarray) -> _Scan:
+        """The scan as given deskewed with ``twist`` (``scan`` itself when that fails)."""
+        raw, self._raw = self._raw, None
+        if raw is None:
+            return scan
+        out = compensate(raw[0], raw[1], twist, self.deskew)
+        if not out.deskewed:
+            self._note_skipped(out)
+            return scan
+        try:
+            xyz = usable_points(out.points, self._min_points)
+        except DataError:
+            return scan
+        prepared = self._prepare(xyz)
+        if prepared is None:
+            return scan
+        if not self.last_deskew.deskewed:
+            self.counts['deskewed'] += 1
+        self.last_deskew = out
+        return _Scan(xyz, prepared, scan.stamp_ns, scan.frame_id)
+
+    def _deskew_first(self, ref: _Trusted, twist: np.ndarray) -> None:
+        """The first scan (the map's origin), taken before any motion was known, deskewed
+        with the first increment's twist and put into the map again in place of itself."""
+        first, self._first_raw = self._first_raw, None
+        if first is None or len(self._history) != 1 or self._history[0] is not ref:
+            return
+        out = compensate(first[0], first[1], twist, self.deskew)
+        if not out.deskewed:
+            return
+        try:
+            xyz = usable_points(out.points, self._min_points)
+        except DataError:
+            return
+        prepared = self._prepare(xyz)
+        if prepared is None:
+            return
+        ref.points, ref.scan = xyz, prepared
+        self.tracker.re_anchor([(prepared, ref.pose)])
+
+    def _compensate(
+        self, points: np.ndarray, times: np.ndarray | None, stamp_ns: int, frame_id: str
+    ) -> np.ndarray:
+        """The scan deskewed with the last trusted twist (see ``motion.compensate``)."""
+        ref = self._reference
+        moving = (
+            self._has_motion
+            and ref is not None
+            and frame_id == ref.frame_id
+            and stamp_ns > ref.stamp_ns
+        )
+        out = compensate(points, times, self._twist if moving else None, self.deskew)
+        self.last_deskew = out
+        if out.deskewed:
+            self.counts['deskewed'] += 1
+        elif out.reason:
+            self.counts['deskew_skipped'] += 1
+        return out.points
 
     # -- paths ------------------------------------------------------------------------------
 
@@ -393,6 +530,9 @@ class TrackingOdometry:
         increment = rigid_inverse(ref.pose) @ pose
         covariance = clean_covariance(answer.covariance)
         self._twist = se3_log(increment) / dt
+        self._deskew_first(ref, self._twist)
+        if answer.path is not Path.TRACKING:  # the map and the reference get the scan deskewed
+            scan = self._deskewed_with(scan, self._twist)  # with its own motion
         self._has_motion = True
         self._last_dt = dt
         self._failures = 0
@@ -532,6 +672,7 @@ def get_odometry(
     registrar: OdometryRegistration,
     crosscheck: ClosableRegistration | None,
 ) -> TrackingOdometry:
-    """The odometry of ``config`` (``tracking`` and ``node`` sections) over ``registrar``."""
+    """The odometry of ``config`` (``tracking``, ``deskew`` and ``node`` sections) over
+    ``registrar``."""
     return TrackingOdometry(registrar, config.node, get_tracking(config), config.tracking,
-                            crosscheck)  # fmt: skip
+                            crosscheck, deskew=config.deskew)  # fmt: skip
