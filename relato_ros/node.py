@@ -97,6 +97,7 @@ class _Scan:
     frame_id: str
     arrival: float  # time.monotonic() at the callback
     num_raw: int
+    times: np.ndarray | None = None  # (N,) s relative to the stamp (deskew), or None
 
 
 def _qos(cfg: RelatoConfig) -> QoSProfile:
@@ -236,8 +237,9 @@ class RegistrationNode(Node):
     def _on_points(self, msg: PointCloud2) -> None:
         arrival = time.monotonic()
         self.stats.arrival(arrival)
+        deskew = self._config.deskew
         try:
-            cloud = cloud_to_numpy(msg)
+            cloud = self._read_cloud(msg, deskew.enabled and deskew.source != 'azimuth')
         except CloudFormatError as err:
             self._reject_input(f'bad PointCloud2: {err}')
             return
@@ -250,12 +252,27 @@ class RegistrationNode(Node):
                 if cloud.num_raw else 'empty scan (0 points)'
             )  # fmt: skip
             return
-        scan = _Scan(cloud.xyz, cloud.stamp_ns, cloud.frame_id, arrival, cloud.num_raw)
+        scan = _Scan(cloud.xyz, cloud.stamp_ns, cloud.frame_id, arrival, cloud.num_raw,
+                     cloud.times)  # fmt: skip
         with self._slot_cond:
             if self._slot is not None:
                 self.stats.add('dropped_busy')
             self._slot = scan
             self._slot_cond.notify()
+
+    def _read_cloud(self, msg: PointCloud2, with_times: bool) -> Any:
+        """The cloud, with its per-point times when asked; a time field of the wrong datatype
+        is logged and the cloud read without it (the scan is then not deskewed)."""
+        if with_times:
+            try:
+                return cloud_to_numpy(msg, with_times=True)
+            except CloudFormatError as err:
+                cloud = cloud_to_numpy(msg)  # raises again when the fault is not the times
+                self.get_logger().warning(
+                    f'scan not deskewed: {err}', throttle_duration_sec=_THROTTLE_S
+                )
+                return cloud
+        return cloud_to_numpy(msg)
 
     def _reject_input(self, reason: str) -> None:
         self.stats.add('skipped')
@@ -300,7 +317,11 @@ class RegistrationNode(Node):
         self._apply_pending()
         self._apply_reset()
         epoch = self._reset_requests
-        update = self._odometry.process(scan.xyz, scan.stamp_ns, scan.frame_id)
+        update = self._odometry.process(scan.xyz, scan.stamp_ns, scan.frame_id, scan.times)
+        if self._odometry.last_deskew.reason:
+            self.get_logger().warning(
+                self._odometry.last_deskew.reason, throttle_duration_sec=_THROTTLE_S
+            )
         if self._reset_requests != epoch:  # reset while this scan was registered: drop it
             self._apply_reset()
             self.stats.add('dropped_reset')
@@ -314,7 +335,8 @@ class RegistrationNode(Node):
         self._log_update(update)
 
     def _odometry_counts(self) -> dict[str, int]:
-        counts = {'tracking_rejected': self._odometry.counts['tracking_rejected']}
+        counts = {k: self._odometry.counts[k]
+                  for k in ('tracking_rejected', 'deskewed', 'deskew_skipped')}  # fmt: skip
         checker = self._odometry.checker
         if checker is not None:
             counts.update({f'crosscheck_{k}': v for k, v in checker.counts.items()})
@@ -341,7 +363,7 @@ class RegistrationNode(Node):
             crosscheck = None
             if registrar is not None and self._odometry.checker is not None:
                 crosscheck = get_crosscheck(cfg, registrar.network)
-            self._odometry.reconfigure(registrar, cfg.node, crosscheck)
+            self._odometry.reconfigure(registrar, cfg.node, crosscheck, cfg.deskew)
         self._extrinsics.clear()
         self.get_logger().info('parameters applied')
 
