@@ -30,11 +30,11 @@ Example (the node, per scan, with its last odometry increment ``T_prev_cur`` ove
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from relato_core.errors import DataError
+from relato_core.pointcloud2 import CONVENTIONS, TimeConvention
 
 __all__ = [
     'CONVENTIONS',
@@ -56,39 +56,7 @@ class TimeConventionError(DataError):
     """Per-point times that do not fit the convention they were read with."""
 
 
-@dataclass(frozen=True)
-class TimeConvention:
-    """How one driver writes the per-point time.
-
-    Attributes:
-        driver: whose convention it is.
-        field: the PointCloud2 field name.
-        kinds: numpy dtype kinds accepted (``'u'`` unsigned, ``'i'`` signed, ``'f'`` float).
-        per_second: units per second (1e9 for ns).
-        absolute: seconds since the epoch (else relative to the stamp).
-        meaning: one line for messages.
-    """
-
-    driver: str
-    field: str
-    kinds: str
-    per_second: float
-    absolute: bool
-    meaning: str
-
-
-CONVENTIONS: dict[str, TimeConvention] = {
-    'ouster': TimeConvention('Ouster', 't', 'u', 1e9, False, 'uint32 ns since the scan start'),
-    'velodyne': TimeConvention(
-        'Velodyne', 'time', 'f', 1.0, False, 'float32 s relative to the stamp'
-    ),
-    'hesai': TimeConvention('Hesai', 'timestamp', 'f', 1.0, True, 'float64 s since the epoch'),
-    'livox': TimeConvention(
-        'Livox', 'offset_time', 'u', 1e9, False, 'uint32 ns since the frame start'
-    ),
-}
-"""Driver name -> convention."""
-
+# The conventions (CONVENTIONS, TimeConvention) are defined once, in relato_core.pointcloud2.
 FIELD_CONVENTIONS: dict[str, str] = {c.field: name for name, c in CONVENTIONS.items()}
 """PointCloud2 field name -> driver name (``'t'`` -> ``'ouster'``, ...)."""
 

@@ -37,9 +37,11 @@ __all__ = [
     'MAX_FIELDS',
     'MAX_POINT_STEP',
     'MESSAGE_TYPES',
+    'CONVENTIONS',
     'TIME_FIELDS',
     'Cloud',
     'CloudFormatError',
+    'TimeConvention',
     'TimeField',
     'cloud_to_numpy',
     'ns_to_stamp',
@@ -76,33 +78,59 @@ MESSAGE_TYPES = (
 
 
 @dataclass(frozen=True)
-class TimeField:
-    """How a driver writes the per-point time into its PointCloud2.
+class TimeConvention:
+    """How one driver writes the per-point time into its PointCloud2 (the single definition:
+    :mod:`relato_core.deskew` reads these too).
 
     Attributes:
         driver: whose convention it is.
+        field: the PointCloud2 field name.
         datatypes: the PointField datatype codes accepted for it.
         per_second: units of the field per second (1e9 for nanoseconds; divided by, so that
             whole nanoseconds become the nearest float64 seconds).
         absolute: the field is seconds since the epoch (relative to the header stamp
             otherwise).
+        meaning: one line for messages.
     """
 
     driver: str
+    field: str
     datatypes: tuple[int, ...]
     per_second: float
     absolute: bool
+    meaning: str
+
+    @property
+    def kinds(self) -> str:
+        """The numpy dtype kinds of :attr:`datatypes` (``'u'`` unsigned, ``'f'`` float...)."""
+        return ''.join(sorted({DATATYPES[d][0][0] for d in self.datatypes}))
 
 
-# Per-point time fields by name, in order of preference (the first one present is read).
-# Relative ones are taken as relative to the header stamp: the drivers stamp the scan (Ouster,
-# Livox: its start; Velodyne: the stamp its ``time`` is relative to).
-TIME_FIELDS: dict[str, TimeField] = {
-    't': TimeField('Ouster', (_UINT32,), 1e9, False),  # ns since the scan's start
-    'time': TimeField('Velodyne', (_FLOAT32, _FLOAT64), 1.0, False),  # s, relative
-    'timestamp': TimeField('Hesai', (_FLOAT64,), 1.0, True),  # s since the epoch
-    'offset_time': TimeField('Livox', (_UINT32,), 1e9, False),  # ns since the frame's start
+TimeField = TimeConvention
+"""The former name of :class:`TimeConvention` (same class)."""
+
+# Per-point time conventions by driver, in order of preference (the first field present is
+# read). Relative ones are taken as relative to the header stamp: the drivers stamp the scan
+# (Ouster, Livox: its start; Velodyne: the stamp its ``time`` is relative to).
+CONVENTIONS: dict[str, TimeConvention] = {
+    'ouster': TimeConvention(
+        'Ouster', 't', (_UINT32,), 1e9, False, 'uint32 ns since the scan start'
+    ),
+    'velodyne': TimeConvention(
+        'Velodyne', 'time', (_FLOAT32, _FLOAT64), 1.0, False, 'float32 s relative to the stamp'
+    ),
+    'hesai': TimeConvention(
+        'Hesai', 'timestamp', (_FLOAT64,), 1.0, True, 'float64 s since the epoch'
+    ),
+    'livox': TimeConvention(
+        'Livox', 'offset_time', (_UINT32,), 1e9, False, 'uint32 ns since the frame start'
+    ),
 }
+"""Driver name -> convention."""
+
+TIME_FIELDS: dict[str, TimeConvention] = {c.field: c for c in CONVENTIONS.values()}
+"""PointCloud2 field name -> convention (the same objects as :data:`CONVENTIONS`), in order of
+preference."""
 
 
 class CloudFormatError(DataError):
