@@ -17,6 +17,11 @@ writes it), both stamped with the scans' header stamps:
   over all sub-sequences of 100, 200, ..., 800 m of ground-truth path (the KITTI devkit's
   definition, every estimated scan a start), or ``n/a: too short`` below 100 m.
 - **Latency** (a replay's, stored in the output bag): publish -> odometry arrival, median / p95.
+- **Bias** (:func:`signed_step_error`, :func:`bias`): per scan pair, the translation error of the
+  estimated increment in the ground-truth increment's frame, split into the component along
+  the direction of travel and the horizontal one across it (left positive); their means with
+  sign (mm) over the successful pairs, and the path length ratio (estimated / true) of the
+  same pairs. A tracker that is 1 % short every scan shows -1 % of the step along, 0 across.
 
 Example:
     relato score /tmp/run/estimate --gt /tmp/seq00_bag --json score.json --png traj.png
@@ -44,6 +49,7 @@ __all__ = [
     'TE_THRESHOLD_M',
     'Score',
     'Trajectory',
+    'bias',
     'configure',
     'format_table',
     'kitti_errors',
@@ -54,6 +60,7 @@ __all__ = [
     'relative_errors',
     'run',
     'score_trajectory',
+    'signed_step_error',
 ]
 
 RE_THRESHOLD_DEG = 5.0  # a registration is a success below both thresholds
@@ -116,6 +123,9 @@ class Score:
     kitti_note: str
     latency_median_ms: float | None = None
     latency_p95_ms: float | None = None
+    along_mean_mm: float = math.nan  # mean signed per-scan error along travel (successful pairs)
+    across_mean_mm: float = math.nan  # ... across travel, horizontal, left positive
+    path_ratio: float = math.nan  # estimated / true path length over the same pairs
     extra: dict[str, Any] = field(default_factory=dict)
     per_scan: list[dict[str, Any]] = field(default_factory=list)
     latencies_ms: list[float] = field(default_factory=list)  # per answered scan, in order
@@ -217,6 +227,48 @@ def _errors(T_pred: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     return float(re), float(te)
 
 
+def signed_step_error(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float, float, float]:
+    """The translation error of an estimated increment along and across the true travel.
+
+    Both ``(4, 4)`` are ``T_ref_cur``. The error ``R_gt^T (t_est - t_gt)`` and the direction of
+    travel ``R_gt^T t_gt`` are taken in the ground-truth increment's frame (``cur``); across is
+    horizontal (that frame's ``z`` cross the travel direction: left positive).
+
+    Returns:
+        ``(along_m, across_m, est_step_m, gt_step_m)``; along and across are NaN for a true
+        step under 1 mm or a vertical one (no direction of travel).
+    """
+    R = T_gt[:3, :3]
+    t_gt, t_est = T_gt[:3, 3], T_est[:3, 3]
+    err = R.T @ (t_est - t_gt)
+    travel = R.T @ t_gt
+    gt_step, est_step = float(np.linalg.norm(t_gt)), float(np.linalg.norm(t_est))
+    left = np.array([-travel[1], travel[0], 0.0])  # z x travel
+    if gt_step < 1e-3 or np.linalg.norm(left) < 1e-3 * gt_step:
+        return math.nan, math.nan, est_step, gt_step
+    along = float(err @ travel) / gt_step
+    across = float(err @ left) / float(np.linalg.norm(left))
+    return along, across, est_step, gt_step
+
+
+def bias(rows: list[dict[str, Any]]) -> tuple[float, float, float]:
+    """``(along_mean_mm, across_mean_mm, path_ratio)`` over the successful rows of
+    :func:`relative_errors` (NaN when there are none)."""
+    ok = [r for r in rows if r['success']]
+    along = np.array([r['along_m'] for r in ok], dtype=np.float64)
+    across = np.array([r['across_m'] for r in ok], dtype=np.float64)
+    est = sum(r['est_step_m'] for r in ok)
+    gt = sum(r['gt_step_m'] for r in ok)
+    finite = np.isfinite(along)
+    if not finite.any():
+        return math.nan, math.nan, (est / gt if gt > 0 else math.nan)
+    return (
+        1e3 * float(np.mean(along[finite])),
+        1e3 * float(np.mean(across[finite])),
+        est / gt if gt > 0 else math.nan,
+    )
+
+
 def relative_errors(
     estimate: Trajectory, gt: Trajectory, relative: Trajectory | None = None
 ) -> list[dict[str, Any]]:
@@ -230,7 +282,9 @@ def relative_errors(
     Returns:
         One dict per ground-truth scan after the first: ``stamp_ns``, ``ref_stamp_ns``
         (None when missing), ``re_deg``, ``te_m`` (NaN when missing), ``success``, ``status``
-        (``'ok'``, ``'failed'`` (above a threshold) or ``'missing'``).
+        (``'ok'``, ``'failed'`` (above a threshold) or ``'missing'``), and
+        :func:`signed_step_error`'s ``along_m``, ``across_m``, ``est_step_m``, ``gt_step_m``
+        (NaN when missing).
     """
     est = {int(s): T for s, T in zip(estimate.stamps_ns, estimate.poses, strict=True)}
     rel = {}
@@ -242,7 +296,9 @@ def relative_errors(
     for stamp in (int(s) for s in gt.stamps_ns[1:]):
         row: dict[str, Any] = {'stamp_ns': stamp, 'ref_stamp_ns': ref}
         if stamp not in est or ref is None:
-            row.update(re_deg=math.nan, te_m=math.nan, success=False, status='missing')
+            row.update(re_deg=math.nan, te_m=math.nan, success=False, status='missing',
+                       along_m=math.nan, across_m=math.nan, est_step_m=math.nan,
+                       gt_step_m=math.nan)  # fmt: skip
             rows.append(row)
             if stamp in est:
                 ref = stamp
@@ -253,7 +309,9 @@ def relative_errors(
         T_gt = np.linalg.inv(gt_of[ref]) @ gt_of[stamp]
         re, te = _errors(T_est, T_gt)
         ok = re < RE_THRESHOLD_DEG and te < TE_THRESHOLD_M
+        along, across, est_step, gt_step = signed_step_error(T_est, T_gt)
         row.update(re_deg=re, te_m=te, success=ok, status='ok' if ok else 'failed')
+        row.update(along_m=along, across_m=across, est_step_m=est_step, gt_step_m=gt_step)
         rows.append(row)
         ref = stamp
     return rows
@@ -378,6 +436,7 @@ def score_trajectory(
         ate = ate_raw = math.nan
         kt, kr, note = None, None, 'n/a: fewer than 2 estimated scans'
     lat = np.asarray(latencies_ms or [], dtype=np.float64)
+    along_mm, across_mm, path_ratio = bias(rows)
     num_success = sum(bool(r['success']) for r in rows)
     return Score(
         name=name,
@@ -400,6 +459,9 @@ def score_trajectory(
         kitti_note=note,
         latency_median_ms=float(np.median(lat)) if lat.size else None,
         latency_p95_ms=float(np.percentile(lat, 95)) if lat.size else None,
+        along_mean_mm=along_mm,
+        across_mean_mm=across_mm,
+        path_ratio=path_ratio,
         extra=dict(extra or {}),
         per_scan=rows,
         latencies_ms=[float(x) for x in lat],
@@ -428,6 +490,11 @@ def format_table(scores: list[Score]) -> str:
         ),
         ('RE median / max (deg)', lambda s: f'{_fmt(s.re_median_deg)} / {_fmt(s.re_max_deg)}'),
         ('TE median / max (m)', lambda s: f'{_fmt(s.te_median_m)} / {_fmt(s.te_max_m)}'),
+        (
+            'mean signed error along / across (mm)',
+            lambda s: f'{_fmt(s.along_mean_mm, 2)} / {_fmt(s.across_mean_mm, 2)}',
+        ),
+        ('path length ratio (est / true)', lambda s: _fmt(s.path_ratio, 4)),
         ('ATE RMSE, SE(3)-aligned (m)', lambda s: _fmt(s.ate_rmse_m)),
         ('ATE RMSE, unaligned (m)', lambda s: _fmt(s.ate_rmse_unaligned_m)),
         ('KITTI t_err (%)', lambda s: _fmt(s.kitti_t_pct, 2) if s.kitti_t_pct else s.kitti_note),

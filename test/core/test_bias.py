@@ -1,0 +1,108 @@
+"""The mean signed per-scan error (along / across travel) and the path length ratio."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from relato_lab.data.kitti2bag import rot_z_deg
+from relato_lab.scoring import Trajectory, bias, format_table, score_trajectory, signed_step_error
+
+_NS = 10**9
+
+
+def _increments(n: int, step: float, yaw_deg: float, pitch_deg: float = 0.0) -> list[np.ndarray]:
+    """Planar-ish increments ``T_prev_cur``: ``step`` m forward, a turn, an optional slope."""
+    out = []
+    for k in range(n - 1):
+        inc = rot_z_deg(yaw_deg * math.sin(0.3 * k))
+        c, s = math.cos(math.radians(pitch_deg)), math.sin(math.radians(pitch_deg))
+        inc = inc @ np.array([[c, 0, s, 0], [0, 1, 0, 0], [-s, 0, c, 0], [0, 0, 0, 1.0]])
+        inc[:3, 3] = [step, 0.02 * math.cos(0.2 * k), 0.0]
+        out.append(inc)
+    return out
+
+
+def _chain(incs: list[np.ndarray]) -> Trajectory:
+    poses = [np.eye(4)]
+    for inc in incs:
+        poses.append(poses[-1] @ inc)
+    stamps = 1_300_000_000 * _NS + np.arange(len(poses)) * (_NS // 10)
+    return Trajectory.from_poses(stamps, np.stack(poses), 'world', 'velodyne')
+
+
+@pytest.mark.parametrize('pitch_deg', [0.0, 3.0])
+def test_one_percent_short_is_minus_one_percent_along_and_nothing_across(
+    pitch_deg: float,
+) -> None:
+    incs = _increments(60, 1.2, 2.0, pitch_deg)
+    short = []
+    for inc in incs:
+        s = inc.copy()
+        s[:3, 3] *= 0.99
+        short.append(s)
+    gt, est = _chain(incs), _chain(short)
+    score = score_trajectory('short', est, gt)
+    steps = np.array([np.linalg.norm(inc[:3, 3]) for inc in incs])
+    assert score.along_mean_mm == pytest.approx(-10.0 * steps.mean(), rel=1e-6)
+    assert score.across_mean_mm == pytest.approx(0.0, abs=1e-6)
+    assert score.path_ratio == pytest.approx(0.99, rel=1e-9)
+    # the perfect estimate has no bias
+    same = score_trajectory('same', gt, gt)
+    assert (same.along_mean_mm, same.across_mean_mm) == pytest.approx((0.0, 0.0), abs=1e-6)
+    assert same.path_ratio == pytest.approx(1.0, rel=1e-12)
+
+
+def test_a_drift_to_the_left_is_positive_across() -> None:
+    incs = _increments(40, 0.8, 3.0)
+    drifted = []
+    for inc in incs:
+        # 2 mm to the left of the true travel, in the true increment's frame
+        travel = inc[:3, :3].T @ inc[:3, 3]
+        left = np.array([-travel[1], travel[0], 0.0]) / np.linalg.norm(travel[:2])
+        d = inc.copy()
+        d[:3, 3] = inc[:3, 3] + inc[:3, :3] @ (0.002 * left)
+        drifted.append(d)
+    score = score_trajectory('left', _chain(drifted), _chain(incs))
+    assert score.across_mean_mm == pytest.approx(2.0, rel=1e-6)
+    assert score.along_mean_mm == pytest.approx(0.0, abs=1e-6)
+    # a lateral drift lengthens the path by second order only
+    assert score.path_ratio == pytest.approx(1.0, abs=1e-5)
+    assert 'mean signed error along / across (mm)' in format_table([score])
+    assert '0.00 / 2.00' in format_table([score])
+
+
+def test_signed_step_error_frames_and_no_direction() -> None:
+    # the true increment turns 90 deg left while going 1 m along x of the reference
+    T_gt = rot_z_deg(90.0)
+    T_gt[:3, 3] = [1.0, 0.0, 0.0]
+    T_est = T_gt.copy()
+    T_est[:3, 3] = [1.003, 0.001, 0.0]  # 3 mm further, 1 mm left of the travel
+    along, across, est_step, gt_step = signed_step_error(T_est, T_gt)
+    assert along == pytest.approx(0.003, abs=1e-12)
+    assert across == pytest.approx(0.001, abs=1e-12)
+    assert gt_step == pytest.approx(1.0) and est_step == pytest.approx(math.hypot(1.003, 0.001))
+    # standing still (or a purely vertical step): no direction of travel
+    still = np.eye(4)
+    assert all(math.isnan(v) for v in signed_step_error(still, still)[:2])
+    up = np.eye(4)
+    up[2, 3] = 1.0
+    assert all(math.isnan(v) for v in signed_step_error(up, up)[:2])
+
+
+def test_failed_and_missing_pairs_are_left_out() -> None:
+    incs = _increments(20, 1.0, 0.0)
+    gt = _chain(incs)
+    est_poses = gt.poses.copy()
+    est_poses[10:] = est_poses[10:] @ np.array(  # one 1 m jump forward: a failed pair
+        [[1, 0, 0, 1.0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]
+    )
+    keep = [k for k in range(20) if k != 15]  # and one missing scan
+    est = Trajectory(gt.stamps_ns[keep], est_poses[keep])
+    score = score_trajectory('jump', est, gt)
+    assert score.num_success == 17  # 19 pairs less the jump and the missing scan
+    assert score.along_mean_mm == pytest.approx(0.0, abs=1e-6)
+    assert score.path_ratio == pytest.approx(1.0, rel=1e-9)
+    assert all(math.isnan(v) for v in bias([]))
