@@ -14,3 +14,10 @@ registration_node:
       reliable_qos: false
       # 'skip' or 'constant_velocity' when a registration is not trusted.
       on_failure: skip
+    deskew:
+      # Motion compensation before registration: each point moved to the scan's stamp with the
+      # last constant-velocity motion (false: scans registered as they arrive).
+      enabled: true
+      # 'auto' / 'field': the cloud's per-point time (Ouster t, Velodyne time, Hesai timestamp,
+      # Livox offset_time; 'field' warns when a cloud has none); 'azimuth': from the azimuth.
+      source: auto

@@ -397,8 +397,7 @@ class DeskewConfig:
     the sensor frame at the scan's stamp with the last constant-velocity motion."""
 
     enabled: bool = True  # False: scans are registered as they arrive
-    source: str = 'auto'  # 'auto'/'field': the time field (t, time, timestamp, offset_time) when
-    # the cloud has one ('field' warns when it has none) | 'azimuth': times from the azimuth
+    source: str = 'auto'  # 'auto' | 'field' (the time field; warns without) | 'azimuth'
     max_span: float = 1.0  # s; times outside +/- this of the stamp (or spread wider): no deskew
     azimuth_period: float = 0.1  # s per revolution for source 'azimuth' (clockwise, from -x)
 
