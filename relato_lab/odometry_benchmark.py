@@ -1,24 +1,34 @@
 """``relato benchmark-odometry``: the live node vs KISS-ICP and GenZ-ICP, per scan rate.
 
-For every case (a real KITTI sequence or raw drive in ../shared/data, every N-th frame, an
-optional added yaw per scan):
+For every case (a real KITTI sequence or raw drive in ../shared/data, or a simulated long
+drive; every N-th frame, an optional added yaw per scan):
 
 1. the scans are written as a bag (:func:`relato_lab.data.kitti2bag.convert`, dense-ICP
-   reference ground truth);
+   reference ground truth for the real data, the simulator's exact poses for a simulated
+   drive);
 2. the bag is replayed at its recorded pace through a freshly started ``registration_node``
    (:func:`relato_lab.replay.replay`, default parameters plus ``--param``): the node drops
    what it cannot keep up with, so "scans with odometry" is what a robot would get;
 3. KISS-ICP 1.3 and GenZ-ICP run in this process on the same scans (no deskew, 100 m range;
    their latency is their compute time per scan, they never drop a scan);
 4. all three are scored alike (:mod:`relato_lab.scoring`: success = RE < 5 deg and
-   TE < 0.6 m per scan pair, ATE after SE(3) alignment, RE/TE medians), and the node's own
-   counters say which path produced each pose (tracking / global / fallback / cross-check).
+   TE < 0.6 m per scan pair, ATE after SE(3) alignment, RE/TE medians, the mean signed
+   per-scan error along and across travel in mm and the path length ratio, which show a
+   bias), and the node's own counters say which path produced each pose (tracking / global /
+   fallback / cross-check).
+
+Simulated long drives (``sim00-SENSOR`` with rolling acquisition, ``sim00-SENSOR-norolling``
+without; SENSOR any of :data:`relato_lab.data.sensors.SENSORS`): ``SIM_FRAMES`` scans at 10 Hz
+along KITTI odometry 00's real trajectory (``poses/00.txt`` from frame ``SIM_START``: 211 m
+with turns), simulated once and cached under ``OUT/sequences/``. Not in the default set
+(~1.5 min to simulate and ~2 min to run per case on 2 cores).
 
 Writes ``OUT/odometry.json``, ``OUT/odometry.md`` (the table) and ``OUT/odometry.png``.
 
 Example:
     relato benchmark-odometry --out /tmp/odo           # every case (~4 min on 2 cores)
     relato benchmark-odometry --cases kitti00@1,kitti00@5+90
+    relato benchmark-odometry --cases sim00-hdl64@1,sim00-vlp16@1,sim00-hdl64-norolling@1
 """
 
 from __future__ import annotations
@@ -35,13 +45,30 @@ import numpy as np
 
 from relato_core.errors import DataError
 
-__all__ = ['Case', 'DEFAULT_CASES', 'PATH_COUNTERS', 'configure', 'parse_cases', 'run', 'run_case']
+__all__ = [
+    'Case',
+    'DEFAULT_CASES',
+    'PATH_COUNTERS',
+    'SIM_FRAMES',
+    'SIM_START',
+    'configure',
+    'parse_cases',
+    'run',
+    'run_case',
+    'simulated_drive',
+]
 
 # name -> folder under the data root
 DATASETS = {
     'kitti00': 'kitti_odometry_00/sequences/00',
     'raw': 'kitti_raw_drive_22frames',
 }
+# simulated long drives: SIM_FRAMES scans at 10 Hz along poses/00.txt from frame SIM_START
+SIM_PREFIX = 'sim00-'
+SIM_FRAMES = 300
+SIM_START = 1200
+SIM_POSES = 'kitti_odometry_00/poses/00.txt'
+SIM_SEED = 0
 # every N-th frame of 10 Hz recordings: 10, 5, 2 and 1 Hz; then 2 Hz with +90 deg per scan
 DEFAULT_CASES = (
     'kitti00@1,kitti00@2,kitti00@5,kitti00@10,kitti00@5+90,raw@1,raw@2,raw@5,raw@10,raw@5+90'
@@ -84,12 +111,68 @@ def parse_cases(text: str) -> list[Case]:
             case = Case(dataset, int(every), float(yaw) if yaw else 0.0)
         except ValueError as err:
             raise DataError(f'case {item!r}: expected dataset@every[+yaw_deg]') from err
-        if case.dataset not in DATASETS:
-            raise DataError(f'case {item!r}: dataset must be one of {sorted(DATASETS)}')
+        if case.dataset not in DATASETS and _sim_sensor(case.dataset) is None:
+            raise DataError(
+                f'case {item!r}: dataset must be one of {sorted(DATASETS)} or '
+                f'{SIM_PREFIX}SENSOR[-norolling] (SENSOR: {", ".join(_sensor_names())})'
+            )
         if case.every < 1:
             raise DataError(f'case {item!r}: every must be >= 1')
         cases.append(case)
     return cases
+
+
+def _sensor_names() -> list[str]:
+    from relato_lab.data.sensors import SENSORS
+
+    return list(SENSORS)
+
+
+def _sim_sensor(dataset: str) -> tuple[str, bool] | None:
+    """``'sim00-vlp16'`` -> ``('vlp16', True)``, ``'sim00-hdl64-norolling'`` -> ``('hdl64',
+    False)``; None for anything else."""
+    if not dataset.startswith(SIM_PREFIX):
+        return None
+    name = dataset[len(SIM_PREFIX) :]
+    rolling = not name.endswith('-norolling')
+    name = name.removesuffix('-norolling')
+    return (name, rolling) if name in _sensor_names() else None
+
+
+def simulated_drive(dataset: str, data_root: Path, cache: Path) -> Path:
+    """The sequence folder of a simulated long drive, simulated into ``cache`` once.
+
+    ``SIM_FRAMES`` scans at 10 Hz along ``poses/00.txt`` from frame ``SIM_START`` (the stretch
+    is written to ``cache`` as the trajectory file, one pose more for the last revolution).
+
+    Raises:
+        DataError: not a simulated dataset, or the pose file is missing or too short.
+    """
+    from relato_lab.data.synth import sensor_model, simulate_sequence
+
+    parsed = _sim_sensor(dataset)
+    if parsed is None:
+        raise DataError(f'{dataset!r} is not a simulated drive')
+    sensor, rolling = parsed
+    folder = cache / dataset
+    seq_dir = folder / 'sequences' / '00'
+    done = folder / 'complete'
+    if done.exists():
+        return seq_dir
+    poses = data_root / SIM_POSES
+    if not poses.is_file():
+        raise DataError(f'{poses} not found (the KITTI trajectories of ../shared/data)')
+    lines = poses.read_text().splitlines()[SIM_START : SIM_START + SIM_FRAMES + 2]
+    if len(lines) < SIM_FRAMES + 2:
+        raise DataError(f'{poses}: fewer than {SIM_START + SIM_FRAMES + 2} poses')
+    folder.mkdir(parents=True, exist_ok=True)
+    stretch = folder / f'poses_{SIM_START}.txt'
+    stretch.write_text('\n'.join(lines) + '\n')
+    simulate_sequence(folder, SIM_FRAMES, seed=SIM_SEED, trajectory=stretch, hz=10.0,
+                      progress=False, sensor=sensor_model(sensor), rolling=rolling)  # fmt: skip
+    done.write_text(json.dumps({'sensor': sensor, 'rolling': rolling, 'start': SIM_START,
+                                'frames': SIM_FRAMES, 'seed': SIM_SEED}))  # fmt: skip
+    return seq_dir
 
 
 def _peer(name: str) -> Any:
@@ -158,14 +241,18 @@ def run_case(case: Case, data_root: Path, out: Path, params: list[str], progress
     from relato_lab.replay import replay
     from relato_lab.scoring import score_bags, score_trajectory, write_report
 
-    seq_dir = data_root / DATASETS[case.dataset]
+    simulated = case.dataset not in DATASETS
+    if simulated:
+        seq_dir = simulated_drive(case.dataset, data_root, out / 'sequences')
+    else:
+        seq_dir = data_root / DATASETS[case.dataset]
     if not seq_dir.is_dir():
         raise DataError(f'{seq_dir} not found (the real KITTI data of ../shared/data)')
     folder = out / case.name.replace('@', '_at_').replace('+', '_yaw')
     bag = folder / 'input'
     if not bag.exists():
         convert(seq_dir, bag, every=case.every, yaw_per_scan_deg=case.yaw_deg,
-                ground_truth='reference', progress=False)  # fmt: skip
+                ground_truth='poses' if simulated else 'reference', progress=False)  # fmt: skip
     result = replay(bag, folder / 'run', rate='recorded', params=params, progress=progress)
     scores, gt, trajs = score_bags(result.out_bag, bag, estimates=(
         ('relato', '/odom', '/relative_transform'),))  # fmt: skip
@@ -195,6 +282,9 @@ def _row(score: Any, with_odometry: int, scans: int, counters: dict[str, int]) -
         'te_median_m': score.te_median_m,
         'latency_median_ms': score.latency_median_ms,
         'latency_p95_ms': score.latency_p95_ms,
+        'along_mean_mm': score.along_mean_mm,
+        'across_mean_mm': score.across_mean_mm,
+        'path_ratio': score.path_ratio,
     }
     posed = sum(counters.get(k, 0) for k in ('path_tracking', 'path_global', 'path_fallback'))
     for key in PATH_COUNTERS:
@@ -212,9 +302,10 @@ def _fmt(v: Any, digits: int = 3) -> str:
 def format_markdown(rows: list[dict]) -> str:
     """The README table: one line per case and method."""
     head = ('| case | method | scans with odometry | success | ATE (m) | RE / TE median '
-            '(deg / m) | latency median / p95 (ms) | paths: tracking / global / fallback; '
+            '(deg / m) | mean signed error along / across (mm) | path ratio | '
+            'latency median / p95 (ms) | paths: tracking / global / fallback; '
             'cross-checks (disagreed) |')  # fmt: skip
-    lines = [head, '|' + '---|' * 8]
+    lines = [head, '|' + '---|' * 10]
     for row in rows:
         for name, m in row['methods'].items():
             paths = ''
@@ -230,6 +321,8 @@ def format_markdown(rows: list[dict]) -> str:
                 f'| {label if name == "relato" else ""} | {name} | '
                 f'{m["scans_with_odometry"]}/{m["scans"]} | {m["success"]}/{m["pairs"]} | '
                 f'{_fmt(m["ate_m"])} | {_fmt(m["re_median_deg"])} / {_fmt(m["te_median_m"])} | '
+                f'{_fmt(m["along_mean_mm"], 2)} / {_fmt(m["across_mean_mm"], 2)} | '
+                f'{_fmt(m["path_ratio"], 4)} | '
                 f'{_fmt(m["latency_median_ms"], 0)} / {_fmt(m["latency_p95_ms"], 0)} | {paths} |'
             )
     return '\n'.join(lines)
@@ -273,7 +366,9 @@ def plot(rows: list[dict], path: Path) -> None:
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--data', type=Path, default=None, help='root of the real data '
                         '(default ../shared/data)')  # fmt: skip
-    parser.add_argument('--cases', default=DEFAULT_CASES, help='dataset@every[+yaw], ...')
+    parser.add_argument('--cases', default=DEFAULT_CASES, help='dataset@every[+yaw], ... '
+                        f'(datasets: {", ".join(DATASETS)}, {SIM_PREFIX}SENSOR[-norolling]; '
+                        f'default {DEFAULT_CASES})')  # fmt: skip
     parser.add_argument('--out', type=Path, default=Path('odometry_benchmark'))
     parser.add_argument('--param', action='append', default=[], metavar='SECTION.FIELD:=VALUE',
                         help='node parameter (repeatable)')  # fmt: skip

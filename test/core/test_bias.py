@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from relato_core.errors import DataError
+from relato_lab import odometry_benchmark as bench
+from relato_lab.data.kitti import KittiSequence
 from relato_lab.data.kitti2bag import rot_z_deg
 from relato_lab.scoring import Trajectory, bias, format_table, score_trajectory, signed_step_error
 
@@ -106,3 +111,40 @@ def test_failed_and_missing_pairs_are_left_out() -> None:
     assert score.along_mean_mm == pytest.approx(0.0, abs=1e-6)
     assert score.path_ratio == pytest.approx(1.0, rel=1e-9)
     assert all(math.isnan(v) for v in bias([]))
+
+
+def test_long_drive_cases_are_named_like_the_others() -> None:
+    cases = bench.parse_cases('sim00-hdl64@1,sim00-vlp16@5,sim00-hdl64-norolling@1,raw@2')
+    assert [c.name for c in cases] == [
+        'sim00-hdl64@1', 'sim00-vlp16@5', 'sim00-hdl64-norolling@1', 'raw@2',
+    ]  # fmt: skip
+    assert bench._sim_sensor('sim00-os1-128') == ('os1-128', True)
+    assert bench._sim_sensor('sim00-vlp16-norolling') == ('vlp16', False)
+    assert bench._sim_sensor('sim00-vlp17') is None and bench._sim_sensor('kitti00') is None
+    with pytest.raises(DataError, match='SENSOR'):
+        bench.parse_cases('sim00-vlp17@1')
+    assert 'sim00' not in bench.DEFAULT_CASES  # slow: asked for by name only
+
+
+def test_simulated_drive_follows_the_kitti_stretch_and_is_cached(
+    kitti00: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(bench, 'SIM_FRAMES', 4)  # a short stretch of the same drive
+    seq_dir = bench.simulated_drive('sim00-vlp16-norolling', kitti00.parent, tmp_path)
+    seq = KittiSequence(seq_dir)
+    assert len(sorted((seq_dir / 'velodyne').glob('*.bin'))) == 4
+    info = json.loads((seq_dir / 'sensor.json').read_text())
+    assert info['sensor'] == 'vlp16' and info['rolling'] is False
+    # the simulator's truth is the KITTI trajectory from SIM_START (velodyne frame)
+    cam = np.loadtxt(kitti00 / 'poses' / '00.txt').reshape(-1, 3, 4)
+    first, second = np.eye(4), np.eye(4)
+    first[:3], second[:3] = cam[bench.SIM_START], cam[bench.SIM_START + 1]
+    step_true = np.linalg.norm((np.linalg.inv(first) @ second)[:3, 3])
+    gt = seq.poses_cam  # the same camera-0 convention as the file
+    assert gt is not None and len(gt) == 4
+    assert np.linalg.norm((np.linalg.inv(gt[0]) @ gt[1])[:3, 3]) == pytest.approx(
+        step_true, rel=1e-5
+    )
+    stamp = (seq_dir / 'velodyne' / '000000.bin').stat().st_mtime_ns
+    assert bench.simulated_drive('sim00-vlp16-norolling', kitti00.parent, tmp_path) == seq_dir
+    assert (seq_dir / 'velodyne' / '000000.bin').stat().st_mtime_ns == stamp  # not rebuilt
