@@ -18,7 +18,7 @@ __all__ = ['COMMANDS', 'main']
 
 # command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    'synth': ('relato_lab.data.synth_cli', 'simulate a KITTI-format HDL-64E sequence'),
+    'synth': ('relato_lab.data.synth_cli', 'simulate a KITTI-format lidar sequence'),
     'train': ('relato_lab.train', 'train the ReLaTo network'),
     'evaluate': ('relato_lab.evaluate', 'network-only RE/TE per rotation level'),
     'register': ('relato_lab.register_cli', 'register two clouds (.bin .pcd .ply .npy)'),

@@ -15,7 +15,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
 from relato_core.config import NodeConfig
-from relato_core.odometry import OdometryUpdate, Status
+from relato_core.odometry import OdometryUpdate, Status, TrackedUpdate
 
 __all__ = ['NodeStats', 'diagnostics_msg', 'timing']
 
@@ -34,10 +34,11 @@ class NodeStats:
                 'dropped_reset', 'failed', 'held', 'replaced_reference', 'path_tracking',
                 'path_global', 'path_fallback', 'tracking_rejected', 'crosscheck_runs',
                 'crosscheck_agreed', 'crosscheck_disagreed', 'crosscheck_inconclusive',
-                'relocalised')  # fmt: skip
+                'relocalised', 'deskewed', 'deskew_skipped')  # fmt: skip
     # counted by the odometry itself (its cross-check thread), copied in by set_counts
     EXTERNAL = ('tracking_rejected', 'crosscheck_runs', 'crosscheck_agreed',
-                'crosscheck_disagreed', 'crosscheck_inconclusive')  # fmt: skip
+                'crosscheck_disagreed', 'crosscheck_inconclusive', 'deskewed',
+                'deskew_skipped')  # fmt: skip
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -71,16 +72,17 @@ class NodeStats:
             self.last_status = update.status.value
             self.consecutive_failures = update.consecutive_failures
             if update.result is not None:
-                self.last_fitness = float(getattr(update.result, 'fitness', float('nan')))
-                total = timing(getattr(update.result, 'timings', None), 'total')
+                self.last_fitness = float(update.result.fitness)
+                total = timing(update.result.timings, 'total')
                 self.registration_ms.append(total)
             if update.reference_replaced:
                 self.counts['replaced_reference'] += 1
-            path = str(getattr(update, 'path', '') or '')
-            if update.status is Status.OK and f'path_{path}' in self.counts:
-                self.counts[f'path_{path}'] += 1
-            if getattr(update, 'relocalised', False):
-                self.counts['relocalised'] += 1
+            if isinstance(update, TrackedUpdate):  # the tracking odometry's: its path
+                path = f'path_{update.path.value}' if update.path.value else ''
+                if update.status is Status.OK and path in self.counts:
+                    self.counts[path] += 1
+                if update.relocalised:
+                    self.counts['relocalised'] += 1
             if update.status in (Status.OK, Status.FIRST):
                 self.counts['processed'] += 1
             elif update.status is Status.SKIPPED:

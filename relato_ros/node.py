@@ -53,6 +53,7 @@ from relato_core.geometry.transforms import xyzrpy_to_transform
 from relato_core.odometry import (
     OdometryUpdate,
     Status,
+    TrackedUpdate,
     TrackingOdometry,
     get_crosscheck,
     get_odometry,
@@ -60,6 +61,7 @@ from relato_core.odometry import (
     to_base_frame,
 )
 from relato_core.registrar import Registrar
+from relato_core.remote import RemoteRegistrar
 from relato_interfaces.srv import RegisterClouds
 from relato_ros.diagnostics import NodeStats, diagnostics_msg
 from relato_ros.executor import PoolExecutor
@@ -223,10 +225,9 @@ class RegistrationNode(Node):
         """Waits (bounded) for a cross-check process to be ready, so that the node is whole
         when it starts listening; one that is not is started again by its first job."""
         checker = self._odometry.checker
-        wait_ready = getattr(checker.registrar, 'wait_ready', None) if checker else None
-        if wait_ready is None:
-            return
-        if not wait_ready(_CROSSCHECK_START_S):
+        if checker is None or not isinstance(checker.registrar, RemoteRegistrar):
+            return  # an in-process cross-check is ready as it is
+        if not checker.registrar.wait_ready(_CROSSCHECK_START_S):
             self.get_logger().warning(
                 f'cross-check process not ready after {_CROSSCHECK_START_S:.0f} s; '
                 'tracked scans are published unchecked until it is'
@@ -369,7 +370,7 @@ class RegistrationNode(Node):
 
     def _log_update(self, update: OdometryUpdate) -> None:
         log = self.get_logger()
-        if getattr(update, 'global_reason', ''):
+        if isinstance(update, TrackedUpdate) and update.global_reason:
             log.info(f'global path ({update.path}): {update.global_reason}',
                      throttle_duration_sec=_THROTTLE_S)  # fmt: skip
         if update.reference_replaced:
