@@ -10,7 +10,9 @@
 #                                         whole suite) under every torch kernel set this CPU
 #                                         has (ATEN_CPU_CAPABILITY=default, avx2, avx512) x 1
 #                                         and 2 torch threads; prints a table, fails if any did
-#   tools/run_tests.sh --jobs N [...]     N pytest-xdist workers (each its own ROS domain)
+#   tools/run_tests.sh --jobs N [...]     N pytest-xdist workers, each its own ROS domain
+#                                         (default: one per core, at most 2; RELATO_TEST_JOBS
+#                                         sets it too; --jobs 1: one process, as before)
 set -eo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -30,7 +32,8 @@ NUMERICS=(
   test/core/test_tracking_odometry.py test/core/test_covariance_calibration.py
 )
 
-mode=suite full=0 jobs=0 order=(-p no:randomly)
+cores=$(nproc 2>/dev/null || echo 1)
+mode=suite full=0 jobs="${RELATO_TEST_JOBS:-$(( cores < 2 ? 1 : 2 ))}" order=(-p no:randomly)
 args=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -45,7 +48,7 @@ while [ $# -gt 0 ]; do
   shift
 done
 par=()
-[ "$jobs" -gt 0 ] && par=(-n "$jobs" --dist loadfile)
+[ "$jobs" -gt 1 ] && par=(-n "$jobs" --dist loadfile)
 
 targets=(test)
 for a in "${args[@]}"; do case "$a" in test/*|./test/*) targets=(); break;; esac; done
