@@ -40,11 +40,14 @@ class Compensation:
         reason: why not, when that is worth a warning (bad times, a missing field asked for);
             ``''`` when deskewed or when there was nothing to do (off, no motion yet, ``auto``
             without a time field).
+        times: ``(N,)`` float64 s of each point relative to the stamp, as used (checked, or
+            from the azimuth), when deskewed; else None.
     """
 
     points: np.ndarray
     deskewed: bool
     reason: str = ''
+    times: np.ndarray | None = None
 
 
 def _checked_times(times: np.ndarray, n: int, max_span: float) -> np.ndarray:
@@ -106,4 +109,4 @@ def compensate(
             out = deskew(arr, t, np.asarray(twist, np.float64))
     except (DataError, ValueError, TypeError, FloatingPointError) as err:
         return Compensation(points, False, f'scan not deskewed: {err}')
-    return Compensation(out, True)
+    return Compensation(out, True, times=t)

@@ -82,6 +82,10 @@ _GAP_FACTOR = 1.5
 _HISTORY = 8
 # The global answer refined against the local map is kept when it stays this close (deg, m).
 _REFINED_BASIN = (2.0, 0.5)
+# The sweep's own motion (from its two halves) is used when it moves the scan by more than this
+# over its span (deg, m) against the stamp-to-stamp motion; at most this many times per scan.
+_SWEEP_MIN = (0.3, 0.03)
+_SWEEP_ITERATIONS = 2
 # What a registrar may raise for a scan that it cannot register (the scan is then rejected).
 _REGISTRATION_ERRORS = (RelatoError, np.linalg.LinAlgError, ValueError, RuntimeError)
 
@@ -188,6 +192,7 @@ class TrackingOdometry:
         self._history: collections.deque[_Trusted] = collections.deque(maxlen=_HISTORY)
         self._pose0 = np.eye(4) if pose is None else np.asarray(pose, np.float64).copy()
         self._twist = np.zeros(6)
+        self._sweep: np.ndarray | None = None  # the last scan's own motion (deskew), when known
         self._has_motion = False  # a trusted increment exists (the motion model is known)
         self._last_dt = 0.0
         self._last_stamp_ns: int | None = None
@@ -374,10 +379,81 @@ class TrackingOdometry:
         again = self.tracker.track(prepared, track.transform, bound)
         if not again.success:
             return scan, track
+        for _ in range(_SWEEP_ITERATIONS):
+            better = self._sweep_corrected(raw, times, out, again, twist, bound)
+            if better is None:
+                break
+            out, xyz, prepared, again, twist = better
+        self._sweep = twist
         if not self.last_deskew.deskewed:
             self.counts['deskewed'] += 1
         self.last_deskew = out
         return _Scan(xyz, prepared, scan.stamp_ns, scan.frame_id), again
+
+    def _sweep_corrected(
+        self,
+        raw: np.ndarray,
+        times: np.ndarray | None,
+        out: Compensation,
+        track: TrackResult,
+        twist: np.ndarray,
+        bound: float | None,
+    ) -> tuple[Compensation, np.ndarray, TrackScan, TrackResult, np.ndarray] | None:
+        """The scan's own motion during its sweep, from its two halves (in time), when it
+        differs from ``twist`` (the motion between the stamps: the last sweep's) by more than
+        ``_SWEEP_MIN``: the scan deskewed with it and tracked again; None when not.
+
+        Deskewed with ``twist`` where the sensor moved with ``twist + dw``, a point taken ``t`` s
+        after the stamp appears moved by ``exp(-dw t)`` (first order): the half taken around
+        ``t1`` is tracked at ``P exp(dw t1)``, the other at ``P exp(dw t2)``, so
+        ``dw = log(P1^-1 P2) / (t2 - t1)``.
+        This is what the stamp-to-stamp motion cannot see: a turn that starts or stops within
+        the last sweep (the constant-velocity error that otherwise enters the map).
+        """
+        if out.times is None:
+            return None
+        pts = np.asarray(out.points)[:, :3]
+        finite = np.isfinite(pts).all(axis=1)
+        t = out.times[finite]
+        pts = pts[finite]
+        if len(t) < 2 * self._min_points:
+            return None
+        mid = float(np.median(t))
+        halves = []
+        for part in (t < mid, t >= mid):
+            prepared = self._prepare(pts[part])
+            if prepared is None:
+                return None
+            half = self.tracker.track(prepared, track.transform, bound)
+            if not half.success:
+                return None
+            halves.append((half.transform, float(t[part].mean())))
+        (p1, t1), (p2, t2) = halves
+        if t2 - t1 <= 0.0:
+            return None
+        # the yaw rate only: half a sweep constrains the rest too little (measured on VLP-16:
+        # +/- 1 m/s, +/- 0.2 rad/s roll/pitch rate noise against +/- 0.02 rad/s in yaw)
+        dw = np.zeros(6)
+        dw[5] = se3_log(rigid_inverse(p1) @ p2)[5] / (t2 - t1)
+        span = float(t.max() - t.min())
+        moved = 0.0, np.degrees(abs(dw[5]) * span)
+        if moved[0] < _SWEEP_MIN[1] and moved[1] < _SWEEP_MIN[0]:
+            return None
+        new = twist + dw
+        again = compensate(raw, times, new, self.deskew)
+        if not again.deskewed:
+            return None
+        try:
+            xyz = usable_points(again.points, self._min_points)
+        except DataError:
+            return None
+        prepared = self._prepare(xyz)
+        if prepared is None:
+            return None
+        tracked = self.tracker.track(prepared, track.transform, bound)
+        if not tracked.success:
+            return None
+        return again, xyz, prepared, tracked, new
 
     def _note_skipped(self, out: Compensation) -> None:
         """Counts bad times found once the first motion is known (once per scan)."""
@@ -436,7 +512,8 @@ class TrackingOdometry:
             and frame_id == ref.frame_id
             and stamp_ns > ref.stamp_ns
         )
-        out = compensate(points, times, self._twist if moving else None, self.deskew)
+        twist = self._twist if self._sweep is None else self._sweep
+        out = compensate(points, times, twist if moving else None, self.deskew)
         self.last_deskew = out
         if out.deskewed:
             self.counts['deskewed'] += 1
@@ -533,6 +610,7 @@ class TrackingOdometry:
         self._deskew_first(ref, self._twist)
         if answer.path is not Path.TRACKING:  # the map and the reference get the scan deskewed
             scan = self._deskewed_with(scan, self._twist)  # with its own motion
+            self._sweep = None
         self._has_motion = True
         self._last_dt = dt
         self._failures = 0
@@ -643,6 +721,7 @@ class TrackingOdometry:
             )
             self._has_motion = False  # the velocity is unknown again
             self._twist = np.zeros(6)
+            self._sweep = None
             self._last_stamp_ns = scan.stamp_ns
             self._failures = 0
             reason = (
