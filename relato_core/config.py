@@ -93,9 +93,20 @@ class PreprocessConfig:
     refine_voxel_size: float = 0.5  # m; the classical refiner's cloud
     seed: int = 0  # random sampling is deterministic per pair
     fps: str = 'quick'  # 'quick': QuickFPS from a library-picked start (~10x faster); 'exact'
+    # Derived from the cloud (issue 24; False: the fixed values above, tuned for KITTI's HDL-64E):
+    adaptive: bool = True  # min range from the range distribution, voxels from the density
+    near_fraction: float = 0.01  # adaptive: the min range cuts at most this share (the ego)
+    min_range_floor: float = 0.3  # m; adaptive: ...and lies in [min_range_floor, min_range]
+    min_refine_points: int = 3000  # adaptive: finer grids (down to 1/4) below this many points
 
     def validate(self) -> None:
         _check(self.min_range >= 0.0, 'preprocess.min_range must be >= 0')
+        _check(0.0 <= self.near_fraction < 0.5, 'preprocess.near_fraction must be in [0, 0.5)')
+        _check(
+            0.0 <= self.min_range_floor <= self.min_range,
+            'preprocess.min_range_floor must be in [0, min_range]',
+        )
+        _check(self.min_refine_points >= 0, 'preprocess.min_refine_points must be >= 0')
         _check(self.max_range > self.min_range, 'preprocess.max_range must exceed min_range')
         _check(self.voxel_size >= 0.0, 'preprocess.voxel_size must be >= 0')
         _check(self.num_points >= 64, 'preprocess.num_points must be >= 64')
@@ -287,9 +298,19 @@ class VerifyConfig:
     max_correction: float = 3.0  # m; ...and so is one refinement moved farther than this
     max_correction_deg: float = 10.0  # ...or turned by more than this
     covariance_scale: float = 5.42  # x s^2 H^-1, NEES-calibrated: tools/calibrate_covariance.py
+    # Sparse clouds (8-16 beams; issue 24): the gates scaled to them (adaptive: False: off)
+    adaptive: bool = True
+    sparse_points: int = 12000  # fewer valid points (either scan): a sparse cloud
+    sparse_max_degeneracy: float = 1e-3  # their degeneracy gate (ground rings: weak yaw)
+    sparse_min_fitness: float = 0.2  # their fitness gate (rings of other beams fit less)
+    max_slide: float = 1.5  # m; sparse: refinement moved the network's answer farther: refused
 
     def validate(self) -> None:
         _check(self.min_points >= 3, 'verify.min_points must be >= 3')
+        _check(self.sparse_points >= 0, 'verify.sparse_points must be >= 0')
+        _check(self.sparse_max_degeneracy >= 0.0, 'verify.sparse_max_degeneracy must be >= 0')
+        _check(self.max_slide > 0.0, 'verify.max_slide must be > 0')
+        _check(0.0 <= self.sparse_min_fitness <= 1.0, 'verify.sparse_min_fitness in [0, 1]')
         _check(self.inlier_distance > 0.0, 'verify.inlier_distance must be > 0')
         _check(0.0 <= self.min_fitness <= 1.0, 'verify.min_fitness must be in [0, 1]')
         _check(self.max_inlier_rmse > 0.0, 'verify.max_inlier_rmse must be > 0')

@@ -6,6 +6,16 @@ sensor), voxel-grid the rest, sample ``num_random`` points at random, then FPS t
 ``quick`` at a point fpsample's kd-tree picks: the same kind of sample, ~10x faster). A denser
 cloud on a ``refine_voxel_size`` grid is kept for the refiner. Deterministic for a given
 ``rng``.
+
+``preprocess.adaptive`` (default) derives three of these from the cloud itself rather than from
+a car-mounted HDL-64E (:func:`derived_min_range`, :func:`_adaptive_voxel`): the minimum range
+is the ``near_fraction`` quantile of the ranges clipped to ``[min_range_floor, min_range]`` (a
+car's own returns are a tiny share of its scan, so KITTI keeps ``min_range``; indoors, where a
+third of the scan is nearer than 2 m, the near points stay), and a grid that leaves fewer than
+``min_refine_points`` (refiner) or ``2 * num_points`` (network) points is made finer, in
+proportion to the square root of the shortfall (points on surfaces), down to a quarter, and no
+finer than the cloud's extent asks for (median range / 10 m: a street scan of few rings keeps
+its grid, an indoor one gets a fine one).
 """
 
 from __future__ import annotations
@@ -19,7 +29,7 @@ from relato_core.config import PreprocessConfig
 from relato_core.errors import DataError
 from relato_core.geometry import farthest_point_sampling
 
-__all__ = ['PreparedCloud', 'preprocess', 'valid_points']
+__all__ = ['PreparedCloud', 'derived_min_range', 'preprocess', 'valid_points']
 
 
 @dataclass
@@ -31,11 +41,17 @@ class PreparedCloud:
             when fewer valid points exist).
         refine_points: ``(M, 3)`` float64 on the refiner's voxel grid.
         num_valid: points left after the finite/zero/range filters.
+        min_range: m; the minimum range used (derived when ``adaptive``).
+        voxel_size: m; the network grid used.
+        refine_voxel_size: m; the refiner's grid used.
     """
 
     net_points: np.ndarray
     refine_points: np.ndarray
     num_valid: int
+    min_range: float = 0.0
+    voxel_size: float = 0.0
+    refine_voxel_size: float = 0.0
 
 
 def valid_points(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
@@ -47,6 +63,40 @@ def valid_points(points: np.ndarray, min_range: float, max_range: float) -> np.n
     r2 = np.einsum('ij,ij->i', xyz, xyz)
     keep = np.isfinite(r2) & (r2 > 0.0) & (r2 >= min_range**2) & (r2 <= max_range**2)
     return xyz[keep]
+
+
+_STREET_RANGE = 10.0  # m; median range from which a cloud's extent is a street's (no finer grid)
+
+
+def derived_min_range(points: np.ndarray, cfg: PreprocessConfig) -> float:
+    """The minimum range (m) of ``points (N, 3+)``: ``cfg.min_range`` unless ``cfg.adaptive``,
+    then the ``near_fraction`` quantile of the finite non-zero ranges up to ``max_range``,
+    clipped to ``[min_range_floor, min_range]``."""
+    if not cfg.adaptive:
+        return float(cfg.min_range)
+    xyz = valid_points(points, 0.0, cfg.max_range)
+    if len(xyz) == 0:
+        return float(cfg.min_range)
+    r2 = np.einsum('ij,ij->i', xyz, xyz)
+    k = int(cfg.near_fraction * len(r2))
+    q = float(np.sqrt(np.partition(r2, k)[k]))
+    return float(min(max(q, cfg.min_range_floor), cfg.min_range))
+
+
+def _adaptive_voxel(
+    xyz: np.ndarray, grid: np.ndarray, size: float, target: int
+) -> tuple[np.ndarray, float]:
+    """``(grid, size)``: ``grid`` on ``size`` or, when it has fewer than ``target`` points, on a
+    grid finer by ``sqrt(len / target)`` (at least 1/4 of ``size``)."""
+    if size <= 0.0 or len(grid) >= target or len(grid) == 0 or len(xyz) <= len(grid):
+        return grid, size
+    # few points from a small space (indoors) are thinned too much; few from a large one are
+    # few rings (an 8-beam street), whose grid stays: a finer one adds only more of the rings
+    extent = float(np.median(np.linalg.norm(xyz, axis=1))) / _STREET_RANGE
+    finer = size * max(0.25, float(np.sqrt(len(grid) / target)), min(1.0, extent))
+    if finer >= size:
+        return grid, size
+    return _voxel(xyz, finer), finer
 
 
 def _voxel(xyz: np.ndarray, size: float) -> np.ndarray:
@@ -73,10 +123,14 @@ def preprocess(
         DataError: malformed input or fewer than 3 valid points.
     """
     rng = np.random.default_rng(cfg.seed if rng is None else rng)
-    xyz = valid_points(points, cfg.min_range, cfg.max_range)
+    min_range = derived_min_range(points, cfg)
+    xyz = valid_points(points, min_range, cfg.max_range)
     if len(xyz) < 3:
         raise DataError(f'only {len(xyz)} valid points after the range filter')
-    fine = _voxel(xyz, cfg.voxel_size)
+    voxel_size = cfg.voxel_size
+    fine = _voxel(xyz, voxel_size)
+    if cfg.adaptive:
+        fine, voxel_size = _adaptive_voxel(xyz, fine, voxel_size, 2 * cfg.num_points)
     grid = fine.astype(np.float32)
     if len(grid) > cfg.num_random:
         grid = grid[rng.choice(len(grid), cfg.num_random, replace=False)]
@@ -87,6 +141,10 @@ def preprocess(
         extra = rng.choice(len(grid), cfg.num_points - len(grid), replace=True)
         net = np.concatenate([grid, grid[extra]], axis=0)
     # The refiner's grid is built from the (smaller) network grid when it is the coarser one.
-    coarser = 0.0 < cfg.voxel_size <= cfg.refine_voxel_size
-    refine = _voxel(fine if coarser else xyz, cfg.refine_voxel_size)
-    return PreparedCloud(np.ascontiguousarray(net, np.float32), refine, int(len(xyz)))
+    coarser = 0.0 < voxel_size <= cfg.refine_voxel_size
+    refine_size = cfg.refine_voxel_size
+    refine = _voxel(fine if coarser else xyz, refine_size)
+    if cfg.adaptive:
+        refine, refine_size = _adaptive_voxel(xyz, refine, refine_size, cfg.min_refine_points)
+    net = np.ascontiguousarray(net, np.float32)
+    return PreparedCloud(net, refine, int(len(xyz)), min_range, voxel_size, refine_size)

@@ -18,7 +18,7 @@ import small_gicp
 
 from relato_core.config import PipelineConfig, PreprocessConfig, RelatoConfig
 from relato_core.errors import DataError
-from relato_core.preprocess import PreparedCloud, preprocess, valid_points
+from relato_core.preprocess import PreparedCloud, derived_min_range, preprocess, valid_points
 from relato_core.stage_registry import coarse_abilities
 
 __all__ = ['Cloud', 'Preparer', 'ensure_points', 'get_preparer']
@@ -111,7 +111,9 @@ class Preparer:
     def __init__(self, pre: PreprocessConfig, pipeline: PipelineConfig, neighbours: int) -> None:
         self.filtered = pipeline.preprocess
         self.pre = (
-            pre if self.filtered else replace(pre, min_range=0.0, max_range=1e9, voxel_size=0.0)
+            pre
+            if self.filtered
+            else replace(pre, min_range=0.0, max_range=1e9, voxel_size=0.0, adaptive=False)
         )
         self.need_net = coarse_abilities(pipeline.coarse).needs_network
         self.neighbours = neighbours
@@ -182,7 +184,8 @@ class Preparer:
             try:
                 prep = preprocess(points, self.pre)
             except DataError:  # fewer than 3 valid points
-                n_valid = len(valid_points(points, self.pre.min_range, self.pre.max_range))
+                near = derived_min_range(points, self.pre)
+                n_valid = len(valid_points(points, near, self.pre.max_range))
                 return Cloud(np.zeros((0, 3)), None, n_valid)
             xyz, net, n_valid = prep.refine_points, prep.net_points, prep.num_valid
         else:

@@ -5,6 +5,15 @@ RMSE, an equally good distinct rival (ambiguous), degenerate geometry (the covar
 Hessian has a nearly unobservable direction), and a start no global stage produced (the
 caller's guess, or identity) that refinement moved out of its capture range to an unconvincing
 fit (unconfirmed).
+
+Sparse clouds (``verify.adaptive``; fewer than ``sparse_points`` valid points in either scan, an
+8- or 16-beam sensor) get gates scaled to them: their few rings make the ground a set of circles
+that constrain yaw hardly at all, so the degeneracy gate is ``sparse_max_degeneracy``, and a point
+far from the rings of the other scan's beams is no inlier, so the fitness gate is
+``sparse_min_fitness``; and
+those rings, which travel with the sensor, fit themselves at zero motion, so a network answer
+that refinement moved farther than ``max_slide`` (to the rings' alignment, the distance driven
+away) is refused as ``slid``.
 """
 
 from __future__ import annotations
@@ -33,7 +42,7 @@ class Verdict:
     covariance: np.ndarray
     success: bool
     message: str
-    # low_fitness high_rmse ambiguous degenerate unconfirmed
+    # low_fitness high_rmse ambiguous degenerate unconfirmed slid
     reasons: list[str] = field(default_factory=list)
 
 
@@ -70,6 +79,12 @@ class Verify:
                 )
         return None
 
+    def sparse(self, src: Cloud, tgt: Cloud) -> bool:
+        """Whether the pair gets the sparse-cloud gates (``adaptive`` and either scan has fewer
+        than ``sparse_points`` valid points)."""
+        c = self.config
+        return c.adaptive and min(src.num_valid, tgt.num_valid) < c.sparse_points
+
     def __call__(self, refined: list[Hypothesis], src: Cloud, tgt: Cloud) -> Verdict:
         ranked = sorted(refined, key=lambda h: (-h.fitness, h.rmse))
         best = ranked[0]
@@ -78,8 +93,10 @@ class Verify:
         if not c.enabled:
             return Verdict(best, covariance, True, 'ok (verification off)')
         reasons: dict[str, str] = {}
-        if best.fitness < c.min_fitness:
-            reasons['low_fitness'] = f'low fitness {best.fitness:.3f} < {c.min_fitness}'
+        sparse = self.sparse(src, tgt)
+        min_fitness = c.sparse_min_fitness if sparse else c.min_fitness
+        if best.fitness < min_fitness:
+            reasons['low_fitness'] = f'low fitness {best.fitness:.3f} < {min_fitness}'
         if best.rmse > c.max_inlier_rmse:
             reasons['high_rmse'] = f'high inlier RMSE {best.rmse:.3f} m > {c.max_inlier_rmse}'
         for rival in ranked[1:]:
@@ -94,9 +111,17 @@ class Verify:
         unbacked = self._unbacked_correction(best)
         if unbacked:
             reasons['unconfirmed'] = unbacked
-        if best.hessian is not None and c.max_degeneracy > 0.0:
+        if sparse and best.label not in ('guess', 'identity'):
+            _, slide = transform_errors(best.transform, best.init)
+            if slide > c.max_slide:
+                reasons['slid'] = (
+                    f'slid: refinement moved the {best.label} {slide:.1f} m (> max_slide '
+                    f'{c.max_slide} m, a sparse cloud: its rings fit themselves)'
+                )
+        max_degeneracy = c.sparse_max_degeneracy if sparse else c.max_degeneracy
+        if best.hessian is not None and max_degeneracy > 0.0:
             ratio, weak = cov.degeneracy(best.hessian, src.length)
-            if ratio < c.max_degeneracy:
+            if ratio < max_degeneracy:
                 axis = _AXES[int(np.argmax(np.abs(weak)))]
                 reasons['degenerate'] = (
                     f'degenerate geometry: weakest direction ~{axis} ({ratio:.1e})'

@@ -1,0 +1,121 @@
+"""Sparse and near-range clouds (issue 24): the minimum range and grids derived from the cloud,
+the sparse-cloud gates of verify, and the per-point time conventions defined once."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from relato_core import deskew, pointcloud2
+from relato_core.config import HypothesesConfig, RelatoConfig
+from relato_core.preprocess import derived_min_range, preprocess
+from relato_core.stages.hypotheses import Distinct, Hypothesis
+from relato_core.stages.prepare import Cloud
+from relato_core.stages.verify import Verify
+
+
+def _shell(rng: np.random.Generator, n: int, r_lo: float, r_hi: float) -> np.ndarray:
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return (d * rng.uniform(r_lo, r_hi, size=(n, 1))).astype(np.float32)
+
+
+def _room(rng: np.random.Generator, n: int = 20000, half: float = 3.0) -> np.ndarray:
+    """Points on the walls, floor and ceiling of a ``2 half`` m cube around the sensor."""
+    p = rng.uniform(-half, half, size=(n, 3))
+    axis = rng.integers(0, 3, size=n)
+    p[np.arange(n), axis] = np.where(rng.random(n) < 0.5, -half, half)
+    return p.astype(np.float32)
+
+
+class TestMinRange:
+    def test_a_street_scan_keeps_the_fixed_cut_of_its_ego_returns(self):
+        rng = np.random.default_rng(0)
+        ego = _shell(rng, 30, 1.2, 1.9)  # a car's own returns: a tiny share of the scan
+        scene = _shell(rng, 50000, 4.0, 50.0)
+        pts = np.concatenate([ego, scene])
+        cfg = RelatoConfig().preprocess
+        assert derived_min_range(pts, cfg) == cfg.min_range
+        assert preprocess(pts, cfg).num_valid == len(scene)
+
+    def test_an_indoor_scan_keeps_its_near_points(self):
+        pts = _room(np.random.default_rng(1), half=1.5)  # every point within 2.6 m
+        cfg = RelatoConfig().preprocess
+        fixed = RelatoConfig.from_dict({'preprocess': {'adaptive': False}}).preprocess
+        cut = derived_min_range(pts, cfg)
+        assert cfg.min_range_floor <= cut < cfg.min_range
+        kept = preprocess(pts, cfg).num_valid
+        assert kept >= (1.0 - cfg.near_fraction) * len(pts) - 1
+        assert kept > 2 * preprocess(pts, fixed).num_valid
+
+    def test_fixed_when_not_adaptive(self):
+        pts = _room(np.random.default_rng(2), half=1.5)
+        cfg = RelatoConfig.from_dict({'preprocess': {'adaptive': False, 'min_range': 1.0}})
+        assert derived_min_range(pts, cfg.preprocess) == 1.0
+
+
+class TestGrids:
+    def test_a_small_space_gets_a_finer_refiner_grid(self):
+        pts = _room(np.random.default_rng(3), n=40000, half=2.5)
+        cfg = RelatoConfig().preprocess
+        fixed = RelatoConfig.from_dict({'preprocess': {'adaptive': False}}).preprocess
+        a, b = preprocess(pts, cfg), preprocess(pts, fixed)
+        assert len(b.refine_points) < cfg.min_refine_points
+        assert a.refine_voxel_size < b.refine_voxel_size == fixed.refine_voxel_size
+        assert len(a.refine_points) > 2 * len(b.refine_points)
+
+    def test_a_large_sparse_scene_keeps_its_grid(self):
+        rng = np.random.default_rng(4)
+        pts = _shell(rng, 4000, 8.0, 40.0)  # few points far away: few rings of a street
+        cfg = RelatoConfig().preprocess
+        out = preprocess(pts, cfg)
+        assert out.refine_voxel_size == cfg.refine_voxel_size
+        assert out.voxel_size == cfg.voxel_size
+
+
+def _verify(adaptive: bool = True) -> Verify:
+    cfg = RelatoConfig.from_dict({'verify': {'adaptive': adaptive}})
+    return Verify(lambda h, s, t: np.eye(6), Distinct(HypothesesConfig()), cfg.verify)
+
+
+def _cloud(num_valid: int) -> Cloud:
+    return Cloud(np.zeros((0, 3)), None, num_valid)
+
+
+def _hypothesis(slide: float, fitness: float = 0.6) -> Hypothesis:
+    moved = np.eye(4)
+    moved[0, 3] = slide
+    return Hypothesis('refined', np.eye(4), moved, fitness=fitness, rmse=0.1)
+
+
+class TestSparseGates:
+    def test_a_sparse_answer_that_slid_is_refused(self):
+        v = _verify()
+        sparse = _cloud(v.config.sparse_points - 1)
+        verdict = v([_hypothesis(v.config.max_slide + 1.0)], sparse, sparse)
+        assert not verdict.success and verdict.reasons == ['slid']
+
+    def test_a_dense_answer_that_moved_as_far_passes(self):
+        v = _verify()
+        dense = _cloud(v.config.sparse_points)
+        assert v([_hypothesis(v.config.max_slide + 1.0)], dense, dense).success
+
+    def test_sparse_fitness_gate(self):
+        v = _verify()
+        c = v.config
+        fitness = 0.5 * (c.sparse_min_fitness + c.min_fitness)
+        sparse, dense = _cloud(c.sparse_points - 1), _cloud(c.sparse_points)
+        assert v([_hypothesis(0.1, fitness)], sparse, dense).success
+        assert v([_hypothesis(0.1, fitness)], dense, dense).reasons == ['low_fitness']
+        fixed = _verify(adaptive=False)
+        assert fixed([_hypothesis(0.1, fitness)], sparse, sparse).reasons == ['low_fitness']
+
+
+def test_time_conventions_are_defined_once():
+    assert deskew.CONVENTIONS is pointcloud2.CONVENTIONS
+    assert deskew.TimeConvention is pointcloud2.TimeConvention is pointcloud2.TimeField
+    assert list(pointcloud2.TIME_FIELDS) == ['t', 'time', 'timestamp', 'offset_time']
+    for name, conv in pointcloud2.CONVENTIONS.items():
+        assert pointcloud2.TIME_FIELDS[conv.field] is conv
+        assert deskew.FIELD_CONVENTIONS[conv.field] == name
+    assert pointcloud2.CONVENTIONS['ouster'].kinds == 'u'
+    assert pointcloud2.CONVENTIONS['velodyne'].kinds == 'f'
