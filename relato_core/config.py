@@ -421,9 +421,13 @@ class DeskewConfig:
     source: str = 'auto'  # 'auto' | 'field' (the time field; warns without) | 'azimuth'
     max_span: float = 1.0  # s; times outside +/- this of the stamp (or spread wider): no deskew
     azimuth_period: float = 0.1  # s per revolution for source 'azimuth' (clockwise, from -x)
+    # a deskewed scan is tracked 3-5 times (its own motion, the sweep's two halves): above this
+    # many points, every k-th point (firing order) is kept for it (0: all; HDL-64E ~120k)
+    max_points: int = 40000
 
     def validate(self) -> None:
         _check(self.source in DESKEW_SOURCES, f'deskew.source must be one of {DESKEW_SOURCES}')
+        _check(self.max_points >= 0, 'deskew.max_points must be >= 0')
         _check(self.max_span > 0.0, 'deskew.max_span must be > 0')
         _check(self.azimuth_period > 0.0, 'deskew.azimuth_period must be > 0')
 

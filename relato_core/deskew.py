@@ -279,16 +279,25 @@ def _twist(motion: np.ndarray, period: float | None) -> np.ndarray:
 
 
 def _exp_apply(twist: np.ndarray, dt: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``exp(dt_i * twist) @ p_i`` for every point: ``(N,)`` times, ``(N, 3)`` points."""
+    """``exp(dt_i * twist) @ p_i`` for every point: ``(N,)`` times, ``(N, 3)`` points.
+
+    The twist is one for all points, so with ``phi_i = dt_i w`` and ``rho_i = dt_i v``:
+    ``phi_i x p = dt_i (w x p)`` and ``phi_i x (phi_i x p) = dt_i^2 w x (w x p)`` (two cross
+    products with one vector for the whole cloud), and the translation part is
+    ``dt_i v + b_i dt_i^2 (w x v) + c_i dt_i^3 w x (w x v)`` (constant vectors): the same
+    closed form as applying each point's own ``exp``, equal to float64 rounding.
+    """
     v, w = twist[:3], twist[3:]
-    phi = dt[:, None] * w  # (N, 3) rotation vectors
-    rho = dt[:, None] * v
     a, b, c = _coefficients(np.abs(dt) * float(np.linalg.norm(w)))
-    phi_p = np.cross(phi, points)
-    phi_rho = np.cross(phi, rho)
-    rotated = points + a[:, None] * phi_p + b[:, None] * np.cross(phi, phi_p)
-    moved = rho + b[:, None] * phi_rho + c[:, None] * np.cross(phi, phi_rho)
-    return rotated + moved
+    wp = np.cross(w, points)  # W p
+    wwp = np.cross(w, wp)  # W^2 p
+    wv = np.cross(w, v)
+    wwv = np.cross(w, wv)
+    dt2 = dt * dt
+    ad, bd = a * dt, b * dt2
+    out = points + ad[:, None] * wp + bd[:, None] * wwp
+    out += dt[:, None] * v + bd[:, None] * wv + (c * dt2 * dt)[:, None] * wwv
+    return out
 
 
 def pose_at(

@@ -280,6 +280,7 @@ class TrackingOdometry:
         """
         stamp_ns = int(stamp_ns)
         self._collect_crosschecks()
+        points, times = self._thinned(points, times)
         raw = points
         self._raw = (raw, times)  # deskewed again with the scan's own motion (_accept)
         points = self._compensate(points, times, stamp_ns, frame_id)
@@ -500,6 +501,26 @@ class TrackingOdometry:
             return
         ref.points, ref.scan = xyz, prepared
         self.tracker.re_anchor([(prepared, ref.pose)])
+
+    def _thinned(
+        self, points: np.ndarray, times: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Every k-th point (and time) of a scan that will be deskewed and has more than
+        ``deskew.max_points``: it is tracked 3-5 times (own motion, the sweep's halves), which
+        on a 120k-point HDL-64E scan cost ~150 ms a scan against a 100 ms period. The points
+        come in firing order, so a stride thins every ring alike. Scans without times (or with
+        times that do not match, left to ``compensate`` to refuse) are not touched."""
+        cap = self.deskew.max_points
+        if (
+            not self.deskew.enabled
+            or times is None
+            or cap <= 0
+            or len(points) <= cap
+            or np.shape(times) != (len(points),)
+        ):
+            return points, times
+        k = -(-len(points) // cap)
+        return points[::k], np.asarray(times)[::k]
 
     def _compensate(
         self, points: np.ndarray, times: np.ndarray | None, stamp_ns: int, frame_id: str

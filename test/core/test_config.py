@@ -131,10 +131,9 @@ def test_a_flat_model_section_of_before_is_read_into_its_sections():
 def test_every_moved_pipeline_field_names_where_it_is_now():
     now = flatten(RelatoConfig())
     assert all(new in now for new in MOVED.values())
-    moved_to = {new.split('.')[0] for new in MOVED.values()}
-    for section in moved_to:  # every field of the sections split off the pipeline
-        fields = [n for n in now if n.startswith(f'{section}.')]
-        assert set(fields) <= set(MOVED.values()), section
+    # and none is left behind under its old name (sections split off the pipeline may have
+    # gained fields since: verify.adaptive, ... are new, not moved)
+    assert not set(MOVED) & set(now)
     with pytest.raises(ConfigError, match=r'moved: pipeline.min_fitness -> verify.min_fitness'):
         RelatoConfig.from_dict({'pipeline': {'min_fitness': 0.4}})
 
