@@ -143,6 +143,8 @@ def ort_engine(path: Path, threads: int) -> Callable:
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # no spin-waiting after a run: on a shared 2-core host it steals the next engine's core
+    opts.add_session_config_entry('session.intra_op.allow_spinning', '0')
     sess = ort.InferenceSession(str(path), opts, providers=['CPUExecutionProvider'])
     names = [i.name for i in sess.get_inputs()]
 
@@ -344,7 +346,8 @@ def plot(rows: list[tuple], threads: list[int], path: Path, title: str) -> None:
         for b, v in zip(bars, vals, strict=True):
             ax.text(b.get_x() + b.get_width() / 2, v, f'{v:.2f}', ha='center', va='bottom')
     ax.axhline(1.0, color='k', lw=0.8)
-    ax.set_xticks(np.arange(len(engines)), engines, rotation=15)
+    labels = [e.replace('-no-cudagraphs', '') for e in engines]
+    ax.set_xticks(np.arange(len(engines)), labels, rotation=15)
     ax.set_ylabel('encode time / eager (median per scan)')
     ax.set_title(f'Encoder on each inference engine, {title} (lower is faster)')
     ax.legend()
