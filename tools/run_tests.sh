@@ -40,8 +40,10 @@ while [ $# -gt 0 ]; do
     --cpu-matrix) mode=matrix ;;
     --full) full=1 ;;
     --random)
-      order=(-p randomly)
-      if [[ "${2:-}" =~ ^[0-9]+$ ]]; then order+=("--randomly-seed=$2"); shift; fi ;;
+      seed=$(( RANDOM * 32768 + RANDOM ))
+      if [[ "${2:-}" =~ ^[0-9]+$ ]]; then seed="$2"; shift; fi
+      echo "[tests] random order: --random $seed repeats it"
+      order=(-p randomly "--randomly-seed=$seed") ;;
     --jobs) jobs="$2"; shift ;;
     *) args+=("$1") ;;
   esac

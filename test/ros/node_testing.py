@@ -95,6 +95,7 @@ class Recorder:
         from relato_ros.executor import PoolExecutor
 
         self.node = Node('relato_test_client', context=context)
+        self.sent = 0  # scans published on 'points' (the node has them all once settled)
         self.lock = threading.Condition()
         self.odom: list[Any] = []
         self.transform: list[Any] = []
@@ -147,6 +148,7 @@ class Recorder:
         from relato_ros.pointcloud import numpy_to_cloud
 
         self.points.publish(numpy_to_cloud(xyz, frame_id=frame_id, stamp_ns=stamp_ns))
+        self.sent += 1
 
     def publish_and_wait_odom(self, xyz: np.ndarray, stamp_ns: int, timeout: float = 30.0,
                               frame_id: str = 'velodyne') -> Any:  # fmt: skip
@@ -157,10 +159,14 @@ class Recorder:
         odometry came back within a third of ``timeout``.
         """
         sec, nanosec = divmod(stamp_ns, 10**9)
+        with self.lock:
+            start = len(self.odom)  # only odometry that arrives from now on is this scan's: an
+            # earlier test may have published the same stamp (found by a random test order)
 
         def arrived() -> bool:
             return any(
-                m.header.stamp.sec == sec and m.header.stamp.nanosec == nanosec for m in self.odom
+                m.header.stamp.sec == sec and m.header.stamp.nanosec == nanosec
+                for m in self.odom[start:]
             )
 
         for _ in range(3):
@@ -171,7 +177,7 @@ class Recorder:
             raise TimeoutError(f'no odom for the scan stamped {stamp_ns} ns within {timeout} s')
         with self.lock:
             return next(
-                m for m in self.odom
+                m for m in self.odom[start:]
                 if m.header.stamp.sec == sec and m.header.stamp.nanosec == nanosec
             )  # fmt: skip
 
@@ -405,12 +411,26 @@ def parameters_restored(node: Any) -> Iterator[None]:
             assert result.successful, f'could not restore {[p.name for p in changed]}: {result}'
 
 
+def drained(node: Any, client: Recorder, timeout: float = WAIT_S) -> dict[str, int]:
+    """Waits until the node has received every scan ``client`` published and is done with
+    each: a scan still in transit or waiting for the worker when a test ends would otherwise
+    arrive in the next test, after its reset (found by a random test order). Over best-effort
+    QoS a lost scan never arrives: then, after ``timeout``, whatever did arrive is settled."""
+    try:
+        wait_counts(node, timeout, received=client.sent)
+    except AssertionError:
+        pass  # lost in transport (best effort); settle what arrived
+    return settle(node, timeout=timeout)
+
+
 def shared_node_parameters(request: Any) -> Iterator[None]:
-    """The body of an autouse fixture: restores the module's ``system`` node's parameters
-    after each test that used it (tests that do not use it start no node)."""
+    """The body of an autouse fixture: after each test that used the module's ``system``
+    node (tests that do not start none), the scans it published are drained and its
+    parameters restored, so no test reaches into the next."""
     if 'system' not in request.fixturenames:
         yield
         return
-    node = request.getfixturevalue('system')[0]
+    node, client = request.getfixturevalue('system')
     with parameters_restored(node):
         yield
+        drained(node, client)
