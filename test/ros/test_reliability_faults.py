@@ -398,7 +398,12 @@ def test_faulty_bag_through_relato_replay(kitti, tmp_path, other_domain):
     result = replay(bag, tmp_path / 'run', params=params, timeout_s=30.0, progress=False)
     assert result.published == len(FAULTY) and result.timeouts == 0
     assert result.odometry == len(FAULTY_GOOD)
-    assert result.node_counters.get('skipped', 0) >= 2
+    # the duplicate and the backwards stamp are never integrated: skipped when the worker takes
+    # them, or replaced by the next scan while it is busy (dropped_busy): which, the replay's pace
+    # decides, not the node (found on a quiet machine)
+    c = result.node_counters
+    refused = c.get('skipped', 0) + c.get('dropped_busy', 0) + c.get('dropped_stale', 0)
+    assert refused == len(FAULTY) - len(FAULTY_GOOD), c
     store = typestore()
     odoms = {}
     with Reader(result.out_bag) as reader:
