@@ -198,27 +198,21 @@ def _peer(name: str) -> Any:
 
 def run_peer(name: str, bag: str | Path) -> tuple[Any, list[float]]:
     """A peer over the bag's scans in this process: ``(Trajectory, compute ms per scan)``."""
-    from rosbags.rosbag2 import Reader
-
     from relato_core.pointcloud2 import cloud_to_numpy
-    from relato_lab.data.kitti2bag import typestore
+    from relato_lab.replay.bag import bag_clouds
     from relato_lab.scoring import Trajectory
 
     method = _peer(name)
-    store = typestore()
     stamps, poses, times = [], [], []
-    with Reader(Path(bag)) as reader:
-        conns = [c for c in reader.connections if c.msgtype == 'sensor_msgs/msg/PointCloud2']
-        for conn, _t, raw in reader.messages(connections=conns):
-            msg = store.deserialize_cdr(raw, conn.msgtype)
-            cloud = cloud_to_numpy(msg)
-            t = time.perf_counter()
-            # empty timestamps: zero per-point stamps make KISS-ICP abort the process
-            xyz = np.ascontiguousarray(cloud.xyz, np.float64)
-            method.register_frame(xyz, timestamps=np.array([]))
-            times.append(1e3 * (time.perf_counter() - t))
-            stamps.append(cloud.stamp_ns)
-            poses.append(np.asarray(method.last_pose, np.float64).copy())
+    for msg in bag_clouds(bag):
+        cloud = cloud_to_numpy(msg)
+        t = time.perf_counter()
+        # empty timestamps: zero per-point stamps make KISS-ICP abort the process
+        xyz = np.ascontiguousarray(cloud.xyz, np.float64)
+        method.register_frame(xyz, timestamps=np.array([]))
+        times.append(1e3 * (time.perf_counter() - t))
+        stamps.append(cloud.stamp_ns)
+        poses.append(np.asarray(method.last_pose, np.float64).copy())
     return Trajectory.from_poses(stamps, np.stack(poses), 'odom', 'velodyne'), times
 
 

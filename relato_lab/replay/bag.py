@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ __all__ = [
     'COPIED_TOPICS',
     'STORAGES',
     'ScanClock',
+    'bag_clouds',
     'bag_mount',
     'copied_entries',
     'read_scans',
@@ -59,6 +61,20 @@ def read_scans(bag: Path, topic: str | None) -> tuple[str, list[tuple[int, bytes
             header = store.deserialize_cdr(raw, conn.msgtype).header
             scans.append((header.stamp.sec * _NS + header.stamp.nanosec, bytes(raw)))
     return clouds[0].topic, scans
+
+
+def bag_clouds(bag: str | Path) -> Iterator[Any]:
+    """Every ``sensor_msgs/PointCloud2`` message of a bag, deserialized, in log order (the
+    peers' baselines run over them)."""
+    from rosbags.rosbag2 import Reader
+
+    from relato_lab.data.kitti2bag import typestore
+
+    store = typestore()
+    with Reader(Path(bag)) as reader:
+        conns = [c for c in reader.connections if c.msgtype == 'sensor_msgs/msg/PointCloud2']
+        for conn, _t, raw in reader.messages(connections=conns):
+            yield store.deserialize_cdr(raw, conn.msgtype)
 
 
 def read_topic(bag: Path, topic: str) -> list[tuple[int, bytes]]:

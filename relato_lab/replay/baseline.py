@@ -40,11 +40,10 @@ def run_kiss_icp(bag: str | Path) -> tuple[Any, list[float]]:
     """
     from kiss_icp.config import KISSConfig
     from kiss_icp.kiss_icp import KissICP
-    from rosbags.rosbag2 import Reader
 
     from relato_core.geometry.se3 import se3_exp, se3_log
     from relato_core.pointcloud2 import CloudFormatError
-    from relato_lab.data.kitti2bag import typestore
+    from relato_lab.replay.bag import bag_clouds
     from relato_lab.scoring import Trajectory
     from relato_ros.pointcloud import cloud_to_numpy
 
@@ -53,30 +52,26 @@ def run_kiss_icp(bag: str | Path) -> tuple[Any, list[float]]:
     config.data.max_range = 100.0
     config.mapping.voxel_size = config.data.max_range / 100.0  # kiss_icp's own default rule
     kiss = KissICP(config)
-    store = typestore()
     stamps, poses, times = [], [], []
-    with Reader(Path(bag)) as reader:
-        conns = [c for c in reader.connections if c.msgtype == 'sensor_msgs/msg/PointCloud2']
-        for conn, _t, raw in reader.messages(connections=conns):
-            msg = store.deserialize_cdr(raw, conn.msgtype)
-            try:
-                cloud = cloud_to_numpy(msg, with_times=True)
-            except CloudFormatError:  # a time field no driver writes: read without it
-                cloud = cloud_to_numpy(msg)
-            point_times = _usable_times(cloud.times, len(cloud.xyz))
-            delta = kiss.last_delta.copy()  # the motion KISS-ICP deskews this scan with
-            t = time.perf_counter()
-            # empty timestamps: equal per-point stamps make KISS-ICP abort the process
-            stamps_in = np.array([]) if point_times is None else point_times
-            kiss.register_frame(np.ascontiguousarray(cloud.xyz), timestamps=stamps_in)
-            times.append(1e3 * (time.perf_counter() - t))
-            stamps.append(cloud.stamp_ns)
-            pose = np.asarray(kiss.last_pose, np.float64).copy()
-            if point_times is not None:  # the pose at the last point's time -> at the stamp
-                lo, hi = float(point_times.min()), float(point_times.max())
-                s0 = -lo / (hi - lo)
-                pose = pose @ se3_exp((s0 - 1.0) * se3_log(delta))
-            poses.append(pose)
+    for msg in bag_clouds(bag):
+        try:
+            cloud = cloud_to_numpy(msg, with_times=True)
+        except CloudFormatError:  # a time field no driver writes: read without it
+            cloud = cloud_to_numpy(msg)
+        point_times = _usable_times(cloud.times, len(cloud.xyz))
+        delta = kiss.last_delta.copy()  # the motion KISS-ICP deskews this scan with
+        t = time.perf_counter()
+        # empty timestamps: equal per-point stamps make KISS-ICP abort the process
+        stamps_in = np.array([]) if point_times is None else point_times
+        kiss.register_frame(np.ascontiguousarray(cloud.xyz), timestamps=stamps_in)
+        times.append(1e3 * (time.perf_counter() - t))
+        stamps.append(cloud.stamp_ns)
+        pose = np.asarray(kiss.last_pose, np.float64).copy()
+        if point_times is not None:  # the pose at the last point's time -> at the stamp
+            lo, hi = float(point_times.min()), float(point_times.max())
+            s0 = -lo / (hi - lo)
+            pose = pose @ se3_exp((s0 - 1.0) * se3_log(delta))
+        poses.append(pose)
     traj = Trajectory.from_poses(stamps, np.stack(poses), 'odom', 'velodyne')
     return traj, times
 
