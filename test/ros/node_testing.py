@@ -423,7 +423,7 @@ def drained(node: Any, client: Recorder, timeout: float = WAIT_S) -> dict[str, i
     return settle(node, timeout=timeout)
 
 
-def shared_node_parameters(request: Any) -> Iterator[None]:
+def shared_node_isolated(request: Any) -> Iterator[None]:
     """The body of an autouse fixture: after each test that used the module's ``system``
     node (tests that do not start none), the scans it published are drained and its
     parameters restored, so no test reaches into the next."""

@@ -42,7 +42,7 @@ from node_testing import (
     pose_matrix,
     running_node,
     settle,
-    shared_node_parameters,
+    shared_node_isolated,
     stamp_of,
     wait_waiting_scan,
 )
@@ -120,9 +120,9 @@ def read_bag(path: Path) -> list[bytes]:
 
 
 @pytest.fixture(autouse=True)
-def _parameters_restored(request):
-    """Each test gets the shared node's parameters back as the module set them."""
-    yield from shared_node_parameters(request)
+def _isolated(request):
+    """Each test drains the scans it published and gets the node's parameters back."""
+    yield from shared_node_isolated(request)
 
 
 @pytest.fixture(scope='module')

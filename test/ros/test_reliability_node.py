@@ -35,7 +35,7 @@ from node_testing import (
     pose_matrix,
     running_node,
     settle,
-    shared_node_parameters,
+    shared_node_isolated,
     stamp_of,
 )
 
@@ -78,9 +78,9 @@ def kitti(kitti00_seq):
 
 
 @pytest.fixture(autouse=True)
-def _parameters_restored(request):
-    """Each test gets the shared node's parameters back as the module set them."""
-    yield from shared_node_parameters(request)
+def _isolated(request):
+    """Each test drains the scans it published and gets the node's parameters back."""
+    yield from shared_node_isolated(request)
 
 
 @pytest.fixture(scope='module')
