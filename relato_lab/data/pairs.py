@@ -13,8 +13,11 @@ generated trajectories and real KITTI pose files).
 A spec may carry options after its name, ``:key=value`` each: ``steps`` (frame gaps, ``1-12``
 or ``1+5+10``; overrides the run's), ``max_m`` (drop pairs farther apart, metres), and for
 ``synth`` ``speed`` (m/s of generated trajectories), ``hz`` (scan rate: a lower rate spaces
-the scans of the pose-file scenes farther apart) and ``frames`` (scans per scene). Example:
-``synth:600:speed=12:steps=1-8`` (pairs 1.2 to ~10 m apart),
+the scans of the pose-file scenes farther apart), ``frames`` (scans per scene), ``sensor``
+(a model of ``relato_lab.data.sensors.SENSORS``, ``hdl64`` by default; ``+``-separated names
+alternate scene by scene) and ``rolling`` (``1``: rolling acquisition, ``0`` the default).
+Example: ``synth:600:speed=12:steps=1-8`` (pairs 1.2 to ~10 m apart),
+``synth:400:sensor=vlp16+os1-128:rolling=1``,
 ``../shared/data/kitti_raw_drive_22frames:steps=1-12``.
 """
 
@@ -196,14 +199,22 @@ def cache_synth(
     progress: bool = True,
     speed: float = 8.0,
     hz: float = 10.0,
+    sensors: tuple[str, ...] = ('hdl64',),
+    rolling: bool = False,
 ) -> PairCache:
-    """About ``num_pairs`` simulated pairs (HDL-64E scans along several scenes).
+    """About ``num_pairs`` simulated pairs along several scenes.
 
     Scenes alternate between generated trajectories (``drive``, ``turns``, ``straight``, at
     ``speed`` m/s) and the given KITTI pose files, each with ``frames_per_scene`` scans at
-    ``hz``.
+    ``hz``; scene ``k`` is scanned by ``sensors[k % len(sensors)]`` (names of ``SENSORS``),
+    with rolling acquisition when ``rolling`` (truth: the poses at the scans' stamps).
     """
+    from relato_lab.data.sensors import sensor_model
     from relato_lab.data.synth import SceneSimulator  # heavy; only when asked for
+
+    models = [sensor_model(name) for name in sensors]
+    if not models:
+        raise DataError('synth: no sensor named')
 
     steps = sorted(set(int(s) for s in steps))
     per_scene = sum(max(0, frames_per_scene - s) for s in steps)
@@ -224,7 +235,13 @@ def cache_synth(
         bar = tqdm(total=scenes * frames_per_scene, unit='scan', desc='synth cache')
     for k, kind in enumerate(kinds):
         sim = SceneSimulator(
-            seed=seed * 1000 + k, trajectory=kind, frames=frames_per_scene, hz=hz, speed=speed
+            seed=seed * 1000 + k,
+            trajectory=kind,
+            frames=frames_per_scene,
+            hz=hz,
+            speed=speed,
+            sensor=models[k % len(models)],
+            rolling=rolling,
         )
         clouds = []
         for f in range(frames_per_scene):
@@ -237,7 +254,10 @@ def cache_synth(
                 np.stack(clouds),
                 np.array(pairs, dtype=np.int64),
                 np.stack([sim.relative(i, j) for i, j in pairs]),
-                [f'synth{seed}.{k}:{f}' for f in range(frames_per_scene)],
+                [
+                    f'synth{seed}.{k}.{sensors[k % len(sensors)]}:{f}'
+                    for f in range(frames_per_scene)
+                ],
             )
         )
     if bar is not None:
@@ -270,8 +290,10 @@ def build_cache(
                 n = int(name.split(':', 1)[1])
                 kw = {'speed': float(opts.pop('speed', 8.0)), 'hz': float(opts.pop('hz', 10.0))}
                 frames = int(opts.pop('frames', 31))
-            except ValueError as err:
+                rolling = {'0': False, '1': True}[opts.pop('rolling', '0')]
+            except (ValueError, KeyError) as err:
                 raise DataError(f'bad data spec {spec!r} (synth:N[:key=value...])') from err
+            sensors = tuple(opts.pop('sensor', 'hdl64').split('+'))
             _no_options_left(spec, opts)
             # every synth spec gets its own scenes (seed offset by its position)
             parts.append(
@@ -284,6 +306,8 @@ def build_cache(
                     seed + 101 * n_spec,
                     pose_files,
                     frames_per_scene=frames,
+                    sensors=sensors,
+                    rolling=rolling,
                     **kw,
                 )
             )

@@ -290,3 +290,26 @@ class TestRolling:
         np.testing.assert_array_equal(
             seq_b.scan(1), SceneSimulator(1, 'drive', 2, sensor=vlp).scan(1)
         )
+
+
+class TestTrainingSpecs:
+    """``synth:`` training specs name the sensor models and rolling acquisition."""
+
+    def test_sensors_alternate_scene_by_scene(self) -> None:
+        from relato_core.config import PreprocessConfig
+        from relato_lab.data.pairs import build_cache
+
+        spec = 'synth:6:sensor=vlp16+os0-32:rolling=1:frames=4:steps=1'
+        cache = build_cache([spec], [1], PreprocessConfig(), 1, 0.0, 3)
+        scenes = sorted({name.rsplit(':', 1)[0] for name in cache.names})
+        assert [s.rsplit('.', 1)[1] for s in scenes] == ['vlp16', 'os0-32']
+        assert len(cache) == 6 and cache.clouds.shape == (8, 1, 1024, 3)
+
+    @pytest.mark.parametrize('opt', ['sensor=hdl65', 'rolling=2', 'sensor='])
+    def test_bad_options_are_data_errors(self, opt: str) -> None:
+        from relato_core.config import PreprocessConfig
+        from relato_core.errors import DataError
+        from relato_lab.data.pairs import build_cache
+
+        with pytest.raises(DataError):
+            build_cache([f'synth:4:frames=3:{opt}'], [1], PreprocessConfig(), 1, 0.0, 3)
