@@ -139,11 +139,18 @@ def _sim_sensor(dataset: str) -> tuple[str, bool] | None:
     return (name, rolling) if name in _sensor_names() else None
 
 
-def simulated_drive(dataset: str, data_root: Path, cache: Path) -> Path:
+def simulated_drive(
+    dataset: str, data_root: Path, cache: Path, yaw_per_frame: float = 0.0
+) -> Path:
     """The sequence folder of a simulated long drive, simulated into ``cache`` once.
 
     ``SIM_FRAMES`` scans at 10 Hz along ``poses/00.txt`` from frame ``SIM_START`` (the stretch
     is written to ``cache`` as the trajectory file, one pose more for the last revolution).
+    ``yaw_per_frame`` (deg per 10 Hz frame): the sensor also spins about its z axis, at a
+    constant rate during every sweep as well (with rolling acquisition each column is taken
+    where the spin has turned it): an added turn the scans' per-point times agree with. A
+    turn added to finished scans afterwards (``kitti2bag``'s ``yaw_per_scan_deg``) would
+    leave their times describing a sweep that did not turn, which no deskewing can match.
 
     Raises:
         DataError: not a simulated dataset, or the pose file is missing or too short.
@@ -154,7 +161,7 @@ def simulated_drive(dataset: str, data_root: Path, cache: Path) -> Path:
     if parsed is None:
         raise DataError(f'{dataset!r} is not a simulated drive')
     sensor, rolling = parsed
-    folder = cache / dataset
+    folder = cache / (dataset + (f'_spin{yaw_per_frame:g}' if yaw_per_frame else ''))
     seq_dir = folder / 'sequences' / '00'
     done = folder / 'complete'
     if done.exists():
@@ -169,9 +176,11 @@ def simulated_drive(dataset: str, data_root: Path, cache: Path) -> Path:
     stretch = folder / f'poses_{SIM_START}.txt'
     stretch.write_text('\n'.join(lines) + '\n')
     simulate_sequence(folder, SIM_FRAMES, seed=SIM_SEED, trajectory=stretch, hz=10.0,
-                      progress=False, sensor=sensor_model(sensor), rolling=rolling)  # fmt: skip
+                      progress=False, sensor=sensor_model(sensor), rolling=rolling,
+                      yaw_per_scan=yaw_per_frame)  # fmt: skip
     done.write_text(json.dumps({'sensor': sensor, 'rolling': rolling, 'start': SIM_START,
-                                'frames': SIM_FRAMES, 'seed': SIM_SEED}))  # fmt: skip
+                                'frames': SIM_FRAMES, 'seed': SIM_SEED,
+                                'yaw_per_frame': yaw_per_frame}))  # fmt: skip
     return seq_dir
 
 
@@ -236,8 +245,11 @@ def run_case(case: Case, data_root: Path, out: Path, params: list[str], progress
     from relato_lab.scoring import score_bags, score_trajectory, write_report
 
     simulated = case.dataset not in DATASETS
-    if simulated:
-        seq_dir = simulated_drive(case.dataset, data_root, out / 'sequences')
+    added_yaw = case.yaw_deg  # real scans: turned afterwards (they carry no per-point times)
+    if simulated:  # the spin simulated, so that the sweeps turn with it (simulated_drive)
+        spin = case.yaw_deg / case.every
+        seq_dir = simulated_drive(case.dataset, data_root, out / 'sequences', spin)
+        added_yaw = 0.0
     else:
         seq_dir = data_root / DATASETS[case.dataset]
     if not seq_dir.is_dir():
@@ -245,7 +257,7 @@ def run_case(case: Case, data_root: Path, out: Path, params: list[str], progress
     folder = out / case.name.replace('@', '_at_').replace('+', '_yaw')
     bag = folder / 'input'
     if not bag.exists():
-        convert(seq_dir, bag, every=case.every, yaw_per_scan_deg=case.yaw_deg,
+        convert(seq_dir, bag, every=case.every, yaw_per_scan_deg=added_yaw,
                 ground_truth='poses' if simulated else 'reference', progress=False)  # fmt: skip
     result = replay(bag, folder / 'run', rate='recorded', params=params, progress=progress)
     scores, gt, trajs = score_bags(result.out_bag, bag, estimates=(
