@@ -249,6 +249,7 @@ class HypothesesConfig:
     seed_max_rotation_deg: float = 30.0  # ...unless it turns more (then a hypothesis only)
     distinct_rotation_deg: float = 5.0  # hypotheses closer than this (and distinct_translation)
     distinct_translation: float = 1.0  # m; are the same one
+    lazy_passes: bool = True  # the network's first pass refined first; more only if not clear
 
     def validate(self) -> None:
         _check(self.seed_max_rotation_deg >= 0.0, 'hypotheses.seed_max_rotation_deg must be >= 0')

@@ -37,9 +37,10 @@ from relato_core.stages import (
     get_verify,
 )
 from relato_core.stages.refine import Refine
+from relato_core.stages.verify import not_clearly_right
 
 if TYPE_CHECKING:
-    from relato_core.model.inference import NetworkEstimator
+    from relato_core.model.inference import NetworkEstimate, NetworkEstimator
     from relato_core.remote import RemotePreparer
 
 __all__ = ['Network', 'Registrar', 'RegistrationResult']
@@ -101,6 +102,7 @@ class Registrar:
         self.verify = get_verify(self.config, get_covariance(self.config))
         self.fallback = get_fallback(self.config)
         self.abilities = self.coarse.abilities  # declared by the stage (stage_registry)
+        self._lazy = self.config.hypotheses.lazy_passes and self.abilities.stops_early
         # refine and verify of a cold pair whose source the helper prepared (start_helper)
         wide = self.config.replace('pipeline', threads=max(p.threads, p.cold_pair_threads))
         self._wide = (get_refine(wide), get_verify(wide, get_covariance(wide)))
@@ -151,11 +153,13 @@ class Registrar:
             # unless another process has taken one (quiet: see _QUIET_CPU_SHARE)
             used = 'helper_cpu' in ms
             refine, verify = self._wide if used and quiet else (self.refine, self.verify)
+            # lazy: the first pass only, the rest when its refined answer is not clearly right
+            passes = 1 if self._lazy else None
             with _timed(ms, 'network'):
                 if used and self.abilities.can_encode:
-                    coarse = self._coarse_in_helper(helper, src, tgt, refine, ms, seed)
+                    coarse = self._coarse_in_helper(helper, src, tgt, refine, ms, seed, passes)
                 else:
-                    coarse = self.coarse(src, tgt, seed=seed)
+                    coarse = self.coarse(src, tgt, seed=seed, passes=passes)
         finally:
             if claimed:
                 self._helper_busy.release()
@@ -163,6 +167,11 @@ class Registrar:
             refined = refine(self.hypotheses(coarse, initial_guess), src, tgt)
         with _timed(ms, 'verify'):
             verdict = verify(refined, src, tgt)
+        if coarse.unfinished and not_clearly_right(verdict, self.config.verify):
+            with _timed(ms, 'passes'):  # the network's passes left (its encodings are cached)
+                coarse = self.coarse(src, tgt, seed=seed)
+                refined += refine(self.hypotheses(coarse, initial_guess), src, tgt)
+                verdict = verify(refined, src, tgt)
         if self.fallback is not None and self.fallback.wanted(verdict):
             with _timed(ms, 'fallback'):
                 refined += refine(self.fallback(src, tgt), src, tgt)
@@ -181,6 +190,24 @@ class Registrar:
             timings=ms,
             hypotheses=[(h.transform.copy(), h.fitness, h.rmse) for h in ranked],
         )
+
+    def network_estimate(self, source: np.ndarray, target: np.ndarray) -> NetworkEstimate | None:
+        """The network alone on a pair, with all its passes (``model.iterations``): what a
+        network-only evaluation reports. ``register`` may have stopped the network after its
+        first pass (``hypotheses.lazy_passes``: that pass, refined, was clearly right), so its
+        ``network_transform`` is the answer the pipeline used, not always the network's best.
+        Prepared clouds and encodings are reused from the cache where they are there.
+
+        Returns:
+            The estimate; ``None`` when the coarse stage runs no network.
+
+        Raises:
+            DataError: see :meth:`register`.
+        """
+        if not self.abilities.needs_network:
+            return None
+        src, tgt = self.prepare(ensure_points(source)), self.prepare(ensure_points(target))
+        return self.network().estimate(src.prepared, tgt.prepared)
 
     def prime(self, points: np.ndarray) -> None:
         """Prepares ``points`` now (and, for the network, encodes them), so that a later call
@@ -325,24 +352,26 @@ class Registrar:
         refine: Refine,
         ms: dict[str, float],
         seed: np.ndarray | None = None,
+        passes: int | None = None,
     ) -> Coarse:
-        """The network's estimate of a helper-prepared pair, computed in the helper (it holds
-        the source's encoding and gets the target's) while this process builds the refiner's
-        side of both clouds (the target's covariances, GICP's source subset): the match and
-        those run on the two cores. Computed here instead when the helper fails."""
+        """The network's estimate (at most ``passes`` passes) of a helper-prepared pair,
+        computed in the helper (it holds the source's encoding and gets the target's) while
+        this process builds the refiner's side of both clouds (the target's covariances,
+        GICP's source subset): the match and those run on the two cores. Computed here
+        instead when the helper fails."""
         from relato_core.remote import RemoteError
         from relato_core.stages.coarse import network_coarse
 
         encoding = self.coarse.encode(tgt)  # cached: made by _prepare_pair
         if encoding is None:
-            return self.coarse(src, tgt, seed=seed)
+            return self.coarse(src, tgt, seed=seed, passes=passes)
         try:
-            helper.submit_estimate(tgt.prepared, encoding.to_numpy(match_only=True), seed)
+            helper.submit_estimate(tgt.prepared, encoding.to_numpy(match_only=True), seed, passes)
             tgt.build()  # one thread each: the helper's core is busy with the match
             refine.prepare_source(src, threads=1)
             reply = helper.collect()
         except RemoteError:
-            return self.coarse(src, tgt, seed=seed)
+            return self.coarse(src, tgt, seed=seed, passes=passes)
         ms['helper_cpu'] = ms.get('helper_cpu', 0.0) + float(reply.get('cpu_ms', 0.0))
         return network_coarse(reply)
 

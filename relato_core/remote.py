@@ -81,21 +81,28 @@ def prepared_payload(
 
 
 def _estimate(
-    registrar: Any, source: Any, target: Any, encoding: dict, seed: np.ndarray | None = None
+    registrar: Any,
+    source: Any,
+    target: Any,
+    encoding: dict,
+    seed: np.ndarray | None = None,
+    passes: int | None = None,
 ) -> dict[str, Any]:
     """The network's estimate of the last prepared source onto ``target`` (a PreparedCloud
-    whose encoding, made by the caller, is ``encoding``) from ``seed``, as plain numpy."""
+    whose encoding, made by the caller, is ``encoding``) from ``seed`` in at most ``passes``
+    passes, as plain numpy."""
     if source is None:
         raise RelatoError("an 'estimate' job needs a 'prepare' job before it")
     net = registrar.network()
     net.adopt(target, encoding)
-    est = net.estimate(source, target, seed)
+    est = net.estimate(source, target, seed, passes=passes)
     return {
         'coarse': est.coarse,
         'refined': est.refined,
         'candidates': list(est.candidates),
         'timings': est.timings,
         'passes': est.passes,
+        'unfinished': est.unfinished,
     }
 
 
@@ -446,19 +453,23 @@ class RemotePreparer(_Child):
         self._submit(job)
 
     def submit_estimate(
-        self, target: Any, encoding: dict[str, Any], seed: np.ndarray | None = None
+        self,
+        target: Any,
+        encoding: dict[str, Any],
+        seed: np.ndarray | None = None,
+        passes: int | None = None,
     ) -> None:
         """Sends the network's job for the pair of the last :meth:`submit` (its source) and
         ``target`` (a ``PreparedCloud``, with its ``Encoded.to_numpy()``), from ``seed`` (the
-        one given to :meth:`submit`); :meth:`collect` gets ``coarse``, ``refined``,
-        ``candidates``, ``timings``, ``passes``. A child that was restarted since has no such
-        source and answers an error.
+        one given to :meth:`submit`) in at most ``passes`` passes; :meth:`collect` gets
+        ``coarse``, ``refined``, ``candidates``, ``timings``, ``passes``, ``unfinished``. A
+        child that was restarted since has no such source and answers an error.
 
         Raises:
             RemoteError: the child is not ready or is lost.
         """
         light = PreparedCloud(target.net_points, np.zeros((0, 3)), target.num_valid)
-        self._submit(lambda shm: ('estimate', (light, encoding, seed)))
+        self._submit(lambda shm: ('estimate', (light, encoding, seed, passes)))
 
     def _submit(self, make: Any) -> None:
         """Sends ``make(shared map)`` to the running, ready child (never starts one: the caller

@@ -33,6 +33,8 @@ class CoarseAbilities:
         estimates: it makes a global estimate from no prior (``False``: the guess or identity).
         checked_by_fallback: its answer may lie outside the refiner's basin, so the classical
             fallback checks it when it is not clearly right.
+        stops_early: it can stop after its first pass (``passes=1``) and say whether it
+            wanted more (``Coarse.unfinished``), so a pipeline can run them only when needed.
     """
 
     needs_network: bool = False
@@ -40,12 +42,17 @@ class CoarseAbilities:
     can_encode: bool = False
     estimates: bool = True
     checked_by_fallback: bool = False
+    stops_early: bool = False
 
 
 # pipeline.coarse -> its abilities (relato_core.stages.coarse.COARSE holds the factories)
 COARSE_ABILITIES: dict[str, CoarseAbilities] = {
     'network': CoarseAbilities(
-        needs_network=True, accepts_seed=True, can_encode=True, checked_by_fallback=True
+        needs_network=True,
+        accepts_seed=True,
+        can_encode=True,
+        checked_by_fallback=True,
+        stops_early=True,
     ),
     'fpfh': CoarseAbilities(),
     'none': CoarseAbilities(estimates=False),

@@ -287,12 +287,18 @@ def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Ru
             warm_up()
 
         def run(s: np.ndarray, t: np.ndarray, m: Any = method, n: str = name) -> Outputs:
+            c0, t0 = time.process_time(), time.perf_counter()
             res = m.register(s, t)
+            info: dict[str, Any] = {'trusted': res.success}
+            info['call_ms'] = (time.perf_counter() - t0) * 1e3
+            info['call_cpu_ms'] = (time.process_time() - c0) * 1e3
             out = {n: res.transform}
             if res.network_transform is not None:
-                out[f'{n}:network'] = res.network_transform
-                out[f'{n}:coarse'] = res.coarse_transform
-            info: dict[str, Any] = {'trusted': res.success}
+                # network-only: all its passes (the pipeline may have stopped after the first,
+                # hypotheses.lazy_passes), outside the timed call
+                net = m.network_estimate(s, t)
+                out[f'{n}:network'] = net.refined if net is not None else res.network_transform
+                out[f'{n}:coarse'] = net.coarse if net is not None else res.coarse_transform
             if 'preprocess' in res.timings:  # the staged pipeline
                 info['message'] = res.message
                 info.update({f'ms_{k}': res.timings.get(k, 0.0) for k in STAGES})
@@ -337,8 +343,11 @@ def benchmark(
                     c0, t0 = time.process_time(), time.perf_counter()
                     outputs, info = runner(source, target)
                     ms = (time.perf_counter() - t0) * 1e3
+                    cpu_ms = (time.process_time() - c0) * 1e3
+                    # the registration alone (not the network-only figures computed after it),
                     # with the CPU time of relato's preparation helper (another process)
-                    cpu_ms = (time.process_time() - c0) * 1e3 + info.get('helper_cpu_ms', 0.0)
+                    ms = info.pop('call_ms', ms)
+                    cpu_ms = info.pop('call_cpu_ms', cpu_ms) + info.get('helper_cpu_ms', 0.0)
                 for method, T in outputs.items():
                     if T is None:
                         continue

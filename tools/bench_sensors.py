@@ -17,9 +17,9 @@ truth ``T_gt @ inv(Rz)``, as ``relato_lab/benchmark.py`` does) and registered by
 
 Printed per sensor x band: the pipeline's success (right *and* accepted, %), its right answers
 whatever the verdict (%), refusals and accepted wrong answers; the network alone
-(``network_transform``, before classical refinement): success per yaw level and the minimum
-over levels; median RE/TE of both. ``--png``: pipeline success and network-only minimum per
-sensor and band as a bar chart.
+(``Registrar.network_estimate``: all its passes, before classical refinement): success per
+yaw level and the minimum over levels; median RE/TE of both. ``--png``: pipeline success and
+network-only minimum per sensor and band as a bar chart.
 """
 
 from __future__ import annotations
@@ -111,8 +111,9 @@ def bench_sensor(
             res = reg.register(source, target)
             ms = (time.perf_counter() - t0) * 1e3
             re, te = (float(v) for v in transform_errors(res.transform, gt))
-            if res.network_transform is not None:
-                net_re, net_te = (float(v) for v in transform_errors(res.network_transform, gt))
+            net = reg.network_estimate(source, target)  # all its passes, outside the timing
+            if net is not None:
+                net_re, net_te = (float(v) for v in transform_errors(net.refined, gt))
             else:
                 net_re, net_te = math.inf, math.inf
             rows.append(

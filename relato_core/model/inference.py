@@ -52,6 +52,9 @@ class NetworkEstimate:
         source: the prepared source cloud (its ``refine_points`` serve the refiner).
         target: the prepared target cloud.
         passes: network passes run (``model.iterations`` caps them).
+        unfinished: it stopped at the ``passes`` asked of :meth:`NetworkEstimator.estimate`
+            while the last pass still moved the source by ``iterate_min_translation`` or more
+            (``model.iterations`` would have run another).
     """
 
     coarse: np.ndarray
@@ -62,6 +65,7 @@ class NetworkEstimate:
     source: PreparedCloud | None = None
     target: PreparedCloud | None = None
     passes: int = 1
+    unfinished: bool = False
 
 
 def default_weights_path(variant: str) -> Path:
@@ -260,9 +264,13 @@ class NetworkEstimator:
         return preprocess(points, self.cfg.preprocess, self.cfg.preprocess.seed)
 
     def _passes(
-        self, src: PreparedCloud, tgt: PreparedCloud, start: np.ndarray | None = None
+        self,
+        src: PreparedCloud,
+        tgt: PreparedCloud,
+        start: np.ndarray | None = None,
+        limit: int | None = None,
     ) -> dict[str, Any]:
-        """Runs the network up to ``model.iterations`` times.
+        """Runs the network up to ``model.iterations`` times (``limit``: fewer).
 
         The clouds are encoded once (from the cache when they are there: in odometry the
         target is the previous scan's source). After each pass the source cloud is moved by
@@ -274,11 +282,14 @@ class NetworkEstimator:
         and no other points than the network's own.
 
         Returns:
-            ``coarse``, ``refined``, ``candidates``, ``weights``, ``passes``, ``cached``
-            (clouds whose first encoding was reused) and ``t_encoded`` (perf_counter after
-            the first encodings); transforms composed ``T_target_source``.
+            ``coarse``, ``refined``, ``candidates``, ``weights``, ``passes``, ``unfinished``
+            (stopped by ``limit`` while another pass was due), ``cached`` (clouds whose first
+            encoding was reused) and ``t_encoded`` (perf_counter after the first encodings);
+            transforms composed ``T_target_source``.
         """
         cfg = self.model_cfg
+        most = cfg.iterations if limit is None else max(1, min(int(limit), cfg.iterations))
+        unfinished = False
         tgt_enc, tgt_hit = self.encode(tgt)  # first: in odometry the cached one
         seed = self.seed(start)
         src_enc, src_hit = self.encode(src, seed)
@@ -293,9 +304,9 @@ class NetworkEstimator:
                 step = self.net.in_metres(pooled.coarse, src_enc, tgt_enc)[0]
                 step = step.double().cpu().numpy()
                 passes += 1
-                if passes >= cfg.iterations or (
-                    np.linalg.norm(step[:3, 3]) < cfg.iterate_min_translation
-                ):
+                far = np.linalg.norm(step[:3, 3]) >= cfg.iterate_min_translation
+                if passes >= most or not far:
+                    unfinished = far and passes < cfg.iterations
                     break
                 moved = step @ moved
                 pts = torch.from_numpy((base @ moved[:3, :3].T + moved[:3, 3]).astype(base.dtype))
@@ -312,6 +323,7 @@ class NetworkEstimator:
             'candidates': candidates,
             'weights': out['weights'][0].double().cpu().numpy(),
             'passes': passes,
+            'unfinished': unfinished,
             'cached': src_hit + tgt_hit,
             't_encoded': t_encoded,
             'seeded': seed is not None,
@@ -322,6 +334,7 @@ class NetworkEstimator:
         src_points: np.ndarray | PreparedCloud,
         tgt_points: np.ndarray | PreparedCloud,
         start: np.ndarray | None = None,
+        passes: int | None = None,
     ) -> NetworkEstimate:
         """Registers a source cloud onto a target cloud.
 
@@ -330,6 +343,9 @@ class NetworkEstimator:
             tgt_points: ``(M, 3+)`` metres, or a prepared cloud.
             start: optional ``(4, 4)`` ``T_target_source`` the first pass starts from (see
                 :meth:`seed`; the answer is still the network's own, not a refinement of it).
+            passes: at most this many passes (``None``: ``model.iterations``); the estimate
+                says whether it stopped early (``unfinished``). A later call on the same
+                clouds reuses their cached encodings, so finishing costs only the passes left.
 
         Returns:
             The estimate (``refined`` maps source coordinates into the target frame).
@@ -344,7 +360,7 @@ class NetworkEstimator:
                 f'prepared clouds differ in size: {src.net_points.shape} vs {tgt.net_points.shape}'
             )
         t1 = time.perf_counter()
-        res = self._passes(src, tgt, start)
+        res = self._passes(src, tgt, start, passes)
         t_enc = res['t_encoded']
         coarse, refined, candidates = res['coarse'], res['refined'], res['candidates']
         t2 = time.perf_counter()
@@ -354,6 +370,7 @@ class NetworkEstimator:
             candidates=candidates,
             weights=res['weights'],
             passes=res['passes'],
+            unfinished=res['unfinished'],
             timings={
                 'preprocess': 1e3 * (t1 - t0),
                 'encode': 1e3 * (t_enc - t1),

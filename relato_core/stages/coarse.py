@@ -47,6 +47,7 @@ class Coarse:
     candidates: list[np.ndarray] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     labels: tuple[str, str] = ('refined', 'coarse')  # names of (refined, coarse) hypotheses
+    unfinished: bool = False  # stopped at its ``passes`` while it wanted another (stops_early)
 
 
 class CoarseStage(Protocol):
@@ -55,8 +56,11 @@ class CoarseStage(Protocol):
 
     abilities: ClassVar[CoarseAbilities]
 
-    def __call__(self, src: Cloud, tgt: Cloud, seed: np.ndarray | None = None) -> Coarse:
-        """The global estimate (``seed``: the first pass's start, ``accepts_seed`` only)."""
+    def __call__(
+        self, src: Cloud, tgt: Cloud, seed: np.ndarray | None = None, passes: int | None = None
+    ) -> Coarse:
+        """The global estimate (``seed``: the first pass's start, ``accepts_seed`` only;
+        ``passes``: at most this many passes, ``stops_early`` only)."""
         ...
 
     def encode(self, cloud: Cloud, seed: np.ndarray | None = None) -> Encoded | None:
@@ -114,8 +118,11 @@ class NetworkCoarse:
         nothing to encode)."""
         return cloud.prepared is None or self.network().encoded(cloud.prepared)
 
-    def __call__(self, src: Cloud, tgt: Cloud, seed: np.ndarray | None = None) -> Coarse:
-        return network_coarse(self.network().estimate(src.prepared, tgt.prepared, seed))
+    def __call__(
+        self, src: Cloud, tgt: Cloud, seed: np.ndarray | None = None, passes: int | None = None
+    ) -> Coarse:
+        est = self.network().estimate(src.prepared, tgt.prepared, seed, passes=passes)
+        return network_coarse(est)
 
 
 def network_coarse(est: Any) -> Coarse:
@@ -127,6 +134,7 @@ def network_coarse(est: Any) -> Coarse:
         np.asarray(get('refined'), np.float64),
         [np.asarray(T, np.float64) for T in (get('candidates') or [])],
         dict(get('timings') or {}),
+        unfinished=bool(get('unfinished', False)),
     )
 
 
@@ -141,7 +149,9 @@ class FpfhCoarse(_Classical):
         self.downsample = config.voxel > grid
         self.seed = seed
 
-    def __call__(self, src: Cloud, tgt: Cloud, seed: np.ndarray | None = None) -> Coarse:
+    def __call__(
+        self, src: Cloud, tgt: Cloud, seed: np.ndarray | None = None, passes: int | None = None
+    ) -> Coarse:
         from relato_core.classical import fpfh_cloud, ransac_fpfh
 
         voxel = self.config.voxel
@@ -157,7 +167,9 @@ class NoCoarse(_Classical):
 
     abilities: ClassVar[CoarseAbilities] = coarse_abilities('none')
 
-    def __call__(self, src: Cloud, tgt: Cloud, seed: np.ndarray | None = None) -> Coarse:
+    def __call__(
+        self, src: Cloud, tgt: Cloud, seed: np.ndarray | None = None, passes: int | None = None
+    ) -> Coarse:
         return Coarse()
 
 

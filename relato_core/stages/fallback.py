@@ -13,12 +13,11 @@ from collections.abc import Callable
 from typing import Protocol
 
 from relato_core.config import RelatoConfig, VerifyConfig
-from relato_core.geometry import transform_errors
 from relato_core.stage_registry import coarse_abilities
 from relato_core.stages.coarse import FpfhCoarse, get_fpfh
 from relato_core.stages.hypotheses import Hypothesis
 from relato_core.stages.prepare import Cloud
-from relato_core.stages.verify import Verdict
+from relato_core.stages.verify import Verdict, not_clearly_right
 
 __all__ = ['FALLBACKS', 'FallbackStage', 'FpfhFallback', 'get_fallback']
 
@@ -41,15 +40,7 @@ class FpfhFallback:
 
     def wanted(self, verdict: Verdict) -> bool:
         """Whether the classical global stage should check ``verdict``."""
-        if not verdict.success:
-            return bool(
-                {'low_fitness', 'high_rmse', 'ambiguous', 'unconfirmed'} & set(verdict.reasons)
-            )
-        best, v = verdict.best, self.verify
-        if best.fitness < v.confident_fitness:
-            return True
-        re, te = transform_errors(best.transform, best.init)
-        return bool(re > v.max_correction_deg or te > v.max_correction)
+        return not_clearly_right(verdict, self.verify)
 
     def __call__(self, src: Cloud, tgt: Cloud) -> list[Hypothesis]:
         T = self.fpfh(src, tgt).coarse

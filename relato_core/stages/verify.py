@@ -29,7 +29,7 @@ from relato_core.geometry import transform_errors
 from relato_core.stages.hypotheses import Distinct, Hypothesis
 from relato_core.stages.prepare import Cloud
 
-__all__ = ['Verdict', 'Verify', 'get_verify']
+__all__ = ['Verdict', 'Verify', 'get_verify', 'not_clearly_right']
 
 _AXES = ('x', 'y', 'z', 'roll', 'pitch', 'yaw')
 
@@ -156,3 +156,20 @@ def get_verify(
 ) -> Verify:
     """The verify stage of ``config`` around a covariance stage."""
     return Verify(covariance, Distinct(config.hypotheses), config.verify)
+
+
+def not_clearly_right(verdict: Verdict, config: VerifyConfig) -> bool:
+    """Whether another start could still do better than ``verdict``: it failed for a poor or
+    ambiguous score, or it passed but not clearly (fitness below ``confident_fitness``, or the
+    refiner moved its start farther than ``max_correction``/``max_correction_deg``: the start
+    was outside the refiner's basin, so a wrong local minimum is possible). Degenerate
+    geometry is not: no other start makes it observable. The network's further passes and
+    the classical fallback are asked on this."""
+    if not verdict.success:
+        retry = {'low_fitness', 'high_rmse', 'ambiguous', 'unconfirmed'}
+        return bool(retry & set(verdict.reasons))
+    best = verdict.best
+    if best.fitness < config.confident_fitness:
+        return True
+    re, te = transform_errors(best.transform, best.init)
+    return bool(re > config.max_correction_deg or te > config.max_correction)

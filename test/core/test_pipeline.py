@@ -307,6 +307,61 @@ def test_a_start_near_the_answer_saves_the_network_its_extra_passes(seq, refs):
 
 
 @pytest.mark.data
+def test_lazy_passes_stop_at_the_first_pass_when_its_answer_is_clearly_right(seq, refs):
+    """``hypotheses.lazy_passes``: a 4 m pair whose first pass, refined, is clearly right costs
+    one network pass; the network alone (``network_estimate``) still runs all of its passes;
+    the pipeline's answer is the same either way."""
+    _need_weights()
+    truth = refs[(0, 5)]
+    src, tgt = seq.scan(5), seq.scan(0)
+    assert np.linalg.norm(truth[:3, 3]) > 3.0
+    lazy = Registrar()
+    eager = Registrar(RelatoConfig().replace('hypotheses', lazy_passes=False))
+    first = lazy.register(src, tgt)
+    full = eager.register(src, tgt)
+    assert 'passes' not in first.timings and 'passes' not in full.timings
+    for res in (first, full):
+        re, te = transform_errors(res.transform, truth)
+        assert res.success and re < 0.5 and te < 0.2
+    re, te = transform_errors(first.transform, full.transform)
+    assert re < 0.05 and te < 0.02
+    net = lazy.network()
+    one = net.estimate(net.prepare(src), net.prepare(tgt), passes=1)
+    assert one.passes == 1 and one.unfinished  # the network wanted another pass here
+    alone = lazy.network_estimate(src, tgt)
+    assert alone is not None and alone.passes >= 2 and not alone.unfinished
+    assert np.allclose(first.network_transform, one.refined, atol=1e-9)
+    assert np.allclose(full.network_transform, alone.refined, atol=1e-9)
+
+
+@pytest.mark.data
+def test_lazy_passes_run_the_rest_when_the_first_answer_is_not_clearly_right(seq, refs):
+    """A first-pass answer below ``verify.confident_fitness`` (here: nothing is clearly right)
+    gets the network's remaining passes, refined and verified with it (``timings['passes']``)."""
+    _need_weights()
+    truth = refs[(5, 15)]  # 8.1 m: the first pass under-estimates it
+    cfg = (
+        RelatoConfig()
+        .replace('verify', confident_fitness=1.0)
+        .replace('pipeline', fallback='none')
+    )
+    reg = Registrar(cfg)
+    res = reg.register(seq.scan(15), seq.scan(5))
+    assert 'passes' in res.timings and 'fallback' not in res.timings
+    re, te = transform_errors(res.transform, truth)
+    assert re < 0.5 and te < 0.3
+    alone = reg.network_estimate(seq.scan(15), seq.scan(5))
+    assert alone is not None and alone.passes >= 2
+    assert np.allclose(res.network_transform, alone.refined, atol=1e-9)
+    assert (
+        Registrar(RelatoConfig().replace('pipeline', coarse='fpfh')).network_estimate(
+            seq.scan(15), seq.scan(5)
+        )
+        is None
+    )
+
+
+@pytest.mark.data
 def test_a_seeded_pair_is_right_through_the_helper_and_here_and_without_seeding(seq, refs):
     """The initial guess is the network's first start (``hypotheses.seed_network``) in both
     paths: the source encoded at the guess in the helper process or here; and a seeded pair
