@@ -193,6 +193,7 @@ class TrackingOdometry:
         self._pose0 = np.eye(4) if pose is None else np.asarray(pose, np.float64).copy()
         self._twist = np.zeros(6)
         self._sweep: np.ndarray | None = None  # the last scan's own motion (deskew), when known
+        self._compensated_with: np.ndarray | None = None  # the twist this scan was deskewed with
         self._has_motion = False  # a trusted increment exists (the motion model is known)
         self._last_dt = 0.0
         self._last_stamp_ns: int | None = None
@@ -380,7 +381,7 @@ class TrackingOdometry:
         again = self.tracker.track(prepared, track.transform, bound)
         if not again.success:
             return scan, track
-        for _ in range(_SWEEP_ITERATIONS):
+        for _ in range(_SWEEP_ITERATIONS if self._yaw_rate_changed(twist, out) else 0):
             better = self._sweep_corrected(raw, times, out, again, twist, bound)
             if better is None:
                 break
@@ -390,6 +391,21 @@ class TrackingOdometry:
             self.counts['deskewed'] += 1
         self.last_deskew = out
         return _Scan(xyz, prepared, scan.stamp_ns, scan.frame_id), again
+
+    def _yaw_rate_changed(self, twist: np.ndarray, out: Compensation) -> bool:
+        """Whether this scan's own yaw rate (``twist``, stamp to stamp) differs from the one
+        it was first deskewed with (the last sweep's) by enough to matter over its span
+        (``_SWEEP_MIN``): only then can its sweep have turned at a rate of its own, which the
+        two halves measure (:meth:`_sweep_corrected`, two more tracks). A rate that held
+        over the last two intervals is taken to have held during the sweep too; a turn that
+        starts or stops shows as a change here, in the scan it happens in."""
+        before = self._compensated_with
+        if before is None or out.times is None:
+            return True
+        t = np.asarray(out.times)
+        span = float(np.nanmax(t) - np.nanmin(t)) if len(t) else 0.0
+        change = np.degrees(abs(float(twist[5]) - float(before[5]))) * span
+        return change >= _SWEEP_MIN[0]
 
     def _sweep_corrected(
         self,
@@ -534,6 +550,7 @@ class TrackingOdometry:
             and stamp_ns > ref.stamp_ns
         )
         twist = self._twist if self._sweep is None else self._sweep
+        self._compensated_with = twist.copy() if moving else None
         out = compensate(points, times, twist if moving else None, self.deskew)
         self.last_deskew = out
         if out.deskewed:
