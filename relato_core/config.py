@@ -343,7 +343,8 @@ class NodeConfig:
     publish_tf: bool = True  # TF odom_frame -> base_frame on /tf with each odometry (REP 105)
     invert_tf: bool = False  # publish base_frame -> odom_frame instead (map -> odom owner)
     reliable_qos: bool = False  # False: SensorDataQoS (drivers); True: reliable (bag replay)
-    queue_depth: int = 5  # depth of the 'points' subscription (the node keeps the newest scan)
+    queue_depth: int = 5  # depth of the 'points' subscription
+    backlog: int = 4  # scans awaiting the worker, oldest first (a full backlog drops its oldest)
     # base_frame <- sensor extrinsic [x, y, z, roll, pitch, yaw] (m, rad); used when TF has none
     sensor_extrinsic: list[float] = field(default_factory=lambda: [0.0] * 6)
     use_tf_extrinsic: bool = True  # look the mounting up in TF (/tf_static) first
@@ -357,6 +358,7 @@ class NodeConfig:
         _check(bool(self.odom_frame), 'node.odom_frame must not be empty')
         _check(bool(self.base_frame), 'node.base_frame must not be empty')
         _check(self.odom_frame != self.base_frame, 'node.odom_frame must differ from base_frame')
+        _check(self.backlog >= 1, 'node.backlog must be >= 1')
         _check(len(self.sensor_extrinsic) == 6, 'node.sensor_extrinsic: [x,y,z,roll,pitch,yaw]')
         _check(
             self.on_failure in ('skip', 'constant_velocity'),

@@ -29,6 +29,7 @@ changes stay responsive meanwhile.
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 from dataclasses import dataclass
@@ -187,7 +188,8 @@ class RegistrationNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
 
-        self._slot: _Scan | None = None
+        # scans waiting for the worker, oldest first (node.backlog; a full one drops its oldest)
+        self._slot: collections.deque[_Scan] = collections.deque()
         self._slot_cond = threading.Condition()
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._work, name='relato-worker', daemon=True)
@@ -256,9 +258,10 @@ class RegistrationNode(Node):
         scan = _Scan(cloud.xyz, cloud.stamp_ns, cloud.frame_id, arrival, cloud.num_raw,
                      cloud.times)  # fmt: skip
         with self._slot_cond:
-            if self._slot is not None:
+            while len(self._slot) >= self._config.node.backlog:
+                self._slot.popleft()
                 self.stats.add('dropped_busy')
-            self._slot = scan
+            self._slot.append(scan)
             self._slot_cond.notify()
 
     def _read_cloud(self, msg: PointCloud2, with_times: bool) -> Any:
@@ -285,9 +288,9 @@ class RegistrationNode(Node):
     def _work(self) -> None:
         while not self._stop.is_set():
             with self._slot_cond:
-                if self._slot is None:
+                if not self._slot:
                     self._slot_cond.wait(timeout=0.2)
-                scan, self._slot = self._slot, None
+                scan = self._slot.popleft() if self._slot else None
             if scan is None:
                 continue
             age = time.monotonic() - scan.arrival
@@ -301,7 +304,7 @@ class RegistrationNode(Node):
             try:
                 self._process(scan)
                 with self._slot_cond:
-                    waiting = self._slot is not None
+                    waiting = bool(self._slot)
                 if not waiting:  # work the next scan may need, while it is awaited
                     self._odometry.idle()
             except Exception as err:  # noqa: BLE001 - the worker must survive anything
@@ -477,9 +480,9 @@ class RegistrationNode(Node):
         # Answered at once: the worker applies the reset before its next scan, and a scan being
         # registered right now is not published.
         with self._slot_cond:
-            if self._slot is not None:
+            for _ in self._slot:
                 self.stats.add('dropped_reset')
-            self._slot = None
+            self._slot.clear()
             self._reset_requests += 1
         self.get_logger().info('reset: reference cleared, pose back to identity')
         response.success = True

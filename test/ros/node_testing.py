@@ -368,10 +368,10 @@ class WorkerGate:
 
 
 def wait_waiting_scan(node: Any, timeout: float = WAIT_S) -> None:
-    """Waits until a scan waits in the node's slot (``received`` is counted before that)."""
+    """Waits until a scan waits in the node's backlog (``received`` is counted before that)."""
 
     def check() -> dict | None:
-        return {} if node._slot is not None else None  # noqa: SLF001 - see gated_worker
+        return {} if len(node._slot) else None  # noqa: SLF001 - see gated_worker
 
     _poll(check, timeout, 'no scan ever waited in the slot')
 

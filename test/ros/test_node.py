@@ -213,12 +213,14 @@ def test_stale_scans_are_dropped(system, seq):
 
 
 def test_busy_worker_keeps_only_the_newest_scan(system, seq):
-    """While the worker registers scan 6, scan 7 waits in the slot and scan 8 replaces it.
+    """``node.backlog: 1``: while the worker registers scan 6, scan 7 waits in the backlog and
+    scan 8 replaces it.
 
     Busy by construction: the node's odometry is gated and the test lets it go.
     """
     node, client = system
     node.set_parameters([Parameter('node.max_scan_age', value=600.0)])
+    node.set_parameters([Parameter('node.backlog', value=1)])
     try:
         client.call(client.reset, Trigger.Request())
         client.publish_and_wait_odom(yawed(seq, 5, 0.0), ns(seq.times[5]))
@@ -249,6 +251,43 @@ def test_busy_worker_keeps_only_the_newest_scan(system, seq):
         assert ns(seq.times[7]) not in stamps  # waited and was replaced
         assert {ns(seq.times[k]) for k in (6, 8, 9)} <= stamps
         assert last.child_frame_id == 'base_link'
+    finally:
+        node.set_parameters([Parameter('node.max_scan_age', value=0.5)])
+
+
+def test_busy_worker_registers_its_backlog_in_order(system, seq):
+    """``node.backlog: 2``: while the worker registers scan 6, scans 7 and 8 wait; scan 9 pushes
+    the oldest (7) out; once free, the worker registers 8, then 9, each onto the one before."""
+    node, client = system
+    node.set_parameters([Parameter('node.max_scan_age', value=600.0)])
+    node.set_parameters([Parameter('node.backlog', value=2)])
+    try:
+        client.call(client.reset, Trigger.Request())
+        client.publish_and_wait_odom(yawed(seq, 5, 0.0), ns(seq.times[5]))
+        before = settle(node)
+        with client.lock:
+            n0 = len(client.odom)  # earlier tests published these stamps too
+        with gated_worker(node) as gate:
+            client.publish(yawed(seq, 6, 0.0), ns(seq.times[6]))
+            assert gate.entered.wait(60.0), 'the worker never started on scan 6'
+            client.publish(yawed(seq, 7, 0.0), ns(seq.times[7]))
+            client.publish(yawed(seq, 8, 0.0), ns(seq.times[8]))
+            counts = wait_counts(node, received=before['received'] + 3)
+            assert counts['dropped_busy'] == before['dropped_busy']  # both wait
+            client.publish(yawed(seq, 9, 0.0), ns(seq.times[9]))  # 7 is pushed out
+            counts = wait_counts(
+                node, received=before['received'] + 4, dropped_busy=before['dropped_busy'] + 1
+            )
+            assert counts['processed'] == before['processed']
+            gate.open()
+            assert client.wait_for(lambda: odom_at(client, ns(seq.times[9])), 60.0)
+        counts = settle(node, before, 4)
+        assert counts['processed'] - before['processed'] == 3  # 6, 8 and 9
+        assert counts['dropped_busy'] - before['dropped_busy'] == 1
+        with client.lock:
+            stamps = [stamp_of(m) for m in list(client.odom)[n0:]]
+        order = [s for s in stamps if s in {ns(seq.times[k]) for k in (6, 7, 8, 9)}]
+        assert order == [ns(seq.times[k]) for k in (6, 8, 9)]  # in order, 7 never
     finally:
         node.set_parameters([Parameter('node.max_scan_age', value=0.5)])
 

@@ -202,7 +202,8 @@ def test_corrupted_real_scans(system, kitti):
 
 def test_overload_at_20_hz_stays_bounded(system, kitti):
     """Scans at 20 Hz for ~10 s while the worker may register only one in five: it must shed
-    load (count every scan, register the newest, never queue) and stay right and flat in memory.
+    load (count every scan, register the newest, queue no more than ``node.backlog``) and stay
+    right and flat in memory.
 
     The overload is by construction: the node's odometry is gated and the test lets one
     scan through per five scans published, however fast this machine is. Latency is
@@ -261,10 +262,11 @@ def test_overload_at_20_hz_stays_bounded(system, kitti):
     assert new['received'] == k
     assert new['processed'] + new['dropped_busy'] + new['dropped_stale'] + new['skipped'] + (
         new['failed']) == k  # fmt: skip
-    # one registration per token, plus the first scan (nothing to register) and the two that
-    # were waiting when the gate opened: the rest was shed, counted as busy drops, not queued
-    assert new['processed'] <= tokens + 3, new
-    assert new['dropped_busy'] >= k - tokens - 3, new
+    # one registration per token, plus the first scan (nothing to register), the one in the gate
+    # and the backlog when it opened: the rest was shed, counted as busy drops, not queued
+    backlog = node.get_parameter('node.backlog').value
+    assert new['processed'] <= tokens + 2 + backlog, new
+    assert new['dropped_busy'] >= k - tokens - 2 - backlog, new
     assert new['failed'] == 0 and new['skipped'] == 0, new
     with client.lock:
         odoms = list(client.odom)
