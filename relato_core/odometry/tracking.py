@@ -478,9 +478,12 @@ class TrackingOdometry:
             self.last_deskew = out
             self.counts['deskew_skipped'] += 1
 
-    def _deskewed_with(self, scan: _Scan, twist: np.ndarray) -> _Scan:
-        """The scan as given deskewed with ``twist`` (``scan`` itself when that fails)."""
-        raw, self._raw = self._raw, None
+    def _deskewed_with(self, scan: _Scan, twist: np.ndarray, keep: bool = False) -> _Scan:
+        """The scan as given deskewed with ``twist`` (``scan`` itself when that fails);
+        ``keep``: the scan as given stays for a later call (else this is the last one)."""
+        raw = self._raw
+        if not keep:
+            self._raw = None
         if raw is None:
             return scan
         out = compensate(raw[0], raw[1], twist, self.deskew)
@@ -608,8 +611,14 @@ class TrackingOdometry:
         covariance = clean_covariance(result.covariance)
         if scan.prepared is not None and not relocalised and not self.tracker.empty:
             # the global answer refined against the local map, kept when it verifies and stays
-            # within the global answer's basin
-            refined = self.tracker.refine(scan.prepared, ref.pose @ increment)
+            # within the global answer's basin; the scan deskewed with the answer's own motion
+            # first: the global path runs because the motion surprised the prediction, so the
+            # twist the scan was deskewed with for the registration is the one that was wrong
+            dt = (scan.stamp_ns - ref.stamp_ns) * _NS
+            own = scan
+            if self.deskew.enabled and dt > 0.0:
+                own = self._deskewed_with(scan, se3_log(increment) / dt, keep=True)
+            refined = self.tracker.refine(own.prepared or scan.prepared, ref.pose @ increment)
             inc = rigid_inverse(ref.pose) @ refined.transform
             re, te = transform_errors(inc, increment)
             if refined.success and re < _REFINED_BASIN[0] and te < _REFINED_BASIN[1]:
