@@ -37,6 +37,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from relato_core.config import RelatoConfig  # noqa: E402
 from relato_core.geometry import rot_z, transform_errors  # noqa: E402
 from relato_core.registrar import Registrar  # noqa: E402
 from relato_lab.data.sensors import SENSORS  # noqa: E402
@@ -240,13 +241,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--png', type=Path, default=None)
     ap.add_argument('--json', type=Path, default=None, help='every registration, as JSON')
     ap.add_argument('--verbose', action='store_true')
+    ap.add_argument('--weights', default='default', help="network weights: 'default' or a .pt")
     args = ap.parse_args(argv)
     yaws = tuple(float(y) for y in args.yaws.split(',') if y)
     names = [n for n in args.sensors.split(',') if n]
     unknown = [n for n in names if n not in SENSORS]
     if unknown:
         ap.error(f'unknown sensors {unknown}; choose from {sorted(SENSORS)}')
-    reg = Registrar()
+    reg = Registrar(RelatoConfig().replace('model', weights=args.weights))
     reg.warm_up(helper=False)
     rows: list[dict[str, Any]] = []
     t_all = time.perf_counter()
