@@ -168,9 +168,12 @@ class Registrar:
         with _timed(ms, 'verify'):
             verdict = verify(refined, src, tgt)
         if coarse.unfinished and not_clearly_right(verdict, self.config.verify):
-            with _timed(ms, 'passes'):  # the network's passes left (its encodings are cached)
+            # the network's passes left (its encodings are cached); their hypotheses replace
+            # the first pass's, so what is verified is what the eager pipeline verifies (more
+            # candidates would be more chances for a wrong one to fit best)
+            with _timed(ms, 'passes'):
                 coarse = self.coarse(src, tgt, seed=seed)
-                refined += refine(self.hypotheses(coarse, initial_guess), src, tgt)
+                refined = refine(self.hypotheses(coarse, initial_guess), src, tgt)
                 verdict = verify(refined, src, tgt)
         if self.fallback is not None and self.fallback.wanted(verdict):
             with _timed(ms, 'fallback'):

@@ -32,6 +32,11 @@ from relato_core.stages.prepare import Cloud
 __all__ = ['Verdict', 'Verify', 'get_verify', 'not_clearly_right']
 
 _AXES = ('x', 'y', 'z', 'roll', 'pitch', 'yaw')
+# The classical fallback's answer overrules a distinct answer of the network only by this many
+# times min_hypothesis_margin (else: ambiguous). Found on a simulated 32-beam street 8 m apart:
+# FPFH + RANSAC landed one period of the facades along (7.7 m off) and fitted 0.428 against the
+# network's right answer's 0.371, past the plain margin; a repeated scene fits either.
+_OVERRULE_FACTOR = 2.0
 
 
 @dataclass
@@ -102,7 +107,10 @@ class Verify:
         for rival in ranked[1:]:
             if self.distinct.same(rival.transform, best.transform):
                 continue
-            if rival.fitness > best.fitness - c.min_hypothesis_margin:
+            margin = c.min_hypothesis_margin
+            if best.label == 'fallback' and rival.label != 'fallback':
+                margin *= _OVERRULE_FACTOR
+            if rival.fitness > best.fitness - margin:
                 reasons['ambiguous'] = (
                     f'ambiguous: {rival.label} scores {rival.fitness:.3f} vs '
                     f'{best.label} {best.fitness:.3f}'

@@ -81,10 +81,30 @@ def _cloud(num_valid: int) -> Cloud:
     return Cloud(np.zeros((0, 3)), None, num_valid)
 
 
-def _hypothesis(slide: float, fitness: float = 0.6) -> Hypothesis:
+def _hypothesis(slide: float, fitness: float = 0.6, label: str = 'refined') -> Hypothesis:
     moved = np.eye(4)
     moved[0, 3] = slide
-    return Hypothesis('refined', np.eye(4), moved, fitness=fitness, rmse=0.1)
+    return Hypothesis(label, np.eye(4), moved, fitness=fitness, rmse=0.1)
+
+
+class TestFallbackOverrule:
+    """The fallback's distinct answer beats the network's only by twice the plain margin."""
+
+    def test_a_fallback_answer_barely_better_than_the_networks_is_ambiguous(self):
+        v = _verify()
+        dense = _cloud(v.config.sparse_points)
+        m = v.config.min_hypothesis_margin
+        network = _hypothesis(0.0, 0.4)
+        fallback = _hypothesis(7.7, 0.4 + 1.5 * m, 'fallback')  # past 1x, within 2x
+        verdict = v([network, fallback], dense, dense)
+        assert verdict.best is fallback and verdict.reasons == ['ambiguous']
+        # the other way round, the plain margin: the network's answer stands
+        network = _hypothesis(0.0, 0.4 + 1.5 * m)
+        assert v([network, _hypothesis(7.7, 0.4, 'fallback')], dense, dense).success
+        # and a fallback answer clearly better still overrules the network
+        fallback = _hypothesis(7.7, 0.4 + 2.5 * m, 'fallback')
+        verdict = v([_hypothesis(0.0, 0.4), fallback], dense, dense)
+        assert verdict.success and verdict.best is fallback
 
 
 class TestSparseGates:
