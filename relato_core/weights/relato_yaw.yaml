@@ -2,6 +2,16 @@ model:
   variant: yaw
   weights: default
   device: cpu
+  top_k: 128
+  threads: 0
+  consistency_sigma: 1.0
+  robust_iterations: 2
+  robust_inlier: 1.0
+  hypotheses: 2
+  hypothesis_inlier: 1.5
+  iterations: 1
+  iterate_min_translation: 1.0
+architecture:
   scale_to: 2.0
   rescale_range: 60.0
   fps_points:
@@ -18,29 +28,23 @@ model:
   - 64
   attn_groups: 8
   middle_points: 128
-  top_k: 128
+  middle_radius: 0.8
   denoise_neighbours: 15
+  decoder_dim: 32
   refinement: local
   refine_neighbours: 8
   refine_source: dense
   similarity: cosine
   temperature: 0.05
+training:
   loss_lambda: 0.4
-  threads: 0
-  middle_radius: 0.8
-  decoder_dim: 32
   trans_loss_scale: 10.0
   corr_loss: true
   corr_weight: 1.0
   denoise_weight: 1.0
   corr_distance: 2.0
   refine_corr_distance: 1.0
-  consistency_sigma: 1.0
-  robust_iterations: 2
-  robust_inlier: 1.0
-  hypotheses: 2
-  hypothesis_inlier: 1.5
-  lr: 0.0005
+  lr: 0.0001
   adam_betas:
   - 0.9
   - 0.98
@@ -50,8 +54,6 @@ model:
   train_noise: 0.02
   train_dropout: 0.1
   train_recentre: 0.5
-  iterations: 1
-  iterate_min_translation: 1.0
 preprocess:
   min_range: 2.0
   max_range: 60.0
@@ -60,21 +62,36 @@ preprocess:
   num_points: 1024
   refine_voxel_size: 0.5
   seed: 0
-iteration: 349
+  fps: quick
+  adaptive: true
+  near_fraction: 0.01
+  min_range_floor: 0.3
+  min_refine_points: 3000
+iteration: 4972
 meta:
-  best: 0.42816613643858537
+  best: 0.5445821793425965
   skipped: 0
-  train_pairs: 3004
+  rng:
+    bit_generator: PCG64
+    state:
+      state: 215396887532265459899466173541913486863
+      inc: 7937318808080196428804369945471644491
+    has_uint32: 0
+    uinteger: 1506348302
+  train_pairs: 5207
   data:
-  - /work/runs-train/cache_1to10m.npz
-  minutes_this_run: 2.5540243398166544
+  - ../shared/data/kitti_raw_drive_22frames:steps=1-12
+  - ../shared/data/kitti_raw_drive_22frames:steps=1-12
+  - ../shared/data/kitti_raw_drive_22frames:steps=1-12
+  - synth:1600:sensor=hdl64+hdl32+vlp16+os0-32:speed=10:steps=1-10:frames=26:max_m=10.5
+  - synth:1600:sensor=os1-64+os1-128+os2-128+os1-64-gen1:speed=6:steps=2-14:frames=26:max_m=10.5
+  - synth:1600:sensor=hdl64+hdl32+vlp16+os0-32+os1-64+os1-128+os2-128+os1-64-gen1:rolling=1:speed=14:steps=1-7:frames=26:max_m=10.5
+  minutes_this_run: 80.04844144705
   threads: 1
   batch: 4
   world_size: 1
-  frozen_encoder: true
-  val_re_coarse: 0.43037377721697534
-  val_te_coarse: 0.24621213512046164
-  val_re_refined: 0.25131642853468594
-  val_te_refined: 0.20178393180556353
-  init: relato_core/weights/relato_yaw.pt (issue 15 run 2 step 567), encoder frozen;
-    the new local head + decoder trained 349 steps
+  frozen_encoder: false
+  val_re_coarse: 0.6780809907504377
+  val_te_coarse: 0.36848952764900056
+  val_re_refined: 0.3844822796354539
+  val_te_refined: 0.2837608397117547
