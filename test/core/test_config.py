@@ -139,18 +139,24 @@ def test_every_moved_pipeline_field_names_where_it_is_now():
 
 
 @pytest.mark.parametrize('variant', ['yaw', 'paper'])
-def test_shipped_weights_in_the_flat_layout_load_and_round_trip_bit_identically(
+def test_shipped_weights_of_either_layout_load_and_round_trip_bit_identically(
     variant: str, tmp_path: Path
 ) -> None:
     path = default_weights_path(variant)
     data = load_checkpoint(path)
-    assert 'architecture_config' not in data  # the layout of before: read by field name
+    # paper: the flat layout of before (read by field name); yaw: re-shipped in session 10 in
+    # today's sections
+    flat = 'architecture_config' not in data
+    assert flat == (variant == 'paper')
     stored = configs_of(data)
-    model, arch, training = split_model(data['model_config'])
-    defaults = dataclasses.asdict(ArchitectureConfig())
-    assert dataclasses.asdict(stored.architecture) == {**defaults, **arch}
+    if flat:
+        model, arch, training = split_model(data['model_config'])
+        defaults = dataclasses.asdict(ArchitectureConfig())
+        assert dataclasses.asdict(stored.architecture) == {**defaults, **arch}
+        assert set(training) == set(stored.training)
+    else:
+        assert dataclasses.asdict(stored.architecture) == data['architecture_config']
     TrainingConfig.from_dict(stored.training)  # the rest is training, and valid
-    assert set(training) == set(stored.training)
     net, loaded_arch = load_network(ModelConfig(variant=variant))
     assert loaded_arch == stored.architecture
     again = save_checkpoint(tmp_path / 'w.pt', net, net.model_cfg, stored.preprocess, 1)
