@@ -292,13 +292,13 @@ def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Ru
             info: dict[str, Any] = {'trusted': res.success}
             info['call_ms'] = (time.perf_counter() - t0) * 1e3
             info['call_cpu_ms'] = (time.process_time() - c0) * 1e3
-            out = {n: res.transform}
+            out: dict[str, Any] = {n: res.transform}
             if res.network_transform is not None:
                 # network-only: all its passes (the pipeline may have stopped after the first,
-                # hypotheses.lazy_passes), outside the timed call
-                net = m.network_estimate(s, t)
-                out[f'{n}:network'] = net.refined if net is not None else res.network_transform
-                out[f'{n}:coarse'] = net.coarse if net is not None else res.coarse_transform
+                # hypotheses.lazy_passes), computed after every timed call (benchmark(): run
+                # between two, it slowed the next one by ~25 %)
+                out[f'{n}:network'] = _NetworkOnly(m, 'refined', res.network_transform)
+                out[f'{n}:coarse'] = _NetworkOnly(m, 'coarse', res.coarse_transform)
             if 'preprocess' in res.timings:  # the staged pipeline
                 info['message'] = res.message
                 info.update({f'ms_{k}': res.timings.get(k, 0.0) for k in STAGES})
@@ -307,6 +307,21 @@ def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Ru
 
         runners[name] = run
     return runners
+
+
+@dataclass
+class _NetworkOnly:
+    """A network-only output computed after the timed loop (``benchmark``): the network alone
+    with all its passes (``Registrar.network_estimate``) on the same pair, its ``stage``
+    (``'refined'`` or ``'coarse'``); ``fallback`` when the method has no such estimate."""
+
+    method: Any
+    stage: str
+    fallback: np.ndarray | None
+
+    def __call__(self, source: np.ndarray, target: np.ndarray) -> np.ndarray | None:
+        net = self.method.network_estimate(source, target)
+        return self.fallback if net is None else getattr(net, self.stage)
 
 
 def benchmark(
@@ -328,6 +343,7 @@ def benchmark(
 
     runners = _runners(methods, config, warm)
     rows: list[dict[str, Any]] = []
+    later: list[tuple[dict[str, Any], _NetworkOnly, Pair, float, np.ndarray]] = []
     bar = tqdm(total=len(pairs) * len(levels) * len(runners), disable=not progress, ncols=100)
     for pair in pairs:
         target = pair.seq.scan(pair.i)
@@ -351,29 +367,46 @@ def benchmark(
                 for method, T in outputs.items():
                     if T is None:
                         continue
-                    re, te = (float(v) for v in transform_errors(np.asarray(T), gt))
-                    extra = info if ':' not in method else {}
-                    rows.append(
-                        {
-                            'sequence': pair.name,
-                            'i': pair.i,
-                            'j': pair.j,
-                            'step': pair.step,
-                            'dist': float(np.linalg.norm(pair.T_ij[:3, 3])),
-                            'level': float(level),
-                            'method': method,
-                            're': re,
-                            'te': te,
-                            'success': bool(re < RE_THRESHOLD_DEG and te < TE_THRESHOLD_M),
-                            'ms': ms,
-                            'cpu_ms': cpu_ms,
-                            'mem_mib': mem.mib,
-                            **extra,
-                        }
-                    )
+                    row = {
+                        'sequence': pair.name,
+                        'i': pair.i,
+                        'j': pair.j,
+                        'step': pair.step,
+                        'dist': float(np.linalg.norm(pair.T_ij[:3, 3])),
+                        'level': float(level),
+                        'method': method,
+                        'ms': ms,
+                        'cpu_ms': cpu_ms,
+                        'mem_mib': mem.mib,
+                        **(info if ':' not in method else {}),
+                    }
+                    if isinstance(T, _NetworkOnly):  # after the timed loop
+                        later.append((row, T, pair, float(level), gt))
+                        continue
+                    rows.append(_scored(row, T, gt))
                 bar.update(1)
     bar.close()
+    for row, net, pair, level, gt in later:
+        source, target = _pair_clouds(pair, level)
+        T = net(source, target)
+        if T is not None:
+            rows.append(_scored(row, T, gt))
     return rows
+
+
+def _pair_clouds(pair: Pair, level: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(source rotated about z by level degrees, target)`` of a benchmark pair."""
+    raw = pair.seq.scan(pair.j)
+    Rz = rot_z(math.radians(level))
+    source = raw.copy()
+    source[:, :3] = raw[:, :3] @ Rz[:3, :3].T.astype(raw.dtype)
+    return source, pair.seq.scan(pair.i)
+
+
+def _scored(row: dict[str, Any], T: np.ndarray, gt: np.ndarray) -> dict[str, Any]:
+    re, te = (float(v) for v in transform_errors(np.asarray(T), gt))
+    ok = bool(re < RE_THRESHOLD_DEG and te < TE_THRESHOLD_M)
+    return {**row, 're': re, 'te': te, 'success': ok}
 
 
 def _stats(sel: list[dict[str, Any]]) -> dict[str, float]:
