@@ -209,7 +209,7 @@ class Registrar:
         """
         if not self.abilities.needs_network:
             return None
-        src, tgt = self.prepare(ensure_points(source)), self.prepare(ensure_points(target))
+        src, tgt = self.prepare(source), self.prepare(target)  # the preparer checks them
         return self.network().estimate(src.prepared, tgt.prepared)
 
     def prime(self, points: np.ndarray) -> None:

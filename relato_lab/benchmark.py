@@ -349,10 +349,8 @@ def benchmark(
         target = pair.seq.scan(pair.i)
         raw = pair.seq.scan(pair.j)
         for level in levels:
-            Rz = rot_z(math.radians(level))
-            source = raw.copy()
-            source[:, :3] = raw[:, :3] @ Rz[:3, :3].T.astype(raw.dtype)
-            gt = pair.T_ij @ np.linalg.inv(Rz)
+            source = _turned(raw, level)
+            gt = pair.T_ij @ np.linalg.inv(rot_z(math.radians(level)))
             for name, runner in runners.items():
                 bar.set_description(f'{pair.name} {pair.i}-{pair.j} {level:+.0f} {name}')
                 with _PeakRss() as mem:
@@ -387,20 +385,19 @@ def benchmark(
                 bar.update(1)
     bar.close()
     for row, net, pair, level, gt in later:
-        source, target = _pair_clouds(pair, level)
-        T = net(source, target)
+        T = net(_turned(pair.seq.scan(pair.j), level), pair.seq.scan(pair.i))
         if T is not None:
             rows.append(_scored(row, T, gt))
     return rows
 
 
-def _pair_clouds(pair: Pair, level: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(source rotated about z by level degrees, target)`` of a benchmark pair."""
-    raw = pair.seq.scan(pair.j)
-    Rz = rot_z(math.radians(level))
+def _turned(raw: np.ndarray, level: float) -> np.ndarray:
+    """A copy of the ``(N, 3+)`` scan ``raw`` rotated about z by ``level`` degrees (the
+    benchmark's source; its truth is ``T_ij @ inv(Rz)``)."""
+    R = rot_z(math.radians(level))[:3, :3].T.astype(raw.dtype)
     source = raw.copy()
-    source[:, :3] = raw[:, :3] @ Rz[:3, :3].T.astype(raw.dtype)
-    return source, pair.seq.scan(pair.i)
+    source[:, :3] = raw[:, :3] @ R
+    return source
 
 
 def _scored(row: dict[str, Any], T: np.ndarray, gt: np.ndarray) -> dict[str, Any]:

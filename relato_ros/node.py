@@ -480,8 +480,8 @@ class RegistrationNode(Node):
         # Answered at once: the worker applies the reset before its next scan, and a scan being
         # registered right now is not published.
         with self._slot_cond:
-            for _ in self._slot:
-                self.stats.add('dropped_reset')
+            if self._slot:
+                self.stats.add('dropped_reset', len(self._slot))
             self._slot.clear()
             self._reset_requests += 1
         self.get_logger().info('reset: reference cleared, pose back to identity')

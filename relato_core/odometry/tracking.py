@@ -587,10 +587,10 @@ class TrackingOdometry:
         assert ref is not None
         relocalised = bool(self._relocalise)
         guess = predicted if self._has_motion else None
+        dt = (scan.stamp_ns - ref.stamp_ns) * _NS
         try:
             # the constant-velocity prediction is one more hypothesis for the registrar
             result = self._registrar.register(scan.points, ref.points, initial_guess=guess)
-            dt = (scan.stamp_ns - ref.stamp_ns) * _NS
             if guess is not None and not trusted(result) and dt > _GAP_FACTOR * self._last_dt:
                 # After a gap the extrapolated guess is the least reliable part (the vehicle may
                 # have stopped): without a global stage it would be the only start. Once more
@@ -614,11 +614,10 @@ class TrackingOdometry:
             # within the global answer's basin; the scan deskewed with the answer's own motion
             # first: the global path runs because the motion surprised the prediction, so the
             # twist the scan was deskewed with for the registration is the one that was wrong
-            dt = (scan.stamp_ns - ref.stamp_ns) * _NS
-            own = scan
+            own = scan  # _deskewed_with: the scan itself when deskewing fails
             if self.deskew.enabled and dt > 0.0:
                 own = self._deskewed_with(scan, se3_log(increment) / dt, keep=True)
-            refined = self.tracker.refine(own.prepared or scan.prepared, ref.pose @ increment)
+            refined = self.tracker.refine(own.prepared, ref.pose @ increment)
             inc = rigid_inverse(ref.pose) @ refined.transform
             re, te = transform_errors(inc, increment)
             if refined.success and re < _REFINED_BASIN[0] and te < _REFINED_BASIN[1]:

@@ -212,6 +212,18 @@ def test_stale_scans_are_dropped(system, seq):
         node.set_parameters([Parameter('node.max_scan_age', value=0.5)])
 
 
+def _busy_start(node, client, seq, backlog: int) -> dict:
+    """A busy-worker test's start: no stale drops (the test holds the worker as long as it
+    wants), ``node.backlog``, a fresh odometry with scan 5 as its origin; the counts then.
+    The caller restores ``node.max_scan_age`` in its ``finally``."""
+    node.set_parameters(
+        [Parameter('node.max_scan_age', value=600.0), Parameter('node.backlog', value=backlog)]
+    )
+    client.call(client.reset, Trigger.Request())
+    client.publish_and_wait_odom(yawed(seq, 5, 0.0), ns(seq.times[5]))
+    return settle(node)
+
+
 def test_busy_worker_keeps_only_the_newest_scan(system, seq):
     """``node.backlog: 1``: while the worker registers scan 6, scan 7 waits in the backlog and
     scan 8 replaces it.
@@ -219,12 +231,8 @@ def test_busy_worker_keeps_only_the_newest_scan(system, seq):
     Busy by construction: the node's odometry is gated and the test lets it go.
     """
     node, client = system
-    node.set_parameters([Parameter('node.max_scan_age', value=600.0)])
-    node.set_parameters([Parameter('node.backlog', value=1)])
     try:
-        client.call(client.reset, Trigger.Request())
-        client.publish_and_wait_odom(yawed(seq, 5, 0.0), ns(seq.times[5]))
-        before = settle(node)
+        before = _busy_start(node, client, seq, backlog=1)
         n_diag = len(client.diagnostics)
         with gated_worker(node) as gate:
             client.publish(yawed(seq, 6, 0.0), ns(seq.times[6]))
@@ -259,12 +267,8 @@ def test_busy_worker_registers_its_backlog_in_order(system, seq):
     """``node.backlog: 2``: while the worker registers scan 6, scans 7 and 8 wait; scan 9 pushes
     the oldest (7) out; once free, the worker registers 8, then 9, each onto the one before."""
     node, client = system
-    node.set_parameters([Parameter('node.max_scan_age', value=600.0)])
-    node.set_parameters([Parameter('node.backlog', value=2)])
     try:
-        client.call(client.reset, Trigger.Request())
-        client.publish_and_wait_odom(yawed(seq, 5, 0.0), ns(seq.times[5]))
-        before = settle(node)
+        before = _busy_start(node, client, seq, backlog=2)
         with client.lock:
             n0 = len(client.odom)  # earlier tests published these stamps too
         with gated_worker(node) as gate:
