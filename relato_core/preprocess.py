@@ -56,13 +56,25 @@ class PreparedCloud:
 
 def valid_points(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
     """The finite, non-zero xyz of ``points (N, 3+)`` within the range band -> ``(M, 3)``."""
+    xyz, r2 = _ranges(points)
+    keep = np.isfinite(r2) & (r2 > 0.0) & (r2 >= min_range**2) & (r2 <= max_range**2)
+    return _rows(xyz, keep)
+
+
+def _ranges(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(xyz, r2)``: the float32 xyz of ``points (N, 3+)`` (a view where it can be) and the
+    squared ranges."""
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise DataError(f'a cloud must be (N, 3+), got {pts.shape}')
     xyz = pts[:, :3].astype(np.float32, copy=False)
-    r2 = np.einsum('ij,ij->i', xyz, xyz)
-    keep = np.isfinite(r2) & (r2 > 0.0) & (r2 >= min_range**2) & (r2 <= max_range**2)
-    return xyz[keep]
+    return xyz, np.einsum('ij,ij->i', xyz, xyz)
+
+
+def _rows(xyz: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """The rows of ``xyz`` where ``keep``: ``take`` of their indices, ~4x faster than a boolean
+    index of a 2-D array."""
+    return xyz.take(np.flatnonzero(keep), axis=0)
 
 
 _STREET_RANGE = 10.0  # m; median range from which a cloud's extent is a street's (no finer grid)
@@ -72,15 +84,22 @@ def derived_min_range(points: np.ndarray, cfg: PreprocessConfig) -> float:
     """The minimum range (m) of ``points (N, 3+)``: ``cfg.min_range`` unless ``cfg.adaptive``,
     then the ``near_fraction`` quantile of the finite non-zero ranges up to ``max_range``,
     clipped to ``[min_range_floor, min_range]``."""
-    if not cfg.adaptive:
-        return float(cfg.min_range)
-    xyz = valid_points(points, 0.0, cfg.max_range)
-    if len(xyz) == 0:
-        return float(cfg.min_range)
-    r2 = np.einsum('ij,ij->i', xyz, xyz)
-    k = int(cfg.near_fraction * len(r2))
-    q = float(np.sqrt(np.partition(r2, k)[k]))
-    return float(min(max(q, cfg.min_range_floor), cfg.min_range))
+    return _filtered(points, cfg)[1]
+
+
+def _filtered(points: np.ndarray, cfg: PreprocessConfig) -> tuple[np.ndarray, float]:
+    """``(xyz, min_range)``: the valid xyz of ``points`` within ``[min_range, max_range]``,
+    with the minimum range of :func:`derived_min_range`; the ranges are computed once."""
+    xyz, r2 = _ranges(points)
+    ok = np.isfinite(r2) & (r2 > 0.0) & (r2 <= cfg.max_range**2)
+    min_range = float(cfg.min_range)
+    if cfg.adaptive:
+        band = r2[ok]
+        if len(band):
+            k = int(cfg.near_fraction * len(band))
+            q = float(np.sqrt(np.partition(band, k)[k]))
+            min_range = float(min(max(q, cfg.min_range_floor), cfg.min_range))
+    return _rows(xyz, ok & (r2 >= min_range**2)), min_range
 
 
 def _adaptive_voxel(
@@ -123,8 +142,7 @@ def preprocess(
         DataError: malformed input or fewer than 3 valid points.
     """
     rng = np.random.default_rng(cfg.seed if rng is None else rng)
-    min_range = derived_min_range(points, cfg)
-    xyz = valid_points(points, min_range, cfg.max_range)
+    xyz, min_range = _filtered(points, cfg)
     if len(xyz) < 3:
         raise DataError(f'only {len(xyz)} valid points after the range filter')
     voxel_size = cfg.voxel_size

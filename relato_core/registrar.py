@@ -213,14 +213,14 @@ class Registrar:
         return self.network().estimate(src.prepared, tgt.prepared)
 
     def prime(self, points: np.ndarray) -> None:
-        """Prepares ``points`` now (and, for the network, encodes them), so that a later call
-        with them as its target finds that work done: the odometry primes its first scan while
-        the second is awaited.
+        """Prepares ``points`` now as a target (for the network, encoded; for the refiner, its
+        covariances and KD-tree), so that a later call with them as its target finds that
+        work done: the odometry primes its first scan while the second is awaited.
 
         Raises:
             DataError: not an ``(N, 3+)`` array.
         """
-        self._prepared(points)  # the preparer checks the array
+        self._prepared(points).build()  # the preparer checks the array
 
     def clear_cache(self) -> None:
         """Forgets the prepared clouds (cold timings)."""

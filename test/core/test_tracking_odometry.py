@@ -167,7 +167,7 @@ def test_the_first_scan_is_prepared_for_the_global_path_while_the_second_is_awai
     seq, refs, registrars
 ) -> None:
     """``idle()`` after a first scan: the registrar prepares and encodes it (the first pair's
-    target), once; the pair then finds it ready and still answers right; a tracked or rejected
+    target) and builds its covariances, once; the pair then finds it ready and still answers right; a tracked or rejected
     scan primes nothing."""
     odo = _odometry(registrars)
     main = registrars[0]
@@ -180,6 +180,7 @@ def test_the_first_scan_is_prepared_for_the_global_path_while_the_second_is_awai
         assert not main.prepare.cached(ref)
         assert odo.idle() and not odo.idle()  # the work once
         assert main.prepare.cached(ref) and main.network().encoded(main.prepare(ref).prepared)
+        assert main.prepare(ref)._gicp is not None  # the refiner's side of a target too
         u = odo.process(seq.scan(1), _stamp(1), 'velodyne')
         assert u.status is Status.OK and u.path is Path.TRACKING
         re, te = transform_errors(u.increment, refs[(0, 1)])
