@@ -182,6 +182,7 @@ class ModelConfig:
     hypothesis_inlier: float = 1.5  # m; residual under which a pair is explained by a hypothesis
     iterations: int = 3  # inference: passes; each re-runs on the source moved by the estimate
     iterate_min_translation: float = 1.0  # m; another pass only if the last one moved this much
+    engine: str = 'eager'  # 'eager' | 'compile' (torch.compile, ~0.8x an encode; first call slow)
 
     def validate(self) -> None:
         _check(self.variant in ('paper', 'yaw'), "model.variant must be 'paper' or 'yaw'")
@@ -192,6 +193,7 @@ class ModelConfig:
         _check(self.robust_inlier > 0.0, 'model.robust_inlier must be > 0')
         _check(self.iterations >= 1, 'model.iterations must be >= 1')
         _check(self.iterate_min_translation >= 0.0, 'model.iterate_min_translation must be >= 0')
+        _check(self.engine in ('eager', 'compile'), "model.engine must be 'eager' or 'compile'")
 
 
 def split_model(

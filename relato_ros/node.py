@@ -194,9 +194,14 @@ class RegistrationNode(Node):
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._work, name='relato-worker', daemon=True)
         self._worker.start()
+        engine = (
+            f', engine={odometry_registrar.network().engine_status}'
+            if odometry_registrar.abilities.needs_network
+            else ''
+        )
         self.get_logger().info(
             f"registration_node ready: 'points' -> 'odom' ({self._config.node.odom_frame} -> "
-            f'{self._config.node.base_frame}), coarse={self._config.pipeline.coarse}, '
+            f'{self._config.node.base_frame}), coarse={self._config.pipeline.coarse}{engine}, '
             f'qos={"reliable" if self._config.node.reliable_qos else "sensor data"}'
         )
 

@@ -38,9 +38,8 @@ sys.path.insert(0, str(ROOT))
 
 import relato_core.model.attention as attention  # noqa: E402
 from relato_core.config import RelatoConfig  # noqa: E402
-from relato_core.geometry import gather  # noqa: E402
-from relato_core.model.attention import relative_positions  # noqa: E402
-from relato_core.model.encoder import Level, input_features, take  # noqa: E402
+from relato_core.model.compiled import dense_embed  # noqa: E402
+from relato_core.model.encoder import Level, take  # noqa: E402
 from relato_core.model.inference import NetworkEstimator  # noqa: E402
 from relato_core.model.network import Encoded, ReLaTo, Structure  # noqa: E402
 from relato_core.preprocess import preprocess  # noqa: E402
@@ -56,22 +55,9 @@ ALL = 'eager,eager-nograd,eager-dense,compile,onnxruntime,openvino'
 def embed_dense(
     net: ReLaTo, xy: torch.Tensor, st: Structure
 ) -> tuple[list[torch.Tensor], torch.Tensor]:
-    """:meth:`ReLaTo.embed` with every neighbourhood slot computed (no packing): the same
-    layers, only the neighbourhoods' relative positions taken here, so that no branch depends
-    on the data. Returns the levels' features and the decoder features ``(1, N, C)``."""
-    enc = net.encoder
-    points, h = xy, enc.stem(input_features(xy, net.yaw))
-    levels: list[Level] = []
-    for block, (idx, mask), sel in zip(enc.blocks, st.hoods[:-1], st.sels, strict=True):
-        rel = relative_positions(points, gather(points, idx), block[0].attn.yaw_canonical)
-        for layer in block:
-            h = layer(points, h, (idx, mask, rel))
-        levels.append(Level(points, h, None))
-        points, h = take(points, sel), take(h, sel)
-    idx, mask = st.hoods[-1]
-    rel = relative_positions(points, gather(points, idx), enc.middle.attn.yaw_canonical)
-    levels.append(Level(points, enc.middle(points, h, (idx, mask, rel)), None))
-    return [lv.feats for lv in levels], net.decoder(levels, st.interp)
+    """:func:`relato_core.model.compiled.dense_embed` (what ``model.engine: compile`` compiles)
+    of a :class:`Structure`."""
+    return dense_embed(net, xy, st.hoods, st.sels, st.interp)
 
 
 def flat_inputs(xy: torch.Tensor, st: Structure) -> list[torch.Tensor]:

@@ -168,6 +168,10 @@ class NetworkEstimator:
             self.cfg.model, self.cfg.preprocess, self.cfg.architecture
         )
         self.device = torch.device(self.model_cfg.device)
+        if self.model_cfg.engine == 'compile':
+            from relato_core.model.compiled import CompiledEmbed
+
+            self.net.engine = CompiledEmbed(self.net, self.cfg.preprocess.num_points)
         self.cache_size = cache_size
         self._cache_lock = threading.Lock()
         # (id(prepared), start) -> (prepared, encoding); the cloud is held so that its id stays
@@ -176,7 +180,8 @@ class NetworkEstimator:
 
     def warm_up(self, passes: int = 2) -> None:
         """Runs the network ``passes`` times on a synthetic cloud, so that a live system's first
-        real registration does not pay torch's first-call costs (~4x a later call here)."""
+        real registration does not pay torch's first-call costs (~4x a later call here), nor
+        ``model.engine: compile``'s compile (seconds to ~90 s)."""
         n = self.cfg.preprocess.num_points
         rng = np.random.default_rng(0)
         xyz = rng.uniform(-20.0, 20.0, (n, 3)).astype(np.float32)
@@ -186,6 +191,14 @@ class NetworkEstimator:
             for _ in range(passes):
                 enc = self.net.encode(pts)
                 self.net.match(enc, enc)
+
+    @property
+    def engine_status(self) -> str:
+        """``'eager'``, ``'compile'`` or ``'eager (compile failed: ...)'`` (``model.engine``)."""
+        engine = self.net.engine
+        if engine is None:
+            return 'eager'
+        return f'eager (compile failed: {engine.failed})' if engine.failed else 'compile'
 
     def clear_cache(self) -> None:
         """Forgets the cached encodings (cold timings)."""

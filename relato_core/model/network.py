@@ -217,6 +217,9 @@ class ReLaTo(nn.Module):
         level_widths = list(cfg.widths) + [cfg.widths[-1]]
         self.decoder = Decoder(level_widths, cfg.decoder_dim)
         self.local = cfg.refinement == 'local'
+        # another engine for the encoder's learned part (``model.engine``; set by the estimator:
+        # relato_core/model/compiled.py), used where it applies; None: eager
+        self.engine: Any = None
         if self.local:  # ours: target-side re-matching after the coarse alignment
             self.rematcher = LocalRematcher(
                 cfg.decoder_dim, cfg.refine_neighbours, self.scale, bearing_frame=self.yaw
@@ -299,7 +302,11 @@ class ReLaTo(nn.Module):
             structure = self.structure(points)
         xy, centre = self._frame(points)
         xy = take(xy, structure.perm)
-        levels, dec = self.embed(xy, structure)
+        out = None
+        engine = self.engine
+        if engine is not None and engine.applies(xy):
+            out = engine(xy, structure)  # None: its compile failed, eager from now on
+        levels, dec = self.embed(xy, structure) if out is None else out
         return Encoded(xy, centre, levels, dec)
 
     def pool(self, src_enc: Encoded, tgt_enc: Encoded, top_k: int | None = None) -> Pooled:

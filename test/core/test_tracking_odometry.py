@@ -167,8 +167,8 @@ def test_the_first_scan_is_prepared_for_the_global_path_while_the_second_is_awai
     seq, refs, registrars
 ) -> None:
     """``idle()`` after a first scan: the registrar prepares and encodes it (the first pair's
-    target) and builds its covariances, once; the pair then finds it ready and still answers right; a tracked or rejected
-    scan primes nothing."""
+    target) and builds its covariances, once; the pair then finds it ready and still answers
+    right; a tracked or rejected scan primes nothing."""
     odo = _odometry(registrars)
     main = registrars[0]
     main.clear_cache()
