@@ -225,17 +225,27 @@ def run_peer(name: str, bag: str | Path) -> tuple[Any, list[float]]:
     return Trajectory.from_poses(stamps, np.stack(poses), 'odom', 'velodyne'), times
 
 
-def _node_counters(out_bag: Path) -> dict[str, int]:
-    """The node's counters in its last ``/diagnostics`` message of the replay."""
+def _node_counters(out_bag: Path) -> dict[str, float]:
+    """The node's counters in its last ``/diagnostics`` message of the replay, and its own
+    times there (``*_ms``: the latency from a scan's arrival in the node to its publication,
+    median and max, and the registrar's median, over the node's last 50 scans)."""
     from relato_lab.scoring import _messages
 
-    last: dict[str, int] = {}
+    last: dict[str, float] = {}
     for msg in _messages(out_bag, '/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray'):
         for status in msg.status:
             values = {kv.key: kv.value for kv in status.values}
             if 'received' in values:
                 last = {k: int(v) for k, v in values.items() if v.lstrip('-').isdigit()}
+                last.update({k: _float(v) for k, v in values.items() if k.endswith('_ms')})
     return last
+
+
+def _float(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return float('nan')
 
 
 def run_case(case: Case, data_root: Path, out: Path, params: list[str], progress: bool) -> dict:
@@ -277,7 +287,7 @@ def run_case(case: Case, data_root: Path, out: Path, params: list[str], progress
             'methods': methods, 'node_counters': counters}  # fmt: skip
 
 
-def _row(score: Any, with_odometry: int, scans: int, counters: dict[str, int]) -> dict:
+def _row(score: Any, with_odometry: int, scans: int, counters: dict[str, float]) -> dict:
     row = {
         'scans_with_odometry': with_odometry,
         'scans': scans,
@@ -296,6 +306,10 @@ def _row(score: Any, with_odometry: int, scans: int, counters: dict[str, int]) -
     for key in PATH_COUNTERS:
         row[key] = counters.get(key)
     row['posed_by_a_path'] = posed
+    # the node's own view (its last 50 scans): arrival in the node -> publication, and the
+    # registrar's share of it; the end-to-end latency above adds the transport both ways
+    row['node_latency_median_ms'] = counters.get('latency_median_ms')
+    row['node_registration_median_ms'] = counters.get('registration_median_ms')
     return row
 
 
