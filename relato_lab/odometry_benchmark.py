@@ -300,6 +300,8 @@ def _row(score: Any, with_odometry: int, scans: int, counters: dict[str, float])
         'latency_p95_ms': score.latency_p95_ms,
         'along_mean_mm': score.along_mean_mm,
         'across_mean_mm': score.across_mean_mm,
+        'along_se_mm': score.along_se_mm,
+        'across_se_mm': score.across_se_mm,
         'path_ratio': score.path_ratio,
     }
     posed = sum(counters.get(k, 0) for k in ('path_tracking', 'path_global', 'path_fallback'))
@@ -319,10 +321,17 @@ def _fmt(v: Any, digits: int = 3) -> str:
     return f'{v:.{digits}f}' if isinstance(v, float) else str(v)
 
 
+def _pm(mean: Any, se: Any) -> str:
+    """``mean ± se`` in mm (the mean alone when the error is unknown)."""
+    if se is None or not math.isfinite(se):
+        return _fmt(mean, 2)
+    return f'{_fmt(mean, 2)} ± {_fmt(se, 2)}'
+
+
 def format_markdown(rows: list[dict]) -> str:
     """The README table: one line per case and method."""
     head = ('| case | method | scans with odometry | success | ATE (m) | RE / TE median '
-            '(deg / m) | mean signed error along / across (mm) | path ratio | '
+            '(deg / m) | mean signed error along / across (mm, ± SE) | path ratio | '
             'latency median / p95 (ms) | paths: tracking / global / fallback; '
             'cross-checks (disagreed) |')  # fmt: skip
     lines = [head, '|' + '---|' * 10]
@@ -341,7 +350,8 @@ def format_markdown(rows: list[dict]) -> str:
                 f'| {label if name == "relato" else ""} | {name} | '
                 f'{m["scans_with_odometry"]}/{m["scans"]} | {m["success"]}/{m["pairs"]} | '
                 f'{_fmt(m["ate_m"])} | {_fmt(m["re_median_deg"])} / {_fmt(m["te_median_m"])} | '
-                f'{_fmt(m["along_mean_mm"], 2)} / {_fmt(m["across_mean_mm"], 2)} | '
+                f'{_pm(m["along_mean_mm"], m.get("along_se_mm"))} / '
+                f'{_pm(m["across_mean_mm"], m.get("across_se_mm"))} | '
                 f'{_fmt(m["path_ratio"], 4)} | '
                 f'{_fmt(m["latency_median_ms"], 0)} / {_fmt(m["latency_p95_ms"], 0)} | {paths} |'
             )

@@ -126,6 +126,9 @@ class Score:
     along_mean_mm: float = math.nan  # mean signed per-scan error along travel (successful pairs)
     across_mean_mm: float = math.nan  # ... across travel, horizontal, left positive
     path_ratio: float = math.nan  # estimated / true path length over the same pairs
+    # standard errors of the two means (std / sqrt(n)): a mean within ~2 of them is noise
+    along_se_mm: float = math.nan
+    across_se_mm: float = math.nan
     extra: dict[str, Any] = field(default_factory=dict)
     per_scan: list[dict[str, Any]] = field(default_factory=list)
     latencies_ms: list[float] = field(default_factory=list)  # per answered scan, in order
@@ -267,6 +270,19 @@ def bias(rows: list[dict[str, Any]]) -> tuple[float, float, float]:
         1e3 * float(np.mean(across[finite])),
         est / gt if gt > 0 else math.nan,
     )
+
+
+def bias_standard_errors(rows: list[dict[str, Any]]) -> tuple[float, float]:
+    """``(along_se_mm, across_se_mm)``: the standard errors of :func:`bias`'s two means
+    (sample std / sqrt(n) over the same rows; NaN below two). A 300-scan drive whose per-scan
+    error has a std of 6 mm resolves a mean to ~0.35 mm: a smaller "bias" is not one."""
+    ok = [r for r in rows if r['success']]
+    out = []
+    for key in ('along_m', 'across_m'):
+        x = np.array([r[key] for r in ok], dtype=np.float64)
+        x = x[np.isfinite(x)]
+        out.append(1e3 * float(np.std(x, ddof=1)) / np.sqrt(len(x)) if len(x) > 1 else math.nan)
+    return out[0], out[1]
 
 
 def relative_errors(
@@ -437,6 +453,7 @@ def score_trajectory(
         kt, kr, note = None, None, 'n/a: fewer than 2 estimated scans'
     lat = np.asarray(latencies_ms or [], dtype=np.float64)
     along_mm, across_mm, path_ratio = bias(rows)
+    along_se, across_se = bias_standard_errors(rows)
     num_success = sum(bool(r['success']) for r in rows)
     return Score(
         name=name,
@@ -462,6 +479,8 @@ def score_trajectory(
         along_mean_mm=along_mm,
         across_mean_mm=across_mm,
         path_ratio=path_ratio,
+        along_se_mm=along_se,
+        across_se_mm=across_se,
         extra=dict(extra or {}),
         per_scan=rows,
         latencies_ms=[float(x) for x in lat],
@@ -479,6 +498,13 @@ def _fmt(value: Any, digits: int = 3) -> str:
     return str(value)
 
 
+def _pm(mean: float | None, se: float | None, digits: int = 2) -> str:
+    """``mean ± se`` (the mean alone when the error is unknown)."""
+    if se is None or not math.isfinite(se):
+        return _fmt(mean, digits)
+    return f'{_fmt(mean, digits)} ± {_fmt(se, digits)}'
+
+
 def format_table(scores: list[Score]) -> str:
     """The scores side by side as a plain-text table."""
     rows = [
@@ -491,8 +517,10 @@ def format_table(scores: list[Score]) -> str:
         ('RE median / max (deg)', lambda s: f'{_fmt(s.re_median_deg)} / {_fmt(s.re_max_deg)}'),
         ('TE median / max (m)', lambda s: f'{_fmt(s.te_median_m)} / {_fmt(s.te_max_m)}'),
         (
-            'mean signed error along / across (mm)',
-            lambda s: f'{_fmt(s.along_mean_mm, 2)} / {_fmt(s.across_mean_mm, 2)}',
+            'mean signed error along / across (mm, ± standard error)',
+            lambda s: (
+                f'{_pm(s.along_mean_mm, s.along_se_mm)} / {_pm(s.across_mean_mm, s.across_se_mm)}'
+            ),
         ),
         ('path length ratio (est / true)', lambda s: _fmt(s.path_ratio, 4)),
         ('ATE RMSE, SE(3)-aligned (m)', lambda s: _fmt(s.ate_rmse_m)),

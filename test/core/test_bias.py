@@ -75,8 +75,26 @@ def test_a_drift_to_the_left_is_positive_across() -> None:
     assert score.along_mean_mm == pytest.approx(0.0, abs=1e-6)
     # a lateral drift lengthens the path by second order only
     assert score.path_ratio == pytest.approx(1.0, abs=1e-5)
-    assert 'mean signed error along / across (mm)' in format_table([score])
-    assert '0.00 / 2.00' in format_table([score])
+    assert 'mean signed error along / across (mm, ± standard error)' in format_table([score])
+    assert '0.00 ± 0.00 / 2.00 ± 0.00' in format_table([score])  # a constant error: no spread
+
+
+def test_the_standard_error_says_when_a_mean_is_noise() -> None:
+    """Zero-mean noise of 5 mm across on 300 scans: its mean is a fraction of a mm, and the
+    standard error (std / sqrt(n), ~0.29 mm) says that fraction is within noise."""
+    rng = np.random.default_rng(3)
+    incs = _increments(300, 0.8, 3.0)
+    noisy = []
+    for inc in incs:
+        travel = inc[:3, :3].T @ inc[:3, 3]
+        left = np.array([-travel[1], travel[0], 0.0]) / np.linalg.norm(travel[:2])
+        d = inc.copy()
+        d[:3, 3] = inc[:3, 3] + inc[:3, :3] @ (rng.normal(0.0, 0.005) * left)
+        noisy.append(d)
+    score = score_trajectory('noise', _chain(noisy), _chain(incs))
+    assert score.across_se_mm == pytest.approx(5.0 / np.sqrt(300), rel=0.15)
+    assert abs(score.across_mean_mm) < 2.5 * score.across_se_mm
+    assert score.along_se_mm < 0.05  # no noise along
 
 
 def test_signed_step_error_frames_and_no_direction() -> None:
