@@ -17,10 +17,11 @@ drive; every N-th frame, an optional added yaw per scan):
    bias), and the node's own counters say which path produced each pose (tracking / global /
    fallback / cross-check).
 
-Simulated long drives (``sim00-SENSOR`` with rolling acquisition, ``sim00-SENSOR-norolling``
+Simulated long drives (``simSS-SENSOR`` with rolling acquisition, ``simSS-SENSOR-norolling``
 without; SENSOR any of :data:`relato_lab.data.sensors.SENSORS`): ``SIM_FRAMES`` scans at 10 Hz
-along KITTI odometry 00's real trajectory (``poses/00.txt`` from frame ``SIM_START``: 211 m
-with turns), simulated once and cached under ``OUT/sequences/``. Not in the default set
+along the real trajectory of KITTI odometry sequence SS (``poses/SS.txt``, 00-10 in
+../shared): from frame ``SIM_START`` of 00 (211 m with turns), from frame 0 of the others
+(:func:`sim_start`), simulated once and cached under ``OUT/sequences/``. Not in the default set
 (~1.5 min to simulate and ~2 min to run per case on 2 cores).
 
 Writes ``OUT/odometry.json``, ``OUT/odometry.md`` (the table) and ``OUT/odometry.png``.
@@ -55,6 +56,7 @@ __all__ = [
     'parse_cases',
     'run',
     'run_case',
+    'sim_start',
     'simulated_drive',
 ]
 
@@ -63,11 +65,12 @@ DATASETS = {
     'kitti00': 'kitti_odometry_00/sequences/00',
     'raw': 'kitti_raw_drive_22frames',
 }
-# simulated long drives: SIM_FRAMES scans at 10 Hz along poses/00.txt from frame SIM_START
-SIM_PREFIX = 'sim00-'
+# simulated long drives: SIM_FRAMES scans at 10 Hz along poses/SS.txt (simSS-SENSOR) from
+# frame SIM_START of sequence 00 (its first 1,200 frames are a loop the others repeat), frame
+# 0 of the others
 SIM_FRAMES = 300
 SIM_START = 1200
-SIM_POSES = 'kitti_odometry_00/poses/00.txt'
+SIM_POSES_DIR = 'kitti_odometry_00/poses'
 SIM_SEED = 0
 # every N-th frame of 10 Hz recordings: 10, 5, 2 and 1 Hz; then 2 Hz with +90 deg per scan
 DEFAULT_CASES = (
@@ -114,7 +117,8 @@ def parse_cases(text: str) -> list[Case]:
         if case.dataset not in DATASETS and _sim_sensor(case.dataset) is None:
             raise DataError(
                 f'case {item!r}: dataset must be one of {sorted(DATASETS)} or '
-                f'{SIM_PREFIX}SENSOR[-norolling] (SENSOR: {", ".join(_sensor_names())})'
+                f'simSS-SENSOR[-norolling] (SS: a KITTI trajectory 00-10; SENSOR: '
+                f'{", ".join(_sensor_names())})'
             )
         if case.every < 1:
             raise DataError(f'case {item!r}: every must be >= 1')
@@ -128,15 +132,27 @@ def _sensor_names() -> list[str]:
     return list(SENSORS)
 
 
+def _sim_parts(dataset: str) -> tuple[str, str, bool] | None:
+    """``'sim05-vlp16'`` -> ``('05', 'vlp16', True)`` (``simSS-SENSOR[-norolling]``, SS the
+    two digits of a KITTI odometry trajectory); None for anything else."""
+    seq, _, name = dataset.partition('-')
+    if len(seq) != 5 or not seq.startswith('sim') or not seq[3:].isdigit():
+        return None
+    rolling = not name.endswith('-norolling')
+    name = name.removesuffix('-norolling')
+    return (seq[3:], name, rolling) if name in _sensor_names() else None
+
+
 def _sim_sensor(dataset: str) -> tuple[str, bool] | None:
     """``'sim00-vlp16'`` -> ``('vlp16', True)``, ``'sim00-hdl64-norolling'`` -> ``('hdl64',
     False)``; None for anything else."""
-    if not dataset.startswith(SIM_PREFIX):
-        return None
-    name = dataset[len(SIM_PREFIX) :]
-    rolling = not name.endswith('-norolling')
-    name = name.removesuffix('-norolling')
-    return (name, rolling) if name in _sensor_names() else None
+    parts = _sim_parts(dataset)
+    return None if parts is None else parts[1:]
+
+
+def sim_start(sequence: str) -> int:
+    """The first frame of ``simSS``'s stretch of ``poses/SS.txt``."""
+    return SIM_START if sequence == '00' else 0
 
 
 def simulated_drive(
@@ -157,28 +173,30 @@ def simulated_drive(
     """
     from relato_lab.data.synth import sensor_model, simulate_sequence
 
-    parsed = _sim_sensor(dataset)
+    parsed = _sim_parts(dataset)
     if parsed is None:
         raise DataError(f'{dataset!r} is not a simulated drive')
-    sensor, rolling = parsed
+    sequence, sensor, rolling = parsed
+    start = sim_start(sequence)
     folder = cache / (dataset + (f'_spin{yaw_per_frame:g}' if yaw_per_frame else ''))
     seq_dir = folder / 'sequences' / '00'
     done = folder / 'complete'
     if done.exists():
         return seq_dir
-    poses = data_root / SIM_POSES
+    poses = data_root / SIM_POSES_DIR / f'{sequence}.txt'
     if not poses.is_file():
         raise DataError(f'{poses} not found (the KITTI trajectories of ../shared/data)')
-    lines = poses.read_text().splitlines()[SIM_START : SIM_START + SIM_FRAMES + 2]
+    lines = poses.read_text().splitlines()[start : start + SIM_FRAMES + 2]
     if len(lines) < SIM_FRAMES + 2:
-        raise DataError(f'{poses}: fewer than {SIM_START + SIM_FRAMES + 2} poses')
+        raise DataError(f'{poses}: fewer than {start + SIM_FRAMES + 2} poses')
     folder.mkdir(parents=True, exist_ok=True)
-    stretch = folder / f'poses_{SIM_START}.txt'
+    stretch = folder / f'poses_{start}.txt'
     stretch.write_text('\n'.join(lines) + '\n')
     simulate_sequence(folder, SIM_FRAMES, seed=SIM_SEED, trajectory=stretch, hz=10.0,
                       progress=False, sensor=sensor_model(sensor), rolling=rolling,
                       yaw_per_scan=yaw_per_frame)  # fmt: skip
-    done.write_text(json.dumps({'sensor': sensor, 'rolling': rolling, 'start': SIM_START,
+    done.write_text(json.dumps({'sensor': sensor, 'rolling': rolling, 'start': start,
+                                'sequence': sequence,
                                 'frames': SIM_FRAMES, 'seed': SIM_SEED,
                                 'yaw_per_frame': yaw_per_frame}))  # fmt: skip
     return seq_dir
@@ -397,7 +415,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--data', type=Path, default=None, help='root of the real data '
                         '(default ../shared/data)')  # fmt: skip
     parser.add_argument('--cases', default=DEFAULT_CASES, help='dataset@every[+yaw], ... '
-                        f'(datasets: {", ".join(DATASETS)}, {SIM_PREFIX}SENSOR[-norolling]; '
+                        f'(datasets: {", ".join(DATASETS)}, simSS-SENSOR[-norolling]; '
                         f'default {DEFAULT_CASES})')  # fmt: skip
     parser.add_argument('--out', type=Path, default=Path('odometry_benchmark'))
     parser.add_argument('--param', action='append', default=[], metavar='SECTION.FIELD:=VALUE',

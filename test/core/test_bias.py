@@ -141,6 +141,10 @@ def test_long_drive_cases_are_named_like_the_others() -> None:
     assert bench._sim_sensor('sim00-vlp17') is None and bench._sim_sensor('kitti00') is None
     with pytest.raises(DataError, match='SENSOR'):
         bench.parse_cases('sim00-vlp17@1')
+    # along any of the KITTI trajectories in ../shared: 00 from frame SIM_START, others from 0
+    assert bench._sim_parts('sim05-os0-32-norolling') == ('05', 'os0-32', False)
+    assert bench._sim_parts('sim5-vlp16') is None and bench._sim_parts('simxx-vlp16') is None
+    assert (bench.sim_start('00'), bench.sim_start('08')) == (bench.SIM_START, 0)
     assert 'sim00' not in bench.DEFAULT_CASES  # slow: asked for by name only
 
 
