@@ -44,7 +44,7 @@ training:
   denoise_weight: 1.0
   corr_distance: 2.0
   refine_corr_distance: 1.0
-  lr: 0.0001
+  lr: 5.0e-05
   adam_betas:
   - 0.9
   - 0.98
@@ -67,17 +67,17 @@ preprocess:
   near_fraction: 0.01
   min_range_floor: 0.3
   min_refine_points: 3000
-iteration: 4972
+iteration: 3900
 meta:
-  best: 0.5445821793425965
+  best: 0.6380265850386528
   skipped: 0
   rng:
     bit_generator: PCG64
     state:
-      state: 215396887532265459899466173541913486863
-      inc: 7937318808080196428804369945471644491
+      state: 219714430727075471489746979328160309426
+      inc: 141594020766391051164819261345714058667
     has_uint32: 0
-    uinteger: 1506348302
+    uinteger: 2846080824
   train_pairs: 5207
   data:
   - ../shared/data/kitti_raw_drive_22frames:steps=1-12
@@ -86,12 +86,12 @@ meta:
   - synth:1600:sensor=hdl64+hdl32+vlp16+os0-32:speed=10:steps=1-10:frames=26:max_m=10.5
   - synth:1600:sensor=os1-64+os1-128+os2-128+os1-64-gen1:speed=6:steps=2-14:frames=26:max_m=10.5
   - synth:1600:sensor=hdl64+hdl32+vlp16+os0-32+os1-64+os1-128+os2-128+os1-64-gen1:rolling=1:speed=14:steps=1-7:frames=26:max_m=10.5
-  minutes_this_run: 80.04844144705
+  minutes_this_run: 70.05102156400001
   threads: 1
   batch: 4
   world_size: 1
   frozen_encoder: false
-  val_re_coarse: 0.6780809907504377
-  val_te_coarse: 0.36848952764900056
-  val_re_refined: 0.3844822796354539
-  val_te_refined: 0.2837608397117547
+  val_re_coarse: 0.4498490762486701
+  val_te_coarse: 0.2505465716864513
+  val_re_refined: 0.2769047517356152
+  val_te_refined: 0.37389632081420227
