@@ -10,6 +10,7 @@ priming).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -89,9 +90,10 @@ class OdometryRegistration(Registration, Protocol):
         """Scans with fewer valid points are not registered."""
         ...
 
-    def prime(self, points: np.ndarray) -> None:
+    def prime(self, points: np.ndarray, pending: Callable[[], bool] | None = None) -> bool:
         """Prepares ``(N, 3+)`` points now, so that a later pair with them as its target finds
-        that work done (the odometry calls it while the next scan is awaited).
+        that work done (the odometry calls it while the next scan is awaited); stops between
+        its steps once ``pending()`` is True. Returns whether it did every step.
 
         Raises:
             DataError: not an ``(N, 3+)`` array.

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
@@ -212,15 +212,33 @@ class Registrar:
         src, tgt = self.prepare(source), self.prepare(target)  # the preparer checks them
         return self.network().estimate(src.prepared, tgt.prepared)
 
-    def prime(self, points: np.ndarray) -> None:
+    def prime(self, points: np.ndarray, pending: Callable[[], bool] | None = None) -> bool:
         """Prepares ``points`` now as a target (for the network, encoded; for the refiner, its
         covariances and KD-tree), so that a later call with them as its target finds that
         work done: the odometry primes its first scan while the second is awaited.
 
+        Args:
+            points: ``(N, 3+)`` metres.
+            pending: asked between the steps (prepare ~20 ms, encode ~35 ms, covariances
+                ~10 ms); True stops there (a scan has arrived: the pair does the rest if it
+                needs it), so that a scan waits for one step at most.
+
+        Returns:
+            Whether every step was done.
+
         Raises:
             DataError: not an ``(N, 3+)`` array.
         """
-        self._prepared(points).build()  # the preparer checks the array
+        stop = pending or (lambda: False)
+        cloud = self.prepare(points)  # the preparer checks the array
+        if stop():
+            return False
+        if self.abilities.can_encode and len(cloud.points):
+            self.coarse.encode(cloud)
+            if stop():
+                return False
+        cloud.build()
+        return True
 
     def clear_cache(self) -> None:
         """Forgets the prepared clouds (cold timings)."""

@@ -311,7 +311,7 @@ class RegistrationNode(Node):
                 with self._slot_cond:
                     waiting = bool(self._slot)
                 if not waiting:  # work the next scan may need, while it is awaited
-                    self._odometry.idle()
+                    self._odometry.idle(self._scan_waiting)
             except Exception as err:  # noqa: BLE001 - the worker must survive anything
                 self.stats.add('failed')
                 self.stats.error(f'{type(err).__name__}: {err}')
@@ -319,6 +319,11 @@ class RegistrationNode(Node):
                     f'scan processing raised {type(err).__name__}: {err}',
                     throttle_duration_sec=_THROTTLE_S,
                 )
+
+    def _scan_waiting(self) -> bool:
+        """Whether a scan waits for the worker (idle work stops between its steps then)."""
+        with self._slot_cond:
+            return bool(self._slot)
 
     def _process(self, scan: _Scan) -> None:
         # Only this thread touches the odometry state: parameter changes and resets are

@@ -29,8 +29,9 @@ Per scan:
    answer disagrees with the tracked increment, the trajectory after that scan is corrected once
    and the next scan is re-localised through the global path (counted: ``relocalised``).
 5. **Idle** (``idle()``, called by the node while the next scan is awaited): after a first scan
-   or a global answer the registrar prepares and encodes that scan as it is, the target of the
-   next pair, which then likely takes the global path too.
+   or a global answer the registrar prepares and encodes that scan as it is (and builds its
+   covariances), the target of the next pair, which then likely takes the global path too; it
+   stops between those steps when a scan arrives.
 
 ``tracking.enabled: false`` gives scan-to-scan global odometry (every scan through step 3).
 
@@ -56,6 +57,7 @@ Example:
 from __future__ import annotations
 
 import collections
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -328,24 +330,30 @@ class TrackingOdometry:
             reason = f'tracking not trusted: {track.message}'
         return self._global(scan, predicted, reason, track)
 
-    def idle(self) -> bool:
+    def idle(self, pending: Callable[[], bool] | None = None) -> bool:
         """Work the next scan may need, done while it is awaited (the node calls this when no
         scan is waiting). After a first scan (start, reset) or a global answer the registrar
-        prepares and encodes the scan as it is: it is the target of the next pair, which then
-        likely takes the global path too (no velocity known yet; a low rate, a fast turn), and
-        finds that work done (~40 ms; nothing to do where the pair already encoded it).
+        prepares and encodes the scan as it is and builds its covariances: it is the target of
+        the next pair, which then likely takes the global path too (no velocity known yet; a
+        low rate, a fast turn), and finds that work done (~65 ms; nothing to do where the pair
+        already did it).
+
+        Args:
+            pending: whether a scan has arrived (the node's queue), asked between the steps: a
+                10 Hz scan then waits for one step (~35 ms at most), not for all of them; the
+                pair does what is left if it takes the global path.
 
         Returns:
-            Whether a scan was primed. Never raises: a failure leaves the work to the pair.
+            Whether a scan was primed, every step of it. Never raises: a failure leaves the
+            work to the pair.
         """
         points, self._prime = self._prime, None
         if points is None:
             return False
         try:
-            self._registrar.prime(points)
+            return self._registrar.prime(points, pending)
         except _REGISTRATION_ERRORS:
             return False
-        return True
 
     def _redeskew(
         self,

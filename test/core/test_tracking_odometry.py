@@ -163,6 +163,34 @@ def test_simulated_drive_every_scan_gets_odometry(registrars) -> None:
         odo.close()
 
 
+def test_idle_work_stops_between_its_steps_once_a_scan_has_arrived(seq, refs, registrars) -> None:
+    """A 10 Hz scan that arrives while the first scan is primed waits for one step at most: the
+    preparation done, the encoding and covariances left to the pair, which still answers."""
+    odo = _odometry(registrars)
+    main = registrars[0]
+    main.clear_cache()
+    main.network().clear_cache()
+    asked = []
+
+    def pending() -> bool:
+        asked.append(True)
+        return True
+
+    try:
+        odo.process(seq.scan(0), _stamp(0), 'velodyne')
+        ref = odo._reference.points
+        assert not odo.idle(pending)  # stopped after its first step
+        assert len(asked) == 1 and main.prepare.cached(ref)
+        assert not main.network().encoded(main.prepare(ref).prepared)
+        assert main.prepare(ref)._gicp is None
+        u = odo.process(seq.scan(1), _stamp(1), 'velodyne')
+        assert u.status is Status.OK
+        re, te = transform_errors(u.increment, refs[(0, 1)])
+        assert re < 0.3 and te < 0.05
+    finally:
+        odo.close()
+
+
 def test_the_first_scan_is_prepared_for_the_global_path_while_the_second_is_awaited(
     seq, refs, registrars
 ) -> None:
