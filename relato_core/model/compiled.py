@@ -98,7 +98,7 @@ class CompiledEmbed:
             try:
                 feats = self._fn(xy, structure.hoods, structure.sels, structure.interp)
             except Exception as err:  # noqa: BLE001 - any compiler failure: stay eager
-                self.failed = f'{type(err).__name__}: {err}'.splitlines()[0][:300]
+                self.failed = _summary(err)
                 _LOG.warning('model.engine compile failed, running eager: %s', self.failed)
                 return None
         level_feats, dec = feats
@@ -111,3 +111,10 @@ class CompiledEmbed:
                 sel = structure.sels[i]
                 pts, idx = take(pts, sel), torch.gather(idx, 1, sel)
         return levels, dec
+
+
+def _summary(err: Exception) -> str:
+    """The first two lines of a compile error (inductor's first line is only "backend='inductor'
+    raised:"; the second names the failure, e.g. ``CppCompileError: C++ compile error``)."""
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    return f'{type(err).__name__}: {" / ".join(lines[:2])}'[:300]

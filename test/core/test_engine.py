@@ -88,16 +88,15 @@ def test_a_failed_compile_leaves_the_network_eager(monkeypatch) -> None:
     assert isinstance(est.net.engine, CompiledEmbed)
 
     def broken(*args, **kwargs):
-        raise RuntimeError('InductorError: no C++ compiler found\nmore detail')
+        raise RuntimeError("backend='inductor' raised:\nCppCompileError: no C++ compiler\ndetail")
 
     monkeypatch.setattr(est.net.engine, '_fn', broken)
     src, tgt = _pair()
     a, b = eager.estimate(src, tgt), est.estimate(src, tgt)
     np.testing.assert_array_equal(a.refined, b.refined)
-    assert (
-        est.engine_status
-        == 'eager (compile failed: RuntimeError: InductorError: no C++ compiler found)'
-    )
+    # the error's first two lines (inductor's first says only that it raised)
+    failed = "RuntimeError: backend='inductor' raised: / CppCompileError: no C++ compiler"
+    assert est.engine_status == f'eager (compile failed: {failed})'
 
 
 def test_engine_is_validated() -> None:
