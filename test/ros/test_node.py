@@ -220,6 +220,9 @@ def _busy_start(node, client, seq, backlog: int) -> dict:
         [Parameter('node.max_scan_age', value=600.0), Parameter('node.backlog', value=backlog)]
     )
     client.call(client.reset, Trigger.Request())
+    # the stamps waited for below are this test's: another test of the module may have sent the
+    # same scans (in a random order, an old odometry at scan 8's stamp let scan 9 go early)
+    client.odom.clear()
     client.publish_and_wait_odom(yawed(seq, 5, 0.0), ns(seq.times[5]))
     return settle(node)
 
@@ -252,7 +255,7 @@ def test_busy_worker_keeps_only_the_newest_scan(system, seq):
             assert client.wait_for(lambda: odom_at(client, ns(seq.times[8])), 60.0)
         last = client.publish_and_wait_odom(yawed(seq, 9, 0.0), ns(seq.times[9]), timeout=60.0)
         counts = settle(node, before, 4)
-        assert counts['processed'] - before['processed'] == 3  # 6, 8 and 9
+        assert counts['processed'] - before['processed'] == 3, (counts, before)  # 6, 8 and 9
         assert counts['dropped_busy'] - before['dropped_busy'] == 1
         assert gate.calls >= 2  # 6 and 8 went through the gate
         stamps = {stamp_of(m) for m in client.odom}
