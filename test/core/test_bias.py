@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -60,16 +61,22 @@ def test_one_percent_short_is_minus_one_percent_along_and_nothing_across(
     assert same.path_ratio == pytest.approx(1.0, rel=1e-12)
 
 
-def test_a_drift_to_the_left_is_positive_across() -> None:
-    incs = _increments(40, 0.8, 3.0)
-    drifted = []
-    for inc in incs:
-        # 2 mm to the left of the true travel, in the true increment's frame
+def _shifted_left(incs: list[np.ndarray], offsets_m: Any) -> list[np.ndarray]:
+    """Each increment moved ``offsets_m[k]`` m to the left of its true travel, in the true
+    increment's frame."""
+    out = []
+    for inc, offset in zip(incs, offsets_m, strict=True):
         travel = inc[:3, :3].T @ inc[:3, 3]
         left = np.array([-travel[1], travel[0], 0.0]) / np.linalg.norm(travel[:2])
         d = inc.copy()
-        d[:3, 3] = inc[:3, 3] + inc[:3, :3] @ (0.002 * left)
-        drifted.append(d)
+        d[:3, 3] = inc[:3, 3] + inc[:3, :3] @ (offset * left)
+        out.append(d)
+    return out
+
+
+def test_a_drift_to_the_left_is_positive_across() -> None:
+    incs = _increments(40, 0.8, 3.0)
+    drifted = _shifted_left(incs, [0.002] * len(incs))  # 2 mm to the left every scan
     score = score_trajectory('left', _chain(drifted), _chain(incs))
     assert score.across_mean_mm == pytest.approx(2.0, rel=1e-6)
     assert score.along_mean_mm == pytest.approx(0.0, abs=1e-6)
@@ -84,13 +91,7 @@ def test_the_standard_error_says_when_a_mean_is_noise() -> None:
     standard error (std / sqrt(n), ~0.29 mm) says that fraction is within noise."""
     rng = np.random.default_rng(3)
     incs = _increments(300, 0.8, 3.0)
-    noisy = []
-    for inc in incs:
-        travel = inc[:3, :3].T @ inc[:3, 3]
-        left = np.array([-travel[1], travel[0], 0.0]) / np.linalg.norm(travel[:2])
-        d = inc.copy()
-        d[:3, 3] = inc[:3, 3] + inc[:3, :3] @ (rng.normal(0.0, 0.005) * left)
-        noisy.append(d)
+    noisy = _shifted_left(incs, rng.normal(0.0, 0.005, len(incs)))
     score = score_trajectory('noise', _chain(noisy), _chain(incs))
     assert score.across_se_mm == pytest.approx(5.0 / np.sqrt(300), rel=0.15)
     assert abs(score.across_mean_mm) < 2.5 * score.across_se_mm
