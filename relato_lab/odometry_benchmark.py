@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -333,21 +332,10 @@ def _row(score: Any, with_odometry: int, scans: int, counters: dict[str, float])
     return row
 
 
-def _fmt(v: Any, digits: int = 3) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return 'n/a'
-    return f'{v:.{digits}f}' if isinstance(v, float) else str(v)
-
-
-def _pm(mean: Any, se: Any) -> str:
-    """``mean ± se`` in mm (the mean alone when the error is unknown)."""
-    if se is None or not math.isfinite(se):
-        return _fmt(mean, 2)
-    return f'{_fmt(mean, 2)} ± {_fmt(se, 2)}'
-
-
 def format_markdown(rows: list[dict]) -> str:
     """The README table: one line per case and method."""
+    from relato_lab.scoring import _fmt, _pm  # the score table's formatting, one rule for both
+
     head = ('| case | method | scans with odometry | success | ATE (m) | RE / TE median '
             '(deg / m) | mean signed error along / across (mm, ± SE) | path ratio | '
             'latency median / p95 (ms) | paths: tracking / global / fallback; '
