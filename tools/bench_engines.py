@@ -38,8 +38,8 @@ sys.path.insert(0, str(ROOT))
 
 import relato_core.model.attention as attention  # noqa: E402
 from relato_core.config import RelatoConfig  # noqa: E402
-from relato_core.model.compiled import dense_embed  # noqa: E402
-from relato_core.model.encoder import Level, take  # noqa: E402
+from relato_core.model.compiled import dense_embed, levels_of  # noqa: E402
+from relato_core.model.encoder import take  # noqa: E402
 from relato_core.model.inference import NetworkEstimator  # noqa: E402
 from relato_core.model.network import Encoded, ReLaTo, Structure  # noqa: E402
 from relato_core.preprocess import preprocess  # noqa: E402
@@ -96,14 +96,7 @@ def assemble(net: ReLaTo, points: torch.Tensor, st: Structure, engine: Callable)
     xy, centre = net._frame(points)
     xy = take(xy, st.perm)
     outs = engine(flat_inputs(xy, st))
-    B, N, _ = xy.shape
-    pts, idx = xy, torch.arange(N).expand(B, N)
-    levels = []
-    for i, feats in enumerate(outs[:-1]):
-        levels.append(Level(pts, feats, idx))
-        if i < len(st.sels):
-            pts, idx = take(pts, st.sels[i]), torch.gather(idx, 1, st.sels[i])
-    return Encoded(xy, centre, levels, outs[-1])
+    return Encoded(xy, centre, levels_of(xy, st.sels, list(outs[:-1])), outs[-1])
 
 
 def export_onnx(net: ReLaTo, example: list[torch.Tensor], path: Path) -> str:

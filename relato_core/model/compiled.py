@@ -27,7 +27,7 @@ from relato_core.geometry import gather
 from relato_core.model.attention import relative_positions
 from relato_core.model.encoder import Level, input_features, take
 
-__all__ = ['CompiledEmbed', 'dense_embed']
+__all__ = ['CompiledEmbed', 'dense_embed', 'levels_of']
 
 _LOG = logging.getLogger(__name__)
 
@@ -102,15 +102,23 @@ class CompiledEmbed:
                 _LOG.warning('model.engine compile failed, running eager: %s', self.failed)
                 return None
         level_feats, dec = feats
-        B, N, _ = xy.shape
-        pts, idx = xy, torch.arange(N, device=xy.device).expand(B, N)
-        levels = []
-        for i, f in enumerate(level_feats):
-            levels.append(Level(pts, f, idx))
-            if i < len(structure.sels):
-                sel = structure.sels[i]
-                pts, idx = take(pts, sel), torch.gather(idx, 1, sel)
-        return levels, dec
+        return levels_of(xy, structure.sels, level_feats), dec
+
+
+def levels_of(
+    xy: torch.Tensor, sels: list[torch.Tensor], feats: list[torch.Tensor]
+) -> list[Level]:
+    """The encoder's :class:`Level` list from each level's features (an engine's outputs):
+    the points and input indices of each level follow ``xy (B, N, 3)`` through the FPS
+    selections ``sels``, as :meth:`Encoder.forward` keeps them."""
+    B, N, _ = xy.shape
+    pts, idx = xy, torch.arange(N, device=xy.device).expand(B, N)
+    levels = []
+    for i, f in enumerate(feats):
+        levels.append(Level(pts, f, idx))
+        if i < len(sels):
+            pts, idx = take(pts, sels[i]), torch.gather(idx, 1, sels[i])
+    return levels
 
 
 def _summary(err: Exception) -> str:
