@@ -233,10 +233,8 @@ class Registrar:
         cloud = self.prepare(points)  # the preparer checks the array
         if stop():
             return False
-        if self.abilities.can_encode and len(cloud.points):
-            self.coarse.encode(cloud)
-            if stop():
-                return False
+        if self._encoded(cloud) and stop():
+            return False
         cloud.build()
         return True
 
@@ -399,9 +397,16 @@ class Registrar:
     def _prepared(self, points: np.ndarray) -> Cloud:
         """One cloud prepared and, for a stage that encodes ahead (the network), encoded."""
         cloud = self.prepare(points)
-        if self.abilities.can_encode and len(cloud.points):
-            self.coarse.encode(cloud)
+        self._encoded(cloud)
         return cloud
+
+    def _encoded(self, cloud: Cloud) -> bool:
+        """Encodes a prepared cloud for a stage that encodes ahead (the network); whether it
+        did (nothing to encode otherwise)."""
+        if not (self.abilities.can_encode and len(cloud.points)):
+            return False
+        self.coarse.encode(cloud)
+        return True
 
 
 def _submitted(helper: RemotePreparer, points: np.ndarray, seed: np.ndarray | None = None) -> bool:

@@ -308,9 +308,7 @@ class RegistrationNode(Node):
                 continue
             try:
                 self._process(scan)
-                with self._slot_cond:
-                    waiting = bool(self._slot)
-                if not waiting:  # work the next scan may need, while it is awaited
+                if not self._scan_waiting():  # work the next scan may need, while it is awaited
                     self._odometry.idle(self._scan_waiting)
             except Exception as err:  # noqa: BLE001 - the worker must survive anything
                 self.stats.add('failed')
