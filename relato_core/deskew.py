@@ -207,19 +207,24 @@ def _rotation_log(R: np.ndarray) -> np.ndarray:
 
 
 def _coefficients(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``sin(t)/t``, ``(1 - cos(t))/t^2``, ``(t - sin(t))/t^3``, Taylor series near 0."""
+    """``sin(t)/t``, ``(1 - cos(t))/t^2``, ``(t - sin(t))/t^3``, Taylor series near 0.
+
+    The series (through ``t^8``, in Horner form: the first term left out is below 3e-16,
+    relative, at ``t = 0.1``) are evaluated alone when every angle is small, which is every
+    deskew of a sweep (``|w| * 0.1 s`` stays below 0.1 rad up to 57 deg/s): the closed forms,
+    with their ``sin``, ``cos`` and divisions, only where an angle needs them.
+    """
     theta = np.asarray(theta, dtype=np.float64)
-    small = theta < _SMALL_ANGLE
-    t = np.where(small, 1.0, theta)
     t2 = theta * theta
-    t4 = t2 * t2
-    # series through t^8: the first term left out is below 3e-16 (relative) at t = 0.1
-    a_s = 1 - t2 / 6 + t4 / 120 - t4 * t2 / 5040 + t4 * t4 / 362880
-    b_s = 0.5 - t2 / 24 + t4 / 720 - t4 * t2 / 40320 + t4 * t4 / 3628800
-    c_s = 1 / 6 - t2 / 120 + t4 / 5040 - t4 * t2 / 362880 + t4 * t4 / 39916800
-    a = np.where(small, a_s, np.sin(t) / t)
-    b = np.where(small, b_s, (1 - np.cos(t)) / (t * t))
-    c = np.where(small, c_s, (t - np.sin(t)) / (t * t * t))
+    a = 1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42 * (1 - t2 / 72)))
+    b = 0.5 * (1 - t2 / 12 * (1 - t2 / 30 * (1 - t2 / 56 * (1 - t2 / 90))))
+    c = (1 - t2 / 20 * (1 - t2 / 42 * (1 - t2 / 72 * (1 - t2 / 110)))) / 6
+    large = theta >= _SMALL_ANGLE
+    if large.any():
+        t = theta[large]
+        a[large] = np.sin(t) / t
+        b[large] = (1 - np.cos(t)) / (t * t)
+        c[large] = (t - np.sin(t)) / (t * t * t)
     return a, b, c
 
 
@@ -278,25 +283,33 @@ def _twist(motion: np.ndarray, period: float | None) -> np.ndarray:
     raise DataError(f'motion must be a (4, 4) transform or a (6,) twist, got {motion.shape}')
 
 
+def _hat(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
 def _exp_apply(twist: np.ndarray, dt: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``exp(dt_i * twist) @ p_i`` for every point: ``(N,)`` times, ``(N, 3)`` points.
 
     The twist is one for all points, so with ``phi_i = dt_i w`` and ``rho_i = dt_i v``:
-    ``phi_i x p = dt_i (w x p)`` and ``phi_i x (phi_i x p) = dt_i^2 w x (w x p)`` (two cross
-    products with one vector for the whole cloud), and the translation part is
-    ``dt_i v + b_i dt_i^2 (w x v) + c_i dt_i^3 w x (w x v)`` (constant vectors): the same
-    closed form as applying each point's own ``exp``, equal to float64 rounding.
+    ``phi_i x p = dt_i (w x p)`` and ``phi_i x (phi_i x p) = dt_i^2 w x (w x p)`` (two
+    ``(N, 3) @ (3, 3)`` products with the one ``[w]x`` for the whole cloud), and the
+    translation part is ``dt_i v + b_i dt_i^2 (w x v) + c_i dt_i^3 w x (w x v)`` (constant
+    vectors): the same closed form as applying each point's own ``exp``, equal to float64
+    rounding.
     """
     v, w = twist[:3], twist[3:]
     a, b, c = _coefficients(np.abs(dt) * float(np.linalg.norm(w)))
-    wp = np.cross(w, points)  # W p
-    wwp = np.cross(w, wp)  # W^2 p
-    wv = np.cross(w, v)
-    wwv = np.cross(w, wv)
+    W = _hat(w)
+    wp = points @ W.T  # W p
+    wwp = wp @ W.T  # W^2 p
+    wv = W @ v
+    wwv = W @ wv
     dt2 = dt * dt
-    ad, bd = a * dt, b * dt2
-    out = points + ad[:, None] * wp + bd[:, None] * wwp
-    out += dt[:, None] * v + bd[:, None] * wv + (c * dt2 * dt)[:, None] * wwv
+    bd = b * dt2
+    out = points + (a * dt)[:, None] * wp
+    wwp += wv
+    out += bd[:, None] * wwp
+    out += np.stack([dt, c * dt2 * dt], axis=1) @ np.stack([v, wwv])
     return out
 
 

@@ -411,7 +411,9 @@ def cloud_to_numpy(
     num_dropped = 0
     if drop_invalid and num_raw:
         with np.errstate(invalid='ignore'):
-            keep = np.isfinite(xyz).all(axis=1) & (xyz != 0.0).any(axis=1)
+            x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]  # by column: ~10x all/any(axis=1)
+            keep = np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
+            keep &= (x != 0.0) | (y != 0.0) | (z != 0.0)
         if not keep.all():
             num_dropped = int(num_raw - np.count_nonzero(keep))
             xyz = xyz[keep]

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from relato_core.errors import DataError
+from relato_core.geometry import finite_mask
 from relato_core.geometry.se3 import is_rigid
 from relato_core.protocol import OdometryRegistration, RegistrationResult
 
@@ -48,7 +49,7 @@ def usable_points(points: Any, min_points: int) -> np.ndarray:
     if arr.dtype.kind not in 'fiu':
         raise DataError(f'points must be numeric, got dtype {arr.dtype}')
     xyz = arr[:, :3]
-    finite = np.isfinite(xyz).all(axis=1)
+    finite = finite_mask(xyz)
     if not finite.all():
         xyz = xyz[finite]
     n = xyz.shape[0]

@@ -64,7 +64,7 @@ import numpy as np
 
 from relato_core.config import DeskewConfig, NodeConfig, RelatoConfig, TrackingConfig
 from relato_core.errors import DataError, RelatoError
-from relato_core.geometry import transform_errors
+from relato_core.geometry import finite_mask, transform_errors
 from relato_core.geometry.se3 import is_rigid, orthonormalize, rigid_inverse, se3_exp, se3_log
 from relato_core.odometry.checks import resolve_min_points, trusted, usable_points
 from relato_core.odometry.covariance import clean_covariance, fallback_covariance
@@ -438,7 +438,7 @@ class TrackingOdometry:
         if out.times is None:
             return None
         pts = np.asarray(out.points)[:, :3]
-        finite = np.isfinite(pts).all(axis=1)
+        finite = finite_mask(pts)
         t = out.times[finite]
         pts = pts[finite]
         if len(t) < 2 * self._min_points:
