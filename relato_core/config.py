@@ -304,6 +304,8 @@ class VerifyConfig:
     # Sparse clouds (8-16 beams; issue 24): the gates scaled to them (adaptive: False: off)
     adaptive: bool = True
     sparse_points: int = 12000  # fewer valid points (either scan): a sparse cloud
+    sparse_ring_spacing: float = 1.6  # deg; rings farther apart (either scan): wide rings
+    ring_min_fitness: float = 0.24  # the fitness gate of wide rings (0.3 refused 11 % at 8 m)
     sparse_max_degeneracy: float = 1e-3  # their degeneracy gate (ground rings: weak yaw)
     sparse_min_fitness: float = 0.2  # their fitness gate (rings of other beams fit less)
     max_slide: float = 1.5  # m; sparse: refinement moved the network's answer farther: refused
@@ -311,6 +313,8 @@ class VerifyConfig:
     def validate(self) -> None:
         _check(self.min_points >= 3, 'verify.min_points must be >= 3')
         _check(self.sparse_points >= 0, 'verify.sparse_points must be >= 0')
+        _check(self.sparse_ring_spacing >= 0.0, 'verify.sparse_ring_spacing must be >= 0')
+        _check(0.0 <= self.ring_min_fitness <= 1.0, 'verify.ring_min_fitness in [0, 1]')
         _check(self.sparse_max_degeneracy >= 0.0, 'verify.sparse_max_degeneracy must be >= 0')
         _check(self.max_slide > 0.0, 'verify.max_slide must be > 0')
         _check(0.0 <= self.sparse_min_fitness <= 1.0, 'verify.sparse_min_fitness in [0, 1]')

@@ -16,6 +16,10 @@ third of the scan is nearer than 2 m, the near points stay), and a grid that lea
 proportion to the square root of the shortfall (points on surfaces), down to a quarter, and no
 finer than the cloud's extent asks for (median range / 10 m: a street scan of few rings keeps
 its grid, an indoor one gets a fine one).
+
+Each prepared cloud also carries its **ring spacing** (:func:`ring_spacing`): the elevation
+between a spinning sensor's neighbouring beams, read from the points, which the verification
+uses to tell a sparse sensor (VLP-16, OS0-32, 8 beams) from a dense one whatever its point count.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from relato_core.config import PreprocessConfig
 from relato_core.errors import DataError
 from relato_core.geometry import farthest_point_sampling
 
-__all__ = ['PreparedCloud', 'derived_min_range', 'preprocess', 'valid_points']
+__all__ = ['PreparedCloud', 'derived_min_range', 'preprocess', 'ring_spacing', 'valid_points']
 
 
 @dataclass
@@ -44,6 +48,7 @@ class PreparedCloud:
         min_range: m; the minimum range used (derived when ``adaptive``).
         voxel_size: m; the network grid used.
         refine_voxel_size: m; the refiner's grid used.
+        ring_spacing: degrees between neighbouring beams (:func:`ring_spacing`; 0: unknown).
     """
 
     net_points: np.ndarray
@@ -52,6 +57,7 @@ class PreparedCloud:
     min_range: float = 0.0
     voxel_size: float = 0.0
     refine_voxel_size: float = 0.0
+    ring_spacing: float = 0.0
 
 
 def valid_points(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
@@ -59,6 +65,57 @@ def valid_points(points: np.ndarray, min_range: float, max_range: float) -> np.n
     xyz, r2 = _ranges(points)
     keep = np.isfinite(r2) & (r2 > 0.0) & (r2 >= min_range**2) & (r2 <= max_range**2)
     return _rows(xyz, keep)
+
+
+_RING_BIN_DEG = 0.05  # elevation histogram: finer than the densest sensor's beams (0.18 deg)
+_RING_SAMPLE = 12000  # points the estimate reads (every k-th): ~0.5 ms
+
+
+def ring_spacing(xyz: np.ndarray) -> float:
+    """The elevation (degrees) between neighbouring rings of a spinning LiDAR's scan.
+
+    Every beam of such a sensor keeps its elevation through the spin, so in the sensor frame
+    the points' elevations ``atan2(z, hypot(x, y))`` pile up in one narrow peak per beam: the
+    median gap between neighbouring peaks of their histogram (0.05 deg bins, lightly smoothed,
+    peaks above a fifth of the median occupied bin; every k-th point, at most 12,000) is the
+    ring spacing. Measured on the simulated models (HDL-64E 0.50, HDL-32E 1.35, VLP-16 2.00,
+    OS0-32 2.90, OS1-64 0.70, OS1-128 0.35, OS2-128 0.20) and on real scans (KITTI's HDL-64E
+    0.20-0.30, the shared OS1-64 0.25 and OS0-32 2.55). Points within 1 m horizontally (the
+    elevation is ill-defined there) are left out. A cloud without rings (a solid-state or a
+    merged cloud) has no clear peaks and comes out dense (small gaps between noise peaks),
+    which is the safe side: its gates stay the dense ones.
+
+    Args:
+        xyz: ``(N, 3)`` sensor frame, metres.
+
+    Returns:
+        Degrees, or 0.0 when there are too few points to tell.
+    """
+    pts = np.asarray(xyz)[:, :3]
+    step = -(-len(pts) // _RING_SAMPLE) if len(pts) else 1
+    pts = pts[::step]
+    x, y, z = (pts[:, k].astype(np.float64) for k in range(3))
+    rxy = np.hypot(x, y)
+    far = rxy > 1.0
+    if np.count_nonzero(far) < 100:
+        return 0.0
+    elev = np.degrees(np.arctan2(z[far], rxy[far]))
+    lo = float(elev.min())
+    bins = np.floor((elev - lo) * (1.0 / _RING_BIN_DEG)).astype(np.intp)
+    hist = np.bincount(bins)
+    if len(hist) < 3:
+        return 0.0
+    edges = lo + _RING_BIN_DEG * np.arange(len(hist) + 1)
+    smooth = np.convolve(hist, [0.25, 0.5, 0.25], mode='same')
+    mid = smooth[1:-1]
+    occupied = mid[mid > 0]
+    if len(occupied) == 0:
+        return 0.0
+    peak = (mid > smooth[:-2]) & (mid >= smooth[2:]) & (mid > 0.2 * np.median(occupied))
+    where = edges[1:-2][peak]
+    if len(where) < 2:  # one ring (or none): as sparse as the band it spans
+        return float(edges[-1] - lo)
+    return float(np.median(np.diff(where)))
 
 
 def _ranges(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -165,4 +222,6 @@ def preprocess(
     if cfg.adaptive:
         refine, refine_size = _adaptive_voxel(xyz, refine, refine_size, cfg.min_refine_points)
     net = np.ascontiguousarray(net, np.float32)
-    return PreparedCloud(net, refine, int(len(xyz)), min_range, voxel_size, refine_size)
+    return PreparedCloud(
+        net, refine, int(len(xyz)), min_range, voxel_size, refine_size, ring_spacing(xyz)
+    )

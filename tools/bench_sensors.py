@@ -5,6 +5,7 @@ Usage:
     OMP_NUM_THREADS=1 python tools/bench_sensors.py [--pairs 4] [--seed 24]
         [--sensors hdl64,hdl32,vlp16,os0-32,os1-64,os1-128,os2-128] [--yaws 0,90,180,-90]
         [--png docs/sensors_eval.png] [--json out.json] [--verbose]
+        [--param verify.sparse_ring_spacing=0 ...]
 
 Per sensor model (``relato_lab/data/sensors.py``), one simulated street (``drive``, 8 m/s,
 scans every 0.4 m, no rolling acquisition: exact relative poses, the same scene seed for every
@@ -33,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -242,13 +244,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--json', type=Path, default=None, help='every registration, as JSON')
     ap.add_argument('--verbose', action='store_true')
     ap.add_argument('--weights', default='default', help="network weights: 'default' or a .pt")
+    ap.add_argument(
+        '--param',
+        action='append',
+        default=[],
+        metavar='SECTION.FIELD=VALUE',
+        help='a config override, e.g. verify.sparse_ring_spacing=0 (repeatable; YAML values)',
+    )
     args = ap.parse_args(argv)
     yaws = tuple(float(y) for y in args.yaws.split(',') if y)
     names = [n for n in args.sensors.split(',') if n]
     unknown = [n for n in names if n not in SENSORS]
     if unknown:
         ap.error(f'unknown sensors {unknown}; choose from {sorted(SENSORS)}')
-    reg = Registrar(RelatoConfig().replace('model', weights=args.weights))
+    overrides: dict[str, dict[str, Any]] = {'model': {'weights': args.weights}}
+    for item in args.param:
+        key, sep, value = item.partition('=')
+        section, dot, name = key.partition('.')
+        if not (sep and dot and section and name):
+            ap.error(f'--param {item!r}: write SECTION.FIELD=VALUE')
+        overrides.setdefault(section, {})[name] = yaml.safe_load(value)
+    data = RelatoConfig().to_dict()
+    for section, values in overrides.items():
+        data.setdefault(section, {}).update(values)
+    reg = Registrar(RelatoConfig.from_dict(data))
     reg.warm_up(helper=False)
     rows: list[dict[str, Any]] = []
     t_all = time.perf_counter()

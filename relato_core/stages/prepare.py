@@ -58,6 +58,12 @@ class Cloud:
     )
 
     @property
+    def ring_spacing(self) -> float:
+        """Degrees between the scan's neighbouring rings (``preprocess.ring_spacing``; 0.0:
+        unknown, a cloud prepared without the network's preprocessing)."""
+        return self.prepared.ring_spacing if self.prepared is not None else 0.0
+
+    @property
     def usable(self) -> bool:
         """Whether the cloud has a small_gicp side (enough points for its neighbourhoods)."""
         return 0 < self.neighbours <= len(self.points)

@@ -8,12 +8,19 @@ fit (unconfirmed).
 
 Sparse clouds (``verify.adaptive``; fewer than ``sparse_points`` valid points in either scan, an
 8- or 16-beam sensor) get gates scaled to them: their few rings make the ground a set of circles
-that constrain yaw hardly at all, so the degeneracy gate is ``sparse_max_degeneracy``, and a point
-far from the rings of the other scan's beams is no inlier, so the fitness gate is
-``sparse_min_fitness``; and
-those rings, which travel with the sensor, fit themselves at zero motion, so a network answer
-that refinement moved farther than ``max_slide`` (to the rings' alignment, the distance driven
-away) is refused as ``slid``.
+that constrain yaw hardly at all, so the degeneracy gate is ``sparse_max_degeneracy``, and a
+point far from the rings of the other scan's beams is no inlier, so the fitness gate is
+``sparse_min_fitness``; and those rings, which travel with the sensor, fit themselves at zero
+motion, so a network answer that refinement moved farther than ``max_slide`` (to the rings'
+alignment, the distance driven away) is refused as ``slid``.
+
+Wide rings (either scan's rings ``sparse_ring_spacing`` degrees apart or more, read from its
+points: a VLP-16's 2 deg, an OS0-32's 2.9 deg, whatever the point count of its spin) get the
+fitness gate ``ring_min_fitness`` only: a point of one scan lies up to half that spacing (times
+its range) from the other's rings, so fewer points of a right answer are inliers (at ~8 m, right
+VLP-16 and OS0-32 answers scored 0.25-0.30 against the dense gate's 0.3, wrong ones up to 0.22),
+while their refinement still converges from afar (the ``slid`` check refused 13 right answers of
+320 there, from candidates it had moved 1.6-8.9 m onto them).
 """
 
 from __future__ import annotations
@@ -90,6 +97,13 @@ class Verify:
         c = self.config
         return c.adaptive and min(src.num_valid, tgt.num_valid) < c.sparse_points
 
+    def wide_rings(self, src: Cloud, tgt: Cloud) -> bool:
+        """Whether either scan's rings are ``sparse_ring_spacing`` degrees apart or more
+        (``adaptive``; a VLP-16, an OS0-32; an HDL-32E's 1.33 deg is not)."""
+        c = self.config
+        spacing = max(src.ring_spacing, tgt.ring_spacing)
+        return c.adaptive and c.sparse_ring_spacing > 0.0 and spacing >= c.sparse_ring_spacing
+
     def __call__(self, refined: list[Hypothesis], src: Cloud, tgt: Cloud) -> Verdict:
         ranked = sorted(refined, key=lambda h: (-h.fitness, h.rmse))
         best = ranked[0]
@@ -99,7 +113,12 @@ class Verify:
             return Verdict(best, covariance, True, 'ok (verification off)')
         reasons: dict[str, str] = {}
         sparse = self.sparse(src, tgt)
-        min_fitness = c.sparse_min_fitness if sparse else c.min_fitness
+        if sparse:
+            min_fitness = c.sparse_min_fitness
+        elif self.wide_rings(src, tgt):
+            min_fitness = c.ring_min_fitness
+        else:
+            min_fitness = c.min_fitness
         if best.fitness < min_fitness:
             reasons['low_fitness'] = f'low fitness {best.fitness:.3f} < {min_fitness}'
         if best.rmse > c.max_inlier_rmse:

@@ -3,11 +3,13 @@ the sparse-cloud gates of verify, and the per-point time conventions defined onc
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from relato_core import deskew, pointcloud2
 from relato_core.config import HypothesesConfig, RelatoConfig
-from relato_core.preprocess import derived_min_range, preprocess
+from relato_core.preprocess import PreparedCloud, derived_min_range, preprocess, ring_spacing
 from relato_core.stages.hypotheses import Distinct, Hypothesis
 from relato_core.stages.prepare import Cloud
 from relato_core.stages.verify import Verify
@@ -77,8 +79,42 @@ def _verify(adaptive: bool = True) -> Verify:
     return Verify(lambda h, s, t: np.eye(6), Distinct(HypothesesConfig()), cfg.verify)
 
 
-def _cloud(num_valid: int) -> Cloud:
-    return Cloud(np.zeros((0, 3)), None, num_valid)
+def _cloud(num_valid: int, spacing: float = 0.0) -> Cloud:
+    prepared = PreparedCloud(np.zeros((0, 3)), np.zeros((0, 3)), num_valid, ring_spacing=spacing)
+    return Cloud(np.zeros((0, 3)), None, num_valid, prepared=prepared)
+
+
+def _rings(
+    rng: np.random.Generator, elevations_deg: np.ndarray, per_ring: int = 1024
+) -> np.ndarray:
+    """A spinning sensor's scan in a street: every beam at its elevation all round, its
+    returns from 3-40 m, 2 cm of range noise, a tenth of the firings missing."""
+    az = np.tile(np.linspace(0.0, 2 * np.pi, per_ring, endpoint=False), len(elevations_deg))
+    el = np.radians(np.repeat(elevations_deg, per_ring))
+    r = rng.uniform(3.0, 40.0, size=az.shape) + rng.normal(0.0, 0.02, size=az.shape)
+    pts = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], 1)
+    return pts[rng.random(len(pts)) > 0.1].astype(np.float32)
+
+
+class TestRingSpacing:
+    """The beams' spacing, read from the points: what tells a sparse sensor from a dense one."""
+
+    def test_the_spacing_of_16_and_64_beams(self):
+        rng = np.random.default_rng(5)
+        vlp16 = _rings(rng, np.linspace(-15.0, 15.0, 16), per_ring=1800)  # 2.0 deg, ~26k points
+        hdl64 = _rings(rng, np.linspace(-24.9, 2.0, 64), per_ring=1800)  # 0.43 deg
+        assert abs(ring_spacing(vlp16) - 2.0) < 0.15
+        assert abs(ring_spacing(hdl64) - 0.43) < 0.1
+
+    def test_a_cloud_without_rings_reads_as_dense(self):
+        rng = np.random.default_rng(6)
+        assert ring_spacing(_shell(rng, 50000, 3.0, 40.0)) < 1.0
+        assert ring_spacing(np.zeros((10, 3), np.float32)) == 0.0  # too few to tell
+
+    def test_preprocess_records_it(self):
+        rng = np.random.default_rng(7)
+        out = preprocess(_rings(rng, np.linspace(-15.0, 15.0, 16)), RelatoConfig().preprocess)
+        assert abs(out.ring_spacing - 2.0) < 0.15
 
 
 def _hypothesis(slide: float, fitness: float = 0.6, label: str = 'refined') -> Hypothesis:
@@ -128,6 +164,23 @@ class TestSparseGates:
         assert v([_hypothesis(0.1, fitness)], dense, dense).reasons == ['low_fitness']
         fixed = _verify(adaptive=False)
         assert fixed([_hypothesis(0.1, fitness)], sparse, sparse).reasons == ['low_fitness']
+
+    def test_wide_rings_get_their_fitness_gate_whatever_the_point_count(self):
+        v = _verify()
+        c = v.config
+        many = 2 * c.sparse_points  # a VLP-16's or an OS0-32's spin: more points than the cut
+        vlp16, hdl32 = _cloud(many, 2.0), _cloud(many, 1.33)
+        assert v.wide_rings(vlp16, hdl32) and v.wide_rings(hdl32, vlp16)
+        assert not v.wide_rings(hdl32, hdl32) and not v.sparse(vlp16, vlp16)
+        between = 0.5 * (c.ring_min_fitness + c.min_fitness)
+        assert v([_hypothesis(0.1, between)], vlp16, vlp16).success
+        assert v([_hypothesis(0.1, between)], hdl32, hdl32).reasons == ['low_fitness']
+        below = 0.5 * (c.sparse_min_fitness + c.ring_min_fitness)
+        assert v([_hypothesis(0.1, below)], vlp16, vlp16).reasons == ['low_fitness']
+        # only the fitness gate: refinement converges from afar on 16-32 rings (no slid check)
+        assert v([_hypothesis(c.max_slide + 1.0)], vlp16, vlp16).success
+        off = Verify(v.covariance, v.distinct, dataclasses.replace(c, sparse_ring_spacing=0.0))
+        assert not off.wide_rings(vlp16, vlp16)
 
 
 def test_time_conventions_are_defined_once():
