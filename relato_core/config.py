@@ -384,6 +384,7 @@ class TrackingConfig:
     enabled: bool = True  # False: every scan goes through the global registration
     voxel_size: float = 1.0  # m; voxels of the local map (small_gicp GaussianVoxelMap, VGICP)
     source_voxel: float = 0.5  # m; grid of a new scan before it is refined against the map
+    wide_ring_neighbours: int = 15  # covariance neighbours on wide rings (VLP-16; 0: refine's)
     max_range: float = 100.0  # m; tracking uses points up to this range
     map_horizon: int = 100  # scans inserted after which an unused voxel is dropped
     min_fitness: float = 0.35  # a tracked pose with less overlap with the last scan: global
@@ -403,6 +404,7 @@ class TrackingConfig:
     def validate(self) -> None:
         _check(self.voxel_size > 0.0, 'tracking.voxel_size must be > 0')
         _check(self.source_voxel > 0.0, 'tracking.source_voxel must be > 0')
+        _check(self.wide_ring_neighbours >= 0, 'tracking.wide_ring_neighbours must be >= 0')
         _check(self.max_range > 2.0, 'tracking.max_range must be > 2 m')
         _check(self.map_horizon >= 1, 'tracking.map_horizon must be >= 1')
         _check(0.0 <= self.min_fitness <= 1.0, 'tracking.min_fitness must be in [0, 1]')

@@ -36,6 +36,7 @@ from relato_core.fitness import SCORE_POINTS, stride
 from relato_core.geometry import transform_errors
 from relato_core.geometry.se3 import rigid_inverse
 from relato_core.odometry.threshold import AdaptiveThreshold
+from relato_core.preprocess import ring_spacing
 
 __all__ = ['LocalMapTracker', 'TrackResult', 'TrackScan', 'get_tracking']
 
@@ -108,6 +109,10 @@ class LocalMapTracker:
             ``max_rmse``, ``max_correction``, ``max_correction_deg``); validated here.
         min_range: m, points nearer than this are dropped (the vehicle; ``preprocess``'s).
         neighbours: per point, for covariances and normals (the pair refiner's).
+        wide_ring_neighbours: the same for a sensor with wide rings (``tracking``'s; 0: as
+            ``neighbours``), decided from the first scan after each reset.
+        wide_rings: degrees between rings from which a sensor has wide ones (the
+            verification's ``sparse_ring_spacing``; 0: never).
         inlier_distance: m, fitness radius (the pair verification's).
         max_degeneracy: ratio below: degenerate, not trusted (0 disables; the verification's).
         threads: OpenMP threads of small_gicp (``pipeline.threads``).
@@ -122,6 +127,8 @@ class LocalMapTracker:
         *,
         min_range: float,
         neighbours: int,
+        wide_ring_neighbours: int = 0,
+        wide_rings: float = 0.0,
         inlier_distance: float,
         max_degeneracy: float,
         threads: int,
@@ -132,7 +139,9 @@ class LocalMapTracker:
                 f'tracking.max_range ({config.max_range} m) must exceed min_range ({min_range} m)'
             )
         self.config = config
-        self.min_range, self.neighbours, self.threads = min_range, neighbours, threads
+        self.min_range, self.threads = min_range, threads
+        self._neighbours, self._wide = neighbours, (wide_ring_neighbours, wide_rings)
+        self.neighbours = neighbours
         self.inlier_distance, self.max_degeneracy = inlier_distance, max_degeneracy
         self.threshold = AdaptiveThreshold(_INITIAL_SIGMA, _MIN_MOTION, config.max_range)
         self.reset()
@@ -145,6 +154,8 @@ class LocalMapTracker:
         self._last: tuple[TrackScan, np.ndarray] | None = None  # previous trusted scan, pose
         self.threshold.reset()
         self.insertions = 0
+        self.neighbours = self._neighbours
+        self.ring_spacing: float | None = None  # the sensor's, read from the first scan
 
     @property
     def empty(self) -> bool:
@@ -177,6 +188,8 @@ class LocalMapTracker:
         if not np.isfinite(xyz.sum()):
             xyz = xyz[np.isfinite(xyz).all(axis=1)]
         xyz = np.ascontiguousarray(xyz, dtype=np.float64)
+        if self.ring_spacing is None:
+            self._choose_neighbours(xyz)
         if len(xyz) < self.neighbours:
             raise DataError(f'too few points for tracking: {len(xyz)} finite')
         # the grid first, the range band on its (~10x fewer) points
@@ -197,6 +210,27 @@ class LocalMapTracker:
         pts = np.ascontiguousarray(cloud.points()[:, :3])
         length = float(np.sqrt(np.mean(np.einsum('ij,ij->i', pts, pts)))) or 1.0
         return TrackScan(pts, cloud, tree, length)
+
+    def _choose_neighbours(self, xyz: np.ndarray) -> None:
+        """The covariance neighbours for this sensor, from its ring spacing.
+
+        On a sensor with wide rings (VLP-16: 2 deg, OS0-32: 2.9 deg) the ``neighbours``
+        nearest points of a ground point lie on its own ring, a short arc: a line, whose
+        covariance leaves the normal any direction across the ring (small_gicp's plane
+        regularisation picks one), so rings of the ground pose as walls across the travel and
+        bias the motion along it. A longer arc curves and fixes the normal: 15 neighbours
+        instead of 10 took the simulated VLP-16 drives' mean signed error along travel from
+        +2.17 +/- 0.88 to +0.29 +/- 0.52 mm (sim08) and ATE 0.194 -> 0.114 m (four 300-scan
+        drives: ATE 0.040/0.102/0.033/0.194 -> 0.025/0.115/0.023/0.114 m), while on HDL-64E
+        (rings 0.5 deg apart, neighbourhoods already span several) 15 made two of four drives
+        worse (ATE 0.018 -> 0.040, 0.014 -> 0.068 m).
+        """
+        wide_neighbours, wide_rings = self._wide
+        self.ring_spacing = ring_spacing(xyz)
+        if wide_neighbours > 0 and wide_rings > 0.0 and self.ring_spacing >= wide_rings:
+            self.neighbours = wide_neighbours
+        else:
+            self.neighbours = self._neighbours
 
     def track(
         self, scan: TrackScan, initial: np.ndarray, max_correction: float | None = None
@@ -323,6 +357,8 @@ def get_tracking(config: RelatoConfig) -> LocalMapTracker:
         config.tracking,
         min_range=config.preprocess.min_range,
         neighbours=config.refine.neighbours,
+        wide_ring_neighbours=config.tracking.wide_ring_neighbours,
+        wide_rings=config.verify.sparse_ring_spacing if config.verify.adaptive else 0.0,
         inlier_distance=config.verify.inlier_distance,
         max_degeneracy=config.verify.max_degeneracy,
         threads=config.pipeline.threads,

@@ -130,3 +130,34 @@ def test_the_tracker_takes_its_section_and_the_pair_pipelines_values() -> None:
     assert tracker.inlier_distance == cfg.verify.inlier_distance
     assert tracker.max_degeneracy == cfg.verify.max_degeneracy
     assert tracker.threads == cfg.pipeline.threads
+
+
+def _ring_scan(beams: int, fov_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """A spinning sensor in a room of 30 x 30 x 8 m: each beam's returns all round."""
+    az = np.linspace(0.0, 2 * np.pi, 1800, endpoint=False)
+    el = np.radians(np.linspace(-fov_deg / 2, fov_deg / 2, beams))
+    a, e = np.meshgrid(az, el)
+    d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1).reshape(-1, 3)
+    # distance to the walls (|x|, |y| = 15 m), floor (z = -1.7 m) or ceiling (z = 6.3 m)
+    with np.errstate(divide='ignore'):
+        walls = np.minimum(15 / np.abs(d[:, 0]), 15 / np.abs(d[:, 1]))
+        t = np.minimum(walls, np.where(d[:, 2] < 0, -1.7 / d[:, 2], 6.3 / d[:, 2]))
+    return d * (t + rng.normal(0.0, 0.02, len(t)))[:, None]
+
+
+def test_wide_rings_get_more_covariance_neighbours_until_a_reset() -> None:
+    cfg = RelatoConfig()
+    rng = np.random.default_rng(3)
+    tracker = get_tracking(cfg)
+    assert tracker.ring_spacing is None and tracker.neighbours == cfg.refine.neighbours
+    tracker.prepare(_ring_scan(16, 30.0, rng))  # a VLP-16: 2 deg between rings
+    assert tracker.ring_spacing == pytest.approx(2.0, abs=0.15)
+    assert tracker.neighbours == cfg.tracking.wide_ring_neighbours
+    tracker.prepare(_ring_scan(64, 26.9, rng))  # the sensor is decided once per reset
+    assert tracker.neighbours == cfg.tracking.wide_ring_neighbours
+    tracker.reset()
+    tracker.prepare(_ring_scan(64, 26.9, rng))  # an HDL-64E: 0.43 deg
+    assert tracker.ring_spacing < 1.0 and tracker.neighbours == cfg.refine.neighbours
+    off = get_tracking(cfg.replace('tracking', wide_ring_neighbours=0))
+    off.prepare(_ring_scan(16, 30.0, rng))
+    assert off.neighbours == cfg.refine.neighbours
