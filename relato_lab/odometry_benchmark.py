@@ -10,7 +10,10 @@ drive; every N-th frame, an optional added yaw per scan):
    (:func:`relato_lab.replay.replay`, default parameters plus ``--param``): the node drops
    what it cannot keep up with, so "scans with odometry" is what a robot would get;
 3. KISS-ICP 1.3 and GenZ-ICP run in this process on the same scans (no deskew, 100 m range;
-   their latency is their compute time per scan, they never drop a scan);
+   their latency is their compute time per scan, they never drop a scan); where the clouds
+   carry per-point times (a simulated drive with rolling acquisition) KISS-ICP runs a second
+   time with its own deskewing on those times, as ``kiss-icp+deskew``
+   (:func:`relato_lab.replay.baseline.run_kiss_icp`, scored at the stamp);
 4. all three are scored alike (:mod:`relato_lab.scoring`: success = RE < 5 deg and
    TE < 0.6 m per scan pair, ATE after SE(3) alignment, RE/TE medians, the mean signed
    per-scan error along and across travel in mm and the path length ratio, which show a
@@ -79,6 +82,7 @@ DEFAULT_CASES = (
 PATH_COUNTERS = ('path_tracking', 'path_global', 'path_fallback', 'crosscheck_runs',
                  'crosscheck_disagreed', 'relocalised')  # fmt: skip
 PEERS = ('kiss-icp', 'genz-icp')
+DESKEWING_PEER = 'kiss-icp+deskew'  # where the clouds carry per-point times
 
 
 @dataclass(frozen=True)
@@ -242,6 +246,24 @@ def run_peer(name: str, bag: str | Path) -> tuple[Any, list[float]]:
     return Trajectory.from_poses(stamps, np.stack(poses), 'odom', 'velodyne'), times
 
 
+def _has_point_times(bag: str | Path) -> bool:
+    """Whether the bag's first cloud carries a per-point time field a driver writes."""
+    from relato_core.pointcloud2 import CloudFormatError, cloud_to_numpy
+    from relato_lab.replay.bag import bag_clouds
+
+    clouds = bag_clouds(bag)
+    try:
+        msg = next(clouds, None)
+    finally:
+        clouds.close()
+    if msg is None:
+        return False
+    try:
+        return cloud_to_numpy(msg, with_times=True).times is not None
+    except CloudFormatError:
+        return False
+
+
 def _node_counters(out_bag: Path) -> dict[str, float]:
     """The node's counters in its last ``/diagnostics`` message of the replay, and its own
     times there (``*_ms``: the latency from a scan's arrival in the node to its publication,
@@ -298,6 +320,14 @@ def run_case(case: Case, data_root: Path, out: Path, params: list[str], progress
         s = score_trajectory(peer, traj, gt, latencies_ms=times)
         trajs[peer] = traj
         methods[peer] = _row(s, len(traj), len(traj), {})
+        scores.append(s)
+    if _has_point_times(bag):
+        from relato_lab.replay.baseline import run_kiss_icp
+
+        traj, times = run_kiss_icp(bag)  # its own deskew, from the clouds' times
+        s = score_trajectory(DESKEWING_PEER, traj, gt, latencies_ms=times)
+        trajs[DESKEWING_PEER] = traj
+        methods[DESKEWING_PEER] = _row(s, len(traj), len(traj), {})
         scores.append(s)
     write_report(scores, gt, trajs, folder / 'score.json', folder / 'trajectory.png', case.name)
     return {'case': case.name, 'hz': case.hz, 'yaw_deg': case.yaw_deg, 'scans': len(gt),
@@ -372,6 +402,8 @@ def plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     names = ['relato', *PEERS]
+    if any(DESKEWING_PEER in r['methods'] for r in rows):
+        names.append(DESKEWING_PEER)
     labels = [r['case'] for r in rows]
     x = np.arange(len(rows))
     w = 0.8 / len(names)
@@ -383,8 +415,8 @@ def plot(rows: list[dict], path: Path) -> None:
     )
     for ax, (title, get) in zip(axes, panels, strict=True):
         for k, name in enumerate(names):
-            vals = [get(r['methods'][name]) for r in rows]
-            ax.bar(x + (k - 1) * w, vals, w, label=name)
+            vals = [get(r['methods'][name]) if name in r['methods'] else 0.0 for r in rows]
+            ax.bar(x + (k - (len(names) - 1) / 2) * w, vals, w, label=name)
         ax.set_ylabel(title)
         ax.grid(True, axis='y', alpha=0.3)
     axes[1].set_yscale('log')

@@ -44,8 +44,8 @@ What it does, in order:
 
 The latency reported is publish -> odometry arrival in this process (DDS transport of the
 cloud, conversion, registration, publication). KISS-ICP runs in this process on the same
-scans read from the bag (``deskew`` off, no per-point timestamps); its "latency" is its
-compute time per scan.
+scans read from the bag, deskewing them with their per-point times where the clouds carry them
+(``baseline``); its "latency" is its compute time per scan.
 
 Example::
 

@@ -23,6 +23,7 @@ from relato_lab.data.kitti2bag import (
     select_frames,
     typestore,
 )
+from relato_lab.odometry_benchmark import _has_point_times
 from relato_lab.scoring import read_odometry
 from relato_ros.pointcloud import cloud_to_numpy
 
@@ -127,6 +128,8 @@ def test_round_trip_handmade_sequence(tmp_path: Path) -> None:
     _check_round_trip(seq, tmp_path / 'spin', yaw_per_scan_deg=-37.5, every=2, storage='mcap')
     stamps = read_summary(tmp_path / 'plain')['stamps_ns']
     assert np.allclose(np.diff(stamps), 0.5e9)
+    # no time field: benchmark-odometry runs no deskewing KISS-ICP on it
+    assert not _has_point_times(tmp_path / 'plain')
 
 
 def test_round_trip_simulated_sequence(tmp_path: Path) -> None:
@@ -284,6 +287,7 @@ def test_simulated_rolling_scans_carry_the_drivers_time_field(
         cloud = cloud_to_numpy(msg, with_times=True, drop_invalid=False)
         assert cloud.time_field == field
         np.testing.assert_allclose(cloud.times, times, rtol=0, atol=1e-8)
+    assert _has_point_times(tmp_path / 'bag')  # benchmark-odometry's kiss-icp+deskew runs
 
 
 def test_time_sidecars_must_be_on_every_scan(tmp_path: Path) -> None:
