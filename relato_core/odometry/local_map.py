@@ -226,11 +226,12 @@ class LocalMapTracker:
         worse (ATE 0.018 -> 0.040, 0.014 -> 0.068 m).
         """
         wide_neighbours, wide_rings = self._wide
-        self.ring_spacing = ring_spacing(xyz)
-        if wide_neighbours > 0 and wide_rings > 0.0 and self.ring_spacing >= wide_rings:
-            self.neighbours = wide_neighbours
-        else:
-            self.neighbours = self._neighbours
+        spacing = ring_spacing(xyz)
+        if spacing <= 0.0:  # too few points to tell: the next scan decides
+            return
+        self.ring_spacing = spacing
+        wide = wide_neighbours > 0 and wide_rings > 0.0 and spacing >= wide_rings
+        self.neighbours = wide_neighbours if wide else self._neighbours
 
     def track(
         self, scan: TrackScan, initial: np.ndarray, max_correction: float | None = None

@@ -150,6 +150,8 @@ def test_wide_rings_get_more_covariance_neighbours_until_a_reset() -> None:
     rng = np.random.default_rng(3)
     tracker = get_tracking(cfg)
     assert tracker.ring_spacing is None and tracker.neighbours == cfg.refine.neighbours
+    tracker.prepare(_ring_scan(16, 30.0, rng)[::300])  # too few points to tell: undecided
+    assert tracker.ring_spacing is None and tracker.neighbours == cfg.refine.neighbours
     tracker.prepare(_ring_scan(16, 30.0, rng))  # a VLP-16: 2 deg between rings
     assert tracker.ring_spacing == pytest.approx(2.0, abs=0.15)
     assert tracker.neighbours == cfg.tracking.wide_ring_neighbours
