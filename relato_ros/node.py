@@ -164,6 +164,7 @@ class RegistrationNode(Node):
         self._extrinsics: dict[str, np.ndarray] = {}
         self._reset_requests = 0  # incremented by the reset service
         self._resets_done = 0  # applied by the worker
+        self._logged_rings: float | None = None  # the sensor's ring spacing, once logged
 
         self._odom_pub = self.create_publisher(Odometry, 'odom', 10)
         self._transform_pub = self.create_publisher(TransformStamped, 'transform', 10)
@@ -381,6 +382,17 @@ class RegistrationNode(Node):
 
     def _log_update(self, update: OdometryUpdate) -> None:
         log = self.get_logger()
+        tracker = self._odometry.tracker
+        spacing = tracker.ring_spacing
+        if spacing is not None and spacing != self._logged_rings:
+            self._logged_rings = spacing  # once per reset (the tracker decides then)
+            wide = spacing >= self._config.verify.sparse_ring_spacing > 0.0
+            log.info(
+                f'sensor rings {spacing:.2f} deg apart: '
+                + (f'wide rings (tracking with {tracker.neighbours} covariance neighbours, '
+                   f'pair fitness gate {self._config.verify.ring_min_fitness})'
+                   if wide else 'dense')
+            )  # fmt: skip
         if isinstance(update, TrackedUpdate) and update.global_reason:
             log.info(f'global path ({update.path}): {update.global_reason}',
                      throttle_duration_sec=_THROTTLE_S)  # fmt: skip
