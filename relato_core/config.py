@@ -494,8 +494,14 @@ class RelatoConfig:
         return cls(**kwargs).validate()
 
     def replace(self, section: str, **values: Any) -> RelatoConfig:
-        """A copy with some values of one section changed (validated)."""
+        """A copy with some values of one section changed (validated).
+
+        Raises:
+            ConfigError: an unknown section or field, or an invalid value.
+        """
         data = self.to_dict()
+        if section not in data:
+            raise ConfigError(f'unknown config section {section!r} (one of {sorted(data)})')
         data[section].update(values)
         return RelatoConfig.from_dict(data)
 

@@ -257,17 +257,14 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [n for n in names if n not in SENSORS]
     if unknown:
         ap.error(f'unknown sensors {unknown}; choose from {sorted(SENSORS)}')
-    overrides: dict[str, dict[str, Any]] = {'model': {'weights': args.weights}}
+    cfg = RelatoConfig().replace('model', weights=args.weights)
     for item in args.param:
         key, sep, value = item.partition('=')
         section, dot, name = key.partition('.')
         if not (sep and dot and section and name):
             ap.error(f'--param {item!r}: write SECTION.FIELD=VALUE')
-        overrides.setdefault(section, {})[name] = yaml.safe_load(value)
-    data = RelatoConfig().to_dict()
-    for section, values in overrides.items():
-        data.setdefault(section, {}).update(values)
-    reg = Registrar(RelatoConfig.from_dict(data))
+        cfg = cfg.replace(section, **{name: yaml.safe_load(value)})
+    reg = Registrar(cfg)
     reg.warm_up(helper=False)
     rows: list[dict[str, Any]] = []
     t_all = time.perf_counter()

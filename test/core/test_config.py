@@ -190,3 +190,11 @@ def test_training_yaml_of_either_layout(tmp_path: Path) -> None:
     bad.write_text('training: {bogus: 1}\n')
     with pytest.raises(ConfigError, match=r"unknown key\(s\) in 'training': \['bogus'\]"):
         read_training_yaml(bad)
+
+
+def test_replace_names_an_unknown_section_or_field() -> None:
+    with pytest.raises(ConfigError, match="unknown config section 'verfy'"):
+        RelatoConfig().replace('verfy', min_fitness=0.2)
+    with pytest.raises(ConfigError, match='bogus'):
+        RelatoConfig().replace('verify', bogus=1)
+    assert RelatoConfig().replace('verify', min_fitness=0.2).verify.min_fitness == 0.2
