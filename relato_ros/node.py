@@ -386,12 +386,11 @@ class RegistrationNode(Node):
         spacing = tracker.ring_spacing
         if spacing is not None and spacing != self._logged_rings:
             self._logged_rings = spacing  # once per reset (the tracker decides then)
-            wide = spacing >= self._config.verify.sparse_ring_spacing > 0.0
             log.info(
                 f'sensor rings {spacing:.2f} deg apart: '
                 + (f'wide rings (tracking with {tracker.neighbours} covariance neighbours, '
                    f'pair fitness gate {self._config.verify.ring_min_fitness})'
-                   if wide else 'dense')
+                   if tracker.wide_rings else 'dense')
             )  # fmt: skip
         if isinstance(update, TrackedUpdate) and update.global_reason:
             log.info(f'global path ({update.path}): {update.global_reason}',

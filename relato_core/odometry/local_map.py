@@ -140,8 +140,8 @@ class LocalMapTracker:
             )
         self.config = config
         self.min_range, self.threads = min_range, threads
-        self._neighbours, self._wide = neighbours, (wide_ring_neighbours, wide_rings)
-        self.neighbours = neighbours
+        self._neighbours, self._wide_neighbours = neighbours, wide_ring_neighbours
+        self._wide_rings = wide_rings
         self.inlier_distance, self.max_degeneracy = inlier_distance, max_degeneracy
         self.threshold = AdaptiveThreshold(_INITIAL_SIGMA, _MIN_MOTION, config.max_range)
         self.reset()
@@ -154,7 +154,7 @@ class LocalMapTracker:
         self._last: tuple[TrackScan, np.ndarray] | None = None  # previous trusted scan, pose
         self.threshold.reset()
         self.insertions = 0
-        self.neighbours = self._neighbours
+        self.neighbours = self._neighbours  # wide_ring_neighbours once the sensor is known
         self.ring_spacing: float | None = None  # the sensor's, read from the first scan
 
     @property
@@ -225,13 +225,18 @@ class LocalMapTracker:
         (rings 0.5 deg apart, neighbourhoods already span several) 15 made two of four drives
         worse (ATE 0.018 -> 0.040, 0.014 -> 0.068 m).
         """
-        wide_neighbours, wide_rings = self._wide
         spacing = ring_spacing(xyz)
         if spacing <= 0.0:  # too few points to tell: the next scan decides
             return
         self.ring_spacing = spacing
-        wide = wide_neighbours > 0 and wide_rings > 0.0 and spacing >= wide_rings
-        self.neighbours = wide_neighbours if wide else self._neighbours
+        wide = self.wide_rings and self._wide_neighbours > 0
+        self.neighbours = self._wide_neighbours if wide else self._neighbours
+
+    @property
+    def wide_rings(self) -> bool:
+        """Whether the sensor read since the last reset has wide rings (False until read)."""
+        spacing = self.ring_spacing
+        return spacing is not None and 0.0 < self._wide_rings <= spacing
 
     def track(
         self, scan: TrackScan, initial: np.ndarray, max_correction: float | None = None

@@ -153,13 +153,14 @@ def test_wide_rings_get_more_covariance_neighbours_until_a_reset() -> None:
     tracker.prepare(_ring_scan(16, 30.0, rng)[::300])  # too few points to tell: undecided
     assert tracker.ring_spacing is None and tracker.neighbours == cfg.refine.neighbours
     tracker.prepare(_ring_scan(16, 30.0, rng))  # a VLP-16: 2 deg between rings
-    assert tracker.ring_spacing == pytest.approx(2.0, abs=0.15)
+    assert tracker.ring_spacing == pytest.approx(2.0, abs=0.15) and tracker.wide_rings
     assert tracker.neighbours == cfg.tracking.wide_ring_neighbours
     tracker.prepare(_ring_scan(64, 26.9, rng))  # the sensor is decided once per reset
     assert tracker.neighbours == cfg.tracking.wide_ring_neighbours
     tracker.reset()
     tracker.prepare(_ring_scan(64, 26.9, rng))  # an HDL-64E: 0.43 deg
     assert tracker.ring_spacing < 1.0 and tracker.neighbours == cfg.refine.neighbours
+    assert not tracker.wide_rings
     off = get_tracking(cfg.replace('tracking', wide_ring_neighbours=0))
     off.prepare(_ring_scan(16, 30.0, rng))
     assert off.neighbours == cfg.refine.neighbours
