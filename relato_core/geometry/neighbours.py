@@ -233,7 +233,7 @@ def voxel_downsample(
     if not voxel >= 0:
         raise ConfigError(f'voxel_downsample: voxel must be >= 0, got {voxel}')
     out_dtype = pts.dtype if np.issubdtype(pts.dtype, np.floating) else np.float64
-    pts = pts[np.isfinite(pts[:, :3]).all(1)]
+    pts = pts[finite_mask(pts, xyz_only=True)]
     if voxel == 0 or len(pts) == 0:
         out = pts.astype(out_dtype, copy=True)
         inv = np.arange(len(pts), dtype=np.int64)

@@ -33,7 +33,7 @@ from relato_core import covariance as cov
 from relato_core.config import RelatoConfig, TrackingConfig
 from relato_core.errors import ConfigError, DataError
 from relato_core.fitness import SCORE_POINTS, stride
-from relato_core.geometry import transform_errors
+from relato_core.geometry import finite_mask, transform_errors
 from relato_core.geometry.se3 import rigid_inverse
 from relato_core.odometry.threshold import AdaptiveThreshold
 from relato_core.preprocess import ring_spacing
@@ -186,7 +186,7 @@ class LocalMapTracker:
         """
         xyz = np.asarray(points)[:, :3]
         if not np.isfinite(xyz.sum()):
-            xyz = xyz[np.isfinite(xyz).all(axis=1)]
+            xyz = xyz[finite_mask(xyz)]
         xyz = np.ascontiguousarray(xyz, dtype=np.float64)
         if self.ring_spacing is None:
             self._choose_neighbours(xyz)
