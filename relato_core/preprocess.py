@@ -62,9 +62,9 @@ class PreparedCloud:
 
 def valid_points(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
     """The finite, non-zero xyz of ``points (N, 3+)`` within the range band -> ``(M, 3)``."""
-    xyz, r2 = _ranges(points)
+    cols, r2 = _ranges(points)
     keep = np.isfinite(r2) & (r2 > 0.0) & (r2 >= min_range**2) & (r2 <= max_range**2)
-    return _rows(xyz, keep)
+    return _rows(cols, keep)
 
 
 _RING_BIN_DEG = 0.05  # elevation histogram: finer than the densest sensor's beams (0.18 deg)
@@ -118,20 +118,26 @@ def ring_spacing(xyz: np.ndarray) -> float:
     return float(np.median(np.diff(where)))
 
 
-def _ranges(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(xyz, r2)``: the float32 xyz of ``points (N, 3+)`` (a view where it can be) and the
-    squared ranges."""
+def _ranges(points: np.ndarray) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """``(columns, r2)``: the float32 x, y, z of ``points (N, 3+)`` as three columns (views
+    where they can be) and the squared ranges, summed column by column: ``(x*x + y*y) + z*z``,
+    the order ``einsum('ij,ij->i')`` sums a row in (the same floats), ~2.5x faster than it on a
+    KITTI scan's strided ``(N, 4)`` rows."""
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise DataError(f'a cloud must be (N, 3+), got {pts.shape}')
-    xyz = pts[:, :3].astype(np.float32, copy=False)
-    return xyz, np.einsum('ij,ij->i', xyz, xyz)
+    cols = tuple(pts[:, k].astype(np.float32, copy=False) for k in range(3))
+    r2 = cols[0] * cols[0]
+    r2 += cols[1] * cols[1]
+    r2 += cols[2] * cols[2]
+    return cols, r2
 
 
-def _rows(xyz: np.ndarray, keep: np.ndarray) -> np.ndarray:
-    """The rows of ``xyz`` where ``keep``: ``take`` of their indices, ~4x faster than a boolean
-    index of a 2-D array."""
-    return xyz.take(np.flatnonzero(keep), axis=0)
+def _rows(cols: tuple[np.ndarray, ...], keep: np.ndarray) -> np.ndarray:
+    """The ``(M, 3)`` float32 rows where ``keep`` of three columns: each column's kept entries,
+    then stacked (~2.5x faster than gathering the rows of a strided ``(N, 4)`` scan)."""
+    idx = np.flatnonzero(keep)
+    return np.stack([c.take(idx) for c in cols], axis=1)
 
 
 _STREET_RANGE = 10.0  # m; median range from which a cloud's extent is a street's (no finer grid)
@@ -147,7 +153,7 @@ def derived_min_range(points: np.ndarray, cfg: PreprocessConfig) -> float:
 def _filtered(points: np.ndarray, cfg: PreprocessConfig) -> tuple[np.ndarray, float]:
     """``(xyz, min_range)``: the valid xyz of ``points`` within ``[min_range, max_range]``,
     with the minimum range of :func:`derived_min_range`; the ranges are computed once."""
-    xyz, r2 = _ranges(points)
+    cols, r2 = _ranges(points)
     ok = np.isfinite(r2) & (r2 > 0.0) & (r2 <= cfg.max_range**2)
     min_range = float(cfg.min_range)
     if cfg.adaptive:
@@ -156,7 +162,7 @@ def _filtered(points: np.ndarray, cfg: PreprocessConfig) -> tuple[np.ndarray, fl
             k = int(cfg.near_fraction * len(band))
             q = float(np.sqrt(np.partition(band, k)[k]))
             min_range = float(min(max(q, cfg.min_range_floor), cfg.min_range))
-    return _rows(xyz, ok & (r2 >= min_range**2)), min_range
+    return _rows(cols, ok & (r2 >= min_range**2)), min_range
 
 
 def _adaptive_voxel(
