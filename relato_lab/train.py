@@ -130,7 +130,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--recentre',
         type=float,
-        help='share of pairs whose source is first moved 30-100 %% of the way to the target',
+        help='share of pairs whose source is first moved part of the way to the target',
+    )
+    parser.add_argument(
+        '--recentre-range',
+        type=float,
+        nargs=2,
+        metavar=('LOW', 'HIGH'),
+        help='how far a re-centred source is moved, a share of the way drawn from [LOW, HIGH] '
+        '(default 0.3 1.0; 0.4 2.0 leaves no prior on the remaining motion)',
     )
     parser.add_argument(
         '--refine-corr-distance', type=float, help='m; denoising targets counted within this'
@@ -212,6 +220,9 @@ def _training_overrides(args: argparse.Namespace) -> dict[str, Any]:
         'loss_lambda': getattr(args, 'loss_lambda', None),
         'refine_corr_distance': getattr(args, 'refine_corr_distance', None),
         'train_recentre': getattr(args, 'recentre', None),
+        'train_recentre_range': (
+            list(args.recentre_range) if getattr(args, 'recentre_range', None) else None
+        ),
     }
     return {k: v for k, v in out.items() if v is not None}
 
@@ -479,6 +490,7 @@ class Trainer:
                 ('loss_lambda', 'loss_lambda'),
                 ('refine_corr_distance', 'refine_corr_distance'),
                 ('recentre', 'train_recentre'),
+                ('recentre_range', 'train_recentre_range'),
             ):
                 if getattr(args, key, None) is not None:
                     self.train_cfg = dataclasses.replace(
@@ -644,6 +656,7 @@ class Trainer:
             cfg.train_noise,
             return_keys=True,
             recentre_share=cfg.train_recentre,
+            recentre_range=tuple(cfg.train_recentre_range),
         )
         mine = slice(self.dist.rank * self.local_batch, (self.dist.rank + 1) * self.local_batch)
         src, tgt, T, keys = src[mine], tgt[mine], T[mine], keys[mine]

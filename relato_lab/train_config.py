@@ -60,6 +60,11 @@ class TrainingConfig:
     train_noise: float = 0.02  # m; Gaussian noise per point
     train_dropout: float = 0.1  # share of raw points dropped before sampling
     train_recentre: float = 0.0  # share of pairs whose source is first moved part way (iterations)
+    # how far (share of the way) a re-centred source is moved, drawn uniformly: [0.3, 1.0] never
+    # passes the target, so the remaining motion always points along the source's own offset
+    # from the origin, a prior a later pass can fall back on (docs/notes/session13.md);
+    # [0.4, 2.0] has E[1/share] = 1: no prior on the remaining motion's direction
+    train_recentre_range: list[float] = field(default_factory=lambda: [0.3, 1.0])
 
     def validate(self) -> TrainingConfig:
         _check(0.0 <= self.loss_lambda <= 1.0, 'training.loss_lambda must be in [0, 1]')
@@ -70,6 +75,11 @@ class TrainingConfig:
         _check(len(self.adam_betas) == 2, 'training.adam_betas: [beta1, beta2]')
         _check(0.0 <= self.train_dropout < 1.0, 'training.train_dropout must be in [0, 1)')
         _check(0.0 <= self.train_recentre <= 1.0, 'training.train_recentre must be in [0, 1]')
+        lo_hi = self.train_recentre_range
+        _check(
+            len(lo_hi) == 2 and 0.0 < lo_hi[0] <= lo_hi[1],
+            'training.train_recentre_range: [low, high] with 0 < low <= high',
+        )
         _check(self.train_yaw_range >= 0.0, 'training.train_yaw_range must be >= 0')
         return self
 

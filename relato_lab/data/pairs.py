@@ -372,12 +372,14 @@ def sample_batch(
     noise: float,
     return_keys: bool = False,
     recentre_share: float = 0.0,
+    recentre_range: tuple[float, float] = (0.3, 1.0),
 ) -> tuple[np.ndarray, ...]:
     """A random augmented batch ``src (B, N, 3)``, ``tgt (B, N, 3)``, ``T_tgt_src (B, 4, 4)``.
 
     Each item: a random pair, a random variant of each frame, source and target swapped half
     of the time, with ``recentre_share`` the source moved part of the way to the target
-    (:func:`~relato_core.data.augment.recentre`), then :func:`augment_pair`. With
+    (:func:`~relato_core.data.augment.recentre`; the share drawn uniformly from
+    ``recentre_range``, past the target where it exceeds 1), then :func:`augment_pair`. With
     ``return_keys``, also ``(B, 2)`` flat indices
     ``frame * V + variant`` of the source and target clouds (their rigidly moved originals).
     """
@@ -392,8 +394,8 @@ def sample_batch(
             src, tgt, T = swap(src, tgt, T)
             key = key[::-1]
         if recentre_share > 0.0 and rng.random() < recentre_share:
-            # residual displacement from 0 to the whole: what later inference passes see
-            src, T = recentre(src, T, rng.uniform(0.3, 1.0))
+            # what later inference passes see: the source moved by an earlier estimate
+            src, T = recentre(src, T, rng.uniform(*recentre_range))
         src, tgt, T = augment_pair(src, tgt, T, rng, yaw_deg, tilt_deg, noise)
         srcs.append(src)
         tgts.append(tgt)

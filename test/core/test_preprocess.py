@@ -8,7 +8,7 @@ import pytest
 from relato_core.config import PreprocessConfig
 from relato_core.errors import DataError
 from relato_core.preprocess import PreparedCloud, preprocess, valid_points
-from relato_lab.data.augment import augment_pair, random_rotation
+from relato_lab.data.augment import augment_pair, random_rotation, recentre
 from relato_lab.data.kitti import KittiSequence
 from relato_lab.data.pairs import PairCache, cache_sequence, sample_batch
 
@@ -80,6 +80,19 @@ class TestAugment:
         s2, t2, T2 = augment_pair(src, tgt, T, rng, 180.0, 2.0, 0.0)
         np.testing.assert_allclose(s2 @ T2[:3, :3].T + T2[:3, 3], t2, atol=1e-3)
 
+    @pytest.mark.parametrize('share', [0.3, 1.0, 1.6])
+    def test_recentre_keeps_the_truth_and_may_pass_the_target(self, share: float) -> None:
+        rng = np.random.default_rng(1)
+        tgt = cloud(200)[:, :3]
+        T = random_rotation(rng, 60.0, 0.0)
+        T[:3, 3] = [3.0, 0.5, 0.0]
+        Ti = np.linalg.inv(T)
+        src = (tgt @ Ti[:3, :3].T + Ti[:3, 3]).astype(np.float32)
+        s2, T2 = recentre(src, T, share)
+        np.testing.assert_allclose(s2 @ T2[:3, :3].T + T2[:3, 3], tgt, atol=1e-4)
+        # what is left of the motion: (1 - share) of it, backwards once past the target
+        np.testing.assert_allclose(T2[:3, 3], (1.0 - share) * T[:3, 3], atol=1e-9)
+
     def test_cache_round_trip_and_batches(self, raw22, tmp_path) -> None:
         cfg = PreprocessConfig(num_random=2048, num_points=256)
         rng = np.random.default_rng(0)
@@ -91,3 +104,10 @@ class TestAugment:
         np.testing.assert_array_equal(back.transforms, cache.transforms)
         src, tgt, T = sample_batch(back, 3, rng, 180.0, 2.0, 0.01)
         assert src.shape == tgt.shape == (3, 256, 3) and T.shape == (3, 4, 4)
+        # every source re-centred 1.5 of the way: what is left is half a pair's motion
+        moved = sample_batch(
+            back, 8, rng, 0.0, 0.0, 0.0, recentre_share=1.0, recentre_range=(1.5, 1.5)
+        )[2]
+        whole = np.linalg.norm(back.transforms[:, :3, 3], axis=1)
+        for t in np.linalg.norm(moved[:, :3, 3], axis=1):
+            assert np.min(np.abs(2.0 * t - whole)) < 1e-4
