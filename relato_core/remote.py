@@ -69,7 +69,7 @@ def prepared_payload(
     ``multiprocessing`` itself started; the target's encoding comes over as numpy).
     """
     cloud = registrar.prepare(points)
-    if cloud.net_points is not None and len(cloud.points) and hasattr(registrar.coarse, 'encode'):
+    if cloud.net_points is not None and len(cloud.points) and registrar.abilities.can_encode:
         registrar.coarse.encode(cloud, seed)
     return {
         'points': cloud.points,
