@@ -17,7 +17,16 @@ import torch
 
 from relato_core.errors import ConfigError, DataError
 
-__all__ = ['knn', 'ball_query', 'gather', 'voxel_downsample', 'range_mask', 'finite_mask']
+__all__ = [
+    'knn',
+    'ball_query',
+    'ball_from_tree',
+    'tree_query',
+    'gather',
+    'voxel_downsample',
+    'range_mask',
+    'finite_mask',
+]
 
 # Distance-matrix entries computed at once per chunk of queries (float32: 4 bytes each).
 _CHUNK_ELEMENTS = 1 << 24
@@ -45,34 +54,49 @@ def _ret(x: torch.Tensor, unbatched: bool, was_numpy: bool) -> Any:
     return x.cpu().numpy() if was_numpy else x
 
 
+def tree_query(tree: Any, query: np.ndarray, k: int, bound: float = np.inf) -> tuple[Any, Any]:
+    """The ``k`` nearest points of a scipy ``cKDTree`` for each row of ``query (M, D)``.
+
+    ``bound``: neighbours beyond it are not searched for (a ball query masks them anyway; ~2x
+    faster where most of the k lie outside); their slots repeat the nearest neighbour, at
+    distance ``inf``. The nearest neighbour is always found, whatever its distance.
+
+    Returns:
+        ``(dist (M, k) float64, idx (M, k))`` numpy, sorted by distance.
+    """
+    d, i = tree.query(query, k=k, distance_upper_bound=bound)
+    d, i = np.asarray(d).reshape(len(query), k), np.asarray(i).reshape(len(query), k)
+    if np.isfinite(bound):
+        lone = ~np.isfinite(d[:, 0])  # not even the nearest within the bound
+        if lone.any():
+            d0, i0 = tree.query(query[lone], k=1)
+            d[lone, 0], i[lone, 0] = d0, i0
+        i = np.where(~np.isfinite(d), i[:, :1], i)
+    return d, i
+
+
+def ball_from_tree(tree: Any, query: np.ndarray, radius: float, k: int) -> tuple[Any, Any]:
+    """:func:`ball_query` of one cloud against a scipy ``cKDTree``, in numpy: the same
+    ``(idx (M, k) int64, mask (M, k) bool)`` as ``ball_query`` gives on the CPU (tested), for
+    callers that already hold the tree and numpy points (the network's structure of one cloud).
+    ``k`` must not exceed the tree's points."""
+    d, idx = tree_query(tree, query, k, float(radius) * (1.0 + 1e-6))
+    mask = d.astype(np.float32) <= np.float32(radius)  # ball_query compares in float32
+    mask[:, 0] = True
+    return np.where(mask, idx, idx[:, :1]).astype(np.int64), mask
+
+
 def _knn_tree(
     q: torch.Tensor, r: torch.Tensor, k: int, bound: float = np.inf
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``_knn`` by a KD-tree per batch element (CPU tensors without gradients).
-
-    ``bound``: neighbours beyond it are not searched for (the ball query masks them anyway;
-    ~2x faster where most of the k lie outside); their slots repeat the nearest neighbour, at
-    distance ``inf``. The nearest neighbour is always found, whatever its distance.
-    """
+    """``_knn`` by a KD-tree per batch element (CPU tensors without gradients): see
+    :func:`tree_query`."""
     from scipy.spatial import cKDTree
 
     qn, rn = q.detach().numpy(), r.detach().numpy()
-    dists, idxs = [], []
-    for b in range(q.shape[0]):
-        tree = cKDTree(rn[b])
-        d, i = tree.query(qn[b], k=k, distance_upper_bound=bound)
-        d, i = np.asarray(d).reshape(q.shape[1], k), np.asarray(i).reshape(q.shape[1], k)
-        if np.isfinite(bound):
-            lone = ~np.isfinite(d[:, 0])  # not even the nearest within the bound
-            if lone.any():
-                d0, i0 = tree.query(qn[b][lone], k=1)
-                d[lone, 0], i[lone, 0] = d0, i0
-            missing = ~np.isfinite(d)
-            i = np.where(missing, i[:, :1], i)
-        dists.append(d)
-        idxs.append(i)
-    dist = torch.from_numpy(np.stack(dists)).to(q.dtype)
-    return dist, torch.from_numpy(np.stack(idxs).astype(np.int64))
+    pairs = [tree_query(cKDTree(rn[b]), qn[b], k, bound) for b in range(q.shape[0])]
+    dist = torch.from_numpy(np.stack([d for d, _ in pairs])).to(q.dtype)
+    return dist, torch.from_numpy(np.stack([i for _, i in pairs]).astype(np.int64))
 
 
 def _knn(

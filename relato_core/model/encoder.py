@@ -8,11 +8,14 @@ points, features and indices are kept for the decoder's skip connections.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
 from relato_core.geometry import farthest_point_sampling, gather
+from relato_core.geometry.neighbours import ball_from_tree
 from relato_core.model.attention import GeLatto, neighbourhood
 
 __all__ = ['Level', 'ResNetLayer', 'Encoder', 'input_features', 'take']
@@ -136,20 +139,28 @@ class Encoder(nn.Module):
         self.blocks = nn.ModuleList(blocks)
         self.middle = ResNetLayer(prev, prev, middle_radius, max_neighbours, yaw_canonical, groups)
 
-    def structure(self, points: torch.Tensor) -> tuple[list, list]:
+    def structure(self, points: torch.Tensor, trees: list | None = None) -> tuple[list, list]:
         """The parameter-free part: each level's neighbourhoods and the FPS between levels.
 
         It depends only on distances, so it holds for any rigid motion of ``points`` (and,
         approximately, for slightly noisy copies), which lets training compute it once per
         cached cloud.
 
+        One cloud on the CPU (inference) is done in numpy with one KD-tree per level (the same
+        neighbours and samples as the batched path: the same tree queries and FPS calls without
+        the tensor round trips between them, ~3 ms less a 1,024-point cloud; tested equal).
+
         Args:
             points: ``(B, N, 3)`` rescaled, canonical first point.
+            trees: a list to receive each level's scipy ``cKDTree`` (one-cloud CPU path only;
+                the decoder's interpolation re-uses them); left empty otherwise.
 
         Returns:
             ``hoods``: per level (blocks then middle) ``(idx, mask)`` ``(B, N_l, k)``;
             ``sels``: per block ``(B, N_{l+1})`` FPS indices into level ``l``.
         """
+        if points.shape[0] == 1 and points.device.type == 'cpu':
+            return self._structure_one(points[0].detach().numpy(), trees)
         hoods, sels = [], []
         sizes = self.fps_points + [self.middle_points]
         with torch.no_grad():
@@ -161,6 +172,25 @@ class Encoder(nn.Module):
                 points = take(points, sel)
             attn = self.middle.attn
             hoods.append(neighbourhood(points, points, attn.radius, attn.k))
+        return hoods, sels
+
+    def _structure_one(self, points: np.ndarray, trees: list | None) -> tuple[list, list]:
+        """:meth:`structure` of one cloud ``(N, 3)`` float32 in numpy (batch axis added back)."""
+        from scipy.spatial import cKDTree
+
+        hoods, sels = [], []
+        layers = [block[0].attn for block in self.blocks] + [self.middle.attn]
+        sizes: list[Any] = self.fps_points + [self.middle_points, None]
+        for attn, size in zip(layers, sizes, strict=True):
+            tree = cKDTree(points)
+            if trees is not None:
+                trees.append(tree)
+            idx, mask = ball_from_tree(tree, points, attn.radius, min(attn.k, len(points)))
+            hoods.append((torch.from_numpy(idx)[None], torch.from_numpy(mask)[None]))
+            if size is not None:
+                sel = farthest_point_sampling(points, min(size, len(points)))
+                sels.append(torch.from_numpy(sel)[None])
+                points = points[sel]
         return hoods, sels
 
     def forward(

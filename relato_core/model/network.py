@@ -250,11 +250,12 @@ class ReLaTo(nn.Module):
             xs, _ = self._frame(points)
             perm = canonical_order(xs, torch.zeros_like(xs[:, 0]))
             xs = take(xs, perm)
-            hoods, sels = self.encoder.structure(xs)
+            trees: list = []  # one cloud on the CPU: the encoder's KD-trees, for the decoder
+            hoods, sels = self.encoder.structure(xs, trees)
             level_points = [xs]
             for sel in sels:
                 level_points.append(take(level_points[-1], sel))
-            interp = self.decoder.structure(level_points)
+            interp = self.decoder.structure(level_points, trees)
         return Structure(perm, hoods, sels, interp)
 
     def embed(

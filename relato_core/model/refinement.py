@@ -15,10 +15,14 @@ neighbours among 1,024 points span.
 
 from __future__ import annotations
 
+from typing import Any
+
+import numpy as np
 import torch
 from torch import nn
 
 from relato_core.geometry import gather, knn
+from relato_core.geometry.neighbours import tree_query
 from relato_core.model.encoder import Level
 
 __all__ = ['interpolation_weights', 'interpolate', 'Decoder', 'Denoiser', 'LocalRematcher']
@@ -34,8 +38,23 @@ def interpolation_weights(
     """
     with torch.no_grad():
         dist, idx = knn(fine, coarse, min(k, coarse.shape[1]))  # (B, N, k)
-        w = 1.0 / (dist + 1e-8)
-        return idx, w / w.sum(dim=-1, keepdim=True)
+        return _normalised(idx, dist)
+
+
+def _weights_from_tree(
+    tree: Any, fine: torch.Tensor, k: int = 3
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`interpolation_weights` of one cloud ``fine (N, 3)`` (CPU) whose coarse level's
+    KD-tree is ``tree``."""
+    dist, idx = tree_query(tree, fine.numpy(), min(k, tree.n))
+    dist = torch.from_numpy(dist).to(fine.dtype)  # as knn returns it
+    return _normalised(torch.from_numpy(idx.astype(np.int64))[None], dist[None])
+
+
+def _normalised(idx: torch.Tensor, dist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse-distance weights of neighbours at ``dist``, summing to one per point."""
+    w = 1.0 / (dist + 1e-8)
+    return idx, w / w.sum(dim=-1, keepdim=True)
 
 
 def interpolate(feats: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -70,8 +89,18 @@ class Decoder(nn.Module):
         self.stages = nn.ModuleList(stages)
 
     @staticmethod
-    def structure(level_points: list[torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Interpolation ``(idx, w)`` per stage, from each level's points (finest first)."""
+    def structure(
+        level_points: list[torch.Tensor], trees: list | None = None
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Interpolation ``(idx, w)`` per stage, from each level's points (finest first).
+
+        ``trees``: each level's scipy ``cKDTree`` of one cloud (``Encoder.structure``'s), to
+        query instead of building them again (the same neighbours)."""
+        if trees:
+            return [
+                _weights_from_tree(trees[i + 1], fine[0])
+                for i, fine in reversed(list(enumerate(level_points[:-1])))
+            ]
         pairs = list(zip(level_points[:-1], level_points[1:], strict=True))
         return [interpolation_weights(fine, coarse) for fine, coarse in reversed(pairs)]
 

@@ -158,6 +158,28 @@ class TestForward:
             assert torch.allclose(fresh[key], reused[key], atol=1e-4), key
 
 
+class TestStructure:
+    """One cloud on the CPU takes the encoder's numpy path (one KD-tree per level, re-used by
+    the decoder); a batch the tensor path. They must agree exactly: the weights were trained
+    on the batched one."""
+
+    @pytest.mark.parametrize('variant', ['yaw', 'paper'])
+    @pytest.mark.parametrize('n', [N, 40, 9])
+    def test_one_cloud_path_equals_the_batched_one(self, variant: str, n: int) -> None:
+        net = net_of(tiny(variant)).eval()
+        pts = scene(n, seed=4)
+        pts[1::7] = pts[::7][: len(pts[1::7])]  # exact duplicates, as padded clouds have
+        one = net.structure(torch.from_numpy(pts)[None])
+        both = net.structure(torch.from_numpy(np.stack([pts, pts])))  # the batched path
+        assert torch.equal(one.perm, both.perm[:1])
+        for (i, m), (j, k) in zip(one.hoods, both.hoods, strict=True):
+            assert torch.equal(i, j[:1]) and torch.equal(m, k[:1])
+        for a, b in zip(one.sels, both.sels, strict=True):
+            assert torch.equal(a, b[:1])
+        for (i, w), (j, v) in zip(one.interp, both.interp, strict=True):
+            assert torch.equal(i, j[:1]) and torch.equal(w, v[:1])
+
+
 class TestYawInvariance:
     def test_features_unchanged_under_z_rotation(self) -> None:
         """A quarter turn ((x, y) -> (-y, x)) is exact in float32: every distance is the same
