@@ -27,11 +27,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
 from relato_core.config import PreprocessConfig
 from relato_core.errors import DataError
 from relato_core.geometry import farthest_point_sampling
+from relato_core.geometry.voxel import voxel_means
 
 __all__ = ['PreparedCloud', 'derived_min_range', 'preprocess', 'ring_spacing', 'valid_points']
 
@@ -182,10 +182,8 @@ def _adaptive_voxel(
 
 
 def _voxel(xyz: np.ndarray, size: float) -> np.ndarray:
-    if size <= 0.0 or len(xyz) == 0:
-        return xyz.astype(np.float64)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
-    return np.asarray(cloud.voxel_down_sample(size).points)
+    """open3d's voxel grid of ``xyz`` (:func:`relato_core.geometry.voxel.voxel_means`)."""
+    return voxel_means(xyz, size)
 
 
 def preprocess(

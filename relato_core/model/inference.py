@@ -181,11 +181,16 @@ class NetworkEstimator:
     def warm_up(self, passes: int = 2) -> None:
         """Runs the network ``passes`` times on a synthetic cloud, so that a live system's first
         real registration does not pay torch's first-call costs (~4x a later call here), nor
-        ``model.engine: compile``'s compile (seconds to ~90 s)."""
+        ``model.engine: compile``'s compile (seconds to ~90 s), nor the voxel grid's (numba:
+        ~0.4 s to load its compiled kernel, ~2 s to compile it the first time on a machine)."""
         n = self.cfg.preprocess.num_points
         rng = np.random.default_rng(0)
         xyz = rng.uniform(-20.0, 20.0, (n, 3)).astype(np.float32)
         xyz[:, 2] *= 0.1
+        try:
+            self.prepare(xyz)
+        except DataError:  # a preprocessing that keeps too little of it: nothing to warm
+            pass
         pts = torch.from_numpy(xyz).to(self.device)[None]
         with torch.inference_mode():
             for _ in range(passes):

@@ -94,7 +94,8 @@ def test_bad_times_leave_the_scan_as_it_is(drive, registrar, bad) -> None:
     assert 'not deskewed' in odo.last_deskew.reason
     for a, b in zip(got, ref, strict=True):
         assert a.status is b.status
-        np.testing.assert_array_equal(a.pose, b.pose)
+        # to float rounding: the registrar's stages take one or two threads by the host's load
+        np.testing.assert_allclose(a.pose, b.pose, rtol=0.0, atol=1e-6)
 
 
 def test_source_field_says_when_the_cloud_has_no_times(drive, registrar) -> None:

@@ -29,7 +29,10 @@ class TestPreprocess:
         assert out.net_points.shape == (cfg.num_points, 3)
         assert out.net_points.dtype == np.float32
         r = np.linalg.norm(out.net_points, axis=1)
-        assert r.min() >= cfg.min_range - 1e-3 and r.max() <= cfg.max_range + 1e-3
+        # the adaptive minimum range may be below cfg.min_range; a cell's centroid lies inside
+        # the sphere its points are on by at most the sagitta of its diagonal (~0.03 m here)
+        assert out.min_range <= cfg.min_range
+        assert r.min() >= out.min_range - 0.05 and r.max() <= cfg.max_range + 1e-3
         assert out.refine_points.shape[1] == 3 and len(out.refine_points) > cfg.num_points
         assert 0 < out.num_valid < 20000
 

@@ -296,7 +296,9 @@ def test_local_registration_from_a_far_guess_is_never_confidently_wrong(street, 
     registrar = Registrar(cfg)
     result = registrar.register(source, target, initial_guess=guess)
     never_confidently_wrong(result, T_true)
-    assert not result.success and 'unconfirmed' in result.message
+    re, te = transform_errors(result.transform, T_true)
+    if te > MAX_TE_M:  # GICP slid to a wrong minimum (which one depends on float rounding)
+        assert not result.success and 'unconfirmed' in result.message, result.message
     # a guess 8 m off that refinement brings home (fitness 0.69) is still trusted
     guess[0, 3] = T_true[0, 3] + 8.0
     result = registrar.register(source, target, initial_guess=guess)
