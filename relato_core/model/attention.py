@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from relato_core.geometry import ball_query, gather
+from relato_core.model import kernels
 
 __all__ = ['GeLatto', 'PackedHood', 'neighbourhood', 'relative_positions']
 
@@ -244,9 +245,11 @@ class GeLatto(nn.Module):
     def _attend_packed(self, feats: torch.Tensor, hood: PackedHood) -> torch.Tensor:
         """:meth:`forward` over the slots inside the ball only (no autograd: in place).
 
-        The scores (group-major, :func:`_scores_t`) are scattered back into the
-        ``(G, B * N * k)`` slots (the others at ``_NEG``, as in :meth:`forward`) for the
-        softmax, and the weighted values summed per centre with ``index_add_``."""
+        The scores are group-major (:func:`_scores_t`); with numba the softmax and the
+        weighted sum run in one pass over the slots (:func:`kernels.attend_packed`), else they
+        are scattered back into the ``(G, B * N * k)`` slots (the others at ``_NEG``, as in
+        :meth:`forward`) for the softmax, and the weighted values summed per centre with
+        ``index_add_``."""
         B, N, k = hood.shape
         G = self.groups
         pos = self.geometric(hood.rel)  # (E, C)
@@ -256,6 +259,11 @@ class GeLatto(nn.Module):
         score = _scores_t(
             self.latent_score[1], diff, pos, self.geo_score.weight, self.geo_score.bias
         )  # (G, E)
+        if kernels.applies(score, pos, flat) and score.shape[1]:
+            vals = self.value(flat)
+            return kernels.attend_packed(score, hood.rows, hood.cols, vals, pos, B * N).view(
+                B, N, -1
+            )
         slots = torch.full((G, B * N * k), _NEG, dtype=score.dtype, device=score.device)
         slots.index_copy_(1, hood.slots, score)
         attn = torch.softmax(slots.view(G, B * N, k), dim=-1).view(G, B * N * k)

@@ -19,6 +19,7 @@ import torch
 
 from relato_core.config import ArchitectureConfig, ModelConfig, PreprocessConfig, RelatoConfig
 from relato_core.errors import DataError, WeightsError
+from relato_core.model import kernels
 from relato_core.model.network import Encoded, ReLaTo
 from relato_core.model.serialization import configs_of, load_checkpoint
 from relato_core.preprocess import PreparedCloud, preprocess
@@ -181,8 +182,9 @@ class NetworkEstimator:
     def warm_up(self, passes: int = 2) -> None:
         """Runs the network ``passes`` times on a synthetic cloud, so that a live system's first
         real registration does not pay torch's first-call costs (~4x a later call here), nor
-        ``model.engine: compile``'s compile (seconds to ~90 s), nor the voxel grid's (numba:
-        ~0.4 s to load its compiled kernel, ~2 s to compile it the first time on a machine)."""
+        ``model.engine: compile``'s compile (seconds to ~90 s), nor numba's for the voxel grid
+        and the packed attention (~0.4 s to load the compiled kernels, ~2 s each to compile
+        them the first time on a machine)."""
         n = self.cfg.preprocess.num_points
         rng = np.random.default_rng(0)
         xyz = rng.uniform(-20.0, 20.0, (n, 3)).astype(np.float32)
@@ -191,6 +193,7 @@ class NetworkEstimator:
             self.prepare(xyz)
         except DataError:  # a preprocessing that keeps too little of it: nothing to warm
             pass
+        kernels.warm_up()
         pts = torch.from_numpy(xyz).to(self.device)[None]
         with torch.inference_mode():
             for _ in range(passes):

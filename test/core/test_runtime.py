@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from relato_core.config import ArchitectureConfig, ModelConfig, RelatoConfig
+from relato_core.model import kernels
 from relato_core.model.attention import GeLatto, PackedHood
 from relato_core.model.network import Encoded, ReLaTo
 from relato_core.model.pooling import consistency_scores
@@ -59,6 +60,40 @@ def test_a_sparse_neighbourhood_is_packed_and_gives_the_same_features(
     if packed:
         assert len(hood.rows) < 0.8 * batch * 400 * 16
     torch.testing.assert_close(got, expected.detach(), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason='numba is not installed')
+@pytest.mark.parametrize(('batch', 'width', 'groups'), [(1, 32, 8), (2, 48, 8), (1, 16, 0)])
+def test_the_packed_kernel_equals_the_torch_path(monkeypatch, batch, width, groups) -> None:
+    torch.manual_seed(6)
+    layer = GeLatto(width, width, 0.3, 16, True, groups).eval()
+    points, feats = torch.randn(batch, 500, 3) * 1.5, torch.randn(batch, 500, width)
+    with torch.inference_mode():
+        hood = layer.neighbours(points)
+        fused = layer(points, feats, hood)
+        monkeypatch.setattr(kernels, 'HAVE_NUMBA', False)
+        plain = layer(points, feats, hood)
+    assert isinstance(hood, PackedHood)
+    torch.testing.assert_close(fused, plain, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason='numba is not installed')
+def test_the_packed_kernel_softmax_holds_far_below_the_groups_maximum() -> None:
+    # centre 1's scores are ~300 below centre 0's: shifted by the group's maximum, their
+    # exponentials underflow to zero, and the kernel redoes that centre with its own maximum
+    score = torch.tensor([[0.0, -1.0, -300.0, -301.0, -302.0]])
+    rows, cols = torch.tensor([0, 0, 1, 1, 1]), torch.tensor([0, 1, 0, 1, 2])
+    vals = torch.tensor([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])
+    pos = torch.zeros(5, 2)
+    out = kernels.attend_packed(score, rows, cols, vals, pos, 2)
+    want = torch.stack(
+        [
+            torch.softmax(score[0, :2], 0) @ vals[:2],
+            torch.softmax(score[0, 2:], 0) @ vals,
+        ]
+    )
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out, want, atol=1e-6, rtol=1e-6)
 
 
 def test_the_encoder_gives_the_same_encoding_packed_or_not(monkeypatch) -> None:
