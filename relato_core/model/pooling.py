@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from relato_core.geometry import weighted_procrustes
+from relato_core.model import kernels
 
 __all__ = [
     'similarity',
@@ -118,7 +119,10 @@ _BLOCK_ROWS = 256  # rows of the (K, K) compatibility computed at once: ~1 MB, c
 def _compatibility(src: torch.Tensor, tgt: torch.Tensor, sigma: float) -> torch.Tensor:
     """:func:`consistency_scores`'s ``M`` without autograd, in place and by blocks of rows
     (the same values, to rounding): for the dense re-matching ``K`` is 1,024, and a whole
-    ``(K, K)`` float temporary (4 MB) leaves the cache on each of the six passes over it."""
+    ``(K, K)`` float temporary (4 MB) leaves the cache on each of the six passes over it. With
+    numba, :func:`relato_core.model.kernels.compatibility` (direct differences, ~8x faster)."""
+    if kernels.applies(src, tgt):
+        return kernels.compatibility(src, tgt, sigma)
     B, K, _ = src.shape
     M = torch.empty(B, K, K, dtype=src.dtype, device=src.device)
     for start in range(0, K, _BLOCK_ROWS):

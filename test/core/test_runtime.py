@@ -123,6 +123,25 @@ def test_in_place_consistency_equals_the_differentiable_one() -> None:
     assert float(got[:, 100:].mean()) > 3.0 * float(got[:, :100].mean())  # outliers score low
 
 
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason='numba is not installed')
+def test_the_compatibility_kernel_is_the_exact_matrix(monkeypatch) -> None:
+    from relato_core.model.pooling import _compatibility
+
+    torch.manual_seed(7)
+    src = torch.randn(2, 300, 3) * 0.5
+    tgt = src + 0.003 * torch.randn(2, 300, 3)
+    tgt[:, :60] += torch.randn(2, 60, 3)  # outliers
+    got = _compatibility(src, tgt, 0.05)
+    s, t = src.double(), tgt.double()
+    d = torch.cdist(s, s, compute_mode='donot_use_mm_for_euclid_dist') - torch.cdist(
+        t, t, compute_mode='donot_use_mm_for_euclid_dist'
+    )
+    exact = (1.0 - (d / 0.05) ** 2).clamp_min(0.0)
+    torch.testing.assert_close(got.double(), exact, atol=2e-5, rtol=0.0)
+    monkeypatch.setattr(kernels, 'HAVE_NUMBA', False)  # the torch path: the expanded cdist
+    torch.testing.assert_close(_compatibility(src, tgt, 0.05), got, atol=2e-3, rtol=0.0)
+
+
 def test_an_encoding_survives_the_trip_through_numpy() -> None:
     torch.manual_seed(2)
     net = ReLaTo(ArchitectureConfig(refinement='local')).eval()
