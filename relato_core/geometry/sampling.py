@@ -1,16 +1,17 @@
 """Point subsampling: farthest point sampling (FPS) and random subsets, returning indices.
 
 FPS backends, measured with ``tools/bench_geometry.py`` (1024 samples, ``OMP_NUM_THREADS=1``,
-shared 2-core machine; see docs/notes/issue13.md for the figures). The default on CPU is
-``fpsample.fps_sampling``: exact FPS (the same indices as the reference loop), one native call
-that releases the GIL once, so a node's worker no longer hands the GIL back ~4,000 times per
-scan (the convoy of docs/reliability.md). ``fpsample``'s faster bucket variants
-(``bucket_fps_kdline_sampling``, ~5x faster) are not used: in fpsample 1.0.2 they take the start
-point from the kd-tree-reordered array, so the first index is not ``start`` (the encoder needs
-every level to start at the canonical first point). fpsample repeats an index once every
-distinct location is taken (its issue #2); the result is made unique here, deterministically,
-the way the reference loop does it. The numpy loop stays as ``backend='numpy'`` (the
-definition, and the benchmark's peer); the batched torch loop runs on accelerators.
+shared 2-core machine; see docs/notes/issue13.md for the figures). The default on CPU is the
+reference loop compiled with numba (:func:`_fps_loop`: the same indices, ~2.4x faster than fpsample
+on a 1,024-point level), else ``fpsample.fps_sampling``: exact FPS (the same indices as the
+reference loop); either is one native call that releases the GIL once, so a node's worker no longer
+hands the GIL back ~4,000 times per scan (the convoy of docs/reliability.md). ``fpsample``'s faster
+bucket variants (``bucket_fps_kdline_sampling``, ~5x faster) are not used: in fpsample 1.0.2 they
+take the start point from the kd-tree-reordered array, so the first index is not ``start`` (the
+encoder needs every level to start at the canonical first point). fpsample repeats an index once
+every distinct location is taken (its issue #2); the result is made unique here, deterministically,
+the way the reference loop does it. The numpy loop stays as ``backend='numpy'`` (the definition,
+and the benchmark's peer); the batched torch loop runs on accelerators.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 import torch
 
 from relato_core.errors import ConfigError, DataError
+from relato_core.jit import HAVE_NUMBA, njit
 
 __all__ = ['farthest_point_sampling', 'random_subsample']
 
@@ -78,7 +80,34 @@ def _unique_like_reference(idx: np.ndarray, xyz: np.ndarray, n: int, start: int)
     return np.concatenate([keep, free[: n - len(keep)]])
 
 
+@njit()
+def _fps_loop(x, y, z, n, start):  # pragma: no cover - compiled
+    """:func:`_fps_numpy` in float32, the same operations in the same order (hence the same
+    indices, duplicates included), compiled."""
+    num = x.shape[0]
+    dist = np.full(num, np.inf, np.float32)
+    idx = np.empty(n, np.int64)
+    last = start
+    for i in range(n):
+        idx[i] = last
+        xl, yl, zl = x[last], y[last], z[last]
+        for j in range(num):
+            dx, dy, dz = x[j] - xl, y[j] - yl, z[j] - zl
+            d = dx * dx + dy * dy
+            dist[j] = min(dist[j], d + dz * dz)
+        dist[last] = -1.0
+        best, top = 0, dist[0]
+        for j in range(1, num):
+            if dist[j] > top:
+                best, top = j, dist[j]
+        last = best
+    return idx
+
+
 def _fps_native(points: np.ndarray, n: int, start: int) -> np.ndarray:
+    if HAVE_NUMBA:  # the reference loop compiled: ~2.4x faster than fpsample on 1,024 points
+        xyz = np.ascontiguousarray(points[:, :3].T, dtype=np.float32)  # (3, N)
+        return _fps_loop(xyz[0], xyz[1], xyz[2], int(n), int(start))
     import fpsample
 
     xyz = np.ascontiguousarray(points[:, :3], dtype=np.float32)
@@ -176,11 +205,11 @@ def farthest_point_sampling(
         start: first index (a tensor ``(B,)`` gives one per batch element for torch input).
         backend: ``'auto'`` (default): ``'native'`` for numpy input and for CPU tensors (one
             item at a time), the batched torch loop for tensors on an accelerator.
-            ``'native'``: fpsample's exact FPS in float32, one native call that releases the
-            GIL. ``'torch'`` forces the batched torch loop, ``'numpy'`` the vectorised numpy
-            loop (one Python iteration per sample); ``'open3d'`` (numpy input only) runs
-            open3d's C++ FPS and maps its cloud back to indices, which then come sorted by
-            position in the input, not in sampling order. ``'quick'`` (numpy input only):
+            ``'native'``: exact FPS in float32 (numba's or fpsample's), one native call that
+            releases the GIL. ``'torch'`` forces the batched torch loop, ``'numpy'`` the
+            vectorised numpy loop (one Python iteration per sample); ``'open3d'`` (numpy input
+            only) runs open3d's C++ FPS and maps its cloud back to indices, which then come
+            sorted by position in the input, not in sampling order. ``'quick'`` (numpy input only):
             fpsample's bucket / kd-tree FPS ("QuickFPS", ~10x faster than ``'native'`` on a
             7,168-point scan): exact FPS, but from a start point the library picks
             (deterministic; ``start`` is ignored), for callers that need any FPS, not a given

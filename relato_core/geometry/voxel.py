@@ -15,18 +15,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from relato_core.jit import HAVE_NUMBA, njit
+
 __all__ = ['voxel_means', 'HAVE_NUMBA']
 
 _KEY_BITS = 21  # per axis: 2 M cells, e.g. 630 km at 0.3 m
 
-try:
-    import numba
-except ImportError:  # pragma: no cover - numba is in requirements.txt
-    numba = None
 
-HAVE_NUMBA = numba is not None
-
-
+@njit()
 def _cells(xyz: np.ndarray, size: float) -> tuple[np.ndarray, bool]:  # pragma: no cover
     """Centroids of the occupied cells of ``xyz (N, 3)`` (float32 or float64), ``(M, 3)``
     float64, in first-occurrence order, and True; ``(0, 3)`` and False when the cells along an
@@ -86,10 +82,6 @@ def _cells(xyz: np.ndarray, size: float) -> tuple[np.ndarray, bool]:  # pragma: 
         out[v, 1] = sums[v, 1] / c
         out[v, 2] = sums[v, 2] / c
     return out, True
-
-
-if HAVE_NUMBA:
-    _cells = numba.njit(cache=True, boundscheck=False, nogil=True)(_cells)
 
 
 def _open3d(xyz: np.ndarray, size: float) -> np.ndarray:

@@ -20,19 +20,16 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from relato_core.jit import HAVE_NUMBA, njit
+
 __all__ = ['HAVE_NUMBA', 'applies', 'attend_packed', 'compatibility', 'warm_up']
 
-try:
-    import numba
-except ImportError:  # pragma: no cover - numba is in requirements.txt
-    numba = None
-
-HAVE_NUMBA = numba is not None
 # A centre whose exp-sum (scores shifted by the group's maximum over all slots) is below this
 # is redone with its own maximum: it cannot underflow to a zero sum then.
 _TINY = 1e-20
 
 
+@njit()
 def _attend(score, ex, rows, cols, vals, pos, out):  # pragma: no cover - compiled
     G, E = score.shape
     C = vals.shape[1]
@@ -69,6 +66,8 @@ def _attend(score, ex, rows, cols, vals, pos, out):  # pragma: no cover - compil
         e0 = e1
 
 
+# fastmath: the square roots and the row vectorise (float32 throughout)
+@njit(fastmath=True)
 def _compat(sx, sy, sz, tx, ty, tz, inv_sigma2, M):  # pragma: no cover - compiled
     K = sx.shape[0]
     for i in range(K):
@@ -79,12 +78,6 @@ def _compat(sx, sy, sz, tx, ty, tz, inv_sigma2, M):  # pragma: no cover - compil
             b0, b1, b2 = tx[j] - y0, ty[j] - y1, tz[j] - y2
             d = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2) - np.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
             M[i, j] = max(np.float32(0.0), np.float32(1.0) - d * d * inv_sigma2)
-
-
-if HAVE_NUMBA:
-    _attend = numba.njit(cache=True, boundscheck=False, nogil=True)(_attend)
-    # fastmath: the square roots and the row vectorise (float32 throughout)
-    _compat = numba.njit(cache=True, boundscheck=False, nogil=True, fastmath=True)(_compat)
 
 
 def applies(*tensors: torch.Tensor) -> bool:

@@ -105,6 +105,25 @@ class TestFarthestPointSampling:
             r_a = _assert_fps_sequence(p, a, start=start)
             assert r_a == pytest.approx(_assert_fps_sequence(p, b, start=start), rel=1e-3)
 
+    @pytest.mark.parametrize('compiled', [True, False], ids=['numba', 'fpsample'])
+    def test_native_gives_the_reference_indices(self, monkeypatch, compiled: bool) -> None:
+        from relato_core.geometry import sampling
+
+        if compiled and not sampling.HAVE_NUMBA:
+            pytest.skip('numba is not installed')
+        monkeypatch.setattr(sampling, 'HAVE_NUMBA', compiled)
+        rng = np.random.default_rng(12)
+        p = (rng.standard_normal((1024, 3)) * [15.0, 15.0, 1.0]).astype(np.float32)
+        dup = np.repeat(p[:200], 2, axis=0)  # exact copies
+        for cloud, n in ((p, 512), (p[:256], 128), (dup, 300)):
+            for start in (0, 7):
+                got = farthest_point_sampling(cloud, n, start=start, backend='native')
+                want = farthest_point_sampling(cloud, n, start=start, backend='numpy')
+                if compiled or cloud is not dup:  # numba's is the reference loop itself
+                    assert np.array_equal(got, want)
+                else:  # fpsample may take another copy of a location (an exact tie)
+                    assert np.array_equal(cloud[got[:200]], cloud[want[:200]])
+
     def test_native_is_one_call_not_a_loop(self) -> None:
         """No Python-level work per sample on the default path (the GIL convoy's cause)."""
         import sys
