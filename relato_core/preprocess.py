@@ -229,3 +229,18 @@ def preprocess(
     return PreparedCloud(
         net, refine, int(len(xyz)), min_range, voxel_size, refine_size, ring_spacing(xyz)
     )
+
+
+def warm_up(cfg: PreprocessConfig) -> None:
+    """Prepares a synthetic cloud (float32 and float64), so that the compiled kernels of the
+    preparation (the voxel grid, the exact FPS of the network's levels) are loaded, or the first
+    time on a machine compiled (~2 s each), now and not at a live system's first scan."""
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(-20.0, 20.0, (2 * cfg.num_points, 3))
+    xyz[:, 2] *= 0.1
+    for cloud in (xyz.astype(np.float32), xyz):
+        try:
+            preprocess(cloud, cfg, 0)
+        except DataError:  # a preprocessing that keeps too little of it: nothing to warm
+            pass
+    farthest_point_sampling(xyz[:64].astype(np.float32), 8, backend='native')

@@ -22,6 +22,7 @@ import numpy as np
 from relato_core.config import RelatoConfig
 from relato_core.errors import DataError
 from relato_core.geometry import transform_errors
+from relato_core.preprocess import warm_up as preprocess_warm_up
 from relato_core.protocol import RegistrationResult, failure
 from relato_core.runtime import tune_process
 from relato_core.stages import (
@@ -246,7 +247,9 @@ class Registrar:
         """Loads the network and pays torch's first-call costs now (~4x a later call), so that
         the first registration a user or a benchmark times is not the slow one; with ``helper``
         (and ``pipeline.parallel_prepare``) also starts the preparation process of cold pairs
-        and waits for it (:meth:`start_helper`)."""
+        and waits for it (:meth:`start_helper`). The preparation's compiled kernels are loaded
+        with or without a network (:func:`relato_core.preprocess.warm_up`)."""
+        preprocess_warm_up(self.config.preprocess)
         if self.abilities.needs_network:
             self.network().warm_up()
         if helper:

@@ -119,4 +119,18 @@ if [ "$(cat "$VENV/.relato-build" 2>/dev/null)" != "$build_hash" ] \
   echo "$build_hash" > "$VENV/.relato-build"
   say "built in $(( $(date +%s) - ts )) s"
 fi
+# 8. numba's kernels (relato_core/jit.py) compiled into their on-disk cache once (~2 s each),
+#    so that neither the first node started on this clone nor a timed test pays for it.
+kernels_hash=$(hash_of relato_core/jit.py relato_core/geometry/voxel.py \
+  relato_core/geometry/sampling.py relato_core/model/kernels.py requirements.lock)
+if [ "$(cat "$VENV/.relato-kernels" 2>/dev/null)" != "$kernels_hash" ]; then
+  ts=$(date +%s)
+  "$PY" -c 'from relato_core.config import PreprocessConfig
+from relato_core.model import kernels
+from relato_core.preprocess import warm_up
+warm_up(PreprocessConfig())
+kernels.warm_up()' || { say 'ERROR: compiling the numba kernels failed'; exit 1; }
+  echo "$kernels_hash" > "$VENV/.relato-kernels"
+  say "numba kernels compiled in $(( $(date +%s) - ts )) s"
+fi
 say "ready in $(( $(date +%s) - t0 )) s  (activate with: source tools/env.sh)"

@@ -23,6 +23,7 @@ from relato_core.model import kernels
 from relato_core.model.network import Encoded, ReLaTo
 from relato_core.model.serialization import configs_of, load_checkpoint
 from relato_core.preprocess import PreparedCloud, preprocess
+from relato_core.preprocess import warm_up as preprocess_warm_up
 from relato_core.runtime import keep_heap
 
 __all__ = [
@@ -189,10 +190,7 @@ class NetworkEstimator:
         rng = np.random.default_rng(0)
         xyz = rng.uniform(-20.0, 20.0, (n, 3)).astype(np.float32)
         xyz[:, 2] *= 0.1
-        try:
-            self.prepare(xyz)
-        except DataError:  # a preprocessing that keeps too little of it: nothing to warm
-            pass
+        preprocess_warm_up(self.cfg.preprocess)
         kernels.warm_up()
         pts = torch.from_numpy(xyz).to(self.device)[None]
         with torch.inference_mode():
