@@ -35,6 +35,7 @@ from relato_core.errors import ConfigError, DataError
 from relato_core.fitness import SCORE_POINTS, stride
 from relato_core.geometry import finite_mask, transform_errors
 from relato_core.geometry.se3 import rigid_inverse
+from relato_core.geometry.voxel import voxel_means
 from relato_core.odometry.threshold import AdaptiveThreshold
 from relato_core.preprocess import ring_spacing
 
@@ -192,15 +193,11 @@ class LocalMapTracker:
             self._choose_neighbours(xyz)
         if len(xyz) < self.neighbours:
             raise DataError(f'too few points for tracking: {len(xyz)} finite')
-        # the grid first, the range band on its (~10x fewer) points
-        cloud = small_gicp.voxelgrid_sampling(
-            xyz, self.config.source_voxel, num_threads=self.threads
-        )
-        pts = cloud.points()[:, :3]
+        # the grid first (small_gicp's cells), the range band on its (~10x fewer) points
+        pts = voxel_means(xyz, self.config.source_voxel, origin=True, threads=self.threads)
         r2 = np.einsum('ij,ij->i', pts, pts)
         keep = (r2 >= self.min_range**2) & (r2 <= self.config.max_range**2)
-        if not keep.all():
-            cloud = small_gicp.PointCloud(np.ascontiguousarray(pts[keep]))
+        cloud = small_gicp.PointCloud(np.ascontiguousarray(pts if keep.all() else pts[keep]))
         if cloud.size() < self.neighbours:
             raise DataError(f'too few points for tracking: {cloud.size()} voxels in range')
         tree = small_gicp.KdTree(cloud, num_threads=self.threads)

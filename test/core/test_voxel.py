@@ -71,3 +71,25 @@ def test_without_numba_open3d_serves(monkeypatch) -> None:
     monkeypatch.setattr(voxel, 'HAVE_NUMBA', False)
     xyz = street(5000, 3)
     np.testing.assert_array_equal(voxel_means(xyz, 0.3), open3d_grid(xyz, 0.3))
+
+
+def small_gicp_grid(xyz: np.ndarray, size: float) -> np.ndarray:
+    import small_gicp
+
+    pts = np.ascontiguousarray(xyz, dtype=np.float64)
+    return small_gicp.voxelgrid_sampling(pts, size, num_threads=1).points()[:, :3]
+
+
+@pytest.mark.skipif(not voxel.HAVE_NUMBA, reason='numba is not installed')
+@pytest.mark.parametrize('size', [0.5, 1.0])
+def test_origin_cells_and_centroids_are_small_gicps(size: float) -> None:
+    xyz = street(30000, 4, np.float64) + np.array([-3.3, 7.1, 0.2])  # cells on both sides of 0
+    got, want = voxel_means(xyz, size, origin=True), small_gicp_grid(xyz, size)
+    assert got.shape == want.shape  # the same cells; the centroids to the last bit or two
+    np.testing.assert_allclose(by_rows(got), by_rows(want), rtol=0.0, atol=1e-12)
+
+
+def test_without_numba_small_gicp_serves_the_origin_grid(monkeypatch) -> None:
+    monkeypatch.setattr(voxel, 'HAVE_NUMBA', False)
+    xyz = street(5000, 5, np.float64)
+    np.testing.assert_array_equal(voxel_means(xyz, 0.5, origin=True), small_gicp_grid(xyz, 0.5))
