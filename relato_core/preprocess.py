@@ -178,12 +178,7 @@ def _adaptive_voxel(
     finer = size * max(0.25, float(np.sqrt(len(grid) / target)), min(1.0, extent))
     if finer >= size:
         return grid, size
-    return _voxel(xyz, finer), finer
-
-
-def _voxel(xyz: np.ndarray, size: float) -> np.ndarray:
-    """open3d's voxel grid of ``xyz`` (:func:`relato_core.geometry.voxel.voxel_means`)."""
-    return voxel_means(xyz, size)
+    return voxel_means(xyz, finer), finer
 
 
 def preprocess(
@@ -207,7 +202,7 @@ def preprocess(
     if len(xyz) < 3:
         raise DataError(f'only {len(xyz)} valid points after the range filter')
     voxel_size = cfg.voxel_size
-    fine = _voxel(xyz, voxel_size)
+    fine = voxel_means(xyz, voxel_size)
     if cfg.adaptive:
         fine, voxel_size = _adaptive_voxel(xyz, fine, voxel_size, 2 * cfg.num_points)
     grid = fine.astype(np.float32)
@@ -222,7 +217,7 @@ def preprocess(
     # The refiner's grid is built from the (smaller) network grid when it is the coarser one.
     coarser = 0.0 < voxel_size <= cfg.refine_voxel_size
     refine_size = cfg.refine_voxel_size
-    refine = _voxel(fine if coarser else xyz, refine_size)
+    refine = voxel_means(fine if coarser else xyz, refine_size)
     if cfg.adaptive:
         refine, refine_size = _adaptive_voxel(xyz, refine, refine_size, cfg.min_refine_points)
     net = np.ascontiguousarray(net, np.float32)

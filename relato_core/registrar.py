@@ -248,10 +248,11 @@ class Registrar:
         the first registration a user or a benchmark times is not the slow one; with ``helper``
         (and ``pipeline.parallel_prepare``) also starts the preparation process of cold pairs
         and waits for it (:meth:`start_helper`). The preparation's compiled kernels are loaded
-        with or without a network (:func:`relato_core.preprocess.warm_up`)."""
-        preprocess_warm_up(self.config.preprocess)
+        with or without a network (the network's warm-up loads them too)."""
         if self.abilities.needs_network:
             self.network().warm_up()
+        else:
+            preprocess_warm_up(self.config.preprocess)
         if helper:
             self.start_helper(wait=True)
 

@@ -81,7 +81,7 @@ def _compat(sx, sy, sz, tx, ty, tz, inv_sigma2, M):  # pragma: no cover - compil
 
 
 def applies(*tensors: torch.Tensor) -> bool:
-    """Whether :func:`attend_packed` serves these tensors (numba, CPU, float32)."""
+    """Whether the kernels serve these tensors (numba, CPU, float32)."""
     return (
         HAVE_NUMBA
         and all(t.device.type == 'cpu' for t in tensors)
@@ -138,7 +138,6 @@ def warm_up() -> None:
     """Loads (or, the first time on a machine, compiles: ~2 s each) the kernels now, not at
     the first scan that needs them."""
     if HAVE_NUMBA:
-        one = torch.zeros(1, 1)
-        attend_packed(
-            one, torch.zeros(1, dtype=torch.long), torch.zeros(1, dtype=torch.long), one, one, 1
-        )
+        one, zero = torch.zeros(1, 1), torch.zeros(1, dtype=torch.long)
+        attend_packed(one, zero, zero, one, one, 1)
+        compatibility(torch.zeros(1, 2, 3), torch.zeros(1, 2, 3), 1.0)
