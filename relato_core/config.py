@@ -70,6 +70,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             'iterations': 1,
         },
         'architecture': {'similarity': 'dot', 'temperature': 1.0, 'refinement': 'paper'},
+        'preprocess': {'ground': 'keep'},
     },
 }
 
@@ -98,6 +99,8 @@ class PreprocessConfig:
     near_fraction: float = 0.01  # adaptive: the min range cuts at most this share (the ego)
     min_range_floor: float = 0.3  # m; adaptive: ...and lies in [min_range_floor, min_range]
     min_refine_points: int = 3000  # adaptive: finer grids (down to 1/4) below this many points
+    ground: str = 'remove'  # 'remove': the network's input without the ground plane; 'keep'
+    ground_above: float = 0.25  # m; 'remove': points less than this over the plane are ground
 
     def validate(self) -> None:
         _check(self.min_range >= 0.0, 'preprocess.min_range must be >= 0')
@@ -113,6 +116,8 @@ class PreprocessConfig:
         _check(self.num_random >= self.num_points, 'preprocess.num_random < num_points')
         _check(self.refine_voxel_size >= 0.0, 'preprocess.refine_voxel_size must be >= 0')
         _check(self.fps in ('quick', 'exact'), "preprocess.fps: 'quick' | 'exact'")
+        _check(self.ground in ('remove', 'keep'), "preprocess.ground: 'remove' | 'keep'")
+        _check(self.ground_above > 0.0, 'preprocess.ground_above must be > 0')
 
 
 @dataclass

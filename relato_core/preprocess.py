@@ -31,6 +31,7 @@ import numpy as np
 from relato_core.config import PreprocessConfig
 from relato_core.errors import DataError
 from relato_core.geometry import farthest_point_sampling
+from relato_core.geometry.ground import ground_mask, ground_plane
 from relato_core.geometry.voxel import voxel_means
 
 __all__ = ['PreparedCloud', 'derived_min_range', 'preprocess', 'ring_spacing', 'valid_points']
@@ -49,6 +50,8 @@ class PreparedCloud:
         voxel_size: m; the network grid used.
         refine_voxel_size: m; the refiner's grid used.
         ring_spacing: degrees between neighbouring beams (:func:`ring_spacing`; 0: unknown).
+        ground_share: the share of the network's grid left out as ground
+            (``preprocess.ground: remove``; 0 when kept or none was found).
     """
 
     net_points: np.ndarray
@@ -58,6 +61,7 @@ class PreparedCloud:
     voxel_size: float = 0.0
     refine_voxel_size: float = 0.0
     ring_spacing: float = 0.0
+    ground_share: float = 0.0
 
 
 def valid_points(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
@@ -206,6 +210,9 @@ def preprocess(
     if cfg.adaptive:
         fine, voxel_size = _adaptive_voxel(xyz, fine, voxel_size, 2 * cfg.num_points)
     grid = fine.astype(np.float32)
+    ground_share = 0.0
+    if cfg.ground == 'remove':
+        grid, ground_share = _without_ground(grid, cfg, rng)
     if len(grid) > cfg.num_random:
         grid = grid[rng.choice(len(grid), cfg.num_random, replace=False)]
     if len(grid) >= cfg.num_points:
@@ -222,8 +229,34 @@ def preprocess(
         refine, refine_size = _adaptive_voxel(xyz, refine, refine_size, cfg.min_refine_points)
     net = np.ascontiguousarray(net, np.float32)
     return PreparedCloud(
-        net, refine, int(len(xyz)), min_range, voxel_size, refine_size, ring_spacing(xyz)
+        net,
+        refine,
+        int(len(xyz)),
+        min_range,
+        voxel_size,
+        refine_size,
+        ring_spacing(xyz),
+        ground_share,
     )
+
+
+def _without_ground(
+    grid: np.ndarray, cfg: PreprocessConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, float]:
+    """``(grid, share)``: the network grid without its ground points (:mod:`ground
+    <relato_core.geometry.ground>`) and the share of the grid they were. Where too few points
+    are left for the network's input (an open field, a sparse sensor), ground points drawn at
+    random make it up."""
+    mask = ground_mask(grid, ground_plane(grid, rng), cfg.ground_above)
+    share = float(mask.mean()) if len(mask) else 0.0
+    if not mask.any():
+        return grid, share
+    rest = grid[~mask]
+    if len(rest) < cfg.num_points:
+        ground = grid[mask]
+        fill = rng.choice(len(ground), min(len(ground), cfg.num_points - len(rest)), replace=False)
+        rest = np.concatenate([rest, ground[np.sort(fill)]], axis=0)
+    return rest, share
 
 
 def warm_up(cfg: PreprocessConfig) -> None:

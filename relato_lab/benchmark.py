@@ -14,7 +14,8 @@ included; also the process CPU time, which a loaded host does not inflate) and p
 
 Methods: ``relato`` (the pipeline), the peers of :mod:`relato_lab.peers`, and the
 ablations (``--ablations``): ``relato_k32/k64/k256`` (model.top_k), ``relato_paper``
-(model.variant='paper'), ``relato_norefine`` (pipeline.refine='none'). Each relato run also
+(model.variant='paper'), ``relato_norefine`` (pipeline.refine='none'), ``relato_ground``
+(preprocess.ground='keep': the network's input with its ground points, as before). Each relato run also
 yields ``<name>:network`` (the network's refined estimate, before classical refinement) and
 ``<name>:coarse`` (its coarse estimate) at no extra cost.
 
@@ -76,6 +77,7 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     'relato_k256': {'model': {'top_k': 256}},
     'relato_paper': {'model': {'variant': 'paper'}},
     'relato_norefine': {'pipeline': {'refine': 'none'}},
+    'relato_ground': {'preprocess': {'ground': 'keep'}},
 }
 
 

@@ -85,6 +85,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--bands', default='0,1.5,4.5,9.5,20', help='distance band edges (m) of the summary'
     )
+    parser.add_argument(
+        '--ground',
+        choices=('remove', 'keep'),
+        help="the network's input without or with its ground points "
+        '(preprocess.ground; default: remove for yaw, keep for paper)',
+    )
     parser.add_argument('--threads', type=int, default=1)
     parser.add_argument('--out', help='folder for results.json and results.csv')
 
@@ -242,8 +248,9 @@ def run(args: argparse.Namespace) -> int:
         model['iterations'] = 1
     if args.iterate_min_translation is not None:
         model['iterate_min_translation'] = args.iterate_min_translation
+    ground = args.ground or ('keep' if args.variant == 'paper' else 'remove')
     try:
-        cfg = RelatoConfig.from_dict({'model': model})
+        cfg = RelatoConfig.from_dict({'model': model, 'preprocess': {'ground': ground}})
         est = NetworkEstimator(cfg)
         seq = _sequence(Path(args.data), args.sequence)
         levels = [float(v) for v in args.levels.split(',') if v]
@@ -263,6 +270,7 @@ def run(args: argparse.Namespace) -> int:
             if est.architecture.refinement == 'local'
             else ''
         )
+        + f', ground {ground}'
     )
     bands = summarise_bands(rows, edges)
     print(format_table(summary, title))

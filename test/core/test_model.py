@@ -39,7 +39,7 @@ def tiny(variant: str = 'yaw', **kw) -> RelatoConfig:
     data = {'model': base, 'architecture': {}}
     if variant == 'paper':
         for section, values in PRESETS['paper'].items():
-            data[section].update(values)
+            data.setdefault(section, {}).update(values)
     base.update(kw)
     return RelatoConfig.from_dict(data)
 
