@@ -15,9 +15,9 @@ included; also the process CPU time, which a loaded host does not inflate) and p
 Methods: ``relato`` (the pipeline), the peers of :mod:`relato_lab.peers`, and the
 ablations (``--ablations``): ``relato_k32/k64/k256`` (model.top_k), ``relato_paper``
 (model.variant='paper'), ``relato_norefine`` (pipeline.refine='none'), ``relato_ground``
-(preprocess.ground='keep': the network's input with its ground points, as before). Each relato run also
-yields ``<name>:network`` (the network's refined estimate, before classical refinement) and
-``<name>:coarse`` (its coarse estimate) at no extra cost.
+(preprocess.ground='keep': the network's input with its ground points, as before). Each
+relato run also yields ``<name>:network`` (the network's refined estimate, before classical
+refinement) and ``<name>:coarse`` (its coarse estimate) at no extra cost.
 
 Writes ``results.json`` (config, environment, summary, per-pair rows), ``summary.csv``,
 ``pairs.csv`` and ``figure.png`` (median RE and TE against rotation level, one line per
