@@ -70,7 +70,10 @@ def test_without_times_or_off_nothing_changes(drive, registrar) -> None:
     off, _ = _run(registrar, scans[:5], none, DeskewConfig(enabled=False))
     assert odo.counts['deskewed'] == 0 and odo.counts['deskew_skipped'] == 0
     for a, b in zip(plain, off, strict=True):
-        np.testing.assert_array_equal(a.pose, b.pose)
+        assert a.status is b.status
+        # to float rounding (7e-9 seen): the registrar's stages take one or two threads by the
+        # host's load, as in test_bad_times_leave_the_scan_as_it_is
+        np.testing.assert_allclose(a.pose, b.pose, rtol=0.0, atol=1e-6)
 
 
 @pytest.mark.parametrize(
