@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from relato_core.config import RelatoConfig
+from relato_core.config import PRESETS, RelatoConfig
 from relato_core.errors import RelatoError
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.model.inference import NetworkEstimator
@@ -248,9 +248,12 @@ def run(args: argparse.Namespace) -> int:
         model['iterations'] = 1
     if args.iterate_min_translation is not None:
         model['iterate_min_translation'] = args.iterate_min_translation
-    ground = args.ground or ('keep' if args.variant == 'paper' else 'remove')
+    # the paper's input is the preset's; --ground overrides either variant's
+    pre = dict(PRESETS['paper'].get('preprocess', {})) if args.variant == 'paper' else {}
+    if args.ground:
+        pre['ground'] = args.ground
     try:
-        cfg = RelatoConfig.from_dict({'model': model, 'preprocess': {'ground': ground}})
+        cfg = RelatoConfig.from_dict({'model': model, 'preprocess': pre})
         est = NetworkEstimator(cfg)
         seq = _sequence(Path(args.data), args.sequence)
         levels = [float(v) for v in args.levels.split(',') if v]
@@ -270,7 +273,7 @@ def run(args: argparse.Namespace) -> int:
             if est.architecture.refinement == 'local'
             else ''
         )
-        + f', ground {ground}'
+        + f', ground {est.cfg.preprocess.ground}'
     )
     bands = summarise_bands(rows, edges)
     print(format_table(summary, title))
