@@ -314,8 +314,21 @@ class VerifyConfig:
     sparse_max_degeneracy: float = 1e-3  # their degeneracy gate (ground rings: weak yaw)
     sparse_min_fitness: float = 0.2  # their fitness gate (rings of other beams fit less)
     max_slide: float = 1.5  # m; sparse: refinement moved the network's answer farther: refused
+    # Aliasing (relato_core/ambiguity.py): a distinct pose (a corridor's next door, a hall's
+    # half turn) with this share of the answer's discriminating support refuses it
+    ambiguity: bool = True  # False: no search for aliases
+    ambiguity_ratio: float = 0.8  # the curve of this threshold: docs/verification.md
+    ambiguity_range: float = 12.0  # m; aliases are searched this far along the plan view
+    ambiguity_half_turn: bool = True  # also the half turn about the vertical (symmetric halls)
+    ambiguity_guess_radius: float = 1.0  # m; an answer this near the initial guess (and within
+    # ambiguity_guess_deg) ignores aliases farther than twice that from it (tracking); 0: never
+    ambiguity_guess_deg: float = 5.0
 
     def validate(self) -> None:
+        _check(self.ambiguity_ratio > 0.0, 'verify.ambiguity_ratio must be > 0')
+        _check(self.ambiguity_range > 1.0, 'verify.ambiguity_range must be > 1 m')
+        _check(self.ambiguity_guess_radius >= 0.0, 'verify.ambiguity_guess_radius must be >= 0')
+        _check(self.ambiguity_guess_deg >= 0.0, 'verify.ambiguity_guess_deg must be >= 0')
         _check(self.min_points >= 3, 'verify.min_points must be >= 3')
         _check(self.sparse_points >= 0, 'verify.sparse_points must be >= 0')
         _check(self.sparse_ring_spacing >= 0.0, 'verify.sparse_ring_spacing must be >= 0')

@@ -167,7 +167,7 @@ class Registrar:
         with _timed(ms, 'refine'):
             refined = refine(self.hypotheses(coarse, initial_guess), src, tgt)
         with _timed(ms, 'verify'):
-            verdict = verify(refined, src, tgt)
+            verdict = verify(refined, src, tgt, initial_guess)
         if coarse.unfinished and not_clearly_right(verdict, self.config.verify):
             # the network's passes left (its encodings are cached); their hypotheses replace
             # the first pass's, so what is verified is what the eager pipeline verifies (more
@@ -175,11 +175,11 @@ class Registrar:
             with _timed(ms, 'passes'):
                 coarse = self.coarse(src, tgt, seed=seed)
                 refined = refine(self.hypotheses(coarse, initial_guess), src, tgt)
-                verdict = verify(refined, src, tgt)
+                verdict = verify(refined, src, tgt, initial_guess)
         if self.fallback is not None and self.fallback.wanted(verdict):
             with _timed(ms, 'fallback'):
                 refined += refine(self.fallback(src, tgt), src, tgt)
-                verdict = verify(refined, src, tgt)
+                verdict = verify(refined, src, tgt, initial_guess)
         ms['total'] = (time.perf_counter() - start) * 1e3
         ranked = sorted(refined, key=lambda h: (-h.fitness, h.rmse))
         return RegistrationResult(

@@ -2,9 +2,14 @@
 
 The reasons not to trust it: too few points (:meth:`Verify.too_few`), low fitness, high inlier
 RMSE, an equally good distinct rival (ambiguous), degenerate geometry (the covariance stage's
-Hessian has a nearly unobservable direction), and a start no global stage produced (the
+Hessian has a nearly unobservable direction), a start no global stage produced (the
 caller's guess, or identity) that refinement moved out of its capture range to an unconvincing
-fit (unconfirmed).
+fit (unconfirmed), and a world that repeats (aliased): an answer that passes everything else is
+searched for aliases, distinct poses with nearly its discriminating support (a corridor's next
+door, a symmetric hall's half turn: :mod:`relato_core.ambiguity`, ``verify.ambiguity*``); an
+aliased answer is refused, its covariance widened by the aliases' spread. An answer near the
+caller's guess (tracking's prediction) ignores aliases far from the guess: the prior tells
+them apart.
 
 Sparse clouds (``verify.adaptive``; fewer than ``sparse_points`` valid points in either scan, an
 8- or 16-beam sensor) get gates scaled to them: their few rings make the ground a set of circles
@@ -31,6 +36,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from relato_core import covariance as cov
+from relato_core.ambiguity import (
+    Ambiguity,
+    AmbiguitySettings,
+    AmbiguityTarget,
+    alias_covariance,
+    ambiguity,
+)
 from relato_core.config import RelatoConfig, VerifyConfig
 from relato_core.geometry import transform_errors
 from relato_core.stages.hypotheses import Distinct, Hypothesis
@@ -54,8 +66,9 @@ class Verdict:
     covariance: np.ndarray
     success: bool
     message: str
-    # low_fitness high_rmse ambiguous degenerate unconfirmed slid
+    # low_fitness high_rmse ambiguous aliased degenerate unconfirmed slid
     reasons: list[str] = field(default_factory=list)
+    ambiguity: Ambiguity | None = None  # the search for aliases (None: not run)
 
 
 class Verify:
@@ -65,6 +78,7 @@ class Verify:
         covariance: the covariance stage.
         distinct: when a rival is another answer (the ``hypotheses`` section's).
         config: the ``verify`` section.
+        threads: KD-tree threads of the search for aliases.
     """
 
     def __init__(
@@ -72,10 +86,20 @@ class Verify:
         covariance: Callable[[Hypothesis, Cloud, Cloud], np.ndarray],
         distinct: Distinct,
         config: VerifyConfig,
+        threads: int = 1,
     ) -> None:
         self.covariance = covariance
         self.distinct = distinct
         self.config = config
+        self.aliases = AmbiguitySettings(
+            max_ratio=config.ambiguity_ratio,
+            search_range=config.ambiguity_range,
+            inlier_distance=config.inlier_distance,
+            min_separation=distinct.translation,
+            min_turn_deg=distinct.rotation_deg,
+            half_turn=config.ambiguity_half_turn,
+            threads=threads,
+        )
 
     @property
     def min_points(self) -> int:
@@ -104,7 +128,15 @@ class Verify:
         spacing = max(src.ring_spacing, tgt.ring_spacing)
         return c.adaptive and c.sparse_ring_spacing > 0.0 and spacing >= c.sparse_ring_spacing
 
-    def __call__(self, refined: list[Hypothesis], src: Cloud, tgt: Cloud) -> Verdict:
+    def __call__(
+        self,
+        refined: list[Hypothesis],
+        src: Cloud,
+        tgt: Cloud,
+        guess: np.ndarray | None = None,
+    ) -> Verdict:
+        """The verdict on the best of ``refined`` (``guess``: the caller's initial guess; an
+        answer near it is not refused for aliases far from it, ``ambiguity_guess_radius``)."""
         ranked = sorted(refined, key=lambda h: (-h.fitness, h.rmse))
         best = ranked[0]
         covariance = self.covariance(best, src, tgt)
@@ -153,8 +185,54 @@ class Verify:
                 reasons['degenerate'] = (
                     f'degenerate geometry: weakest direction ~{axis} ({ratio:.1e})'
                 )
+        found = None
+        if not reasons and c.ambiguity:
+            found = self.search_aliases(best, ranked[1:], src, tgt, guess)
+            if found is not None and found.ambiguous:
+                reasons['aliased'] = found.message()
+                spread = alias_covariance(best.transform, found.aliases, c.ambiguity_ratio)
+                covariance = covariance + spread  # the pose may be any of them
         message = '; '.join(reasons.values()) or 'ok'
-        return Verdict(best, covariance, not reasons, message, list(reasons))
+        return Verdict(best, covariance, not reasons, message, list(reasons), found)
+
+    def search_aliases(
+        self,
+        best: Hypothesis,
+        rivals: list[Hypothesis],
+        src: Cloud,
+        tgt: Cloud,
+        guess: np.ndarray | None = None,
+    ) -> Ambiguity | None:
+        """The search for aliases of ``best`` (:func:`relato_core.ambiguity.ambiguity`), the
+        distinct ``rivals`` compared too; aliases far from ``guess`` are dropped when ``best``
+        is near it. ``None``: the target has no normals (too few points)."""
+        if not tgt.usable or len(src.points) == 0:
+            return None
+        target = AmbiguityTarget(tgt.points, tgt.gicp.normals()[:, :3], tgt.gicp, tgt.tree)
+        others = [(h.label, h.transform) for h in rivals]
+        found = ambiguity(src.points, target, best.transform, self.aliases, others)
+        near = self._near_guess(guess)
+        if near is not None and near(best.transform):
+            found.keep(
+                [a for a in found.aliases if near(a.transform, 2.0)], self.aliases.max_ratio
+            )
+        return found
+
+    def _near_guess(self, guess: np.ndarray | None) -> Callable[..., bool] | None:
+        """Whether a transform is within ``ambiguity_guess_radius`` / ``_deg`` (times a
+        factor) of the guess; ``None`` without a guess or with the radius 0."""
+        c = self.config
+        if guess is None or c.ambiguity_guess_radius <= 0.0:
+            return None
+        G = np.asarray(guess, np.float64).reshape(4, 4)
+
+        def near(T: np.ndarray, factor: float = 1.0) -> bool:
+            re, te = transform_errors(T, G)
+            return bool(
+                te <= factor * c.ambiguity_guess_radius and re <= factor * c.ambiguity_guess_deg
+            )
+
+        return near
 
     def _unbacked_correction(self, best: Hypothesis) -> str | None:
         """Why a local start's answer is not trusted, or ``None``.
@@ -182,7 +260,7 @@ def get_verify(
     config: RelatoConfig, covariance: Callable[[Hypothesis, Cloud, Cloud], np.ndarray]
 ) -> Verify:
     """The verify stage of ``config`` around a covariance stage."""
-    return Verify(covariance, Distinct(config.hypotheses), config.verify)
+    return Verify(covariance, Distinct(config.hypotheses), config.verify, config.pipeline.threads)
 
 
 def not_clearly_right(verdict: Verdict, config: VerifyConfig) -> bool:

@@ -121,7 +121,8 @@ def test_a_close_start_skips_the_coarse_refinement_steps(seq, refs, monkeypatch)
     align = refine.small_gicp.align
 
     def spy(*args, **kwargs):
-        distances.append(kwargs['max_correspondence_distance'])
+        if args[4] == 'GICP':  # the refiner's (the alias check runs point-to-plane ICP)
+            distances.append(kwargs['max_correspondence_distance'])
         return align(*args, **kwargs)
 
     monkeypatch.setattr(refine.small_gicp, 'align', spy)

@@ -1,0 +1,177 @@
+"""Verification that knows when the world repeats: the alias check (relato_core/ambiguity.py).
+
+Deterministic aliased scenes (relato_lab/data/aliased.py, ray cast with an OS0-32 model): a
+corridor whose door recesses repeat exactly every 3.5 m and a hall symmetric under a half turn,
+each with an unaliased twin. A pair whose true offset is small is registered at its alias (one
+door period along; the half turn): the answer fits as well as the truth, and the check must
+refuse it; the unaliased twin's true answer and real KITTI pairs must pass.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from relato_core.ambiguity import AmbiguitySettings, ambiguity, support, target_from_points
+from relato_core.config import RelatoConfig
+from relato_core.errors import ConfigError
+from relato_core.geometry import rot_z, transform_errors
+from relato_core.registrar import Registrar
+from relato_lab.data.aliased import PERIOD, AliasedScene
+
+
+def local(**verify: object) -> RelatoConfig:
+    """GICP from the guess only (no global stage, no fallback): the answer is the start's."""
+    cfg = RelatoConfig().replace('pipeline', coarse='none', fallback='none', threads=1)
+    return cfg.replace('verify', ambiguity_guess_radius=0.0, **verify)
+
+
+@pytest.fixture(scope='module')
+def corridor():
+    """A pair 2-4 m apart along the exactly repeating corridor, and its truth."""
+    scene = AliasedScene('corridor', azimuth_steps=512)
+    src, tgt, T, T_w_t = scene.pair(np.random.default_rng([2, 38]), (2.0, 4.0))
+    return src, tgt, T, T_w_t
+
+
+@pytest.fixture(scope='module')
+def hall():
+    scene = AliasedScene('hall', azimuth_steps=512)
+    return scene.pair(np.random.default_rng([0, 38]), (2.0, 4.0))
+
+
+@pytest.fixture(scope='module')
+def asymmetric_hall():
+    scene = AliasedScene('hall_asymmetric', azimuth_steps=512)
+    return scene.pair(np.random.default_rng([0, 38]), (2.0, 4.0))
+
+
+def door_along(T: np.ndarray, T_w_t: np.ndarray, k: int = 1) -> np.ndarray:
+    """``T`` (target <- source) moved ``k`` door periods along the corridor (world x)."""
+    step = np.eye(4)
+    step[:3, 3] = np.linalg.inv(T_w_t)[:3, :3] @ np.array([k * PERIOD, 0.0, 0.0])
+    return step @ T
+
+
+def half_turn(T: np.ndarray, T_w_t: np.ndarray) -> np.ndarray:
+    """``T`` turned by the hall's own symmetry (a half turn about the world's vertical axis
+    through the hall's centre), in the target frame."""
+    return np.linalg.inv(T_w_t) @ rot_z(np.pi) @ T_w_t @ T
+
+
+class TestThePlainFunction:
+    """``ambiguity(source, target, pose)`` on arrays: what a relocalisation reuses."""
+
+    def test_a_corridor_pose_and_its_next_door_are_aliases(self, corridor):
+        src, tgt, T, T_w_t = corridor
+        target = target_from_points(tgt)
+        s = AmbiguitySettings()
+        for pose in (T, door_along(T, T_w_t)):
+            found = ambiguity(src, target, pose, s)
+            assert found.ambiguous and found.ratio >= s.max_ratio, found.message()
+            assert 'aliased' in found.message()
+        # the alias it names is a door period (or a half turn) away, not a slip of the pose
+        a = found.alias
+        assert a.translation > 2.0 or a.rotation_deg > 90.0
+
+    def test_the_support_of_a_true_alias_is_about_the_poses(self, corridor):
+        src, tgt, T, T_w_t = corridor
+        at_T, at_alias = support(src, target_from_points(tgt), T, door_along(T, T_w_t), 0.3)
+        assert at_T > 50 and 0.8 * at_T <= at_alias <= 1.25 * at_T
+
+    def test_a_hall_and_its_half_turn_are_aliases(self, hall):
+        src, tgt, T, T_w_t = hall
+        target = target_from_points(tgt)
+        found = ambiguity(src, target, half_turn(T, T_w_t), AmbiguitySettings())
+        assert found.ambiguous, found.message()
+        re, te = transform_errors(found.alias.transform, T)
+        assert re < 2.0 and te < 0.3  # the alias it found is the truth
+        # without the half turn in the search, nothing else fits as well
+        off = ambiguity(src, target, half_turn(T, T_w_t), AmbiguitySettings(half_turn=False))
+        assert off.ratio < found.ratio
+
+    def test_the_unaliased_hall_is_unique(self, asymmetric_hall):
+        src, tgt, T, _ = asymmetric_hall
+        found = ambiguity(src, target_from_points(tgt), T, AmbiguitySettings())
+        assert not found.ambiguous and found.ratio < 0.7, found.message()
+
+    def test_a_pose_with_no_overlap_has_no_alias(self, hall):
+        src, tgt, _, _ = hall
+        far = np.eye(4)
+        far[0, 3] = 500.0
+        found = ambiguity(src, target_from_points(tgt), far, AmbiguitySettings())
+        assert found.ratio == 0.0 and found.alias is None and not found.ambiguous
+
+
+class TestThePipeline:
+    def test_an_answer_one_door_along_is_refused_with_a_reason(self, corridor):
+        src, tgt, T, T_w_t = corridor
+        alias = door_along(T, T_w_t)
+        res = Registrar(local()).register(src, tgt, initial_guess=alias)
+        re, te = transform_errors(res.transform, T)
+        assert te > 2.0  # GICP stayed on the alias: it fits as well as the truth
+        assert not res.success, res.message
+        assert 'aliased' in res.message or 'degenerate' in res.message, res.message
+
+    def test_a_half_turned_hall_is_refused_and_its_covariance_says_so(self, hall):
+        src, tgt, T, T_w_t = hall
+        reg = Registrar(local())
+        res = reg.register(src, tgt, initial_guess=half_turn(T, T_w_t))
+        re, _ = transform_errors(res.transform, T)
+        assert re > 170.0
+        assert not res.success and 'aliased' in res.message, res.message
+        # the covariance holds the alias: yaw may be off by pi
+        assert res.covariance[5, 5] > 1.0
+        off = Registrar(local(ambiguity=False))
+        res = off.register(src, tgt, initial_guess=half_turn(T, T_w_t))
+        assert res.success, 'without the check the half turn passes: the test tests nothing'
+
+    def test_the_unaliased_hall_passes(self, asymmetric_hall):
+        src, tgt, T, _ = asymmetric_hall
+        res = Registrar(local()).register(src, tgt, initial_guess=T)
+        assert res.success, res.message
+        re, te = transform_errors(res.transform, T)
+        assert re < 1.0 and te < 0.2
+
+    def test_a_guess_that_tells_the_aliases_apart_keeps_the_answer(self, hall):
+        """Tracking: the prediction is near the truth and the alias is far from it."""
+        src, tgt, T, _ = hall
+        cfg = local().replace('verify', ambiguity_guess_radius=1.0)
+        guess = T.copy()
+        guess[:3, 3] += [0.3, -0.2, 0.0]
+        res = Registrar(cfg).register(src, tgt, initial_guess=guess)
+        assert res.success, res.message
+        assert not Registrar(local()).register(src, tgt, initial_guess=guess).success
+
+    def test_the_check_is_configurable(self):
+        cfg = RelatoConfig.from_dict({'verify': {'ambiguity_ratio': 0.9, 'ambiguity': False}})
+        assert cfg.verify.ambiguity_ratio == 0.9 and not cfg.verify.ambiguity
+        with pytest.raises(ConfigError, match='ambiguity_ratio'):
+            RelatoConfig.from_dict({'verify': {'ambiguity_ratio': 0.0}})
+        with pytest.raises(ConfigError, match='ambiguity_range'):
+            RelatoConfig.from_dict({'verify': {'ambiguity_range': 0.5}})
+
+
+@pytest.mark.data
+def test_real_streets_are_unique(kitti00_seq):
+    """KITTI 00 pairs at their reference and turned by 150 deg: alias ratios measured
+    0.07-0.17 (docs/verification.md), far below the default 0.8."""
+    from relato_lab.data.kitti import KittiSequence
+
+    seq = KittiSequence(kitti00_seq)
+    cfg = RelatoConfig().replace('pipeline', coarse='none', fallback='none', threads=1)
+    reg = Registrar(cfg)
+    for i, j, T, _f, _r in list(seq.reference_pairs())[::4]:
+        R = rot_z(np.deg2rad(150.0))
+        src = seq.scan(j)[:, :3].astype(np.float64) @ R[:3, :3].T
+        res = reg.register(src, seq.scan(i), initial_guess=T @ R.T)
+        assert res.success, res.message
+        s, t = reg.prepare(src), reg.prepare(seq.scan(i))
+        found = reg.verify.search_aliases(_hyp(res.transform), [], s, t)
+        assert found is not None and found.ratio < 0.4, found.message()
+
+
+def _hyp(T: np.ndarray):
+    from relato_core.stages.hypotheses import Hypothesis
+
+    return Hypothesis('refined', T, T)
