@@ -314,15 +314,13 @@ class VerifyConfig:
     sparse_max_degeneracy: float = 1e-3  # their degeneracy gate (ground rings: weak yaw)
     sparse_min_fitness: float = 0.2  # their fitness gate (rings of other beams fit less)
     max_slide: float = 1.5  # m; sparse: refinement moved the network's answer farther: refused
-    # Aliasing (relato_core/ambiguity.py): a distinct pose (a corridor's next door, a hall's
-    # half turn) with this share of the answer's discriminating support refuses it
-    ambiguity: bool = True  # False: no search for aliases
-    ambiguity_ratio: float = 0.8  # the curve of this threshold: docs/verification.md
-    ambiguity_range: float = 12.0  # m; aliases are searched this far along the plan view
+    # Aliases (relato_core/ambiguity.py): a world that repeats (a corridor, a symmetric hall)
+    ambiguity: bool = True  # search for aliases of an answer that passed (False: none)
+    ambiguity_ratio: float = 0.8  # an alias with this share of the support refuses the answer
+    ambiguity_range: float = 12.0  # m; aliases are searched this far in the plan view
     ambiguity_half_turn: bool = True  # also the half turn about the vertical (symmetric halls)
-    ambiguity_guess_radius: float = 1.0  # m; an answer this near the initial guess (and within
-    # ambiguity_guess_deg) ignores aliases farther than twice that from it (tracking); 0: never
-    ambiguity_guess_deg: float = 5.0
+    ambiguity_guess_radius: float = 1.0  # m; an answer this near the guess ignores aliases 2x off
+    ambiguity_guess_deg: float = 5.0  # deg; ...and this near it (tracking's prior; radius 0: off)
 
     def validate(self) -> None:
         _check(self.ambiguity_ratio > 0.0, 'verify.ambiguity_ratio must be > 0')

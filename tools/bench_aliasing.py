@@ -6,6 +6,7 @@ Usage:
         [--drive22 ../shared/data/kitti_raw_drive_22frames]
         [--drive0005 /work/data/kitti_raw_0005] [--png docs/verification_curve.png]
         [--json out.json] [--scenes corridor,hall,corridor_jittered,hall_asymmetric]
+        [--street 0] [--street-sensors hdl64,vlp16] [--load a.json,b.json]
 
 Every pair is registered once by ``Registrar().register`` with the default config and the
 alias check reporting but never refusing (``verify.ambiguity_ratio`` set out of reach); the
@@ -22,7 +23,8 @@ compared (``plan_keep`` 0), which says whether the pre-filter ever changed a ver
 Data sets: the deliberately aliased scenes of relato_lab/data/aliased.py (``--pairs`` each,
 half 2-4 m apart and half 7-9 m, the source at any yaw; the exactly repeating ``corridor`` and
 ``hall`` and their unaliased twins) and, with ``--real``, the reference pairs of the real KITTI
-data (each at yaw 0 and at a random yaw in +/-180 deg). ``--png``: the curve.
+data (each at yaw 0 and at a random yaw in +/-180 deg); with ``--street N``, N pairs of simulated
+streets per sensor model (2-4 m and ~8 m apart, any yaw). ``--png``: the curve.
 """
 
 from __future__ import annotations
@@ -62,10 +64,28 @@ def scene_pairs(kind: str, n: int):
         yield f'{kind} {"7-9" if far else "2-4"} m', src, tgt, T
 
 
-def real_pairs(name: str, pairs_file: Path, scan) -> object:
-    """The reference pairs of a real drive, at yaw 0 and a random yaw."""
+def street_pairs(n: int, sensor: str):
+    """``n`` pairs of simulated streets (``relato synth``'s scenes, one per 10 pairs), 2-4 m
+    and ~8 m apart (3-5 and 10 frames at 0.8 m a frame), the source at any yaw."""
+    from relato_lab.data.sensors import sensor_model
+    from relato_lab.data.synth import SceneSimulator
+
+    sim = None
+    for k in range(n):
+        if k % 10 == 0:
+            sim = SceneSimulator(seed=k // 10, frames=60, sensor=sensor_model(sensor))
+        rng = np.random.default_rng([k, 38])
+        gap = int(rng.choice([3, 4, 5, 10]))
+        i = int(rng.integers(0, len(sim) - gap))
+        scan_i, scan_j, T = sim.pair(i, i + gap, float(rng.uniform(-180.0, 180.0)))
+        band = '~8' if gap == 10 else '2-4'
+        yield f'street {sensor} {band} m', scan_j[:, :3], scan_i[:, :3], T
+
+
+def real_pairs(name: str, pairs_file: Path, scan, every: int = 1) -> object:
+    """Every ``every``-th reference pair of a real drive, at yaw 0 and a random yaw."""
     rng = np.random.default_rng(38)
-    for line in pairs_file.read_text().splitlines():
+    for line in pairs_file.read_text().splitlines()[::every]:
         parts = line.split('#')[0].split()
         if len(parts) < 14:
             continue
@@ -168,7 +188,9 @@ def plot(rows: list[dict], path: Path, default: float) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     groups = {
         'aliased scenes': [n for n in table if n.split()[0] in SCENES],
-        'real KITTI': [n for n in table if n != 'all' and n.split()[0] not in SCENES],
+        'streets: simulated and real KITTI': [
+            n for n in table if n != 'all' and n.split()[0] not in SCENES
+        ],
     }
     for ax, (title, names) in zip(axes, groups.items(), strict=True):
         if not names:
@@ -193,16 +215,20 @@ def main() -> None:
     p.add_argument('--pairs', type=int, default=100, help='pairs per aliased scene')
     p.add_argument('--scenes', default=','.join(SCENES))
     p.add_argument('--real', action='store_true', help='also the real KITTI reference pairs')
+    p.add_argument('--street', type=int, default=0, help='pairs of simulated streets per sensor')
+    p.add_argument('--street-sensors', default='hdl64,vlp16')
     p.add_argument('--kitti', default=str(ROOT / '../shared/data/kitti_odometry_00/sequences/00'))
     p.add_argument('--drive22', default=str(ROOT / '../shared/data/kitti_raw_drive_22frames'))
     p.add_argument('--drive0005', default='/work/data/kitti_raw_0005')
+    p.add_argument('--every', type=int, default=1, help="every N-th of drive 0005's pairs")
+    p.add_argument('--no-kitti', action='store_true', help='only drive 0005 of the real data')
     p.add_argument('--png', default='')
     p.add_argument('--json', default='', help='write every registration here')
-    p.add_argument('--load', default='', help='report (and plot) a --json file, register nothing')
+    p.add_argument('--load', default='', help='report --json files (a,b,...), register nothing')
     args = p.parse_args()
     default = RelatoConfig().verify.ambiguity_ratio
     if args.load:
-        rows = json.loads(Path(args.load).read_text())
+        rows = [r for f in args.load.split(',') for r in json.loads(Path(f).read_text())]
     else:
         rows = run(args)
     report(rows, default)
@@ -215,17 +241,19 @@ def run(args) -> list[dict]:
     reg = Registrar(cfg)
     reg.warm_up(helper=False)
     sources = [scene_pairs(k, args.pairs) for k in args.scenes.split(',') if k]
+    if args.street:
+        sources += [street_pairs(args.street, m) for m in args.street_sensors.split(',')]
     if args.real:
-        kitti = Path(args.kitti)
-        sources.append(real_pairs('KITTI 00', kitti.parents[1] / 'reference_pairs_icp.txt',
-                                  kitti_scan(kitti)))  # fmt: skip
-        d22 = Path(args.drive22)
-        sources.append(real_pairs('drive 22 frames', d22 / 'reference_pairs_icp.txt',
-                                  kitti_scan(d22)))  # fmt: skip
+        kitti, d22 = Path(args.kitti), Path(args.drive22)
+        if not args.no_kitti:
+            sources.append(real_pairs('KITTI 00', kitti.parents[1] / 'reference_pairs_icp.txt',
+                                      kitti_scan(kitti)))  # fmt: skip
+            sources.append(real_pairs('drive 22 frames', d22 / 'reference_pairs_icp.txt',
+                                      kitti_scan(d22)))  # fmt: skip
         d5 = Path(args.drive0005)
         if d5.is_dir():
             sources.append(real_pairs('drive 0005', d5 / 'reference_pairs_icp.txt',
-                                      kitti_scan(d5 / 'sequences/00')))  # fmt: skip
+                                      kitti_scan(d5 / 'sequences/00'), args.every))  # fmt: skip
     rows = []
     for source in sources:
         for name, src, tgt, T in source:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import small_gicp
 
 from relato_core.ambiguity import AmbiguitySettings, ambiguity, support, target_from_points
 from relato_core.config import RelatoConfig
@@ -46,6 +47,12 @@ def asymmetric_hall():
     return scene.pair(np.random.default_rng([0, 38]), (2.0, 4.0))
 
 
+def voxels(points: np.ndarray) -> np.ndarray:
+    """The cloud on a 0.25 m grid (what a map or the pipeline's refiner holds)."""
+    cloud = small_gicp.voxelgrid_sampling(np.ascontiguousarray(points, np.float64), 0.25)
+    return cloud.points()[:, :3]
+
+
 def door_along(T: np.ndarray, T_w_t: np.ndarray, k: int = 1) -> np.ndarray:
     """``T`` (target <- source) moved ``k`` door periods along the corridor (world x)."""
     step = np.eye(4)
@@ -64,10 +71,10 @@ class TestThePlainFunction:
 
     def test_a_corridor_pose_and_its_next_door_are_aliases(self, corridor):
         src, tgt, T, T_w_t = corridor
-        target = target_from_points(tgt)
+        target = target_from_points(voxels(tgt))
         s = AmbiguitySettings()
         for pose in (T, door_along(T, T_w_t)):
-            found = ambiguity(src, target, pose, s)
+            found = ambiguity(voxels(src), target, pose, s)
             assert found.ambiguous and found.ratio >= s.max_ratio, found.message()
             assert 'aliased' in found.message()
         # the alias it names is a door period (or a half turn) away, not a slip of the pose
@@ -76,30 +83,33 @@ class TestThePlainFunction:
 
     def test_the_support_of_a_true_alias_is_about_the_poses(self, corridor):
         src, tgt, T, T_w_t = corridor
-        at_T, at_alias = support(src, target_from_points(tgt), T, door_along(T, T_w_t), 0.3)
-        assert at_T > 50 and 0.8 * at_T <= at_alias <= 1.25 * at_T
+        target = target_from_points(voxels(tgt))
+        at_T, at_alias = support(voxels(src), target, T, door_along(T, T_w_t), 0.3)
+        assert at_T > 50 and 0.8 * at_T <= at_alias <= 1.25 * at_T, (at_T, at_alias)
 
     def test_a_hall_and_its_half_turn_are_aliases(self, hall):
+        """From the half-turned answer the search finds the truth, with more support: the
+        truth's viewpoint is nearer the target's (measured 1.77)."""
         src, tgt, T, T_w_t = hall
-        target = target_from_points(tgt)
-        found = ambiguity(src, target, half_turn(T, T_w_t), AmbiguitySettings())
+        target, points = target_from_points(voxels(tgt)), voxels(src)
+        found = ambiguity(points, target, half_turn(T, T_w_t), AmbiguitySettings())
         assert found.ambiguous, found.message()
         re, te = transform_errors(found.alias.transform, T)
         assert re < 2.0 and te < 0.3  # the alias it found is the truth
         # without the half turn in the search, nothing else fits as well
-        off = ambiguity(src, target, half_turn(T, T_w_t), AmbiguitySettings(half_turn=False))
+        off = ambiguity(points, target, half_turn(T, T_w_t), AmbiguitySettings(half_turn=False))
         assert off.ratio < found.ratio
 
     def test_the_unaliased_hall_is_unique(self, asymmetric_hall):
         src, tgt, T, _ = asymmetric_hall
-        found = ambiguity(src, target_from_points(tgt), T, AmbiguitySettings())
-        assert not found.ambiguous and found.ratio < 0.7, found.message()
+        found = ambiguity(voxels(src), target_from_points(voxels(tgt)), T, AmbiguitySettings())
+        assert not found.ambiguous and found.ratio < 0.7, found.message()  # measured 0.45
 
     def test_a_pose_with_no_overlap_has_no_alias(self, hall):
         src, tgt, _, _ = hall
         far = np.eye(4)
         far[0, 3] = 500.0
-        found = ambiguity(src, target_from_points(tgt), far, AmbiguitySettings())
+        found = ambiguity(voxels(src), target_from_points(voxels(tgt)), far, AmbiguitySettings())
         assert found.ratio == 0.0 and found.alias is None and not found.ambiguous
 
 
@@ -133,15 +143,19 @@ class TestThePipeline:
         re, te = transform_errors(res.transform, T)
         assert re < 1.0 and te < 0.2
 
-    def test_a_guess_that_tells_the_aliases_apart_keeps_the_answer(self, hall):
-        """Tracking: the prediction is near the truth and the alias is far from it."""
-        src, tgt, T, _ = hall
-        cfg = local().replace('verify', ambiguity_guess_radius=1.0)
+    def test_a_guess_that_tells_the_aliases_apart_keeps_the_answer(self, corridor):
+        """Tracking: the prediction is near the truth and the aliases are far from it. In the
+        exactly repeating corridor the truth itself is aliased without one."""
+        src, tgt, T, _ = corridor
         guess = T.copy()
         guess[:3, 3] += [0.3, -0.2, 0.0]
+        res = Registrar(local()).register(src, tgt, initial_guess=guess)
+        assert not res.success and 'aliased' in res.message, res.message
+        cfg = local().replace('verify', ambiguity_guess_radius=1.0)
         res = Registrar(cfg).register(src, tgt, initial_guess=guess)
         assert res.success, res.message
-        assert not Registrar(local()).register(src, tgt, initial_guess=guess).success
+        re, te = transform_errors(res.transform, T)
+        assert re < 1.0 and te < 0.2
 
     def test_the_check_is_configurable(self):
         cfg = RelatoConfig.from_dict({'verify': {'ambiguity_ratio': 0.9, 'ambiguity': False}})
