@@ -390,7 +390,7 @@ def _compare(
         if not np.all(np.isfinite(P)) or (te < s.min_separation and re < s.min_turn_deg):
             continue
         at_T, at_P = support(src, target, T, P, s.inlier_distance, s.threads)
-        ratio = at_P / max(at_T, 1)
+        ratio = (at_P + 1) / (at_T + 1)  # no evidence either way (a tube along itself): 1
         aliases.append(Alias(P, float(ratio), kind, label, float(te), float(re), at_T))
     out = Ambiguity()
     out.keep(aliases, s.max_ratio)

@@ -6,7 +6,8 @@ Usage:
         [--drive22 ../shared/data/kitti_raw_drive_22frames]
         [--drive0005 /work/data/kitti_raw_0005] [--png docs/verification_curve.png]
         [--json out.json] [--scenes corridor,hall,corridor_jittered,hall_asymmetric]
-        [--street 0] [--street-sensors hdl64,vlp16] [--load a.json,b.json]
+        [--street 0] [--street-sensors hdl64,vlp16] [--building 0] [--building-sensor os0-32]
+        [--load a.json,b.json]
 
 Every pair is registered once by ``Registrar().register`` with the default config and the
 alias check reporting but never refusing (``verify.ambiguity_ratio`` set out of reach); the
@@ -24,7 +25,9 @@ Data sets: the deliberately aliased scenes of relato_lab/data/aliased.py (``--pa
 half 2-4 m apart and half 7-9 m, the source at any yaw; the exactly repeating ``corridor`` and
 ``hall`` and their unaliased twins) and, with ``--real``, the reference pairs of the real KITTI
 data (each at yaw 0 and at a random yaw in +/-180 deg); with ``--street N``, N pairs of simulated
-streets per sensor model (2-4 m and ~8 m apart, any yaw). ``--png``: the curve.
+streets per sensor model (2-4 m and ~8 m apart, any yaw); with ``--building N``, N pairs of
+the simulator's building (``relato synth --scene building``, where the simulator has it).
+``--png``: the curve.
 """
 
 from __future__ import annotations
@@ -80,6 +83,19 @@ def street_pairs(n: int, sensor: str):
         scan_i, scan_j, T = sim.pair(i, i + gap, float(rng.uniform(-180.0, 180.0)))
         band = '~8' if gap == 10 else '2-4'
         yield f'street {sensor} {band} m', scan_j[:, :3], scan_i[:, :3], T
+
+
+def building_pairs(n: int, sensor: str, cache: Path):
+    """``n`` pairs of the simulator's building (``relato synth --scene building``, a 2 Hz
+    hand-held walk; relato_lab/data/sim_datasets.py), 2-4 m and ~8 m apart, the source turned
+    by a random yaw."""
+    from relato_lab.data.sim_datasets import sim_pairs
+
+    rng = np.random.default_rng(38)
+    for _, seq, i, j, T, band, _alias in sim_pairs([f'sim-building-{sensor}'], cache, n, 0):
+        R = rot_z(np.deg2rad(rng.uniform(-180.0, 180.0)))
+        src = seq.scan(j)[:, :3].astype(np.float64) @ R[:3, :3].T
+        yield f'building {sensor} {band}', src, seq.scan(i)[:, :3], T @ R.T
 
 
 def real_pairs(name: str, pairs_file: Path, scan, every: int = 1) -> object:
@@ -187,9 +203,11 @@ def plot(rows: list[dict], path: Path, default: float) -> None:
     table = curve(rows)
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     groups = {
-        'aliased scenes': [n for n in table if n.split()[0] in SCENES],
+        'buildings: aliased scenes, simulated': [
+            n for n in table if n.split()[0] in SCENES + ('building',)
+        ],
         'streets: simulated and real KITTI': [
-            n for n in table if n != 'all' and n.split()[0] not in SCENES
+            n for n in table if n != 'all' and n.split()[0] not in SCENES + ('building',)
         ],
     }
     for ax, (title, names) in zip(axes, groups.items(), strict=True):
@@ -217,6 +235,9 @@ def main() -> None:
     p.add_argument('--real', action='store_true', help='also the real KITTI reference pairs')
     p.add_argument('--street', type=int, default=0, help='pairs of simulated streets per sensor')
     p.add_argument('--street-sensors', default='hdl64,vlp16')
+    p.add_argument('--building', type=int, default=0, help="pairs of the simulator's building")
+    p.add_argument('--building-sensor', default='os0-32')
+    p.add_argument('--cache', default='/tmp/relato_sim_cache', help='simulated datasets')
     p.add_argument('--kitti', default=str(ROOT / '../shared/data/kitti_odometry_00/sequences/00'))
     p.add_argument('--drive22', default=str(ROOT / '../shared/data/kitti_raw_drive_22frames'))
     p.add_argument('--drive0005', default='/work/data/kitti_raw_0005')
@@ -241,6 +262,8 @@ def run(args) -> list[dict]:
     reg = Registrar(cfg)
     reg.warm_up(helper=False)
     sources = [scene_pairs(k, args.pairs) for k in args.scenes.split(',') if k]
+    if args.building:
+        sources.append(building_pairs(args.building, args.building_sensor, Path(args.cache)))
     if args.street:
         sources += [street_pairs(args.street, m) for m in args.street_sensors.split(',')]
     if args.real:

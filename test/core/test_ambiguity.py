@@ -105,6 +105,19 @@ class TestThePlainFunction:
         found = ambiguity(voxels(src), target_from_points(voxels(tgt)), T, AmbiguitySettings())
         assert not found.ambiguous and found.ratio < 0.7, found.message()  # measured 0.45
 
+    def test_a_featureless_tube_is_its_own_alias(self):
+        """Nothing moves off its surface under a shift along a tube: no evidence either way
+        is an alias (ratio 1), not uniqueness."""
+        rng = np.random.default_rng(4)
+
+        def tube(n: int) -> np.ndarray:
+            x, a = rng.uniform(-40.0, 40.0, n), rng.uniform(0.0, 2 * np.pi, n)
+            return np.stack([x, 2.0 * np.cos(a), 2.0 * np.sin(a)], axis=1)
+
+        found = ambiguity(voxels(tube(40000)), target_from_points(voxels(tube(40000))),
+                          np.eye(4), AmbiguitySettings(half_turn=False))  # fmt: skip
+        assert found.ambiguous and found.alias.translation >= 1.0, found.message()
+
     def test_a_pose_with_no_overlap_has_no_alias(self, hall):
         src, tgt, _, _ = hall
         far = np.eye(4)
