@@ -321,12 +321,14 @@ class VerifyConfig:
     ambiguity_half_turn: bool = True  # also the half turn about the vertical (symmetric halls)
     ambiguity_guess_radius: float = 1.0  # m; an answer this near the guess ignores aliases 2x off
     ambiguity_guess_deg: float = 5.0  # deg; ...and this near it (tracking's prior; radius 0: off)
+    max_tilt_deg: float = 60.0  # deg; an answer tilting the vertical more is no motion (180: off)
 
     def validate(self) -> None:
         _check(self.ambiguity_ratio > 0.0, 'verify.ambiguity_ratio must be > 0')
         _check(self.ambiguity_range > 1.0, 'verify.ambiguity_range must be > 1 m')
         _check(self.ambiguity_guess_radius >= 0.0, 'verify.ambiguity_guess_radius must be >= 0')
         _check(self.ambiguity_guess_deg >= 0.0, 'verify.ambiguity_guess_deg must be >= 0')
+        _check(0.0 < self.max_tilt_deg <= 180.0, 'verify.max_tilt_deg must be in (0, 180]')
         _check(self.min_points >= 3, 'verify.min_points must be >= 3')
         _check(self.sparse_points >= 0, 'verify.sparse_points must be >= 0')
         _check(self.sparse_ring_spacing >= 0.0, 'verify.sparse_ring_spacing must be >= 0')

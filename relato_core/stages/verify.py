@@ -9,7 +9,9 @@ searched for aliases, distinct poses with nearly its discriminating support (a c
 door, a symmetric hall's half turn: :mod:`relato_core.ambiguity`, ``verify.ambiguity*``); an
 aliased answer is refused, its covariance widened by the aliases' spread. An answer near the
 caller's guess (tracking's prediction) ignores aliases far from the guess: the prior tells
-them apart.
+them apart. A hypothesis that tilts the source's vertical by more than ``max_tilt_deg`` is no
+motion of a sensor between two scans (a room turned upside down fits its walls): it is no
+answer and no rival (tilted, when every hypothesis is).
 
 Sparse clouds (``verify.adaptive``; fewer than ``sparse_points`` valid points in either scan, an
 8- or 16-beam sensor) get gates scaled to them: their few rings make the ground a set of circles
@@ -66,7 +68,7 @@ class Verdict:
     covariance: np.ndarray
     success: bool
     message: str
-    # low_fitness high_rmse ambiguous aliased degenerate unconfirmed slid
+    # low_fitness high_rmse ambiguous aliased degenerate unconfirmed slid tilted
     reasons: list[str] = field(default_factory=list)
     ambiguity: Ambiguity | None = None  # the search for aliases (None: not run)
 
@@ -138,12 +140,22 @@ class Verify:
         """The verdict on the best of ``refined`` (``guess``: the caller's initial guess; an
         answer near it is not refused for aliases far from it, ``ambiguity_guess_radius``)."""
         ranked = sorted(refined, key=lambda h: (-h.fitness, h.rmse))
+        c = self.config
+        reasons: dict[str, str] = {}
+        upright = [h for h in ranked if _tilt_deg(h.transform) <= c.max_tilt_deg]
+        if c.enabled and upright:
+            ranked = upright  # a rival the sensor cannot have moved to is no rival either
+        elif c.enabled:
+            tilt = _tilt_deg(ranked[0].transform)
+            reasons['tilted'] = (
+                f'tilted: the answer turns the vertical by {tilt:.0f} deg (> max_tilt_deg '
+                f'{c.max_tilt_deg}: a room turned upside down fits its walls, a sensor does not '
+                'move so)'
+            )
         best = ranked[0]
         covariance = self.covariance(best, src, tgt)
-        c = self.config
         if not c.enabled:
             return Verdict(best, covariance, True, 'ok (verification off)')
-        reasons: dict[str, str] = {}
         sparse = self.sparse(src, tgt)
         if sparse:
             min_fitness = c.sparse_min_fitness
@@ -256,6 +268,11 @@ class Verify:
         )
 
 
+def _tilt_deg(T: np.ndarray) -> float:
+    """Degrees between the source's vertical moved by ``T`` and the target's."""
+    return float(np.degrees(np.arccos(np.clip(T[2, 2], -1.0, 1.0))))
+
+
 def get_verify(
     config: RelatoConfig, covariance: Callable[[Hypothesis, Cloud, Cloud], np.ndarray]
 ) -> Verify:
@@ -271,7 +288,7 @@ def not_clearly_right(verdict: Verdict, config: VerifyConfig) -> bool:
     geometry is not: no other start makes it observable. The network's further passes and
     the classical fallback are asked on this."""
     if not verdict.success:
-        retry = {'low_fitness', 'high_rmse', 'ambiguous', 'unconfirmed'}
+        retry = {'low_fitness', 'high_rmse', 'ambiguous', 'unconfirmed', 'tilted'}
         return bool(retry & set(verdict.reasons))
     best = verdict.best
     if best.fitness < config.confident_fitness:

@@ -170,6 +170,17 @@ class TestThePipeline:
         re, te = transform_errors(res.transform, T)
         assert re < 1.0 and te < 0.2
 
+    def test_a_room_turned_upside_down_is_no_answer(self, asymmetric_hall):
+        """The hall flipped about a horizontal axis fits its walls and pillars (found by the
+        network and FPFH at 7-9 m in the benchmark, fitness 0.57): no sensor moves so between
+        two scans."""
+        src, tgt, T, _ = asymmetric_hall
+        flip = np.diag([1.0, -1.0, -1.0, 1.0])  # a half turn about x
+        res = Registrar(local()).register(src, tgt, initial_guess=T @ flip)
+        assert not res.success and 'tilted' in res.message, res.message
+        cfg = local().replace('verify', max_tilt_deg=180.0)
+        assert 'tilted' not in Registrar(cfg).register(src, tgt, initial_guess=T @ flip).message
+
     def test_the_check_is_configurable(self):
         cfg = RelatoConfig.from_dict({'verify': {'ambiguity_ratio': 0.9, 'ambiguity': False}})
         assert cfg.verify.ambiguity_ratio == 0.9 and not cfg.verify.ambiguity
