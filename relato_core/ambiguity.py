@@ -79,14 +79,14 @@ class AmbiguitySettings:
         min_turn_deg: degrees; see ``min_separation``.
         half_turn: also look for the pose's half turn about the vertical.
         plan_keep: a plan-view peak whose wall overlap is below this share of the pose's own
-            (and below ``0.75 max_ratio`` of it) is neither refined nor compared: a true alias
+            (and below ``max_ratio`` of it) is neither refined nor compared: a true alias
             overlaps nearly as much (0.84-1.0 measured on the aliased scenes; the grid is
             coarse and dilated, so the overlap over-rates a false one: streets 0.4-0.66). 0:
             every peak is compared (the benchmark's full ratios).
         threads: KD-tree and ICP threads.
     """
 
-    max_ratio: float = 0.8
+    max_ratio: float = 0.55
     search_range: float = 12.0
     step: float = 0.3
     inlier_distance: float = 0.3
@@ -303,7 +303,7 @@ def _plan_starts(
         return []
     out: list[tuple[str, str, np.ndarray]] = []
     peaks, own = _plan_peaks(walls, target, s, s.min_separation)
-    keep = min(s.plan_keep, 0.75 * s.max_ratio) * own
+    keep = min(s.plan_keep, s.max_ratio) * own
     for v, overlap in peaks:
         if overlap < keep:
             continue

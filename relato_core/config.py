@@ -316,7 +316,7 @@ class VerifyConfig:
     max_slide: float = 1.5  # m; sparse: refinement moved the network's answer farther: refused
     # Aliases (relato_core/ambiguity.py): a world that repeats (a corridor, a symmetric hall)
     ambiguity: bool = True  # search for aliases of an answer that passed (False: none)
-    ambiguity_ratio: float = 0.8  # an alias with this share of the support refuses the answer
+    ambiguity_ratio: float = 0.55  # an alias with this share of the support refuses the answer
     ambiguity_range: float = 12.0  # m; aliases are searched this far in the plan view
     ambiguity_half_turn: bool = True  # also the half turn about the vertical (symmetric halls)
     ambiguity_guess_radius: float = 1.0  # m; an answer this near the guess ignores aliases 2x off

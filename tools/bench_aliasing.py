@@ -194,34 +194,34 @@ def report(rows: list[dict], default: float) -> None:
     )
 
 
+def _group(name: str) -> str:
+    head = name.split()[0]
+    if head in SCENES:
+        return 'aliased scenes (relato_lab/data/aliased.py)'
+    if head == 'building':
+        return "the simulator's building (hand-held, 2 Hz)"
+    return 'streets: simulated and real KITTI'
+
+
 def plot(rows: list[dict], path: Path, default: float) -> None:
     import matplotlib
 
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
 
-    table = curve(rows)
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
-    groups = {
-        'buildings: aliased scenes, simulated': [
-            n for n in table if n.split()[0] in SCENES + ('building',)
-        ],
-        'streets: simulated and real KITTI': [
-            n for n in table if n != 'all' and n.split()[0] not in SCENES + ('building',)
-        ],
-    }
-    for ax, (title, names) in zip(axes, groups.items(), strict=True):
-        if not names:
-            ax.set_visible(False)
-            continue
-        for name in names:
-            line = np.array(table[name], float)
-            (h,) = ax.plot(line[:, 0], line[:, 2], '-', label=f'{name}: wrong accepted')
-            ax.plot(line[:, 0], line[:, 1], '--', color=h.get_color(), label='right refused')
+    groups = sorted({_group(r['set']) for r in rows})
+    fig, axes = plt.subplots(1, len(groups), figsize=(5.2 * len(groups), 4.2), squeeze=False)
+    for ax, group in zip(axes[0], groups, strict=True):
+        sub = [dict(r, set=group) for r in rows if _group(r['set']) == group]
+        line = np.array(curve(sub)[group], float)
+        right = sum(r['right'] for r in sub)
+        ax.plot(line[:, 0], line[:, 2], 'r-', label='wrong accepted (confident-wrong)')
+        ax.plot(line[:, 0], line[:, 1], 'b--', label=f'right refused by the check (of {right})')
+        ax.plot(line[:, 0], line[:, 3], 'g:', label='right accepted')
         ax.axvline(default, color='k', lw=0.8, ls=':')
-        ax.set_xlabel('verify.ambiguity_ratio (refuse an alias with this share of support)')
+        ax.set_xlabel('verify.ambiguity_ratio')
         ax.set_ylabel('registrations')
-        ax.set_title(title)
+        ax.set_title(f'{group}: {len(sub)} pairs', fontsize=9)
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

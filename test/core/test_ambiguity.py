@@ -193,7 +193,7 @@ class TestThePipeline:
 @pytest.mark.data
 def test_real_streets_are_unique(kitti00_seq):
     """KITTI 00 pairs at their reference and turned by 150 deg: alias ratios measured
-    0.07-0.17 (docs/verification.md), far below the default 0.8."""
+    0.07-0.17 (docs/verification.md), far below the default 0.55."""
     from relato_lab.data.kitti import KittiSequence
 
     seq = KittiSequence(kitti00_seq)
