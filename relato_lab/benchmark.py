@@ -40,7 +40,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +49,8 @@ import numpy as np
 from relato_core.config import PRESETS, RelatoConfig, load_config
 from relato_core.errors import ConfigError, DataError, RelatoError
 from relato_core.geometry import rot_z, transform_errors
-from relato_lab.data.kitti import KittiSequence
+from relato_lab.data.kitti import KittiSequence, read_reference_pairs
+from relato_lab.data.real import REAL_SETS
 from relato_lab.methods import PEERS
 from relato_lab.scoring import RE_THRESHOLD_DEG, TE_THRESHOLD_M
 
@@ -59,6 +60,10 @@ __all__ = [
     'PEERS',
     'ABLATIONS',
     'Pair',
+    'Source',
+    'resolve_sources',
+    'summarise_sets',
+    'format_sets',
     'configure',
     'run',
     'collect_pairs',
@@ -83,17 +88,61 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
 
 @dataclass
 class Pair:
-    """One scan pair: scan ``j`` (source) onto scan ``i`` (target), ``T_i_j`` its truth."""
+    """One scan pair: scan ``j`` (source) onto scan ``i`` (target), ``T_i_j`` its truth;
+    ``others``: the same pair's further references by name (``'chained'``: the product of the
+    step-1 references along the way), each output scored against them too."""
 
     name: str
     seq: KittiSequence
     i: int
     j: int
     T_ij: np.ndarray
+    others: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def step(self) -> int:
         return self.j - self.i
+
+
+@dataclass(frozen=True)
+class Source:
+    """A sequence folder or root to take pairs from: ``label`` names its pairs; ``references``:
+    a folder that may hold further references (``reference_pairs_chained_*.txt``)."""
+
+    path: Path
+    label: str = ''
+    references: Path | None = None
+
+
+OTHER_REFERENCES = 'reference_pairs_chained_*.txt'  # a second reference of some pairs
+
+
+def resolve_sources(entries: Iterable[str]) -> tuple[list[Source], list[str]]:
+    """``--data`` entries -> sources and skip lines: a name of :data:`REAL_SETS` (its built
+    sequence under the data root, ``RELATO_DATA``) or a folder. A named set that is not built
+    is skipped with a line that says why (the Ouster frames hold no scan pairs: not a set for
+    this benchmark).
+
+    Raises:
+        DataError: a folder that does not exist.
+    """
+    sources, skipped = [], []
+    for entry in entries:
+        if entry in REAL_SETS:
+            real = REAL_SETS[entry]
+            if entry == 'ouster':
+                skipped.append('ouster: single frames of a static sensor, no pairs to register')
+                continue
+            try:
+                sources.append(Source(real.sequence(), entry, real.references()))
+            except DataError as err:
+                skipped.append(f'{err} -- skipped')
+            continue
+        path = Path(entry)
+        if not path.exists():
+            raise DataError(f'--data {path}: no such folder and not one of {sorted(REAL_SETS)}')
+        sources.append(Source(path))
+    return sources, skipped
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -102,8 +151,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
         '--data',
         nargs='+',
         default=[],
-        help='KITTI-format sequence folders or roots (e.g. ../shared/data/kitti_odometry_00 '
-        '../shared/data/kitti_raw_drive_22frames); required unless --synth',
+        help='KITTI-format sequence folders or roots, or real sets by name: kitti00, raw22 '
+        '(choices are made on these), raw0005 (held out; skipped with a line where it is not '
+        'built) under RELATO_DATA (default ../shared/data; raw0005 also RELATO_RAW0005); '
+        'required unless --synth',
     )
     parser.add_argument(
         '--synth', type=int, default=0, help='also simulate a sequence of this many scans'
@@ -117,6 +168,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--levels', default=','.join(str(v) for v in LEVELS), help='degrees')
     parser.add_argument('--steps', default=','.join(str(s) for s in STEPS))
     parser.add_argument('--max-pairs', type=int, default=0, help='pairs in all (0: every one)')
+    parser.add_argument(
+        '--per-group', type=int, default=0, help='at most N pairs per set and step (0: all)'
+    )
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--config', type=Path, help='YAML config for the relato methods')
     parser.add_argument('--out', type=Path, default=Path('runs/benchmark'))
@@ -130,6 +184,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default='0,1.5,4.5,6.5,9.5,20',
         help='pair distance band edges (m) of the fallback/latency table',
     )
+    parser.add_argument(
+        '--set-bands',
+        default='0,1.5,4.6,6.5,9.5,20',
+        help='pair distance band edges (m) of the per-set, per-level table',
+    )
     parser.add_argument('--no-progress', action='store_true')
 
 
@@ -142,40 +201,73 @@ def _sequence_folders(path: Path) -> list[Path]:
     raise DataError(f'{path}: neither a sequence folder (velodyne/) nor a root (sequences/)')
 
 
+def _other_references(source: Source, folder: Path) -> dict[tuple[int, int], dict[str, Any]]:
+    """``(i, j) -> {name: T_i_j}`` from the further reference files of ``source`` (the set's
+    references folder, the sequence folder and its two parents); ``name``: what the file name
+    says after ``reference_pairs_`` (``chained_step20`` -> ``chained``)."""
+    folders = [source.references] if source.references else []
+    folders += [folder, folder.parent, folder.parent.parent]
+    out: dict[tuple[int, int], dict[str, Any]] = {}
+    for place in dict.fromkeys(folders):
+        for path in sorted(place.glob(OTHER_REFERENCES)):
+            name = path.stem.removeprefix('reference_pairs_').split('_')[0]
+            for i, j, T, *_ in read_reference_pairs(path):
+                out.setdefault((i, j), {})[name] = T
+        if out:
+            break
+    return out
+
+
+def _source_pairs(source: Source, steps: list[int]) -> list[Pair]:
+    """Every pair of one source at ``steps``: reference pairs where present, else from poses."""
+    root = Path(source.path)
+    pairs = []
+    for folder in _sequence_folders(root):
+        seq = KittiSequence(folder)
+        name = source.label or (f'{root.name}/{folder.name}' if folder != root else folder.name)
+        refs = seq.reference_pairs()
+        if refs:
+            items = [(i, j, T) for i, j, T, *_ in refs if j - i in steps]
+        elif seq.has_poses:
+            present = set(seq.frames)
+            items = [
+                (f, f + s, seq.relative(f, f + s))
+                for f in seq.frames
+                for s in steps
+                if f + s in present
+            ]
+        else:
+            raise DataError(f'{folder}: no reference pairs and no poses: no ground truth')
+        others = _other_references(source, folder) if refs else {}
+        pairs += [Pair(name, seq, i, j, T, others.get((i, j), {})) for i, j, T in items]
+    return pairs
+
+
 def collect_pairs(
-    paths: Iterable[Path], steps: list[int], max_pairs: int, seed: int
+    paths: Iterable[Path | Source],
+    steps: list[int],
+    max_pairs: int,
+    seed: int,
+    per_group: int = 0,
 ) -> list[Pair]:
     """The benchmark's pairs: reference pairs where present, else pairs from the poses.
 
-    With ``max_pairs``, a seeded draw that keeps the steps (and sequences) balanced.
+    With ``max_pairs``, a seeded draw that keeps the steps (and sequences) balanced; with
+    ``per_group``, at most that many of each (sequence, step), drawn with the same seed.
     """
     groups: dict[tuple[str, int], list[Pair]] = {}
-    for root in paths:
-        for folder in _sequence_folders(Path(root)):
-            seq = KittiSequence(folder)
-            name = f'{Path(root).name}/{folder.name}' if folder != Path(root) else folder.name
-            refs = seq.reference_pairs()
-            if refs:
-                items = [(i, j, T) for i, j, T, *_ in refs if j - i in steps]
-            elif seq.has_poses:
-                present = set(seq.frames)
-                items = [
-                    (f, f + s, seq.relative(f, f + s))
-                    for f in seq.frames
-                    for s in steps
-                    if f + s in present
-                ]
-            else:
-                raise DataError(f'{folder}: no reference pairs and no poses: no ground truth')
-            for i, j, T in items:
-                groups.setdefault((name, j - i), []).append(Pair(name, seq, i, j, T))
+    for entry in paths:
+        source = entry if isinstance(entry, Source) else Source(Path(entry))
+        for pair in _source_pairs(source, steps):
+            groups.setdefault((pair.name, pair.step), []).append(pair)
     if not groups:
         raise DataError(f'no pairs at steps {steps}')
     rng = np.random.default_rng(seed)
     ordered = []
     for key in sorted(groups):
         items = groups[key]
-        ordered.append([items[k] for k in rng.permutation(len(items))])
+        drawn = [items[k] for k in rng.permutation(len(items))]
+        ordered.append(drawn[:per_group] if per_group > 0 else drawn)
     pairs: list[Pair] = []
     while any(ordered):
         for queue in ordered:
@@ -345,14 +437,14 @@ def benchmark(
 
     runners = _runners(methods, config, warm)
     rows: list[dict[str, Any]] = []
-    later: list[tuple[dict[str, Any], _NetworkOnly, Pair, float, np.ndarray]] = []
+    later: list[tuple[dict[str, Any], _NetworkOnly, Pair, float, dict[str, np.ndarray]]] = []
     bar = tqdm(total=len(pairs) * len(levels) * len(runners), disable=not progress, ncols=100)
     for pair in pairs:
         target = pair.seq.scan(pair.i)
         raw = pair.seq.scan(pair.j)
         for level in levels:
             source = _turned(raw, level)
-            gt = pair.T_ij @ np.linalg.inv(rot_z(math.radians(level)))
+            gt = _truths(pair, level)
             for name, runner in runners.items():
                 bar.set_description(f'{pair.name} {pair.i}-{pair.j} {level:+.0f} {name}')
                 with _PeakRss() as mem:
@@ -402,10 +494,24 @@ def _turned(raw: np.ndarray, level: float) -> np.ndarray:
     return source
 
 
-def _scored(row: dict[str, Any], T: np.ndarray, gt: np.ndarray) -> dict[str, Any]:
-    re, te = (float(v) for v in transform_errors(np.asarray(T), gt))
-    ok = bool(re < RE_THRESHOLD_DEG and te < TE_THRESHOLD_M)
-    return {**row, 're': re, 'te': te, 'success': ok}
+def _truths(pair: Pair, level: float) -> dict[str, np.ndarray]:
+    """The truths of the pair's source turned by ``level``: ``''`` (its reference) and each
+    further reference by name."""
+    turn = np.linalg.inv(rot_z(math.radians(level)))
+    return {'': pair.T_ij @ turn, **{k: T @ turn for k, T in pair.others.items()}}
+
+
+def _scored(row: dict[str, Any], T: np.ndarray, gt: dict[str, np.ndarray]) -> dict[str, Any]:
+    """``row`` with ``re``, ``te``, ``success`` against each truth of :func:`_truths` (a further
+    reference's keys end in ``_NAME``)."""
+    out = dict(row)
+    for name, truth in gt.items():
+        re, te = (float(v) for v in transform_errors(np.asarray(T), truth))
+        tail = f'_{name}' if name else ''
+        out[f're{tail}'] = re
+        out[f'te{tail}'] = te
+        out[f'success{tail}'] = bool(re < RE_THRESHOLD_DEG and te < TE_THRESHOLD_M)
+    return out
 
 
 def _stats(sel: list[dict[str, Any]]) -> dict[str, float]:
@@ -582,6 +688,86 @@ def format_bands(bands: list[dict[str, Any]]) -> str:
     return '\n'.join(lines)
 
 
+def summarise_sets(rows: list[dict[str, Any]], edges: list[float]) -> list[dict[str, Any]]:
+    """Per (sequence, distance band ``[lo, hi)``, method, reference): the median RE/TE and the
+    success at each level, the mean of the level medians and the lowest success over the
+    levels. ``reference``: ``'icp'`` (the pair's own) or a further one (``'chained'``)."""
+    out = []
+    for seq in dict.fromkeys(r['sequence'] for r in rows):
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+            band = [r for r in rows if r['sequence'] == seq and lo <= r['dist'] < hi]
+            for method in dict.fromkeys(r['method'] for r in band):
+                mine = [r for r in band if r['method'] == method]
+                refs = [''] + sorted({k[3:] for r in mine for k in r if k.startswith('re_')})
+                for ref in refs:
+                    entry = _set_entry(mine, f'_{ref}' if ref else '')
+                    if entry:
+                        dist = [r['dist'] for r in mine]
+                        out.append({'sequence': seq, 'band': f'{lo:g}-{hi:g} m',
+                                    'dist': [float(min(dist)), float(max(dist))],
+                                    'method': method, 'reference': ref or 'icp',
+                                    **entry})  # fmt: skip
+    return out
+
+
+def _set_entry(rows: list[dict[str, Any]], tail: str) -> dict[str, Any]:
+    """Per-level medians and success of ``rows`` against the truth ``tail`` names."""
+    levels = {}
+    for level in sorted({r['level'] for r in rows}):
+        sel = [r for r in rows if r['level'] == level and f're{tail}' in r]
+        if sel:
+            levels[f'{level:+.0f}'] = {
+                'pairs': len(sel),
+                're': float(np.median([r[f're{tail}'] for r in sel])),
+                'te': float(np.median([r[f'te{tail}'] for r in sel])),
+                'success': float(np.mean([r[f'success{tail}'] for r in sel])),
+            }
+    if not levels:
+        return {}
+    return {
+        'pairs': max(v['pairs'] for v in levels.values()),
+        'levels': levels,
+        're_mean': float(np.mean([v['re'] for v in levels.values()])),
+        'te_mean': float(np.mean([v['te'] for v in levels.values()])),
+        'success_min': float(min(v['success'] for v in levels.values())),
+    }
+
+
+def format_sets(sets: list[dict[str, Any]]) -> str:
+    """Markdown: an overview (per set and band, each method's mean of level medians and its
+    lowest success), then per set and band the per-level cells ``RE deg / TE m · success %``."""
+    if not sets:
+        return ''
+    lines = [
+        '| set | band | dist (m) | pairs | method | reference | RE / TE (mean of level medians)'
+        ' | success, worst level |',
+        '|---|---|---|---:|---|---|---:|---:|',
+    ]
+    for e in sets:
+        lines.append(
+            f'| {e["sequence"]} | {e["band"]} | {e["dist"][0]:.1f}-{e["dist"][1]:.1f} | '
+            f'{e["pairs"]} | {e["method"]} | {e["reference"]} | {e["re_mean"]:.2f}° / '
+            f'{e["te_mean"]:.3f} m | {100 * e["success_min"]:.0f} % |'
+        )
+    for key in dict.fromkeys((e['sequence'], e['band']) for e in sets):
+        mine = [e for e in sets if (e['sequence'], e['band']) == key]
+        levels = list(mine[0]['levels'])
+        lines += ['', f'{key[0]}, {key[1]}: RE deg / TE m · success per level', '',
+                  '| method | reference | ' + ' | '.join(levels) + ' |',
+                  '|---|---|' + '---:|' * len(levels)]  # fmt: skip
+        for e in mine:
+            cells = [e['levels'].get(lv) for lv in levels]
+            lines.append(
+                f'| {e["method"]} | {e["reference"]} | '
+                + ' | '.join(
+                    f'{c["re"]:.2f} / {c["te"]:.3f} · {100 * c["success"]:.0f}' if c else '-'
+                    for c in cells
+                )
+                + ' |'
+            )
+    return '\n'.join(lines)
+
+
 def _figure(path: Path, summary: list[dict[str, Any]]) -> None:
     import matplotlib
 
@@ -617,6 +803,7 @@ def write_outputs(
     summary: list[dict[str, Any]],
     meta: dict[str, Any],
     bands: list[dict[str, Any]] | None = None,
+    sets: list[dict[str, Any]] | None = None,
 ) -> None:
     """``results.json``, ``summary.csv``, ``pairs.csv`` and ``figure.png`` under ``out``."""
     out.mkdir(parents=True, exist_ok=True)
@@ -625,6 +812,7 @@ def write_outputs(
         'summary': summary,
         'speedups': speedups(summary),
         'bands': bands or [],
+        'sets': sets or [],
         'pairs': rows,
     }
     (out / 'results.json').write_text(json.dumps(results, indent=1))
@@ -637,6 +825,13 @@ def write_outputs(
     _figure(out / 'figure.png', summary)
 
 
+def _edges(text: str, flag: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(',') if v]
+    except ValueError as err:
+        raise DataError(f'{flag} {text!r}: comma-separated metres') from err
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``relato benchmark``."""
     try:
@@ -646,24 +841,23 @@ def run(args: argparse.Namespace) -> int:
             methods += [m for m in ABLATIONS if m not in methods]
         levels = [float(v) for v in args.levels.split(',') if v]
         steps = [int(s) for s in args.steps.split(',') if s]
-        try:
-            edges = [float(v) for v in args.bands.split(',') if v]
-        except ValueError as err:
-            raise DataError(f'--bands {args.bands!r}: comma-separated metres') from err
-        data = [Path(p) for p in args.data]
+        edges = _edges(args.bands, '--bands')
+        set_edges = _edges(args.set_bands, '--set-bands')
+        if not args.data and not args.synth:
+            raise DataError('no data: give --data FOLDER|SET [...] (KITTI-format) or --synth N')
+        data, skipped = resolve_sources(args.data)
+        for line in skipped:
+            print(f'relato benchmark: {line}', file=sys.stderr)
         if not data and not args.synth:
-            raise DataError('no data: give --data FOLDER [FOLDER ...] (KITTI-format) or --synth N')
-        for path in data:
-            if not path.exists():
-                raise DataError(f'--data {path}: no such folder')
+            raise DataError('none of the --data sets is available')
         if args.synth:
             from relato_lab.data.synth import simulate_sequence
 
             synth_root = args.out / 'synth'
             if not (synth_root / 'sequences' / '00' / 'poses.txt').is_file():
                 simulate_sequence(synth_root, args.synth, seed=args.seed, progress=False)
-            data.append(synth_root)
-        pairs = collect_pairs(data, steps, args.max_pairs, args.seed)
+            data.append(Source(synth_root))
+        pairs = collect_pairs(data, steps, args.max_pairs, args.seed, args.per_group)
         maxrss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         start = time.time()
         rows = benchmark(
@@ -674,12 +868,14 @@ def run(args: argparse.Namespace) -> int:
         return 2
     summary = summarise(rows)
     bands = summarise_bands(rows, edges)
+    sets = summarise_sets(rows, set_edges)
     meta = {
         'command': 'relato benchmark ' + ' '.join(sys.argv[2:] if len(sys.argv) > 2 else []),
         'methods': methods,
         'levels': levels,
         'steps': steps,
         'pairs': [f'{p.name}:{p.i}-{p.j}' for p in pairs],
+        'skipped': skipped,
         'seed': args.seed,
         'success': f'RE < {RE_THRESHOLD_DEG} deg and TE < {TE_THRESHOLD_M} m',
         'cpu_time': 'process CPU time of the call (all threads), ms: its cost on an idle host',
@@ -699,7 +895,7 @@ def run(args: argparse.Namespace) -> int:
         },
         'config': config.to_dict(),
     }
-    write_outputs(args.out, rows, summary, meta, bands)
+    write_outputs(args.out, rows, summary, meta, bands, sets)
     print(format_table(summary))
     versus = speedups(summary)
     if versus:
@@ -710,5 +906,9 @@ def run(args: argparse.Namespace) -> int:
         print()
         print('FPFH fallback per level and pair distance, next to latency (wall, ms):')
         print(format_bands(bands))
+    if sets:
+        print()
+        print('Per set, distance band and level (network alone: METHOD:network):')
+        print(format_sets(sets))
     print(f'wrote {args.out}/results.json, summary.csv, pairs.csv, figure.png')
     return 0

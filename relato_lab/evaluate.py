@@ -32,6 +32,7 @@ from relato_core.geometry import rot_z, transform_errors
 from relato_core.model.inference import NetworkEstimator
 from relato_lab.data.kitti import KittiSequence
 from relato_lab.data.pairs import parse_steps, reference_chain
+from relato_lab.data.real import REAL_SETS
 from relato_lab.scoring import RE_THRESHOLD_DEG, TE_THRESHOLD_M
 
 __all__ = [
@@ -54,7 +55,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         '--data',
         required=True,
         help='KITTI odometry root (or a sequence folder) with reference pairs, '
-        'e.g. ../shared/data/kitti_odometry_00',
+        'e.g. ../shared/data/kitti_odometry_00, or a real set by name: kitti00, raw22, raw0005 '
+        '(under RELATO_DATA; raw0005 also RELATO_RAW0005)',
     )
     parser.add_argument('--sequence', default='00')
     parser.add_argument('--variant', choices=('yaw', 'paper'), default='yaw')
@@ -91,11 +93,26 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="the network's input without or with its ground points "
         '(preprocess.ground; default: remove for yaw, keep for paper)',
     )
+    parser.add_argument(
+        '--per-step',
+        type=int,
+        default=0,
+        help='at most N pairs per step, evenly spread over the sequence (0: every pair)',
+    )
+    parser.add_argument(
+        '--param',
+        action='append',
+        default=[],
+        metavar='SECTION.FIELD=VALUE',
+        help='any run-time config value (YAML value; repeatable), e.g. preprocess.fps=exact',
+    )
     parser.add_argument('--threads', type=int, default=1)
     parser.add_argument('--out', help='folder for results.json and results.csv')
 
 
 def _sequence(path: Path, sequence: str) -> KittiSequence:
+    if str(path) in REAL_SETS:
+        return KittiSequence(REAL_SETS[str(path)].sequence())
     candidate = path / 'sequences' / sequence
     return KittiSequence(candidate if candidate.is_dir() else path)
 
@@ -106,13 +123,19 @@ def evaluate(
     levels: list[float],
     steps: list[int],
     chain: bool = False,
+    per_step: int = 0,
 ) -> list[dict]:
-    """One row per (pair, level): ``i, j, step, dist, level, re/te coarse/refined, ms``."""
+    """One row per (pair, level): ``i, j, step, dist, level, re/te coarse/refined, ms``.
+
+    ``per_step``: at most that many pairs of each step, evenly spread (0: all).
+    """
     rows = []
     if chain:
         pairs = reference_chain(seq, steps)
     else:
         pairs = [p[:3] for p in seq.reference_pairs() if p[1] - p[0] in steps]
+    if per_step > 0:
+        pairs = _spread(pairs, per_step)
     if not pairs:
         raise RelatoError(f'{seq.path}: no reference pairs at steps {steps}')
     for i, j, T_ij in pairs:
@@ -134,6 +157,16 @@ def evaluate(
             row['passes'] = out.passes
             rows.append(row)
     return rows
+
+
+def _spread(pairs: list, per_step: int) -> list:
+    """At most ``per_step`` of the ``(i, j, T)`` pairs of each step, evenly spaced."""
+    out = []
+    for step in sorted({j - i for i, j, _ in pairs}):
+        mine = [p for p in pairs if p[1] - p[0] == step]
+        keep = np.unique(np.linspace(0, len(mine) - 1, min(per_step, len(mine))).round())
+        out += [mine[int(k)] for k in keep]
+    return out
 
 
 def summarise(rows: list[dict]) -> list[dict]:
@@ -233,6 +266,24 @@ def format_table(summary: list[dict], title: str) -> str:
     return '\n'.join(lines)
 
 
+def _params(items: list[str]) -> dict[str, dict]:
+    """``['preprocess.fps=exact', ...]`` -> ``{'preprocess': {'fps': 'exact'}}``.
+
+    Raises:
+        RelatoError: an entry not of the form SECTION.FIELD=VALUE.
+    """
+    import yaml
+
+    out: dict[str, dict] = {}
+    for item in items:
+        key, sep, value = item.partition('=')
+        section, dot, name = key.partition('.')
+        if not (sep and dot and section and name):
+            raise RelatoError(f'--param {item!r}: write SECTION.FIELD=VALUE')
+        out.setdefault(section, {})[name] = yaml.safe_load(value)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``relato evaluate``."""
     torch.set_num_threads(max(1, args.threads))
@@ -253,13 +304,16 @@ def run(args: argparse.Namespace) -> int:
     if args.ground:
         pre['ground'] = args.ground
     try:
-        cfg = RelatoConfig.from_dict({'model': model, 'preprocess': pre})
+        data = {'model': model, 'preprocess': pre}
+        for section, values in _params(args.param).items():
+            data.setdefault(section, {}).update(values)
+        cfg = RelatoConfig.from_dict(data)
         est = NetworkEstimator(cfg)
         seq = _sequence(Path(args.data), args.sequence)
         levels = [float(v) for v in args.levels.split(',') if v]
         steps = parse_steps(args.steps)
         edges = [float(v) for v in args.bands.split(',') if v]
-        rows = evaluate(est, seq, levels, steps, args.chain)
+        rows = evaluate(est, seq, levels, steps, args.chain, args.per_step)
     except RelatoError as err:
         print(f'relato evaluate: {err}')
         return 1

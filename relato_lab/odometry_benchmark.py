@@ -1,7 +1,7 @@
 """``relato benchmark-odometry``: the live node vs KISS-ICP and GenZ-ICP, per scan rate.
 
-For every case (a real KITTI sequence or raw drive in ../shared/data, or a simulated long
-drive; every N-th frame, an optional added yaw per scan):
+For every case (a real KITTI sequence or raw drive in the data root, ``RELATO_DATA`` or
+../shared/data, or a simulated long drive; every N-th frame, an optional added yaw per scan):
 
 1. the scans are written as a bag (:func:`relato_lab.data.kitti2bag.convert`, dense-ICP
    reference ground truth for the real data, the simulator's exact poses for a simulated
@@ -19,6 +19,12 @@ drive; every N-th frame, an optional added yaw per scan):
    per-scan error along and across travel in mm and the path length ratio, which show a
    bias), and the node's own counters say which path produced each pose (tracking / global /
    fallback / cross-check).
+
+The 154-scan drive ``raw0005`` (KITTI raw 0005, held out: no default was chosen on it) is in the
+default set where its scans are built (``RELATO_RAW0005`` or ``DATA/kitti_raw_0005``; skipped with
+a line otherwise). Its rows add two references that are no ICP answer: the per-scan rotation
+against the car's GPS/IMU orientation and the path length against the integrated forward speed
+(:data:`RESOLUTION` says what each reference resolves).
 
 Simulated long drives (``simSS-SENSOR`` with rolling acquisition, ``simSS-SENSOR-norolling``
 without; SENSOR any of :data:`relato_lab.data.sensors.SENSORS`): ``SIM_FRAMES`` scans at 10 Hz
@@ -62,11 +68,15 @@ __all__ = [
     'simulated_drive',
 ]
 
-# name -> folder under the data root
+# name -> folder under the data root (a set built elsewhere: relato_lab.data.real)
 DATASETS = {
     'kitti00': 'kitti_odometry_00/sequences/00',
     'raw': 'kitti_raw_drive_22frames',
+    'raw0005': 'kitti_raw_0005/sequences/00',
 }
+# sets whose scans are built apart from their references (skipped with a line where not built),
+# and scored against their GPS/IMU too
+BUILT = {'raw0005': 'raw0005'}
 # simulated long drives: SIM_FRAMES scans at 10 Hz along poses/SS.txt (simSS-SENSOR) from
 # frame SIM_START of sequence 00 (its first 1,200 frames are a loop the others repeat), frame
 # 0 of the others
@@ -76,7 +86,18 @@ SIM_POSES_DIR = 'kitti_odometry_00/poses'
 SIM_SEED = 0
 # every N-th frame of 10 Hz recordings: 10, 5, 2 and 1 Hz; then 2 Hz with +90 deg per scan
 DEFAULT_CASES = (
-    'kitti00@1,kitti00@2,kitti00@5,kitti00@10,kitti00@5+90,raw@1,raw@2,raw@5,raw@10,raw@5+90'
+    'kitti00@1,kitti00@2,kitti00@5,kitti00@10,kitti00@5+90,raw@1,raw@2,raw@5,raw@10,raw@5+90,'
+    'raw0005@1,raw0005@5,raw0005@5+90'
+)
+# what each reference of the long drive can resolve (its README, measured on its files)
+RESOLUTION = (
+    'References (raw0005): ATE against the dense-ICP chain (locally the most precise, but an '
+    'ICP answer: an ICP-style odometry agrees with it for reasons that are not accuracy; the two '
+    'ICP references differ by 0.09 m ATE); RE per scan against the GPS/IMU orientation (OXTS '
+    'RT3003, heading accuracy ~0.1 deg: differences of a few hundredths of a degree in the '
+    'median rank, single steps do not); path against the integrated forward speed vf '
+    '(71.32 m over the drive, +-~0.1 %; at 2 Hz the estimate sums chords of a curved path, '
+    '<0.05 % shorter). OXTS positions (posacc 0.3-0.5 m, not RTK-fixed) are not used.'
 )
 # the node's /diagnostics counters of the paths (see relato_ros.node.NodeStats)
 PATH_COUNTERS = ('path_tracking', 'path_global', 'path_fallback', 'crosscheck_runs',
@@ -300,7 +321,7 @@ def run_case(case: Case, data_root: Path, out: Path, params: list[str], progress
         seq_dir = simulated_drive(case.dataset, data_root, out / 'sequences', spin)
         added_yaw = 0.0
     else:
-        seq_dir = data_root / DATASETS[case.dataset]
+        seq_dir = dataset_dir(case.dataset, data_root)
     if not seq_dir.is_dir():
         raise DataError(f'{seq_dir} not found (the real KITTI data of ../shared/data)')
     folder = out / case.name.replace('@', '_at_').replace('+', '_yaw')
@@ -329,9 +350,56 @@ def run_case(case: Case, data_root: Path, out: Path, params: list[str], progress
         trajs[DESKEWING_PEER] = traj
         methods[DESKEWING_PEER] = _row(s, len(traj), len(traj), {})
         scores.append(s)
+    if case.dataset in BUILT:
+        _add_independent(case, seq_dir, data_root, gt, trajs, methods)
     write_report(scores, gt, trajs, folder / 'score.json', folder / 'trajectory.png', case.name)
     return {'case': case.name, 'hz': case.hz, 'yaw_deg': case.yaw_deg, 'scans': len(gt),
             'methods': methods, 'node_counters': counters}  # fmt: skip
+
+
+def dataset_dir(dataset: str, data_root: Path) -> Path:
+    """The sequence folder of a real dataset (:data:`DATASETS`; a :data:`BUILT` one where
+    ``RELATO_RAW0005`` or the data root holds its built scans).
+
+    Raises:
+        DataError: a built set that is not built (how to build it).
+    """
+    if dataset in BUILT:
+        from relato_lab.data.real import real_set
+
+        return real_set(BUILT[dataset]).sequence(data_root)
+    return data_root / DATASETS[dataset]
+
+
+def _add_independent(
+    case: Case, seq_dir: Path, data_root: Path, gt: Any, trajs: dict, methods: dict
+) -> None:
+    """Adds to each method's row its per-scan rotation against the GPS/IMU orientation and its
+    path against the integrated forward speed (:func:`relato_lab.scoring.independent_scores`),
+    and the ICP chain's path beside them."""
+    from relato_lab.data.kitti import OXTS_VF, KittiSequence, read_oxts, read_poses
+    from relato_lab.data.kitti2bag import select_frames
+    from relato_lab.data.real import real_set
+    from relato_lab.scoring import Trajectory, _path_lengths, independent_scores, speed_path_m
+
+    refs = real_set(BUILT[case.dataset]).references(data_root)
+    frames, _ = select_frames(KittiSequence(seq_dir), every=case.every)
+    if len(frames) != len(gt):
+        raise DataError(f'{case.name}: {len(frames)} frames for {len(gt)} ground-truth poses')
+    oxts = read_poses(refs / 'poses_oxts.txt')
+    records, seconds = read_oxts(refs)
+    spin = [np.eye(4) for _ in frames]
+    for k, T in enumerate(spin):  # the added yaw, as ground_truth_poses applies it
+        c, s = np.cos(np.radians(-k * case.yaw_deg)), np.sin(np.radians(-k * case.yaw_deg))
+        T[:2, :2] = [[c, -s], [s, c]]
+    first = np.linalg.inv(oxts[frames[0]])
+    orient = Trajectory(gt.stamps_ns, np.stack([first @ oxts[f] @ z for f, z in
+                                                zip(frames, spin, strict=True)]))  # fmt: skip
+    speed = speed_path_m(seconds, records[:, OXTS_VF], frames[0], frames[-1])
+    for name, traj in trajs.items():
+        if name in methods:
+            methods[name].update(independent_scores(traj, orient, speed))
+    methods['relato']['icp_chain_path_m'] = float(_path_lengths(gt.poses)[-1])
 
 
 def _row(score: Any, with_odometry: int, scans: int, counters: dict[str, float]) -> dict:
@@ -368,9 +436,10 @@ def format_markdown(rows: list[dict]) -> str:
 
     head = ('| case | method | scans with odometry | success | ATE (m) | RE / TE median '
             '(deg / m) | mean signed error along / across (mm, ± SE) | path ratio | '
-            'latency median / p95 (ms) | paths: tracking / global / fallback; '
+            'latency median / p95 (ms) | RE per scan vs GPS/IMU, median (deg) | '
+            'path (m) / vs integrated speed | paths: tracking / global / fallback; '
             'cross-checks (disagreed) |')  # fmt: skip
-    lines = [head, '|' + '---|' * 10]
+    lines = [head, '|' + '---|' * 12]
     for row in rows:
         for name, m in row['methods'].items():
             paths = ''
@@ -389,9 +458,20 @@ def format_markdown(rows: list[dict]) -> str:
                 f'{_pm(m["along_mean_mm"], m.get("along_se_mm"))} / '
                 f'{_pm(m["across_mean_mm"], m.get("across_se_mm"))} | '
                 f'{_fmt(m["path_ratio"], 4)} | '
-                f'{_fmt(m["latency_median_ms"], 0)} / {_fmt(m["latency_p95_ms"], 0)} | {paths} |'
+                f'{_fmt(m["latency_median_ms"], 0)} / {_fmt(m["latency_p95_ms"], 0)} | '
+                f'{_fmt(m.get("re_orient_median_deg"))} | {_path_cell(m)} | {paths} |'
             )
+    if any('re_orient_median_deg' in m for row in rows for m in row['methods'].values()):
+        lines += ['', RESOLUTION]
     return '\n'.join(lines)
+
+
+def _path_cell(m: dict) -> str:
+    """``path m / ratio to the integrated speed`` (and the ICP chain's path on relato's row)."""
+    if 'path_m' not in m:
+        return 'n/a'
+    chain = f' (ICP chain {m["icp_chain_path_m"]:.2f})' if 'icp_chain_path_m' in m else ''
+    return f'{m["path_m"]:.2f} / {m["path_vs_speed"]:.4f}{chain}'
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -433,7 +513,8 @@ def plot(rows: list[dict], path: Path) -> None:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--data', type=Path, default=None, help='root of the real data '
-                        '(default ../shared/data)')  # fmt: skip
+                        '(default RELATO_DATA, else ../shared/data; raw0005\'s built scans: '
+                        'RELATO_RAW0005 or DATA/kitti_raw_0005)')  # fmt: skip
     parser.add_argument('--cases', default=DEFAULT_CASES, help='dataset@every[+yaw], ... '
                         f'(datasets: {", ".join(DATASETS)}, simSS-SENSOR[-norolling]; '
                         f'default {DEFAULT_CASES})')  # fmt: skip
@@ -444,13 +525,24 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    root = args.data or Path(__file__).resolve().parents[2] / 'shared' / 'data'
+    from relato_lab.data.real import data_root
+
+    root = Path(args.data) if args.data else data_root()
     rows = []
     for case in parse_cases(args.cases):
+        if case.dataset in BUILT:
+            try:
+                dataset_dir(case.dataset, root)
+            except DataError as err:
+                print(f'benchmark-odometry: {case.name} skipped: {err}', flush=True)
+                continue
         print(f'benchmark-odometry: {case.name}', flush=True)
         rows.append(run_case(case, Path(root), args.out, args.param, not args.no_progress))
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / 'odometry.json').write_text(json.dumps(rows, indent=1, default=float))
+    if not rows:
+        print('benchmark-odometry: no case ran')
+        return 1
     table = format_markdown(rows)
     (args.out / 'odometry.md').write_text(table + '\n')
     plot(rows, args.out / 'odometry.png')

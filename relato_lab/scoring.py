@@ -52,6 +52,7 @@ __all__ = [
     'bias',
     'configure',
     'format_table',
+    'independent_scores',
     'kitti_errors',
     'plot_trajectories',
     'read_custom_data',
@@ -61,6 +62,7 @@ __all__ = [
     'run',
     'score_trajectory',
     'signed_step_error',
+    'speed_path_m',
 ]
 
 RE_THRESHOLD_DEG = 5.0  # a registration is a success below both thresholds
@@ -331,6 +333,41 @@ def relative_errors(
         rows.append(row)
         ref = stamp
     return rows
+
+
+def speed_path_m(seconds: np.ndarray, speed: np.ndarray, first: int, last: int) -> float:
+    """The path from record ``first`` to ``last`` (inclusive) by integrating a forward speed
+    (m/s, e.g. OXTS ``vf``) over its records' times (trapezoids)."""
+    t = np.asarray(seconds[first : last + 1], np.float64)
+    v = np.asarray(speed[first : last + 1], np.float64)
+    return float(np.sum(0.5 * (v[1:] + v[:-1]) * np.diff(t)))
+
+
+def independent_scores(
+    estimate: Trajectory, orientation: Trajectory, speed_path: float
+) -> dict[str, float]:
+    """An estimate against references that are no ICP answer: the rotation of each scan step
+    against an independent orientation (``orientation``: poses at the scored stamps whose
+    rotations are trusted, e.g. GPS/IMU; their positions are not used) and the path length over
+    the scored stamps against ``speed_path`` (the same span by integrated speed).
+
+    Returns:
+        ``re_orient_median_deg``, ``re_orient_mean_deg`` (over the steps the estimate has),
+        ``path_m`` (the estimate's, over its poses at the scored stamps), ``path_vs_speed``
+        (``path_m / speed_path``), ``speed_path_m``.
+    """
+    rows = [r for r in relative_errors(estimate, orientation) if r['status'] != 'missing']
+    re = np.array([r['re_deg'] for r in rows]) if rows else np.array([math.nan])
+    wanted = {int(s) for s in orientation.stamps_ns}
+    mine = [T for s, T in zip(estimate.stamps_ns, estimate.poses, strict=True) if int(s) in wanted]
+    path = float(_path_lengths(np.stack(mine))[-1]) if len(mine) >= 2 else math.nan
+    return {
+        're_orient_median_deg': float(np.median(re)),
+        're_orient_mean_deg': float(np.mean(re)),
+        'path_m': path,
+        'speed_path_m': float(speed_path),
+        'path_vs_speed': path / speed_path if speed_path > 0 else math.nan,
+    }
 
 
 def _path_lengths(poses: np.ndarray) -> np.ndarray:

@@ -41,6 +41,8 @@ __all__ = [
     'read_poses',
     'write_poses',
     'read_reference_pairs',
+    'read_oxts',
+    'OXTS_VF',
 ]
 
 ReferencePair = tuple[int, int, np.ndarray, float, float]
@@ -49,6 +51,7 @@ ReferencePair = tuple[int, int, np.ndarray, float, float]
 _CLOUD_SUFFIXES = ('.bin', '.npy', '.pcd', '.ply')
 POINT_TIMES_DIR = 'point_times'  # per-point time sidecars, next to velodyne/
 SENSOR_FILE = 'sensor.json'  # the simulator's sensor description
+OXTS_VF = 8  # oxts.txt column: forward speed parallel to the ground (m/s)
 _COMMENT_NUMBERS = re.compile(r'fitness\s+([-+0-9.eE]+).*?rmse\s+([-+0-9.eE]+)')
 
 
@@ -407,3 +410,29 @@ class KittiSequence:
         """ICP reference pairs ``(i, j, T_i_j, fitness, rmse)``; empty when there is no file."""
         path = self.reference_pairs_path()
         return [] if path is None else read_reference_pairs(path)
+
+
+def read_oxts(folder: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A KITTI raw drive's GPS/IMU records: ``oxts.txt`` (30 values per record, KITTI's
+    ``dataformat.txt`` order) and ``oxts_timestamps.txt`` (``YYYY-MM-DD HH:MM:SS.fffffffff``).
+
+    Returns:
+        ``(records (N, 30) float64, seconds (N,) float64 from the first record)``.
+
+    Raises:
+        DataError: a missing file, a malformed line, or a different number of stamps.
+    """
+    from datetime import datetime
+
+    folder = Path(folder)
+    try:
+        records = np.loadtxt(folder / 'oxts.txt', dtype=np.float64, ndmin=2)
+        lines = (folder / 'oxts_timestamps.txt').read_text().split('\n')
+        stamps = [datetime.strptime(t.strip()[:26], '%Y-%m-%d %H:%M:%S.%f')
+                  for t in lines if t.strip()]  # fmt: skip
+    except (OSError, ValueError) as err:
+        raise DataError(f'{folder}: unreadable GPS/IMU records ({err})') from err
+    if records.shape[1] < OXTS_VF + 1 or len(stamps) != len(records):
+        raise DataError(f'{folder}: {records.shape} OXTS records for {len(stamps)} stamps')
+    seconds = np.array([(t - stamps[0]).total_seconds() for t in stamps])
+    return records, seconds
