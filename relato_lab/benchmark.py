@@ -83,6 +83,11 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     'relato_paper': {'model': {'variant': 'paper'}},
     'relato_norefine': {'pipeline': {'refine': 'none'}},
     'relato_ground': {'preprocess': {'ground': 'keep'}},
+    'relato_refine_half': {'refine': {'schedule': [2.0, 1.0], 'max_correspondence': 0.5}},
+    'relato_refine_fine': {
+        'preprocess': {'refine_voxel_size': 0.3},
+        'refine': {'schedule': [2.0, 1.0], 'max_correspondence': 0.5},
+    },
 }
 
 
@@ -362,6 +367,7 @@ def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Ru
     from relato_lab.methods import METHODS, make_method
 
     runners: dict[str, Runner] = {}
+    networks: set[str] = set()  # the network configurations whose network-only rows are made
     for name in methods:
         if name not in METHODS and name not in ABLATIONS:
             raise ConfigError(
@@ -379,15 +385,21 @@ def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Ru
         warm_up = getattr(method, 'warm_up', None)
         if callable(warm_up):  # as the node does at start: the first pair is not torch's first
             warm_up()
+        # an ablation of the refiner alone has the same network answers as relato: made once
+        net_key = _network_key(data) if name == 'relato' or name in ABLATIONS else name
+        own_network = net_key not in networks
+        networks.add(net_key)
 
-        def run(s: np.ndarray, t: np.ndarray, m: Any = method, n: str = name) -> Outputs:
+        def run(
+            s: np.ndarray, t: np.ndarray, m: Any = method, n: str = name, own: bool = own_network
+        ) -> Outputs:
             c0, t0 = time.process_time(), time.perf_counter()
             res = m.register(s, t)
             info: dict[str, Any] = {'trusted': res.success}
             info['call_ms'] = (time.perf_counter() - t0) * 1e3
             info['call_cpu_ms'] = (time.process_time() - c0) * 1e3
             out: dict[str, Any] = {n: res.transform}
-            if res.network_transform is not None:
+            if res.network_transform is not None and own:
                 # network-only: all its passes (the pipeline may have stopped after the first,
                 # hypotheses.lazy_passes), computed after every timed call (benchmark(): run
                 # between two, it slowed the next one by ~25 %)
@@ -401,6 +413,13 @@ def _runners(methods: list[str], base: RelatoConfig, warm: bool) -> dict[str, Ru
 
         runners[name] = run
     return runners
+
+
+def _network_key(data: dict[str, Any]) -> str:
+    """What decides the network's answer: its sections, the preparation without the refiner's
+    grid."""
+    pre = {k: v for k, v in data['preprocess'].items() if k != 'refine_voxel_size'}
+    return json.dumps([data['model'], data['architecture'], pre], sort_keys=True, default=str)
 
 
 @dataclass
@@ -797,6 +816,42 @@ def _figure(path: Path, summary: list[dict[str, Any]]) -> None:
     plt.close(fig)
 
 
+def _sets_figure(path: Path, sets: list[dict[str, Any]]) -> None:
+    """Per set and distance band (rows): median RE and TE against the level (columns), one line
+    per method and reference (dotted: a further reference)."""
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    keys = list(dict.fromkeys((e['sequence'], e['band']) for e in sets))
+    methods = list(dict.fromkeys(e['method'] for e in sets))
+    colour = {m: f'C{k % 10}' for k, m in enumerate(methods)}  # one per method, any reference
+    fig, axes = plt.subplots(len(keys), 2, figsize=(12, 2.6 * len(keys)), squeeze=False)
+    for row, key in enumerate(keys):
+        for e in (e for e in sets if (e['sequence'], e['band']) == key):
+            x = [float(lv) for lv in e['levels']]
+            style = ':' if e['reference'] != 'icp' else ('--' if ':' in e['method'] else '-')
+            label = e['method'] + ('' if e['reference'] == 'icp' else f' vs {e["reference"]}')
+            for col, m in enumerate(('re', 'te')):
+                y = [max(v[m], 1e-4) for v in e['levels'].values()]
+                axes[row][col].plot(
+                    x, y, style, marker='o', ms=3, label=label, color=colour[e['method']]
+                )
+        for col, name in enumerate(('median RE (deg)', 'median TE (m)')):
+            ax = axes[row][col]
+            ax.set_yscale('log')
+            ax.set_xticks(LEVELS)
+            ax.grid(True, which='both', alpha=0.3)
+            ax.set_title(f'{key[0]}, {key[1]}: {name}', fontsize=9)
+        axes[row][1].legend(fontsize=6, loc='center left', bbox_to_anchor=(1.0, 0.5))
+    axes[-1][0].set_xlabel('source yaw (deg)')
+    axes[-1][1].set_xlabel('source yaw (deg)')
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def write_outputs(
     out: Path,
     rows: list[dict[str, Any]],
@@ -805,7 +860,8 @@ def write_outputs(
     bands: list[dict[str, Any]] | None = None,
     sets: list[dict[str, Any]] | None = None,
 ) -> None:
-    """``results.json``, ``summary.csv``, ``pairs.csv`` and ``figure.png`` under ``out``."""
+    """``results.json``, ``summary.csv``, ``pairs.csv``, ``figure.png`` and (per set) ``sets.png``
+    under ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     results = {
         'meta': meta,
@@ -823,6 +879,8 @@ def write_outputs(
             writer.writeheader()
             writer.writerows(table)
     _figure(out / 'figure.png', summary)
+    if sets:
+        _sets_figure(out / 'sets.png', sets)
 
 
 def _edges(text: str, flag: str) -> list[float]:
