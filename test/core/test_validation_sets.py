@@ -192,3 +192,21 @@ def test_evaluate_takes_any_config_value_and_spreads_pairs():
     spread = _spread(pairs, 3)
     assert [(i, j) for i, j, _ in spread] == [(0, 5), (20, 25), (39, 44),
                                               (0, 20), (20, 40), (39, 59)]  # fmt: skip
+
+
+def test_a_refiner_ablation_shares_relato_network_rows():
+    from relato_core.config import RelatoConfig
+
+    base = RelatoConfig().to_dict()
+
+    def overlaid(name: str) -> dict:
+        data = {k: dict(v) for k, v in base.items()}
+        for section, values in bench.ABLATIONS[name].items():
+            data[section].update(values)
+        return data
+
+    key = bench._network_key(base)
+    assert bench._network_key(overlaid('relato_refine_fine')) == key
+    assert bench._network_key(overlaid('relato_refine_half')) == key
+    assert bench._network_key(overlaid('relato_ground')) != key
+    assert bench._network_key(overlaid('relato_k64')) != key
