@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from relato_core.errors import DataError
+from relato_core.geometry.se3 import orthonormalize
 
 __all__ = [
     'POINT_TIMES_DIR',
@@ -211,7 +212,8 @@ def read_reference_pairs(path: str | Path) -> list[ReferencePair]:
     """Parse ``reference_pairs_icp.txt``.
 
     Each line: ``i j`` and 12 numbers (``T_i_j`` 3x4 row-major), then
-    ``# fitness F rmse R`` (NaN when the comment is missing).
+    ``# fitness F rmse R`` (NaN when the comment is missing). The rotation is projected onto
+    SO(3) (the files' 6 decimals leave it off by up to ~7e-6).
 
     Args:
         path: the file.
@@ -237,7 +239,10 @@ def read_reference_pairs(path: str | Path) -> list[ReferencePair]:
             raise DataError(f'{path}:{lineno}: expected "i j" and 12 numbers')
         try:
             i, j = int(fields[0]), int(fields[1])
-            T = _to_4x4(np.array([float(v) for v in fields[2:]]))
+            # the files round the rotation to 6 decimals: its determinant is off by up to ~7e-6,
+            # enough to move a rotation error of 0.1 deg by +-30 % (the trace formula), so the
+            # nearest rotation is used
+            T = orthonormalize(_to_4x4(np.array([float(v) for v in fields[2:]])))
         except ValueError as err:
             raise DataError(f'{path}:{lineno}: not a number') from err
         match = _COMMENT_NUMBERS.search(comment)

@@ -210,3 +210,16 @@ def test_a_refiner_ablation_shares_relato_network_rows():
     assert bench._network_key(overlaid('relato_refine_half')) == key
     assert bench._network_key(overlaid('relato_ground')) != key
     assert bench._network_key(overlaid('relato_k64')) != key
+
+
+def test_a_small_rotation_error_reads_the_same_on_every_reference_pair(kitti00):
+    from relato_core.geometry import transform_errors
+    from relato_lab.data.kitti import read_reference_pairs
+
+    pairs = read_reference_pairs(kitti00 / 'reference_pairs_icp.txt')
+    read = []
+    for _i, _j, T, *_ in pairs:
+        assert abs(np.linalg.det(T[:3, :3]) - 1.0) < 1e-12
+        read.append(transform_errors(T @ rot_z(math.radians(0.05)), T)[0])
+    # the files' rounded rotations made a 0.05 deg error read anywhere from 0 up
+    assert np.allclose(read, 0.05, atol=1e-6)
