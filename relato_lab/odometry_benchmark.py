@@ -395,7 +395,7 @@ def _add_independent(
     first = np.linalg.inv(oxts[frames[0]])
     orient = Trajectory(gt.stamps_ns, np.stack([first @ oxts[f] @ z for f, z in
                                                 zip(frames, spin, strict=True)]))  # fmt: skip
-    speed = speed_path_m(seconds, records[:, OXTS_VF], frames[0], frames[-1])
+    speed = np.array([speed_path_m(seconds, records[:, OXTS_VF], frames[0], f) for f in frames])
     for name, traj in trajs.items():
         if name in methods:
             methods[name].update(independent_scores(traj, orient, speed))

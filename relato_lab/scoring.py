@@ -344,29 +344,40 @@ def speed_path_m(seconds: np.ndarray, speed: np.ndarray, first: int, last: int) 
 
 
 def independent_scores(
-    estimate: Trajectory, orientation: Trajectory, speed_path: float
+    estimate: Trajectory, orientation: Trajectory, speed_path: np.ndarray
 ) -> dict[str, float]:
     """An estimate against references that are no ICP answer: the rotation of each scan step
     against an independent orientation (``orientation``: poses at the scored stamps whose
-    rotations are trusted, e.g. GPS/IMU; their positions are not used) and the path length over
-    the scored stamps against ``speed_path`` (the same span by integrated speed).
+    rotations are trusted, e.g. GPS/IMU; their positions are not used) and the path length
+    against the integrated speed over the same span.
+
+    Args:
+        estimate: the estimated poses.
+        orientation: the independent poses, one per scored stamp.
+        speed_path: ``(len(orientation),)`` the path by integrated speed from the first scored
+            stamp to each (m).
 
     Returns:
         ``re_orient_median_deg``, ``re_orient_mean_deg`` (over the steps the estimate has),
-        ``path_m`` (the estimate's, over its poses at the scored stamps), ``path_vs_speed``
-        (``path_m / speed_path``), ``speed_path_m``.
+        ``path_m`` (the estimate's, over its poses at the scored stamps), ``speed_path_m`` (the
+        integrated speed over the span from its first to its last such pose) and
+        ``path_vs_speed`` (their ratio).
     """
     rows = [r for r in relative_errors(estimate, orientation) if r['status'] != 'missing']
     re = np.array([r['re_deg'] for r in rows]) if rows else np.array([math.nan])
-    wanted = {int(s) for s in orientation.stamps_ns}
-    mine = [T for s, T in zip(estimate.stamps_ns, estimate.poses, strict=True) if int(s) in wanted]
-    path = float(_path_lengths(np.stack(mine))[-1]) if len(mine) >= 2 else math.nan
+    at = {int(s): k for k, s in enumerate(orientation.stamps_ns)}
+    mine = [(at[int(s)], T) for s, T in zip(estimate.stamps_ns, estimate.poses, strict=True)
+            if int(s) in at]  # fmt: skip
+    path = speed = math.nan
+    if len(mine) >= 2:
+        path = float(_path_lengths(np.stack([T for _, T in mine]))[-1])
+        speed = float(speed_path[mine[-1][0]] - speed_path[mine[0][0]])
     return {
         're_orient_median_deg': float(np.median(re)),
         're_orient_mean_deg': float(np.mean(re)),
         'path_m': path,
-        'speed_path_m': float(speed_path),
-        'path_vs_speed': path / speed_path if speed_path > 0 else math.nan,
+        'speed_path_m': speed,
+        'path_vs_speed': path / speed if speed > 0 else math.nan,
     }
 
 

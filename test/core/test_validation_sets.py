@@ -133,13 +133,19 @@ def test_speed_integrates_to_the_path_and_an_estimate_is_ranked_by_it():
         wrong[:3, 3] = [0.505, 0.0, 0.0]
         est.append(est[-1] @ wrong)
     orient = Trajectory(stamps, np.stack(truth))
-    got = independent_scores(Trajectory(stamps, np.stack(est)), orient, 5.0)
+    speed = 0.5 * np.arange(11)  # the path by speed from the first stamp to each
+    got = independent_scores(Trajectory(stamps, np.stack(est)), orient, speed)
     assert got['re_orient_median_deg'] == pytest.approx(0.2, abs=1e-6)
     assert got['path_vs_speed'] == pytest.approx(1.01, abs=1e-9)
     # a scan left out: its neighbour's step spans it, the path is the same chord sum
     keep = [k for k in range(11) if k != 4]
-    part = independent_scores(Trajectory(stamps[keep], np.stack(est)[keep]), orient, 5.0)
+    part = independent_scores(Trajectory(stamps[keep], np.stack(est)[keep]), orient, speed)
     assert part['path_m'] < got['path_m'] and part['path_vs_speed'] == pytest.approx(1.01, 1e-4)
+    # posed only over the first half: scored over that span, not the whole drive's
+    half = independent_scores(Trajectory(stamps[:6], np.stack(est)[:6]), orient, speed)
+    assert half['speed_path_m'] == pytest.approx(2.5) and half['path_vs_speed'] == pytest.approx(
+        1.01, abs=1e-9
+    )
 
 
 def test_the_long_drive_speed_record_gives_its_path():
