@@ -269,9 +269,9 @@ class RefineConfig:
     """Stage 4: a quick fitness ranks the hypotheses; the best few are refined locally."""
 
     max_hypotheses: int = 4  # at most this many hypotheses are refined
-    max_correspondence: float = 1.0  # m; the schedule's last (finest) step
+    max_correspondence: float = 0.5  # m; the schedule's last (finest) step
     max_iterations: int = 30
-    schedule: list[float] = field(default_factory=lambda: [2.0])  # m; before the final
+    schedule: list[float] = field(default_factory=lambda: [2.0, 1.0])  # m; before the final
     fine_start_prescore: float = 0.9  # prescore from which a start skips the schedule (>1: off)
     neighbours: int = 10  # neighbours for GICP covariances / plane normals
     source_points: int = 4000  # GICP's source side is strided down to this (0: all)

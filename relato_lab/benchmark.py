@@ -15,7 +15,9 @@ included; also the process CPU time, which a loaded host does not inflate) and p
 Methods: ``relato`` (the pipeline), the peers of :mod:`relato_lab.peers`, and the
 ablations (``--ablations``): ``relato_k32/k64/k256`` (model.top_k), ``relato_paper``
 (model.variant='paper'), ``relato_norefine`` (pipeline.refine='none'), ``relato_ground``
-(preprocess.ground='keep': the network's input with its ground points, as before). Each
+(preprocess.ground='keep': the network's input with its ground points, as before),
+``relato_refine_1m`` (the refiner's schedule ending at 1.0 m, as before) and ``relato_refine_fine``
+(a 0.3 m refiner grid). Each
 relato run also yields ``<name>:network`` (the network's refined estimate, before classical
 refinement) and ``<name>:coarse`` (its coarse estimate) at no extra cost.
 
@@ -83,11 +85,9 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     'relato_paper': {'model': {'variant': 'paper'}},
     'relato_norefine': {'pipeline': {'refine': 'none'}},
     'relato_ground': {'preprocess': {'ground': 'keep'}},
-    'relato_refine_half': {'refine': {'schedule': [2.0, 1.0], 'max_correspondence': 0.5}},
-    'relato_refine_fine': {
-        'preprocess': {'refine_voxel_size': 0.3},
-        'refine': {'schedule': [2.0, 1.0], 'max_correspondence': 0.5},
-    },
+    # the refiner's schedule before it ended at 0.5 m (docs/benchmarks-real.md, the ~8 m tier)
+    'relato_refine_1m': {'refine': {'schedule': [2.0], 'max_correspondence': 1.0}},
+    'relato_refine_fine': {'preprocess': {'refine_voxel_size': 0.3}},  # a finer refiner grid
 }
 
 

@@ -21,12 +21,8 @@ import numpy as np
 
 VARIANTS = {
     'default': {},
-    'half': {'refine': {'schedule': [2.0, 1.0], 'max_correspondence': 0.5}},
-    'fine': {
-        'preprocess': {'refine_voxel_size': 0.3},
-        'refine': {'schedule': [2.0, 1.0], 'max_correspondence': 0.5},
-    },
-    'vox0.3': {'preprocess': {'refine_voxel_size': 0.3}},
+    'before': {'refine': {'schedule': [2.0], 'max_correspondence': 1.0}},  # ended at 1.0 m
+    'fine': {'preprocess': {'refine_voxel_size': 0.3}},
     'p2p': {},
 }
 BANDS = ((0.0, 1.5), (1.5, 4.6), (4.6, 6.5), (6.5, 9.5))
@@ -46,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--steps', default='5,10', help='frame gaps (chained where not direct)')
     ap.add_argument('--every', type=int, default=1, help='every N-th pair')
     ap.add_argument('--chained', help='start from these reference pairs instead')
-    ap.add_argument('--variants', default='default,half,fine', help=', '.join(VARIANTS))
+    ap.add_argument('--variants', default='before,default,fine', help=', '.join(VARIANTS))
     args = ap.parse_args(argv)
     folder = REAL_SETS[args.data].sequence() if args.data in REAL_SETS else args.data
     seq = KittiSequence(folder)

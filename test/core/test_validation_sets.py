@@ -213,7 +213,7 @@ def test_a_refiner_ablation_shares_relato_network_rows():
 
     key = bench._network_key(base)
     assert bench._network_key(overlaid('relato_refine_fine')) == key
-    assert bench._network_key(overlaid('relato_refine_half')) == key
+    assert bench._network_key(overlaid('relato_refine_1m')) == key
     assert bench._network_key(overlaid('relato_ground')) != key
     assert bench._network_key(overlaid('relato_k64')) != key
 
