@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from relato_core.errors import DataError
+from relato_core.geometry.se3 import orthonormalize
 
 __all__ = [
     'POINT_TIMES_DIR',
@@ -41,6 +42,8 @@ __all__ = [
     'read_poses',
     'write_poses',
     'read_reference_pairs',
+    'read_oxts',
+    'OXTS_VF',
 ]
 
 ReferencePair = tuple[int, int, np.ndarray, float, float]
@@ -49,6 +52,7 @@ ReferencePair = tuple[int, int, np.ndarray, float, float]
 _CLOUD_SUFFIXES = ('.bin', '.npy', '.pcd', '.ply')
 POINT_TIMES_DIR = 'point_times'  # per-point time sidecars, next to velodyne/
 SENSOR_FILE = 'sensor.json'  # the simulator's sensor description
+OXTS_VF = 8  # oxts.txt column: forward speed parallel to the ground (m/s)
 _COMMENT_NUMBERS = re.compile(r'fitness\s+([-+0-9.eE]+).*?rmse\s+([-+0-9.eE]+)')
 
 
@@ -208,7 +212,8 @@ def read_reference_pairs(path: str | Path) -> list[ReferencePair]:
     """Parse ``reference_pairs_icp.txt``.
 
     Each line: ``i j`` and 12 numbers (``T_i_j`` 3x4 row-major), then
-    ``# fitness F rmse R`` (NaN when the comment is missing).
+    ``# fitness F rmse R`` (NaN when the comment is missing). The rotation is projected onto
+    SO(3) (the files' 6 decimals leave it off by up to ~7e-6).
 
     Args:
         path: the file.
@@ -234,7 +239,10 @@ def read_reference_pairs(path: str | Path) -> list[ReferencePair]:
             raise DataError(f'{path}:{lineno}: expected "i j" and 12 numbers')
         try:
             i, j = int(fields[0]), int(fields[1])
-            T = _to_4x4(np.array([float(v) for v in fields[2:]]))
+            # the files round the rotation to 6 decimals: its determinant is off by up to ~7e-6,
+            # enough to move a rotation error of 0.1 deg by +-30 % (the trace formula), so the
+            # nearest rotation is used
+            T = orthonormalize(_to_4x4(np.array([float(v) for v in fields[2:]])))
         except ValueError as err:
             raise DataError(f'{path}:{lineno}: not a number') from err
         match = _COMMENT_NUMBERS.search(comment)
@@ -407,3 +415,29 @@ class KittiSequence:
         """ICP reference pairs ``(i, j, T_i_j, fitness, rmse)``; empty when there is no file."""
         path = self.reference_pairs_path()
         return [] if path is None else read_reference_pairs(path)
+
+
+def read_oxts(folder: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A KITTI raw drive's GPS/IMU records: ``oxts.txt`` (30 values per record, KITTI's
+    ``dataformat.txt`` order) and ``oxts_timestamps.txt`` (``YYYY-MM-DD HH:MM:SS.fffffffff``).
+
+    Returns:
+        ``(records (N, 30) float64, seconds (N,) float64 from the first record)``.
+
+    Raises:
+        DataError: a missing file, a malformed line, or a different number of stamps.
+    """
+    from datetime import datetime
+
+    folder = Path(folder)
+    try:
+        records = np.loadtxt(folder / 'oxts.txt', dtype=np.float64, ndmin=2)
+        lines = (folder / 'oxts_timestamps.txt').read_text().split('\n')
+        stamps = [datetime.strptime(t.strip()[:26], '%Y-%m-%d %H:%M:%S.%f')
+                  for t in lines if t.strip()]  # fmt: skip
+    except (OSError, ValueError) as err:
+        raise DataError(f'{folder}: unreadable GPS/IMU records ({err})') from err
+    if records.shape[1] < OXTS_VF + 1 or len(stamps) != len(records):
+        raise DataError(f'{folder}: {records.shape} OXTS records for {len(stamps)} stamps')
+    seconds = np.array([(t - stamps[0]).total_seconds() for t in stamps])
+    return records, seconds
