@@ -14,7 +14,8 @@ row and point strides: no per-point Python loop, no copy of the raw buffer where
 exposes one (``bytes``, ``bytearray``, ``array.array``, numpy arrays).
 
 Per-point times (asked for with ``cloud_to_numpy(msg, with_times=True)``): the drivers' own
-fields, :data:`TIME_FIELDS`, converted to float64 seconds relative to the header stamp.
+fields, :data:`TIME_FIELDS` (their conventions are :mod:`relato_core.point_times`'), converted
+to float64 seconds relative to the header stamp.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from relato_core.errors import DataError
+from relato_core.point_times import CONVENTIONS, TIME_FIELDS, TimeConvention, to_seconds
 
 __all__ = [
     'DATATYPES',
@@ -60,7 +62,7 @@ DATATYPES: dict[int, tuple[str, int]] = {
     7: ('f4', 4),  # FLOAT32
     8: ('f8', 8),  # FLOAT64
 }
-_UINT32, _FLOAT32, _FLOAT64 = 6, 7, 8
+_FLOAT32, _FLOAT64 = 7, 8
 _NAMES = {1: 'INT8', 2: 'UINT8', 3: 'INT16', 4: 'UINT16', 5: 'INT32', 6: 'UINT32'}
 # Names drivers give the return strength, in order of preference.
 INTENSITY_NAMES = ('intensity', 'i', 'reflectance')
@@ -77,60 +79,8 @@ MESSAGE_TYPES = (
 )
 
 
-@dataclass(frozen=True)
-class TimeConvention:
-    """How one driver writes the per-point time into its PointCloud2 (the single definition:
-    :mod:`relato_core.deskew` reads these too).
-
-    Attributes:
-        driver: whose convention it is.
-        field: the PointCloud2 field name.
-        datatypes: the PointField datatype codes accepted for it.
-        per_second: units of the field per second (1e9 for nanoseconds; divided by, so that
-            whole nanoseconds become the nearest float64 seconds).
-        absolute: the field is seconds since the epoch (relative to the header stamp
-            otherwise).
-        meaning: one line for messages.
-    """
-
-    driver: str
-    field: str
-    datatypes: tuple[int, ...]
-    per_second: float
-    absolute: bool
-    meaning: str
-
-    @property
-    def kinds(self) -> str:
-        """The numpy dtype kinds of :attr:`datatypes` (``'u'`` unsigned, ``'f'`` float...)."""
-        return ''.join(sorted({DATATYPES[d][0][0] for d in self.datatypes}))
-
-
 TimeField = TimeConvention
-"""The former name of :class:`TimeConvention` (same class)."""
-
-# Per-point time conventions by driver, in order of preference (the first field present is
-# read). Relative ones are taken as relative to the header stamp: the drivers stamp the scan
-# (Ouster, Livox: its start; Velodyne: the stamp its ``time`` is relative to).
-CONVENTIONS: dict[str, TimeConvention] = {
-    'ouster': TimeConvention(
-        'Ouster', 't', (_UINT32,), 1e9, False, 'uint32 ns since the scan start'
-    ),
-    'velodyne': TimeConvention(
-        'Velodyne', 'time', (_FLOAT32, _FLOAT64), 1.0, False, 'float32 s relative to the stamp'
-    ),
-    'hesai': TimeConvention(
-        'Hesai', 'timestamp', (_FLOAT64,), 1.0, True, 'float64 s since the epoch'
-    ),
-    'livox': TimeConvention(
-        'Livox', 'offset_time', (_UINT32,), 1e9, False, 'uint32 ns since the frame start'
-    ),
-}
-"""Driver name -> convention."""
-
-TIME_FIELDS: dict[str, TimeConvention] = {c.field: c for c in CONVENTIONS.values()}
-"""PointCloud2 field name -> convention (the same objects as :data:`CONVENTIONS`), in order of
-preference."""
+"""The former name of :class:`~relato_core.point_times.TimeConvention` (same class)."""
 
 
 class CloudFormatError(DataError):
@@ -294,19 +244,6 @@ def _datatype_name(datatype: int) -> str:
     return {**_NAMES, _FLOAT32: 'FLOAT32', _FLOAT64: 'FLOAT64'}.get(datatype, str(datatype))
 
 
-def _relative_times(values: np.ndarray, name: str, stamp_ns: int) -> np.ndarray:
-    """``values`` of time field ``name`` as float64 seconds relative to the stamp."""
-    convention = TIME_FIELDS[name]
-    with np.errstate(over='ignore', invalid='ignore'):
-        seconds = values.astype(np.float64)
-        if convention.per_second != 1.0:
-            seconds /= convention.per_second
-        if convention.absolute:  # whole seconds first: the difference of close doubles is exact
-            sec, nanosec = divmod(int(stamp_ns), _NS)
-            seconds = (seconds - float(sec)) - nanosec * 1e-9
-    return seconds
-
-
 def _header(msg: Any) -> tuple[str, int]:
     try:
         header = msg.header
@@ -317,6 +254,62 @@ def _header(msg: Any) -> tuple[str, int]:
     if not isinstance(frame_id, str):
         raise CloudFormatError(f'header.frame_id must be a string, got {frame_id!r}')
     return frame_id, stamp_ns
+
+
+def _layout(msg: Any, max_points: int) -> tuple[int, int, int, int]:
+    """``(height, width, point_step, row_step)`` of ``msg``, checked against each other."""
+    height = _int_attr(msg, 'height')
+    width = _int_attr(msg, 'width')
+    point_step = _int_attr(msg, 'point_step')
+    row_step = _int_attr(msg, 'row_step')
+    if height < 0 or width < 0:
+        raise CloudFormatError(f'negative cloud size: width {width}, height {height}')
+    if point_step <= 0 or point_step > MAX_POINT_STEP:
+        raise CloudFormatError(f'point_step {point_step} is not in 1..{MAX_POINT_STEP} bytes')
+    num_raw = width * height
+    if num_raw > max_points:
+        raise CloudFormatError(
+            f'cloud declares {num_raw} points ({width} x {height}), more than max_points '
+            f'{max_points}'
+        )
+    if row_step < width * point_step:
+        raise CloudFormatError(
+            f'row_step {row_step} < width * point_step = {width} * {point_step}'
+        )
+    return height, width, point_step, row_step
+
+
+def _points(
+    msg: Any, fields: dict[str, tuple[int, int]], names: list[str], layout: tuple[int, ...]
+) -> np.ndarray:
+    """``(width * height,)`` structured view of ``msg.data`` with the fields ``names`` (a
+    copy of nothing: the rows and points at their strides)."""
+    height, width, point_step, row_step = layout
+    num_raw = width * height
+    try:
+        raw = msg.data
+    except AttributeError as err:
+        raise CloudFormatError('PointCloud2 has no data') from err
+    buffer = _byte_buffer(raw)
+    if num_raw and buffer.size < row_step * height:
+        raise CloudFormatError(
+            f'data holds {buffer.size} bytes, less than row_step * height = '
+            f'{row_step} * {height} = {row_step * height}'
+        )
+    order = '>' if bool(getattr(msg, 'is_bigendian', False)) else '<'
+    dtype = np.dtype(
+        {
+            'names': names,
+            'formats': [order + DATATYPES[fields[n][1]][0] for n in names],
+            'offsets': [fields[n][0] for n in names],
+            'itemsize': point_step,
+        }
+    )
+    if not num_raw:
+        return np.zeros(0, dtype=dtype)
+    return np.ndarray(
+        shape=(height, width), dtype=dtype, buffer=buffer, strides=(row_step, point_step)
+    ).reshape(-1)
 
 
 def cloud_to_numpy(
@@ -350,53 +343,13 @@ def cloud_to_numpy(
             or, ``with_times``, the time field has another datatype than its driver writes.
     """
     frame_id, stamp_ns = _header(msg)
-    height = _int_attr(msg, 'height')
-    width = _int_attr(msg, 'width')
-    point_step = _int_attr(msg, 'point_step')
-    row_step = _int_attr(msg, 'row_step')
-    if height < 0 or width < 0:
-        raise CloudFormatError(f'negative cloud size: width {width}, height {height}')
-    if point_step <= 0 or point_step > MAX_POINT_STEP:
-        raise CloudFormatError(f'point_step {point_step} is not in 1..{MAX_POINT_STEP} bytes')
+    height, width, point_step, row_step = _layout(msg, max_points)
     num_raw = width * height
-    if num_raw > max_points:
-        raise CloudFormatError(
-            f'cloud declares {num_raw} points ({width} x {height}), more than max_points '
-            f'{max_points}'
-        )
-    if row_step < width * point_step:
-        raise CloudFormatError(
-            f'row_step {row_step} < width * point_step = {width} * {point_step}'
-        )
     fields = _read_fields(msg, point_step, with_times)
-    try:
-        raw = msg.data
-    except AttributeError as err:
-        raise CloudFormatError('PointCloud2 has no data') from err
-    buffer = _byte_buffer(raw)
-    if num_raw and buffer.size < row_step * height:
-        raise CloudFormatError(
-            f'data holds {buffer.size} bytes, less than row_step * height = '
-            f'{row_step} * {height} = {row_step * height}'
-        )
-    order = '>' if bool(getattr(msg, 'is_bigendian', False)) else '<'
     intensity_name = next((n for n in INTENSITY_NAMES if n in fields), None)
     time_name = next((n for n in TIME_FIELDS if n in fields), None) if with_times else None
     names = ['x', 'y', 'z'] + [n for n in (intensity_name, time_name) if n]
-    dtype = np.dtype(
-        {
-            'names': names,
-            'formats': [order + DATATYPES[fields[n][1]][0] for n in names],
-            'offsets': [fields[n][0] for n in names],
-            'itemsize': point_step,
-        }
-    )
-    if num_raw:
-        points = np.ndarray(
-            shape=(height, width), dtype=dtype, buffer=buffer, strides=(row_step, point_step)
-        ).reshape(-1)
-    else:
-        points = np.zeros(0, dtype=dtype)
+    points = _points(msg, fields, names, (height, width, point_step, row_step))
     xyz = np.empty((num_raw, 3), dtype=np.float64)
     intensity = times = None
     # Signalling NaNs raise 'invalid' in casts; float64 beyond float32 raises 'over' (-> inf).
@@ -407,7 +360,7 @@ def cloud_to_numpy(
         if intensity_name:
             intensity = points[intensity_name].astype(np.float32)
     if time_name:
-        times = _relative_times(points[time_name], time_name, stamp_ns)
+        times = to_seconds(points[time_name], time_name, stamp_ns)
     num_dropped = 0
     if drop_invalid and num_raw:
         with np.errstate(invalid='ignore'):

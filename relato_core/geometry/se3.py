@@ -15,7 +15,18 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ['hat', 'se3_log', 'se3_exp', 'adjoint', 'rigid_inverse', 'orthonormalize', 'is_rigid']
+__all__ = [
+    'hat',
+    'se3_log',
+    'se3_exp',
+    'se3_exp_points',
+    'adjoint',
+    'rigid_inverse',
+    'orthonormalize',
+    'is_rigid',
+]
+
+_SMALL_ANGLE = 0.1  # rad; below it se3_exp_points' coefficients use their Taylor series
 
 
 def hat(w: np.ndarray) -> np.ndarray:
@@ -87,6 +98,55 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = V @ v
     return T
+
+
+def _coefficients(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``sin(t)/t``, ``(1 - cos(t))/t^2``, ``(t - sin(t))/t^3``, Taylor series near 0.
+
+    The series (through ``t^8``, in Horner form: the first term left out is below 3e-16,
+    relative, at ``t = 0.1``) are evaluated alone when every angle is small, which is every
+    deskew of a sweep (``|w| * 0.1 s`` stays below 0.1 rad up to 57 deg/s): the closed forms,
+    with their ``sin``, ``cos`` and divisions, only where an angle needs them.
+    """
+    theta = np.asarray(theta, dtype=np.float64)
+    t2 = theta * theta
+    a = 1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42 * (1 - t2 / 72)))
+    b = 0.5 * (1 - t2 / 12 * (1 - t2 / 30 * (1 - t2 / 56 * (1 - t2 / 90))))
+    c = (1 - t2 / 20 * (1 - t2 / 42 * (1 - t2 / 72 * (1 - t2 / 110)))) / 6
+    large = theta >= _SMALL_ANGLE
+    if large.any():
+        t = theta[large]
+        a[large] = np.sin(t) / t
+        b[large] = (1 - np.cos(t)) / (t * t)
+        c[large] = (t - np.sin(t)) / (t * t * t)
+    return a, b, c
+
+
+def se3_exp_points(twist: np.ndarray, dt: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``se3_exp(dt_i * twist) @ p_i`` for every point: one twist ``(6,)``, ``(N,)`` times,
+    ``(N, 3)`` points; ``(N, 3)`` float64 out.
+
+    The twist is one for all points, so with ``phi_i = dt_i w`` and ``rho_i = dt_i v``:
+    ``phi_i x p = dt_i (w x p)`` and ``phi_i x (phi_i x p) = dt_i^2 w x (w x p)`` (two
+    ``(N, 3) @ (3, 3)`` products with the one ``[w]x`` for the whole cloud), and the
+    translation part is ``dt_i v + b_i dt_i^2 (w x v) + c_i dt_i^3 w x (w x v)`` (constant
+    vectors): the same closed form as applying each point's own ``exp``, equal to float64
+    rounding.
+    """
+    v, w = twist[:3], twist[3:]
+    a, b, c = _coefficients(np.abs(dt) * float(np.linalg.norm(w)))
+    W = hat(w)
+    wp = points @ W.T  # W p
+    wwp = wp @ W.T  # W^2 p
+    wv = W @ v
+    wwv = W @ wv
+    dt2 = dt * dt
+    bd = b * dt2
+    out = points + (a * dt)[:, None] * wp
+    wwp += wv
+    out += bd[:, None] * wwp
+    out += np.stack([dt, c * dt2 * dt], axis=1) @ np.stack([v, wwv])
+    return out
 
 
 def adjoint(T: np.ndarray) -> np.ndarray:

@@ -11,12 +11,12 @@ One module per concept:
   tracked scans off the scan path (:func:`get_crosscheck`);
 * :mod:`~relato_core.odometry.updates`: what it answers (:class:`Status`, :class:`Path`,
   :class:`OdometryUpdate`, :class:`TrackedUpdate`, built by :func:`tracked_update`);
-* :mod:`~relato_core.odometry.motion`: deskewing a scan to its stamp (:func:`compensate`);
 * :mod:`~relato_core.odometry.checks`: usable scans, trusted registrations;
 * :mod:`~relato_core.odometry.covariance`: the origin's, the fallback, cleaning;
 * :mod:`~relato_core.odometry.base_frame`: :func:`to_base_frame` (sensor -> vehicle base).
 
-The SE(3) twist algebra it integrates with is :mod:`relato_core.geometry.se3`.
+The SE(3) twist algebra it integrates with is :mod:`relato_core.geometry.se3`; each scan is
+motion-compensated by the stage of :mod:`relato_core.stages.deskew`.
 
 Example:
     >>> odom = get_odometry(cfg, Registrar(global_config(cfg)), None)  # doctest: +SKIP
@@ -33,7 +33,6 @@ from relato_core.odometry.crosscheck import (
     get_crosscheck,
 )
 from relato_core.odometry.local_map import LocalMapTracker, TrackResult, TrackScan, get_tracking
-from relato_core.odometry.motion import Compensation, compensate
 from relato_core.odometry.threshold import AdaptiveThreshold
 from relato_core.odometry.tracking import TrackingOdometry, get_odometry, global_config
 from relato_core.odometry.updates import OdometryUpdate, Path, Status, TrackedUpdate
@@ -41,7 +40,6 @@ from relato_core.odometry.updates import OdometryUpdate, Path, Status, TrackedUp
 __all__ = [
     'AdaptiveThreshold',
     'BaseOdometry',
-    'Compensation',
     'CrossCheck',
     'CrossChecker',
     'LocalMapTracker',
@@ -52,7 +50,6 @@ __all__ = [
     'TrackScan',
     'TrackedUpdate',
     'TrackingOdometry',
-    'compensate',
     'crosscheck_config',
     'get_crosscheck',
     'get_odometry',

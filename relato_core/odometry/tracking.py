@@ -8,11 +8,11 @@ ROS node turns them into poses of the vehicle's base
 
 Per scan:
 
-0. **Deskew** (the ``deskew`` section, :mod:`~relato_core.odometry.motion`): with per-point
-   times (the cloud's time field, or from the azimuth) and a known motion, every point is moved
-   into the sensor frame at the stamp with the last trusted body twist; the pose answered is the
-   pose at the stamp. Times that cannot be the scan's leave it as it is (``deskew_skipped``,
-   the reason in ``last_deskew``).
+0. **Compensate** (the motion compensation stage, :mod:`~relato_core.stages.deskew`): with
+   per-point times and a known motion the scan is moved into the sensor frame at its stamp;
+   the pose answered is the pose at the stamp. Once a path has registered the scan, the stage
+   compensates it again with the motion found (as often as it decides). Times that cannot be
+   the scan's leave it as it is (``deskew_skipped``, the reason in ``last_deskew``).
 1. **Predict** ``T_odom_curr`` with the constant-velocity (body twist) model.
 2. **Track** (the default path): refine the prediction against the local voxel map of recent
    trusted scans (:class:`~relato_core.odometry.local_map.LocalMapTracker`) and verify it
@@ -64,15 +64,15 @@ import numpy as np
 
 from relato_core.config import DeskewConfig, NodeConfig, RelatoConfig, TrackingConfig
 from relato_core.errors import DataError, RelatoError
-from relato_core.geometry import finite_mask, transform_errors
+from relato_core.geometry import transform_errors
 from relato_core.geometry.se3 import is_rigid, orthonormalize, rigid_inverse, se3_exp, se3_log
 from relato_core.odometry.checks import resolve_min_points, trusted, usable_points
 from relato_core.odometry.covariance import clean_covariance, fallback_covariance
 from relato_core.odometry.crosscheck import CrossCheck, CrossChecker, close_quietly
 from relato_core.odometry.local_map import LocalMapTracker, TrackResult, TrackScan, get_tracking
-from relato_core.odometry.motion import Compensation, compensate
 from relato_core.odometry.updates import Path, Status, TrackedUpdate, tracked_update
 from relato_core.protocol import ClosableRegistration, OdometryRegistration, RegistrationResult
+from relato_core.stages.deskew import Compensation, Compensator, Sweep, get_compensator
 
 __all__ = ['TrackingOdometry', 'get_odometry', 'global_config']
 
@@ -84,10 +84,6 @@ _GAP_FACTOR = 1.5
 _HISTORY = 8
 # The global answer refined against the local map is kept when it stays this close (deg, m).
 _REFINED_BASIN = (2.0, 0.5)
-# The sweep's own motion (from its two halves) is used when it moves the scan by more than this
-# over its span (deg, m) against the stamp-to-stamp motion; at most this many times per scan.
-_SWEEP_MIN = (0.3, 0.03)
-_SWEEP_ITERATIONS = 2
 # What a registrar may raise for a scan that it cannot register (the scan is then rejected).
 _REGISTRATION_ERRORS = (RelatoError, np.linalg.LinAlgError, ValueError, RuntimeError)
 
@@ -147,7 +143,8 @@ class TrackingOdometry:
         crosscheck_registrar: a second registrar for the cross-check thread (None: no
             cross-check).
         min_points: see :func:`~relato_core.odometry.checks.resolve_min_points`.
-        deskew: the ``deskew`` section (default: its defaults); validated here.
+        deskew: the ``deskew`` section of the motion compensation stage (default: its
+            defaults); validated here.
     """
 
     def __init__(
@@ -162,9 +159,8 @@ class TrackingOdometry:
     ) -> None:
         self.config = config if config is not None else TrackingConfig()
         self.config.validate()
-        self.deskew = deskew if deskew is not None else DeskewConfig()
-        self.deskew.validate()
-        self.last_deskew = Compensation(np.zeros((0, 3)), False)  # the last scan's
+        deskew = deskew if deskew is not None else DeskewConfig()
+        self.compensator: Compensator = get_compensator(RelatoConfig(deskew=deskew))
         self._registrar = registrar
         self._cfg = node_cfg
         self.tracker = tracker or get_tracking(RelatoConfig(tracking=self.config))
@@ -178,10 +174,9 @@ class TrackingOdometry:
             if crosscheck_registrar is not None
             else None
         )
-        self.counts = dict.fromkeys(
-            ('tracking', 'global', 'fallback', 'tracking_rejected', 'relocalised', 'deskewed',
-             'deskew_skipped'), 0
-        )  # fmt: skip
+        self._counts = dict.fromkeys(
+            ('tracking', 'global', 'fallback', 'tracking_rejected', 'relocalised'), 0
+        )
         self._epoch = 0
         self.reset()
 
@@ -194,8 +189,6 @@ class TrackingOdometry:
         self._history: collections.deque[_Trusted] = collections.deque(maxlen=_HISTORY)
         self._pose0 = np.eye(4) if pose is None else np.asarray(pose, np.float64).copy()
         self._twist = np.zeros(6)
-        self._sweep: np.ndarray | None = None  # the last scan's own motion (deskew), when known
-        self._compensated_with: np.ndarray | None = None  # the twist this scan was deskewed with
         self._has_motion = False  # a trusted increment exists (the motion model is known)
         self._last_dt = 0.0
         self._last_stamp_ns: int | None = None
@@ -203,8 +196,9 @@ class TrackingOdometry:
         self._tracked_since_check = 0
         self._relocalise = ''  # why the next scan must take the global path
         self._prime: np.ndarray | None = None  # the next pair's target, to prime (idle())
-        self._first_raw: tuple[np.ndarray, np.ndarray | None] | None = None  # (points, times)
-        self._raw: tuple[np.ndarray, np.ndarray | None] | None = None  # the scan's, as given
+        self._first_raw: Sweep | None = None  # the first scan as given (compensated later)
+        self._raw: Sweep | None = None  # this scan as given (compensated again)
+        self.compensator.reset()
         self.tracker.reset()
 
     def reconfigure(
@@ -217,8 +211,7 @@ class TrackingOdometry:
         """Swaps the global registrar (and the cross-check's) and/or the node and deskew
         settings, keeping the map and the pose."""
         if deskew is not None:
-            deskew.validate()
-            self.deskew = deskew
+            self.compensator = self.compensator.with_config(deskew)
         if crosscheck is not None and self.checker is not None:
             self.checker.registrar = crosscheck  # read once per job
         elif crosscheck is not None:  # no cross-check to give it to: end its child process
@@ -232,6 +225,22 @@ class TrackingOdometry:
         """Stops the cross-check thread."""
         if self.checker is not None:
             self.checker.close()
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Scans by path (``tracking``, ``global``, ``fallback``), ``tracking_rejected``,
+        ``relocalised``, and the compensation stage's ``deskewed``, ``deskew_skipped``."""
+        return {**self._counts, **self.compensator.counts}
+
+    @property
+    def last_deskew(self) -> Compensation:
+        """What the compensation stage did to the last scan (``reason``: for the log)."""
+        return self.compensator.last
+
+    @property
+    def deskew(self) -> DeskewConfig:
+        """The compensation stage's ``deskew`` section."""
+        return self.compensator.config
 
     @property
     def registrar(self) -> OdometryRegistration:
@@ -283,17 +292,15 @@ class TrackingOdometry:
         """
         stamp_ns = int(stamp_ns)
         self._collect_crosschecks()
-        points, times = self._thinned(points, times)
-        raw = points
-        self._raw = (raw, times)  # deskewed again with the scan's own motion (_accept)
-        points = self._compensate(points, times, stamp_ns, frame_id)
-        if self._reference is None:  # the first scan: deskewed once its motion is known
-            self._first_raw = (raw, times)
+        known = self._twist if self._moving(stamp_ns, frame_id) else None
+        out = self.compensator.first(points, times, known)
+        self._raw = out.sweep  # the scan as given: compensated again once registered
+        if self._reference is None:  # the first scan: compensated once its motion is known
+            self._first_raw = self._raw
         try:
-            xyz = usable_points(points, self._min_points)
+            scan = self._scan(out.points, stamp_ns, frame_id)
         except DataError as err:
             return self._skip(str(err), stamp_ns, frame_id)
-        scan = _Scan(xyz, self._prepare(xyz), stamp_ns, frame_id)
         ref = self._reference
         if ref is None:
             return self._first(scan)
@@ -315,7 +322,7 @@ class TrackingOdometry:
             bound = None if self._has_motion else self.config.start_correction
             track = self.tracker.track(scan.prepared, ref.pose @ predicted, bound)
             if track.success:
-                scan, track = self._redeskew(raw, times, scan, track, dt, bound)
+                scan, track = self._converged(scan, track, dt, bound)
                 check = gap or not self._has_motion or track.margin < self.config.crosscheck_margin
                 answer = _Answer(
                     rigid_inverse(ref.pose) @ track.transform,
@@ -326,7 +333,7 @@ class TrackingOdometry:
                     force_check=check,
                 )
                 return self._accept(scan, answer)
-            self.counts['tracking_rejected'] += 1
+            self._counts['tracking_rejected'] += 1
             reason = f'tracking not trusted: {track.message}'
         return self._global(scan, predicted, reason, track)
 
@@ -355,220 +362,89 @@ class TrackingOdometry:
         except _REGISTRATION_ERRORS:
             return False
 
-    def _redeskew(
-        self,
-        raw: np.ndarray,
-        times: np.ndarray | None,
-        scan: _Scan,
-        track: TrackResult,
-        dt: float,
-        bound: float | None,
-    ) -> tuple[_Scan, TrackResult]:
-        """The scan deskewed again with the motion it was just tracked with, and tracked again.
-
-        Deskewed with the previous increment's twist alone, an error in that twist shifts this
-        scan's pose by half of it, which the next twist carries on (an oscillation that does
-        not die out); the scan's own increment closes that loop.
-        """
+    def _moving(self, stamp_ns: int, frame_id: str) -> bool:
+        """Whether the motion of the last increment applies to this scan (compensated with
+        it): a motion is known and the scan follows its reference in the same frame."""
         ref = self._reference
-        if ref is None or dt <= 0.0 or not self.deskew.enabled:
+        return (
+            self._has_motion
+            and ref is not None
+            and frame_id == ref.frame_id
+            and stamp_ns > ref.stamp_ns
+        )
+
+    def _converged(
+        self, scan: _Scan, track: TrackResult, dt: float, bound: float | None
+    ) -> tuple[_Scan, TrackResult]:
+        """The scan compensated again with the motion it was just tracked with and tracked
+        again, as often as the compensation stage asks (``register``); ``(scan, track)`` when
+        that gives nothing."""
+        ref = self._reference
+        if ref is None or dt <= 0.0 or self._raw is None:
             return scan, track
         twist = se3_log(rigid_inverse(ref.pose) @ track.transform) / dt
-        out = compensate(raw, times, twist, self.deskew)
-        if not out.deskewed:
-            self._note_skipped(out)
-            return scan, track
-        try:
-            xyz = usable_points(out.points, self._min_points)
-        except DataError:
-            return scan, track
-        prepared = self._prepare(xyz)
-        if prepared is None:
-            return scan, track
-        self._deskew_first(ref, twist)  # the first motion: the map's origin scan too
-        again = self.tracker.track(prepared, track.transform, bound)
-        if not again.success:
-            return scan, track
-        for _ in range(_SWEEP_ITERATIONS if self._yaw_rate_changed(twist, out) else 0):
-            better = self._sweep_corrected(raw, times, out, again, twist, bound)
-            if better is None:
-                break
-            out, xyz, prepared, again, twist = better
-        self._sweep = twist
-        if not self.last_deskew.deskewed:
-            self.counts['deskewed'] += 1
-        self.last_deskew = out
-        return _Scan(xyz, prepared, scan.stamp_ns, scan.frame_id), again
+        start = [track.transform]  # each registration starts at the last whole one's answer
 
-    def _yaw_rate_changed(self, twist: np.ndarray, out: Compensation) -> bool:
-        """Whether this scan's own yaw rate (``twist``, stamp to stamp) differs from the one
-        it was first deskewed with (the last sweep's) by enough to matter over its span
-        (``_SWEEP_MIN``): only then can its sweep have turned at a rate of its own, which the
-        two halves measure (:meth:`_sweep_corrected`, two more tracks). A rate that held
-        over the last two intervals is taken to have held during the sweep too; a turn that
-        starts or stops shows as a change here, in the scan it happens in."""
-        before = self._compensated_with
-        if before is None or out.times is None:
-            return True
-        t = np.asarray(out.times)
-        span = float(np.nanmax(t) - np.nanmin(t)) if len(t) else 0.0
-        change = np.degrees(abs(float(twist[5]) - float(before[5]))) * span
-        return change >= _SWEEP_MIN[0]
+        def register(points: np.ndarray, whole: bool) -> tuple[_Scan, TrackResult] | None:
+            again = self._scan_or_none(points, scan) if whole else None
+            prepared = again.prepared if again is not None else self._prepare(points)
+            if prepared is None or (whole and again is None):
+                return None
+            if whole:
+                self._deskew_first(ref, twist)  # the first motion: the map's origin scan too
+            result = self.tracker.track(prepared, start[0], bound)
+            if not result.success:
+                return None
+            if whole:
+                start[0] = result.transform
+            return again or scan, result
 
-    def _sweep_corrected(
-        self,
-        raw: np.ndarray,
-        times: np.ndarray | None,
-        out: Compensation,
-        track: TrackResult,
-        twist: np.ndarray,
-        bound: float | None,
-    ) -> tuple[Compensation, np.ndarray, TrackScan, TrackResult, np.ndarray] | None:
-        """The scan's own motion during its sweep, from its two halves (in time), when it
-        differs from ``twist`` (the motion between the stamps: the last sweep's) by more than
-        ``_SWEEP_MIN``: the scan deskewed with it and tracked again; None when not.
+        got = self.compensator.converge(self._raw, twist, register, self._min_points)
+        return got if got is not None else (scan, track)
 
-        Deskewed with ``twist`` where the sensor moved with ``twist + dw``, a point taken ``t`` s
-        after the stamp appears moved by ``exp(-dw t)`` (first order): the half taken around
-        ``t1`` is tracked at ``P exp(dw t1)``, the other at ``P exp(dw t2)``, so
-        ``dw = log(P1^-1 P2) / (t2 - t1)``.
-        This is what the stamp-to-stamp motion cannot see: a turn that starts or stops within
-        the last sweep (the constant-velocity error that otherwise enters the map).
+    def _scan(self, points: np.ndarray, stamp_ns: int, frame_id: str) -> _Scan:
+        """The scan's usable points, prepared for the tracker (None: too sparse to track).
+
+        Raises:
+            DataError: unusable (:func:`~relato_core.odometry.checks.usable_points`).
         """
-        if out.times is None:
-            return None
-        pts = np.asarray(out.points)[:, :3]
-        finite = finite_mask(pts)
-        t = out.times[finite]
-        pts = pts[finite]
-        if len(t) < 2 * self._min_points:
-            return None
-        mid = float(np.median(t))
-        halves = []
-        for part in (t < mid, t >= mid):
-            prepared = self._prepare(pts[part])
-            if prepared is None:
-                return None
-            half = self.tracker.track(prepared, track.transform, bound)
-            if not half.success:
-                return None
-            halves.append((half.transform, float(t[part].mean())))
-        (p1, t1), (p2, t2) = halves
-        if t2 - t1 <= 0.0:
-            return None
-        # the yaw rate only: half a sweep constrains the rest too little (measured on VLP-16:
-        # +/- 1 m/s, +/- 0.2 rad/s roll/pitch rate noise against +/- 0.02 rad/s in yaw)
-        dw = np.zeros(6)
-        dw[5] = se3_log(rigid_inverse(p1) @ p2)[5] / (t2 - t1)
-        span = float(t.max() - t.min())
-        moved = 0.0, np.degrees(abs(dw[5]) * span)
-        if moved[0] < _SWEEP_MIN[1] and moved[1] < _SWEEP_MIN[0]:
-            return None
-        new = twist + dw
-        again = compensate(raw, times, new, self.deskew)
-        if not again.deskewed:
-            return None
+        xyz = usable_points(points, self._min_points)
+        return _Scan(xyz, self._prepare(xyz), stamp_ns, frame_id)
+
+    def _scan_or_none(self, points: np.ndarray, like: _Scan | _Trusted) -> _Scan | None:
+        """:meth:`_scan` of a compensated cloud of ``like``; None when it cannot be tracked."""
         try:
-            xyz = usable_points(again.points, self._min_points)
+            scan = self._scan(points, like.stamp_ns, like.frame_id)
         except DataError:
             return None
-        prepared = self._prepare(xyz)
-        if prepared is None:
-            return None
-        tracked = self.tracker.track(prepared, track.transform, bound)
-        if not tracked.success:
-            return None
-        return again, xyz, prepared, tracked, new
-
-    def _note_skipped(self, out: Compensation) -> None:
-        """Counts bad times found once the first motion is known (once per scan)."""
-        if out.reason and not self.last_deskew.reason:
-            self.last_deskew = out
-            self.counts['deskew_skipped'] += 1
+        return scan if scan.prepared is not None else None
 
     def _deskewed_with(self, scan: _Scan, twist: np.ndarray, keep: bool = False) -> _Scan:
-        """The scan as given deskewed with ``twist`` (``scan`` itself when that fails);
+        """The scan as given compensated with ``twist`` (``scan`` itself when that fails);
         ``keep``: the scan as given stays for a later call (else this is the last one)."""
         raw = self._raw
         if not keep:
             self._raw = None
         if raw is None:
             return scan
-        out = compensate(raw[0], raw[1], twist, self.deskew)
-        if not out.deskewed:
-            self._note_skipped(out)
-            return scan
-        try:
-            xyz = usable_points(out.points, self._min_points)
-        except DataError:
-            return scan
-        prepared = self._prepare(xyz)
-        if prepared is None:
-            return scan
-        if not self.last_deskew.deskewed:
-            self.counts['deskewed'] += 1
-        self.last_deskew = out
-        return _Scan(xyz, prepared, scan.stamp_ns, scan.frame_id)
+        out = self.compensator(raw, twist)
+        again = self._scan_or_none(out.points, scan) if out.deskewed else None
+        if again is not None or not out.deskewed:
+            self.compensator.note(out)
+        return again or scan
 
     def _deskew_first(self, ref: _Trusted, twist: np.ndarray) -> None:
-        """The first scan (the map's origin), taken before any motion was known, deskewed
+        """The first scan (the map's origin), taken before any motion was known, compensated
         with the first increment's twist and put into the map again in place of itself."""
         first, self._first_raw = self._first_raw, None
         if first is None or len(self._history) != 1 or self._history[0] is not ref:
             return
-        out = compensate(first[0], first[1], twist, self.deskew)
-        if not out.deskewed:
+        out = self.compensator(first, twist)
+        again = self._scan_or_none(out.points, ref) if out.deskewed else None
+        if again is None:
             return
-        try:
-            xyz = usable_points(out.points, self._min_points)
-        except DataError:
-            return
-        prepared = self._prepare(xyz)
-        if prepared is None:
-            return
-        ref.points, ref.scan = xyz, prepared
-        self.tracker.re_anchor([(prepared, ref.pose)])
-
-    def _thinned(
-        self, points: np.ndarray, times: np.ndarray | None
-    ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Every k-th point (and time) of a scan that will be deskewed and has more than
-        ``deskew.max_points``: it is tracked 3-5 times (own motion, the sweep's halves), which
-        on a 120k-point HDL-64E scan cost ~150 ms a scan against a 100 ms period. The points
-        come in firing order, so a stride thins every ring alike. Scans without times (or with
-        times that do not match, left to ``compensate`` to refuse) are not touched."""
-        cap = self.deskew.max_points
-        if (
-            not self.deskew.enabled
-            or times is None
-            or cap <= 0
-            or len(points) <= cap
-            or np.shape(times) != (len(points),)
-        ):
-            return points, times
-        k = -(-len(points) // cap)
-        return points[::k], np.asarray(times)[::k]
-
-    def _compensate(
-        self, points: np.ndarray, times: np.ndarray | None, stamp_ns: int, frame_id: str
-    ) -> np.ndarray:
-        """The scan deskewed with the last trusted twist (see ``motion.compensate``)."""
-        ref = self._reference
-        moving = (
-            self._has_motion
-            and ref is not None
-            and frame_id == ref.frame_id
-            and stamp_ns > ref.stamp_ns
-        )
-        twist = self._twist if self._sweep is None else self._sweep
-        self._compensated_with = twist.copy() if moving else None
-        out = compensate(points, times, twist if moving else None, self.deskew)
-        self.last_deskew = out
-        if out.deskewed:
-            self.counts['deskewed'] += 1
-        elif out.reason:
-            self.counts['deskew_skipped'] += 1
-        return out.points
+        ref.points, ref.scan = again.points, again.prepared
+        self.tracker.re_anchor([(again.prepared, ref.pose)])
 
     # -- paths ------------------------------------------------------------------------------
 
@@ -622,8 +498,8 @@ class TrackingOdometry:
             # within the global answer's basin; the scan deskewed with the answer's own motion
             # first: the global path runs because the motion surprised the prediction, so the
             # twist the scan was deskewed with for the registration is the one that was wrong
-            own = scan  # _deskewed_with: the scan itself when deskewing fails
-            if self.deskew.enabled and dt > 0.0:
+            own = scan  # _deskewed_with: the scan itself when compensating fails
+            if dt > 0.0:
                 own = self._deskewed_with(scan, se3_log(increment) / dt, keep=True)
             refined = self.tracker.refine(own.prepared, ref.pose @ increment)
             inc = rigid_inverse(ref.pose) @ refined.transform
@@ -632,7 +508,7 @@ class TrackingOdometry:
                 increment, covariance = inc, refined.covariance
         path = Path.FALLBACK if 'fallback' in result.timings else Path.GLOBAL
         if relocalised:
-            self.counts['relocalised'] += 1
+            self._counts['relocalised'] += 1
         answer = _Answer(increment, covariance, path, track, result=result,
                          relocalised=relocalised, global_reason=reason)  # fmt: skip
         return self._accept(scan, answer)
@@ -662,9 +538,9 @@ class TrackingOdometry:
         covariance = clean_covariance(answer.covariance)
         self._twist = se3_log(increment) / dt
         self._deskew_first(ref, self._twist)
-        if answer.path is not Path.TRACKING:  # the map and the reference get the scan deskewed
-            scan = self._deskewed_with(scan, self._twist)  # with its own motion
-            self._sweep = None
+        if answer.path is not Path.TRACKING:  # the map and the reference get the scan
+            scan = self._deskewed_with(scan, self._twist)  # compensated with its own motion
+            self.compensator.reset()
         self._has_motion = True
         self._last_dt = dt
         self._failures = 0
@@ -684,7 +560,7 @@ class TrackingOdometry:
         # this scan at its seed only)
         self._prime = scan.points if re_anchor else None
         self._history.append(new)
-        self.counts[answer.path.value] += 1
+        self._counts[answer.path.value] += 1
         check = False
         if answer.path is Path.TRACKING and self.checker is not None:
             self._tracked_since_check += 1
@@ -775,7 +651,7 @@ class TrackingOdometry:
             )
             self._has_motion = False  # the velocity is unknown again
             self._twist = np.zeros(6)
-            self._sweep = None
+            self.compensator.reset()
             self._last_stamp_ns = scan.stamp_ns
             self._failures = 0
             reason = (

@@ -60,6 +60,7 @@ import numpy as np
 import yaml
 
 from relato_core.errors import DataError
+from relato_core.point_times import TIME_FIELDS, to_field
 from relato_lab.data.kitti import KittiSequence
 
 __all__ = [
@@ -102,8 +103,6 @@ GT_SOURCES = ('poses', 'reference')
 _NS = 1_000_000_000
 _RAW_PERIOD_S = 0.1  # frame spacing without times.txt (KITTI's 10 Hz)
 _BAG_VERSION = 8  # rosbag2 metadata version that Jazzy's ros2 bag reads
-# per-point time field -> (numpy dtype, PointField datatype, units per second)
-_TIME_LAYOUTS = {'time': ('<f4', 7, 1.0), 't': ('<u4', 6, 1e9)}
 
 
 @dataclass
@@ -379,8 +378,8 @@ def sequence_folder(path: str | Path) -> Path:
 def _time_field(seq: KittiSequence) -> str:
     """The driver's time field for ``seq`` (``sensor.json``; Velodyne ``time`` without one)."""
     name = (seq.sensor_info or {}).get('time_field') or 'time'
-    if name not in _TIME_LAYOUTS:
-        raise DataError(f'{seq.path}: time_field {name!r} is not one of {sorted(_TIME_LAYOUTS)}')
+    if name not in TIME_FIELDS:
+        raise DataError(f'{seq.path}: time_field {name!r} is not one of {sorted(TIME_FIELDS)}')
     return name
 
 
@@ -399,38 +398,38 @@ def cloud_with_times(
         xyz: ``(N, 3)``.
         intensity: ``(N,)``.
         times: ``(N,)`` seconds after the stamp.
-        time_field: ``'time'`` (Velodyne: FLOAT32 s relative to the stamp) or ``'t'`` (Ouster:
-            UINT32 ns since the scan's start, which is the stamp).
+        time_field: a driver's field (:data:`relato_core.point_times.TIME_FIELDS`: ``'time'``,
+            Velodyne FLOAT32 s relative to the stamp; ``'t'``, Ouster UINT32 ns since the
+            scan's start, which is the stamp; ...), written by its convention.
         stamp_ns: the header stamp.
 
     Returns:
-        The message: ``point_step`` 20, the time field at offset 16, ``height`` 1.
+        The message: the time field at offset 16 (``point_step`` 20 for a 4-byte field),
+        ``height`` 1.
 
     Raises:
-        DataError: an unknown field, or times an Ouster ``t`` cannot hold (before the stamp).
+        DataError: an unknown field, or times the field cannot hold (an Ouster ``t`` before
+            the stamp).
     """
-    if time_field not in _TIME_LAYOUTS:
-        raise DataError(f'time field {time_field!r} is not one of {sorted(_TIME_LAYOUTS)}')
-    dtype_str, datatype, per_second = _TIME_LAYOUTS[time_field]
-    times = np.asarray(times, dtype=np.float64)
+    if time_field not in TIME_FIELDS:
+        raise DataError(f'time field {time_field!r} is not one of {sorted(TIME_FIELDS)}')
+    convention = TIME_FIELDS[time_field]
     num = len(xyz)
-    if times.shape != (num,) or np.shape(intensity) != (num,):
+    if np.shape(times) != (num,) or np.shape(intensity) != (num,):
         raise DataError(f'{num} points need ({num},) times and intensities')
-    if time_field == 't' and num and (times.min() < 0 or times.max() * per_second >= 2**32):
-        raise DataError('Ouster t counts ns since the scan start: times must be in [0, 4.29) s')
+    raw_times = to_field(times, time_field, stamp_ns)
     names = ('x', 'y', 'z', 'intensity', time_field)
-    packed = np.zeros(num, dtype=[(n, '<f4') for n in names[:4]] + [(time_field, dtype_str)])
+    packed = np.zeros(num, dtype=[(n, '<f4') for n in names[:4]] + [(time_field, raw_times.dtype)])
     with np.errstate(over='ignore', invalid='ignore'):
         for axis, name in enumerate('xyz'):
             packed[name] = xyz[:, axis]
         packed['intensity'] = intensity
-    if time_field == 't':
-        packed['t'] = np.round(times * per_second).astype(np.uint32)
-    else:
-        packed[time_field] = times
+    packed[time_field] = raw_times
     field_type = types['sensor_msgs/msg/PointField']
     fields = [
-        field_type(name=name, offset=4 * k, datatype=7 if k < 4 else datatype, count=1)
+        field_type(
+            name=name, offset=4 * k, datatype=7 if k < 4 else convention.datatypes[0], count=1
+        )
         for k, name in enumerate(names)
     ]
     xyzi = np.stack([packed[n] for n in names[:4]], axis=1)
@@ -683,9 +682,10 @@ def run(args: argparse.Namespace) -> int:
     if summary.missing:
         print(f'kitti2bag: skipped {len(summary.missing)} missing frame(s): {summary.missing}')
     if summary.time_field:
-        meaning = {'time': 'Velodyne, FLOAT32 s', 't': 'Ouster, UINT32 ns'}[summary.time_field]
+        conv = TIME_FIELDS[summary.time_field]
         print(
-            f'kitti2bag: per-point time field {summary.time_field!r} ({meaning} after the stamp)'
+            f'kitti2bag: per-point time field {summary.time_field!r} ({conv.driver}: '
+            f'{conv.meaning})'
         )
     if summary.yaw_per_scan_deg:
         print(f'kitti2bag: scan k rotated by k * {summary.yaw_per_scan_deg:g} deg about z')

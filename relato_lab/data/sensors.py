@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from relato_core.errors import DataError
+from relato_core.point_times import field_of, times_from_azimuth
 
 __all__ = [
     'HDL32E_ELEVATIONS_BY_LASER',
@@ -45,7 +46,6 @@ __all__ = [
 ]
 
 VENDORS = ('velodyne', 'ouster')
-_TIME_FIELDS = {'velodyne': 'time', 'ouster': 't'}
 
 
 def _hdl64e_elevations() -> tuple[float, ...]:
@@ -158,7 +158,7 @@ class LidarModel:
     @property
     def time_field(self) -> str:
         """The PointCloud2 field the vendor's driver writes the per-point time into."""
-        return _TIME_FIELDS[self.vendor]
+        return field_of(self.vendor)
 
     def azimuths(self, phase: float = 0.0) -> np.ndarray:
         """``(azimuth_steps,)`` float64 azimuth of each column, radians CCW from +x."""
@@ -186,10 +186,8 @@ class LidarModel:
     def column_times(self, phase: float = 0.0) -> np.ndarray:
         """``(azimuth_steps,)`` float64 seconds from the scan's start at which each column fires.
 
-        The same rule as ``relato_core.deskew.times_from_azimuth`` (in ``[0, period)``).
+        The same rule as ``relato_core.point_times.times_from_azimuth`` (in ``[0, period)``).
         """
-        from relato_core.deskew import times_from_azimuth
-
         return times_from_azimuth(
             self.azimuths(phase),
             self.period,

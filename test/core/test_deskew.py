@@ -1,4 +1,5 @@
-"""relato_core.deskew: driver time conventions, azimuth times, constant-velocity deskewing."""
+"""Driver time conventions (relato_core.point_times), azimuth times, constant-velocity deskewing
+(relato_core.stages.deskew)."""
 
 from __future__ import annotations
 
@@ -7,17 +8,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from relato_core.deskew import (
-    CONVENTIONS,
-    FIELD_CONVENTIONS,
-    TimeConventionError,
-    deskew,
-    motion_twist,
-    pose_at,
-    relative_times,
-    times_from_azimuth,
-)
 from relato_core.errors import DataError
+from relato_core.geometry.se3 import se3_exp, se3_log
+from relato_core.point_times import (
+    CONVENTIONS,
+    TIME_FIELDS,
+    field_of,
+    times_from_azimuth,
+    to_field,
+    to_seconds,
+)
+from relato_core.stages.deskew import deskew
 
 STAMP_NS = 1_700_000_123_456_789_012
 
@@ -59,43 +60,38 @@ def _expm(twist: np.ndarray) -> np.ndarray:
 
 
 class TestTimeConventions:
-    def test_each_driver(self) -> None:
+    def test_each_driver_reads_and_writes_its_field(self) -> None:
         ns = np.array([0, 25_000_000, 99_990_000], dtype=np.uint32)
-        np.testing.assert_allclose(relative_times(ns, 'ouster'), [0.0, 0.025, 0.09999], rtol=0)
-        np.testing.assert_array_equal(relative_times(ns, 't'), relative_times(ns, 'ouster'))
-        np.testing.assert_array_equal(relative_times(ns, 'offset_time'), ns / 1e9)
+        np.testing.assert_allclose(to_seconds(ns, 't'), [0.0, 0.025, 0.09999], rtol=0)
+        np.testing.assert_array_equal(to_seconds(ns, 't'), to_seconds(ns, 'ouster'))
+        np.testing.assert_array_equal(to_seconds(ns, 'offset_time'), ns / 1e9)
         velodyne = np.array([-0.1, -0.05, 0.0], dtype=np.float32)
-        np.testing.assert_array_equal(relative_times(velodyne, 'time'), velodyne.astype(float))
+        np.testing.assert_array_equal(to_seconds(velodyne, 'time'), velodyne.astype(float))
         # Hesai: absolute float64 seconds; the stamp's whole seconds go first (exact to ~0.2 us)
         absolute = STAMP_NS / 1e9 + np.array([0.0, 0.05, 0.1])
-        got = relative_times(absolute, 'hesai', stamp_ns=STAMP_NS)
+        got = to_seconds(absolute, 'timestamp', STAMP_NS)
         np.testing.assert_allclose(got, [0.0, 0.05, 0.1], atol=5e-7)
         assert got.dtype == np.float64
-        assert set(FIELD_CONVENTIONS) == {'t', 'time', 'timestamp', 'offset_time'}
+        assert list(TIME_FIELDS) == ['t', 'time', 'timestamp', 'offset_time']
         assert {c.driver for c in CONVENTIONS.values()} == {'Ouster', 'Velodyne', 'Hesai', 'Livox'}
-        assert relative_times(np.zeros(0, np.uint32), 't').shape == (0,)
+        assert to_seconds(np.zeros(0, np.uint32), 't').shape == (0,)
+        times = np.linspace(0.0, 0.0999, 7)
+        for driver, conv in CONVENTIONS.items():
+            assert field_of(driver) == conv.field
+            raw = to_field(times, conv.field, STAMP_NS)
+            assert raw.dtype.kind in conv.kinds and raw.dtype.str == conv.dtype
+            tol = {'t': 5e-10, 'offset_time': 5e-10, 'time': 1e-8, 'timestamp': 5e-7}
+            np.testing.assert_allclose(
+                to_seconds(raw, conv.field, STAMP_NS), times, atol=tol[conv.field], rtol=0
+            )
 
-    def test_a_wrong_convention_is_a_clear_error(self) -> None:
-        ns = np.array([0, 50_000_000, 99_000_000], dtype=np.uint32)
-        seconds = np.array([0.0, 0.05, 0.099], dtype=np.float32)
-        with pytest.raises(TimeConventionError, match=r"Ouster 't' is uint32 ns.*float32"):
-            relative_times(seconds, 'ouster')  # Velodyne seconds read as Ouster t
-        with pytest.raises(TimeConventionError, match=r'Velodyne .*dtype uint32'):
-            relative_times(ns, 'velodyne')  # Ouster ns read as Velodyne time
-        with pytest.raises(TimeConventionError, match='look like nanoseconds'):
-            relative_times(ns.astype(np.float64), 'velodyne')  # ns stored as floats
-        absolute = STAMP_NS / 1e9 + seconds.astype(np.float64)
-        with pytest.raises(TimeConventionError, match='seconds since the epoch'):
-            relative_times(absolute, 'time')  # Hesai timestamps read as relative
-        with pytest.raises(TimeConventionError, match='give stamp_ns'):
-            relative_times(absolute, 'hesai')
-        with pytest.raises(TimeConventionError, match='spread over more than'):
-            relative_times(np.array([-0.9, 0.9]), 'time')  # two scans' worth
-        with pytest.raises(TimeConventionError, match='unknown time convention'):
-            relative_times(seconds, 'sick')
-        with pytest.raises(TimeConventionError, match='non-finite'):
-            relative_times(np.array([0.0, np.nan]), 'time')
-        assert issubclass(TimeConventionError, DataError)
+    def test_what_a_field_cannot_hold_is_refused(self) -> None:
+        with pytest.raises(DataError, match=r'Ouster t counts .*\[0, 4.29\) s'):
+            to_field(np.array([-0.01, 0.05]), 't')  # before the scan start
+        with pytest.raises(DataError, match='unknown time field'):
+            to_seconds(np.zeros(3), 'sick')
+        with pytest.raises(DataError, match='unknown driver'):
+            field_of('sick')
 
 
 class TestTimesFromAzimuth:
@@ -120,20 +116,18 @@ class TestDeskew:
         points = rng.normal(size=(500, 4)) * 30
         times = rng.uniform(0, 0.1, 500)
         np.testing.assert_array_equal(deskew(points, times, np.zeros(6)), points[:, :3])
-        np.testing.assert_array_equal(deskew(points, times, np.eye(4), period=0.1), points[:, :3])
         # no time spread: nothing moves either, whatever the motion
-        T = _transform([0.0, 0.0, 0.3], [1.5, 0.1, 0.0])
-        np.testing.assert_array_equal(deskew(points, np.zeros(500), T, period=0.1), points[:, :3])
+        twist = se3_log(_transform([0.0, 0.0, 0.3], [1.5, 0.1, 0.0])) / 0.1
+        np.testing.assert_array_equal(deskew(points, np.zeros(500), twist), points[:, :3])
 
     @settings(max_examples=60, deadline=None)
     @given(
         st.lists(st.floats(-3, 3), min_size=3, max_size=3),
         st.lists(st.floats(-30, 30), min_size=3, max_size=3),
         st.floats(0.02, 0.2),
-        st.floats(-0.1, 0.2),
         st.integers(0, 2**31),
     )
-    def test_undoes_constant_velocity_distortion(self, w, v, period, ref, seed) -> None:
+    def test_undoes_constant_velocity_distortion(self, w, v, period, seed) -> None:
         """Points measured by a sensor moving at a constant twist come back to the stamp frame."""
         twist = np.concatenate([v, w]).astype(np.float64)  # up to 30 m/s, 170 deg/s
         rng = np.random.default_rng(seed)
@@ -145,12 +139,9 @@ class TestDeskew:
             raw[i] = T[:3, :3].T @ (world[i] - T[:3, 3])
         got = deskew(raw, times, twist)
         np.testing.assert_allclose(got, world, rtol=0, atol=1e-9)
-        # the same motion as a 4x4 over the period, and another reference time
-        T_period = _expm(twist * period)
-        np.testing.assert_allclose(deskew(raw, times, T_period, period=period), world, atol=1e-9)
-        at_ref = deskew(raw, times, twist, reference_time=ref)
-        T_ref = _expm(twist * ref)
-        np.testing.assert_allclose(at_ref, (world - T_ref[:3, 3]) @ T_ref[:3, :3], atol=1e-9)
+        # the same motion as the log of the 4x4 over the period (at most 1.04 rad: no wrap)
+        from_pose = se3_log(_expm(twist * period)) / period
+        np.testing.assert_allclose(deskew(raw, times, from_pose), world, atol=1e-9)
         # float32 input (what a driver writes): float32 rounding, nothing more
         got32 = deskew(raw.astype(np.float32), times, twist)
         np.testing.assert_allclose(got32, world, rtol=0, atol=6e-7 * 120 * 4)
@@ -158,29 +149,27 @@ class TestDeskew:
     @settings(max_examples=80, deadline=None)
     @given(
         st.lists(st.floats(-1, 1), min_size=3, max_size=3),
-        st.floats(0, np.pi),
+        st.floats(0, 3.1),
         st.lists(st.floats(-20, 20), min_size=3, max_size=3),
+        st.floats(0.0, 0.1),
     )
-    def test_log_exp_round_trip(self, axis, angle, translation) -> None:
+    def test_points_move_as_the_pose_exp_gives(self, axis, angle, translation, t) -> None:
+        """se3_exp_points (per point, with its series) is se3_exp applied to each point."""
         axis = np.asarray(axis)
         if np.linalg.norm(axis) < 1e-3:
             axis = np.array([0.0, 0.0, 1.0])
         T = _transform(axis / np.linalg.norm(axis) * angle, translation)
-        twist = motion_twist(T, 0.1)
-        np.testing.assert_allclose(pose_at(twist, 0.1), T, atol=1e-12)
-        np.testing.assert_allclose(pose_at(T, [0.1], period=0.1)[0], T, atol=1e-12)
+        twist = se3_log(T) / 0.1
+        np.testing.assert_allclose(se3_exp(twist * 0.1), T, atol=1e-10)
         np.testing.assert_allclose(_expm(twist * 0.1), T, atol=1e-10)
-        half = pose_at(T, 0.05, period=0.1)
-        np.testing.assert_allclose(half @ half, T, atol=1e-12)
+        points = np.random.default_rng(0).normal(size=(50, 3)) * 20
+        times = np.full(50, t)
+        pose = se3_exp(twist * t)
+        want = points @ pose[:3, :3].T + pose[:3, 3]
+        np.testing.assert_allclose(deskew(points, times, twist), want, atol=1e-9)
 
     def test_rejects_bad_input(self) -> None:
         points = np.zeros((4, 3))
-        with pytest.raises(DataError, match='period'):
-            deskew(points, np.zeros(4), np.eye(4))
-        skewed = np.eye(4)
-        skewed[0, 1] = 0.1
-        with pytest.raises(DataError, match='rigid'):
-            deskew(points, np.zeros(4), skewed, period=0.1)
         with pytest.raises(DataError, match=r'times must be \(4,\)'):
             deskew(points, np.zeros(3), np.zeros(6))
         with pytest.raises(DataError, match='finite'):
@@ -226,7 +215,7 @@ def test_deskewing_a_simulated_rolling_scan_with_its_true_motion(straight_vlp16)
     truth += truth_poses[:, :3, 3]
     distortion = np.linalg.norm(raw[:, :3] - truth, axis=1)
     assert 0.5 < distortion.mean() < 1.0 and distortion.max() > 1.4  # up to 1.5 m at 15 m/s
-    fixed = deskew(raw, times, motion, period=sim.sensor.period)
+    fixed = deskew(raw, times, se3_log(motion) / sim.sensor.period)
     # float32 rounding of the times (<= 4e-9 s: 6e-8 m) and of the poses: nothing else
     np.testing.assert_allclose(fixed, truth, rtol=0, atol=2e-6)
 
@@ -252,3 +241,56 @@ def test_deskewing_a_simulated_rolling_scan_with_its_true_motion(straight_vlp16)
     assert np.percentile(after, 90) < 0.25 * np.percentile(before, 90)
     assert np.percentile(after, 90) < 2 * np.percentile(static, 90)
     assert np.median(after) < 2 * np.median(static)
+
+
+class TestCompensator:
+    """The motion compensation stage as the odometry uses it (relato_core.stages.deskew)."""
+
+    def _scan(self, n: int = 1000) -> tuple[np.ndarray, np.ndarray]:
+        rng = np.random.default_rng(1)
+        return rng.uniform(-30, 30, size=(n, 3)), np.sort(rng.uniform(0.0, 0.1, n))
+
+    def test_chosen_by_config_and_declares_its_section(self) -> None:
+        from relato_core.config import RelatoConfig
+        from relato_core.stages import COMPENSATORS, get_compensator
+
+        on = get_compensator(RelatoConfig())
+        off = get_compensator(RelatoConfig().replace('deskew', enabled=False))
+        assert type(on) is COMPENSATORS['constant_velocity']
+        assert type(off) is COMPENSATORS['none']
+        assert on.sections == off.sections == ('deskew',)
+        points, times = self._scan()
+        twist = np.array([15.0, 0.0, 0.0, 0.0, 0.0, 0.5])
+        moved = on.first(points, times, twist)
+        assert moved.deskewed and moved.twist is twist and moved.sweep.points is points
+        np.testing.assert_array_equal(moved.points, deskew(points, times, twist))
+        kept = off.first(points, times, twist)
+        assert not kept.deskewed and kept.points is points and not kept.reason
+        assert on.counts == {'deskewed': 1, 'deskew_skipped': 0}
+        assert off.counts == {'deskewed': 0, 'deskew_skipped': 0}
+        # no motion known: nothing to do, nothing to warn about
+        assert not on.first(points, times, None).deskewed and not on.last.reason
+
+    def test_bad_times_are_refused_and_counted_once_per_scan(self) -> None:
+        from relato_core.config import DeskewConfig
+        from relato_core.stages.deskew import ConstantVelocity
+
+        comp = ConstantVelocity(DeskewConfig())
+        points, times = self._scan()
+        twist = np.array([15.0, 0.0, 0.0, 0.0, 0.0, 0.5])
+        out = comp.first(points, times * 1e9, twist)  # nanoseconds read as seconds
+        assert not out.deskewed and 'wrong unit' in out.reason and out.points is points
+        calls = []
+        assert comp.converge(out.sweep, twist, lambda p, w: calls.append(p), 10) is None
+        assert calls == [] and comp.counts == {'deskewed': 0, 'deskew_skipped': 1}
+
+    def test_a_large_scan_with_times_is_thinned_alike_in_every_ring(self) -> None:
+        from relato_core.config import DeskewConfig
+        from relato_core.stages.deskew import ConstantVelocity
+
+        points, times = self._scan(1000)
+        out = ConstantVelocity(DeskewConfig(max_points=300)).first(points, times, None)
+        np.testing.assert_array_equal(out.sweep.points, points[::4])
+        np.testing.assert_array_equal(out.sweep.times, times[::4])
+        untouched = ConstantVelocity(DeskewConfig(max_points=300)).first(points, None, None)
+        assert untouched.sweep.points is points

@@ -299,6 +299,6 @@ def test_time_sidecars_must_be_on_every_scan(tmp_path: Path) -> None:
     np.save(seq / 'point_times' / '000000.npy', np.zeros(500, np.float32))
     with pytest.raises(DataError, match='per-point times, others not'):
         convert(seq, tmp_path / 'bag', progress=False)
-    (seq / 'sensor.json').write_text('{"time_field": "timestamp"}')
-    with pytest.raises(DataError, match="time_field 'timestamp'"):
+    (seq / 'sensor.json').write_text('{"time_field": "stamp_offset"}')
+    with pytest.raises(DataError, match="time_field 'stamp_offset'"):
         convert(seq, tmp_path / 'bag2', progress=False)

@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 
-from relato_core import deskew, pointcloud2
+from relato_core import point_times, pointcloud2
 from relato_core.config import HypothesesConfig, RelatoConfig
 from relato_core.preprocess import PreparedCloud, derived_min_range, preprocess, ring_spacing
 from relato_core.stages.hypotheses import Distinct, Hypothesis
@@ -184,11 +184,12 @@ class TestSparseGates:
 
 
 def test_time_conventions_are_defined_once():
-    assert deskew.CONVENTIONS is pointcloud2.CONVENTIONS
-    assert deskew.TimeConvention is pointcloud2.TimeConvention is pointcloud2.TimeField
+    assert point_times.CONVENTIONS is pointcloud2.CONVENTIONS
+    assert point_times.TIME_FIELDS is pointcloud2.TIME_FIELDS
+    assert point_times.TimeConvention is pointcloud2.TimeConvention is pointcloud2.TimeField
     assert list(pointcloud2.TIME_FIELDS) == ['t', 'time', 'timestamp', 'offset_time']
     for name, conv in pointcloud2.CONVENTIONS.items():
         assert pointcloud2.TIME_FIELDS[conv.field] is conv
-        assert deskew.FIELD_CONVENTIONS[conv.field] == name
+        assert point_times.field_of(name) == conv.field
     assert pointcloud2.CONVENTIONS['ouster'].kinds == 'u'
     assert pointcloud2.CONVENTIONS['velodyne'].kinds == 'f'
