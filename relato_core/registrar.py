@@ -1,7 +1,8 @@
 """The inference facade: ``Registrar().register(source, target)`` -> a transform you can trust.
 
 It composes the stages of :mod:`relato_core.stages`, each built by its factory from the config,
-and owns the network (loaded on first use, shareable with another registrar).
+and owns the network (loaded on first use, shareable with another registrar); the helper
+process of cold pairs is scheduled by :mod:`relato_core.prepare_helper`.
 
 Example:
     >>> from relato_core.registrar import Registrar
@@ -22,13 +23,12 @@ import numpy as np
 from relato_core.config import RelatoConfig
 from relato_core.errors import DataError
 from relato_core.geometry import transform_errors
+from relato_core.prepare_helper import PrepareHelper
 from relato_core.preprocess import warm_up as preprocess_warm_up
 from relato_core.protocol import RegistrationResult, failure
 from relato_core.runtime import tune_process
 from relato_core.stages import (
     Cloud,
-    Coarse,
-    ensure_points,
     get_coarse,
     get_covariance,
     get_fallback,
@@ -37,7 +37,6 @@ from relato_core.stages import (
     get_refine,
     get_verify,
 )
-from relato_core.stages.refine import Refine
 from relato_core.stages.verify import not_clearly_right
 
 if TYPE_CHECKING:
@@ -45,15 +44,6 @@ if TYPE_CHECKING:
     from relato_core.remote import RemotePreparer
 
 __all__ = ['Network', 'Registrar', 'RegistrationResult']
-
-_HELPER_TIMEOUT_S = 120.0  # the helper's start (a fresh interpreter importing torch) and jobs
-# A cold pair's refine and verify run on ``pipeline.cold_pair_threads`` only when this thread had
-# its core while it prepared and encoded the target (its CPU time over that wall time): with the
-# other core taken by another process, a 2-thread OpenMP region waits for its descheduled
-# thread (one CPU-bound process beside the benchmark: refine + verify 12-62 ms on 2 threads, 9-12
-# on 1; quiet: 2 threads ~4 ms faster). Measured per cold pair: quiet 0.86-1.0 (most 1.0), with
-# one such process 0.50-0.79 (docs/notes/issue12.md, session 8).
-_QUIET_CPU_SHARE = 0.8
 
 
 class Network:
@@ -107,9 +97,7 @@ class Registrar:
         # refine and verify of a cold pair whose source the helper prepared (start_helper)
         wide = self.config.replace('pipeline', threads=max(p.threads, p.cold_pair_threads))
         self._wide = (get_refine(wide), get_verify(wide, get_covariance(wide)))
-        self._helper: RemotePreparer | None = None  # of cold pairs (start_helper)
-        self._helper_lock = threading.Lock()
-        self._helper_busy = threading.Lock()  # held by the call the helper serves
+        self.helper = PrepareHelper(self.config)  # of cold pairs (start_helper)
 
     @property
     def min_points(self) -> int:
@@ -138,9 +126,7 @@ class Registrar:
         # the helper serves one call from its first job (the source) to its last (the match):
         # a concurrent call (another thread on this registrar) prepares its pair here
         seed = self._seed(initial_guess)  # before the helper is claimed: a bad guess raises
-        claimed = self._helper_busy.acquire(blocking=False)
-        helper = self._helper if claimed else None
-        try:
+        with self.helper.claimed() as helper:
             with _timed(ms, 'preprocess'):
                 src, tgt, quiet = self._prepare_pair(source, target, ms, helper, seed)
             reason = self.verify.too_few(src, tgt)
@@ -151,19 +137,16 @@ class Registrar:
                 ms['total'] = (time.perf_counter() - start) * 1e3
                 return failure(guess, reason, ms)
             # both cores are this pair's when the helper prepared its source (it is idle now),
-            # unless another process has taken one (quiet: see _QUIET_CPU_SHARE)
+            # unless another process has taken one (quiet: see PrepareHelper.prepare_pair)
             used = 'helper_cpu' in ms
             refine, verify = self._wide if used and quiet else (self.refine, self.verify)
             # lazy: the first pass only, the rest when its refined answer is not clearly right
             passes = 1 if self._lazy else None
             with _timed(ms, 'network'):
                 if used and self.abilities.can_encode:
-                    coarse = self._coarse_in_helper(helper, src, tgt, refine, ms, seed, passes)
+                    coarse = PrepareHelper.coarse(helper, self, src, tgt, refine, ms, seed, passes)
                 else:
                     coarse = self.coarse(src, tgt, seed=seed, passes=passes)
-        finally:
-            if claimed:
-                self._helper_busy.release()
         with _timed(ms, 'refine'):
             refined = refine(self.hypotheses(coarse, initial_guess), src, tgt)
         with _timed(ms, 'verify'):
@@ -269,22 +252,11 @@ class Registrar:
         Returns:
             Whether the helper is ready (False also without ``parallel_prepare``).
         """
-        if not self.config.pipeline.parallel_prepare:
-            return False
-        with self._helper_lock:
-            if self._helper is None:
-                from relato_core.remote import RemotePreparer
-
-                self._helper = RemotePreparer(self.config, timeout=_HELPER_TIMEOUT_S)
-            helper = self._helper
-        return helper.wait_ready() if wait else helper.ready()
+        return self.helper.start(wait)
 
     def close(self) -> None:
         """Ends the preparation helper (a later :meth:`start_helper` starts another)."""
-        with self._helper_lock:
-            helper, self._helper = self._helper, None
-        if helper is not None:
-            helper.close()
+        self.helper.close()
 
     def _seed(self, initial_guess: np.ndarray | None) -> np.ndarray | None:
         """The network's first start: the initial guess (``hypotheses.seed_network``) where the
@@ -335,70 +307,25 @@ class Registrar:
         cold pair: the service, the benchmark's pairs; or a seeded pair whose target is not
         encoded, :meth:`_target_ready`) with a ready helper (:meth:`start_helper`): the source is
         prepared and encoded (at ``seed``) in the helper process while this one does the
-        target (and the helper then matches the pair: :meth:`_coarse_in_helper`). Threads
-        would not do: the voxel grids, covariances and the encoder's many small torch calls
-        hold the GIL (two threads were measured no faster than one, docs/notes/issue12.md). A
-        helper that fails is restarted by a later call; this pair is then prepared here.
-        ``ms['helper_cpu']``: the helper's CPU time for this pair (ms), when it took part.
+        target (:class:`~relato_core.prepare_helper.PrepareHelper`; the helper then matches the
+        pair). ``ms['helper_cpu']``: the helper's CPU time for this pair (ms), when it took part.
 
         Returns:
             ``(source, target, quiet)``; ``quiet``: this thread had its core to itself while it
-            prepared the target beside the helper (:data:`_QUIET_CPU_SHARE`).
+            prepared the target beside the helper.
         """
         if (
             helper is None
             or self._target_ready(target, seed)
             or self.prepare.cached(source)
             or not helper.ready()
-            or not _submitted(helper, source, seed)
+            or not PrepareHelper.submitted(helper, source, seed)
         ):
             tgt = self.prepare(target)
             return self.prepare(source), tgt, False
-        from relato_core.remote import RemoteError
+        return PrepareHelper.prepare_pair(helper, self, source, target, ms)
 
-        wall, cpu = time.perf_counter(), time.thread_time()
-        tgt = self._prepared(target)
-        wall, cpu = time.perf_counter() - wall, time.thread_time() - cpu
-        quiet = cpu >= _QUIET_CPU_SHARE * wall
-        try:
-            payload = helper.collect()
-        except RemoteError:
-            return self.prepare(source), tgt, False
-        ms['helper_cpu'] = float(payload.get('cpu_ms', 0.0))
-        return self.prepare.adopt(source, payload), tgt, quiet
-
-    def _coarse_in_helper(
-        self,
-        helper: RemotePreparer,
-        src: Cloud,
-        tgt: Cloud,
-        refine: Refine,
-        ms: dict[str, float],
-        seed: np.ndarray | None = None,
-        passes: int | None = None,
-    ) -> Coarse:
-        """The network's estimate (at most ``passes`` passes) of a helper-prepared pair,
-        computed in the helper (it holds the source's encoding and gets the target's) while
-        this process builds the refiner's side of both clouds (the target's covariances,
-        GICP's source subset): the match and those run on the two cores. Computed here
-        instead when the helper fails."""
-        from relato_core.remote import RemoteError
-        from relato_core.stages.coarse import network_coarse
-
-        encoding = self.coarse.encode(tgt)  # cached: made by _prepare_pair
-        if encoding is None:
-            return self.coarse(src, tgt, seed=seed, passes=passes)
-        try:
-            helper.submit_estimate(tgt.prepared, encoding.to_numpy(match_only=True), seed, passes)
-            tgt.build()  # one thread each: the helper's core is busy with the match
-            refine.prepare_source(src, threads=1)
-            reply = helper.collect()
-        except RemoteError:
-            return self.coarse(src, tgt, seed=seed, passes=passes)
-        ms['helper_cpu'] = ms.get('helper_cpu', 0.0) + float(reply.get('cpu_ms', 0.0))
-        return network_coarse(reply)
-
-    def _prepared(self, points: np.ndarray) -> Cloud:
+    def prepared(self, points: np.ndarray) -> Cloud:
         """One cloud prepared and, for a stage that encodes ahead (the network), encoded."""
         cloud = self.prepare(points)
         self._encoded(cloud)
@@ -411,18 +338,6 @@ class Registrar:
             return False
         self.coarse.encode(cloud)
         return True
-
-
-def _submitted(helper: RemotePreparer, points: np.ndarray, seed: np.ndarray | None = None) -> bool:
-    """Whether the helper took ``points`` to prepare (and encode at ``seed``; False: it failed,
-    prepare them here)."""
-    from relato_core.remote import RemoteError
-
-    try:
-        helper.submit(ensure_points(points), seed)
-    except RemoteError:
-        return False
-    return True
 
 
 @contextmanager

@@ -149,7 +149,7 @@ class Preparer:
 
     def adopt(self, points: np.ndarray, payload: dict[str, Any]) -> Cloud:
         """The :class:`Cloud` of ``points`` from another process's preparation of them
-        (:func:`relato_core.remote.prepared_payload` of a preparer with this configuration),
+        (:func:`relato_core.remote_child.prepared_payload` of a preparer with this configuration),
         cached as if prepared here; its small_gicp side is built here, on first use."""
         cloud = Cloud(
             np.ascontiguousarray(payload['points'], dtype=np.float64),

@@ -246,7 +246,7 @@ def test_a_cold_pair_refines_on_one_thread_when_another_process_has_its_core(seq
     import subprocess
     import sys
 
-    import relato_core.registrar as registrar_module
+    import relato_core.prepare_helper as prepare_helper
 
     _need_weights()
     reg = Registrar()
@@ -256,7 +256,7 @@ def test_a_cold_pair_refines_on_one_thread_when_another_process_has_its_core(seq
     before = os.sched_getaffinity(0)
     try:
         assert reg.start_helper(wait=True), 'the preparation process did not start'
-        monkeypatch.setattr(registrar_module, '_QUIET_CPU_SHARE', 0.0)  # any share is quiet
+        monkeypatch.setattr(prepare_helper, '_QUIET_CPU_SHARE', 0.0)  # any share is quiet
         assert reg.register(scan1, scan0).success and wide[0].calls == 1
         monkeypatch.undo()
         core = min(before)
@@ -445,12 +445,12 @@ def test_a_helper_that_dies_costs_one_pair_its_parallelism_not_its_answer(seq):
     scan0, scan1 = seq.scan(0), seq.scan(1)
     try:
         assert reg.start_helper(wait=True)
-        os.kill(reg._helper.pid, signal.SIGKILL)
-        reg._helper._proc.wait()
+        os.kill(reg.helper.process.pid, signal.SIGKILL)
+        reg.helper.process._proc.wait()
         reg.clear_cache()
         res = reg.register(scan1, scan0)  # prepared here; the helper is started again
         assert res.success and 'helper_cpu' not in res.timings
-        assert reg.start_helper(wait=True) and reg._helper.restarts == 1
+        assert reg.start_helper(wait=True) and reg.helper.process.restarts == 1
         reg.clear_cache()
         assert 'helper_cpu' in reg.register(scan1, scan0).timings
     finally:
@@ -463,8 +463,7 @@ def test_a_malformed_initial_guess_is_refused_clearly():
     reg = Registrar(RelatoConfig.from_dict({'pipeline': {'coarse': 'none'}}))
     with pytest.raises(DataError, match=r'initial_guess must be a \(4, 4\) matrix'):
         reg.register(cloud, cloud, initial_guess=np.eye(3))
-    assert reg._helper_busy.acquire(blocking=False)  # the refused call left nothing claimed
-    reg._helper_busy.release()
+    assert not reg.helper.busy  # the refused call left nothing claimed
     assert reg.register(cloud, cloud, initial_guess=np.eye(4)).success
 
 
