@@ -46,6 +46,10 @@ __all__ = [
     'VerifyConfig',
     'FpfhConfig',
     'TrackingConfig',
+    'LocalMapConfig',
+    'TrackChecksConfig',
+    'GlobalPathConfig',
+    'CrossCheckConfig',
     'DeskewConfig',
     'DESKEW_SOURCES',
     'NodeConfig',
@@ -383,46 +387,94 @@ class NodeConfig:
 
 
 @dataclass
-class TrackingConfig:
-    """Odometry by scan-to-local-map tracking; the pipeline is the global path (issue 12)."""
-
+class _TrackingSwitch:
     enabled: bool = True  # False: every scan goes through the global registration
+
+
+@dataclass
+class LocalMapConfig:
+    """The local map and how a scan is prepared for it (``tracking`` fields)."""
+
     voxel_size: float = 1.0  # m; voxels of the local map (small_gicp GaussianVoxelMap, VGICP)
     source_voxel: float = 0.5  # m; grid of a new scan before it is refined against the map
     wide_ring_neighbours: int = 15  # covariance neighbours on wide rings (VLP-16; 0: refine's)
     max_range: float = 100.0  # m; tracking uses points up to this range
     map_horizon: int = 100  # scans inserted after which an unused voxel is dropped
+
+    def validate_map(self) -> None:
+        _check(self.voxel_size > 0.0, 'tracking.voxel_size must be > 0')
+        _check(self.source_voxel > 0.0, 'tracking.source_voxel must be > 0')
+        _check(self.wide_ring_neighbours >= 0, 'tracking.wide_ring_neighbours must be >= 0')
+        _check(self.max_range > 2.0, 'tracking.max_range must be > 2 m')
+        _check(self.map_horizon >= 1, 'tracking.map_horizon must be >= 1')
+
+
+@dataclass
+class TrackChecksConfig:
+    """When a tracked pose is trusted (``tracking`` fields)."""
+
     min_fitness: float = 0.35  # a tracked pose with less overlap with the last scan: global
     max_rmse: float = 0.25  # m; ... or a larger inlier RMSE
     max_correction: float = 1.5  # m; ... or a refinement that moved the prediction farther
     max_correction_deg: float = 5.0  # ... or turned it more
+
+    def validate_checks(self) -> None:
+        _check(0.0 <= self.min_fitness <= 1.0, 'tracking.min_fitness must be in [0, 1]')
+        _check(self.max_rmse > 0.0, 'tracking.max_rmse must be > 0')
+        _check(self.max_correction > 0.0, 'tracking.max_correction must be > 0')
+        _check(self.max_correction_deg > 0.0, 'tracking.max_correction_deg must be > 0')
+
+
+@dataclass
+class GlobalPathConfig:
+    """When a scan takes the global path instead, and how its answer is checked (``tracking``
+    fields)."""
+
     max_predicted_translation: float = 5.0  # m per scan; a larger predicted motion: global
     max_predicted_rotation_deg: float = 30.0  # deg per scan; likewise
     start_correction: float = 5.0  # m; at start (no motion yet) tracking may correct this far
     confident_fitness: float = 0.35  # the global path's answer is checked by the fallback below
+
+    def validate_global(self) -> None:
+        _check(self.max_predicted_translation > 0.0, 'tracking.max_predicted_translation > 0')
+        _check(self.max_predicted_rotation_deg > 0.0, 'tracking.max_predicted_rotation_deg > 0')
+        _check(self.start_correction > 0.0, 'tracking.start_correction must be > 0')
+        _check(0.0 <= self.confident_fitness <= 1.0, 'tracking.confident_fitness in [0, 1]')
+
+
+@dataclass
+class CrossCheckConfig:
+    """The global re-check of tracked scans (``tracking`` fields)."""
+
     crosscheck_every: int = 10  # the network re-checks every N-th tracked scan (0: thin only)
     crosscheck_margin: float = 0.1  # ... and any tracked scan verified with a thinner margin
     crosscheck_rotation_deg: float = 2.0  # a disagreement larger than this re-localises
     crosscheck_translation: float = 0.5  # m; ... or than this
     crosscheck_process: bool = True  # the cross-check in a niced child process (False: a thread)
 
-    def validate(self) -> None:
-        _check(self.voxel_size > 0.0, 'tracking.voxel_size must be > 0')
-        _check(self.source_voxel > 0.0, 'tracking.source_voxel must be > 0')
-        _check(self.wide_ring_neighbours >= 0, 'tracking.wide_ring_neighbours must be >= 0')
-        _check(self.max_range > 2.0, 'tracking.max_range must be > 2 m')
-        _check(self.map_horizon >= 1, 'tracking.map_horizon must be >= 1')
-        _check(0.0 <= self.min_fitness <= 1.0, 'tracking.min_fitness must be in [0, 1]')
-        _check(self.max_rmse > 0.0, 'tracking.max_rmse must be > 0')
-        _check(self.max_correction > 0.0, 'tracking.max_correction must be > 0')
-        _check(self.max_correction_deg > 0.0, 'tracking.max_correction_deg must be > 0')
-        _check(self.max_predicted_translation > 0.0, 'tracking.max_predicted_translation > 0')
-        _check(self.max_predicted_rotation_deg > 0.0, 'tracking.max_predicted_rotation_deg > 0')
-        _check(self.start_correction > 0.0, 'tracking.start_correction must be > 0')
-        _check(0.0 <= self.confident_fitness <= 1.0, 'tracking.confident_fitness in [0, 1]')
+    def validate_crosscheck(self) -> None:
         _check(self.crosscheck_every >= 0, 'tracking.crosscheck_every must be >= 0')
         _check(self.crosscheck_rotation_deg > 0.0, 'tracking.crosscheck_rotation_deg > 0')
         _check(self.crosscheck_translation > 0.0, 'tracking.crosscheck_translation > 0')
+
+
+@dataclass
+class TrackingConfig(
+    CrossCheckConfig, GlobalPathConfig, TrackChecksConfig, LocalMapConfig, _TrackingSwitch
+):
+    """Odometry by scan-to-local-map tracking; the pipeline is the global path.
+
+    One section (``tracking.*`` parameters) made of its concerns, each a class of its own that
+    the code reading it names: :class:`LocalMapConfig`, :class:`TrackChecksConfig`,
+    :class:`GlobalPathConfig`, :class:`CrossCheckConfig` (fields in that order after
+    ``enabled``).
+    """
+
+    def validate(self) -> None:
+        self.validate_map()
+        self.validate_checks()
+        self.validate_global()
+        self.validate_crosscheck()
 
 
 DESKEW_SOURCES = ('auto', 'field', 'azimuth')
@@ -430,8 +482,9 @@ DESKEW_SOURCES = ('auto', 'field', 'azimuth')
 
 @dataclass
 class DeskewConfig:
-    """Motion compensation of each scan before registration (issue 24): every point moved into
-    the sensor frame at the scan's stamp with the last constant-velocity motion."""
+    """Motion compensation of each scan before registration (the stage of
+    :mod:`relato_core.stages.deskew`): every point moved into the sensor frame at the scan's
+    stamp with the last constant-velocity motion."""
 
     enabled: bool = True  # False: scans are registered as they arrive
     source: str = 'auto'  # 'auto' | 'field' (the time field; warns without) | 'azimuth'

@@ -47,7 +47,12 @@ __all__ = [
     'RE_THRESHOLD_DEG',
     'REPLAY_METADATA_KEY',
     'TE_THRESHOLD_M',
+    'Bias',
+    'Counts',
+    'Latency',
+    'PairErrors',
     'Score',
+    'TrajectoryErrors',
     'Trajectory',
     'bias',
     'configure',
@@ -100,8 +105,8 @@ class Trajectory:
 
 
 @dataclass
-class Score:
-    """The scores of one estimate (``to_dict`` for JSON)."""
+class Counts:
+    """What was scored (the first fields of a :class:`Score`)."""
 
     name: str
     num_scans: int  # ground-truth scans
@@ -109,26 +114,58 @@ class Score:
     num_estimated: int  # pairs with an estimate
     num_success: int
     success_rate: float
+
+
+@dataclass
+class PairErrors:
+    """Per-pair (relative) rotation and translation errors of a :class:`Score`."""
+
     re_median_deg: float
     te_median_m: float
     re_mean_deg: float
     te_mean_m: float
     re_max_deg: float
     te_max_m: float
+
+
+@dataclass
+class TrajectoryErrors:
+    """Errors of the whole trajectory of a :class:`Score` (ATE, KITTI's drift)."""
+
     ate_rmse_m: float  # after SE(3) alignment
     ate_rmse_unaligned_m: float
     path_length_m: float
     kitti_t_pct: float | None
     kitti_r_deg_per_100m: float | None
     kitti_note: str
+
+
+@dataclass
+class Latency:
+    """Latency figures of a :class:`Score` (the per-scan list is ``Score.latencies_ms``)."""
+
     latency_median_ms: float | None = None
     latency_p95_ms: float | None = None
+
+
+@dataclass
+class Bias:
+    """Signed per-scan errors of a :class:`Score`: a drift along or across the travel."""
+
     along_mean_mm: float = math.nan  # mean signed per-scan error along travel (successful pairs)
     across_mean_mm: float = math.nan  # ... across travel, horizontal, left positive
     path_ratio: float = math.nan  # estimated / true path length over the same pairs
     # standard errors of the two means (std / sqrt(n)): a mean within ~2 of them is noise
     along_se_mm: float = math.nan
     across_se_mm: float = math.nan
+
+
+@dataclass
+class Score(Bias, Latency, TrajectoryErrors, PairErrors, Counts):
+    """The scores of one estimate (``to_dict`` for JSON), by concern: :class:`Counts`,
+    :class:`PairErrors`, :class:`TrajectoryErrors`, :class:`Latency`, :class:`Bias` (their
+    fields in that order, then these)."""
+
     extra: dict[str, Any] = field(default_factory=dict)
     per_scan: list[dict[str, Any]] = field(default_factory=list)
     latencies_ms: list[float] = field(default_factory=list)  # per answered scan, in order

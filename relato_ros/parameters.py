@@ -107,7 +107,8 @@ def parameter_specs() -> tuple[ParameterSpec, ...]:
             continue  # the architecture (checkpoint): offline only
         cls = section_types[section]
         hints = get_type_hints(cls)
-        comments = _field_comments(cls)
+        # a section may be made of classes of its own (TrackingConfig): their comments too
+        comments = {k: v for c in reversed(cls.__mro__) for k, v in _field_comments(c).items()}
         for f in fields(cls):
             name = f'{section}.{f.name}'
             type_name = _type_name(hints[f.name]).replace('typing.', '')

@@ -54,6 +54,39 @@ class _PolarRotation(torch.autograd.Function):
         return grad_H, None
 
 
+def _check_shapes(src: torch.Tensor, tgt: torch.Tensor, weights: torch.Tensor | None) -> None:
+    if src.dim() != 3 or src.shape[-1] != 3 or tgt.shape != src.shape:
+        raise DataError(
+            f'weighted_procrustes: src and tgt must both be (B, N, 3), got {tuple(src.shape)} '
+            f'and {tuple(tgt.shape)}'
+        )
+    B, N, _ = src.shape
+    if weights is not None and weights.shape != (B, N):
+        raise DataError(
+            f'weighted_procrustes: weights must be ({B}, {N}), got {tuple(weights.shape)}'
+        )
+
+
+def _cleaned(
+    src: torch.Tensor, tgt: torch.Tensor, weights: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """float64 ``(p, q, w, ok)``: non-finite points zeroed, their weights and those that are
+    negative or not finite set to zero; ``ok``: the correspondences that count."""
+    B, N, _ = src.shape
+    p = src.to(torch.float64)
+    q = tgt.to(torch.float64)
+    if weights is None:
+        w = torch.ones(B, N, dtype=torch.float64, device=src.device)
+    else:
+        w = weights.to(device=src.device, dtype=torch.float64)
+    finite = torch.isfinite(p).all(-1) & torch.isfinite(q).all(-1)
+    ok = finite & torch.isfinite(w) & (w > 0)
+    w = torch.where(ok, w, torch.zeros_like(w))
+    p = torch.where(finite[..., None], p, torch.zeros_like(p))
+    q = torch.where(finite[..., None], q, torch.zeros_like(q))
+    return p, q, w, ok
+
+
 def weighted_procrustes(
     src: torch.Tensor,
     tgt: torch.Tensor,
@@ -91,32 +124,14 @@ def weighted_procrustes(
     if unbatched:
         src, tgt = src[None], tgt[None]
         weights = None if weights is None else weights[None]
-    if src.dim() != 3 or src.shape[-1] != 3 or tgt.shape != src.shape:
-        raise DataError(
-            f'weighted_procrustes: src and tgt must both be (B, N, 3), got {tuple(src.shape)} '
-            f'and {tuple(tgt.shape)}'
-        )
-    B, N, _ = src.shape
-    if weights is not None and weights.shape != (B, N):
-        raise DataError(
-            f'weighted_procrustes: weights must be ({B}, {N}), got {tuple(weights.shape)}'
-        )
+    _check_shapes(src, tgt, weights)
+    B = src.shape[0]
     out_dtype = src.dtype if src.is_floating_point() else torch.float32
     if not torch.is_grad_enabled() and src.device.type == 'cpu':
         T, valid = _procrustes_numpy(src, tgt, weights, rank_tol, min_points)
         T = T.to(out_dtype)
         return (T[0], valid[0]) if unbatched else (T, valid)
-    p = src.to(torch.float64)
-    q = tgt.to(torch.float64)
-    if weights is None:
-        w = torch.ones(B, N, dtype=torch.float64, device=src.device)
-    else:
-        w = weights.to(device=src.device, dtype=torch.float64)
-    finite = torch.isfinite(p).all(-1) & torch.isfinite(q).all(-1)
-    ok = finite & torch.isfinite(w) & (w > 0)
-    w = torch.where(ok, w, torch.zeros_like(w))
-    p = torch.where(finite[..., None], p, torch.zeros_like(p))
-    q = torch.where(finite[..., None], q, torch.zeros_like(q))
+    p, q, w, ok = _cleaned(src, tgt, weights)
 
     w_sum = w.sum(-1, keepdim=True)  # (B, 1)
     has_weight = w_sum[..., 0] > 0

@@ -184,6 +184,39 @@ def _fps_torch(points: torch.Tensor, n: int, start: torch.Tensor) -> torch.Tenso
     return idx
 
 
+def _fps_tensor(points: torch.Tensor, n: int, start: int | torch.Tensor, backend: str) -> Any:
+    """:func:`farthest_point_sampling` of torch input."""
+    unbatched = points.dim() == 2
+    p = points[None] if unbatched else points
+    if p.dim() != 3 or p.shape[-1] < 3:
+        raise DataError(f'farthest_point_sampling: expected (B, N, 3), got {tuple(p.shape)}')
+    _check_n(n, p.shape[1])
+    start_t = torch.as_tensor(start, dtype=torch.long)
+    if bool(((start_t < 0) | (start_t >= p.shape[1])).any()):
+        raise DataError(f'farthest_point_sampling: start {start} out of range')
+    if backend == 'auto':
+        backend = 'native' if p.device.type == 'cpu' else 'torch'
+    if backend == 'native':
+        starts = start_t.expand(p.shape[0]).tolist()
+        xyz = p[..., :3].detach().cpu().numpy()
+        rows = [_fps_native(xyz[b], int(n), starts[b]) for b in range(p.shape[0])]
+        idx = torch.from_numpy(np.stack(rows)).to(p.device)
+    elif backend == 'numpy':
+        work = np.float64 if p.dtype == torch.float64 else np.float32
+        starts = start_t.expand(p.shape[0]).tolist()
+        xyz = p[..., :3].detach().cpu().numpy()
+        rows = [_fps_numpy(xyz[b], int(n), starts[b], work) for b in range(p.shape[0])]
+        idx = torch.from_numpy(np.stack(rows)).to(p.device)
+    elif backend == 'torch':
+        idx = _fps_torch(p, int(n), start_t)
+    else:
+        raise ConfigError(
+            f'farthest_point_sampling: unknown backend {backend!r}'
+            " ('auto', 'native', 'torch', 'numpy')"
+        )
+    return idx[0] if unbatched else idx
+
+
 def farthest_point_sampling(
     points: Any,
     n: int,
@@ -225,35 +258,7 @@ def farthest_point_sampling(
         DataError: bad shapes, ``n > N`` or ``start`` out of range.
     """
     if isinstance(points, torch.Tensor):
-        unbatched = points.dim() == 2
-        p = points[None] if unbatched else points
-        if p.dim() != 3 or p.shape[-1] < 3:
-            raise DataError(f'farthest_point_sampling: expected (B, N, 3), got {tuple(p.shape)}')
-        _check_n(n, p.shape[1])
-        start_t = torch.as_tensor(start, dtype=torch.long)
-        if bool(((start_t < 0) | (start_t >= p.shape[1])).any()):
-            raise DataError(f'farthest_point_sampling: start {start} out of range')
-        if backend == 'auto':
-            backend = 'native' if p.device.type == 'cpu' else 'torch'
-        if backend == 'native':
-            starts = start_t.expand(p.shape[0]).tolist()
-            xyz = p[..., :3].detach().cpu().numpy()
-            rows = [_fps_native(xyz[b], int(n), starts[b]) for b in range(p.shape[0])]
-            idx = torch.from_numpy(np.stack(rows)).to(p.device)
-        elif backend == 'numpy':
-            work = np.float64 if p.dtype == torch.float64 else np.float32
-            starts = start_t.expand(p.shape[0]).tolist()
-            xyz = p[..., :3].detach().cpu().numpy()
-            rows = [_fps_numpy(xyz[b], int(n), starts[b], work) for b in range(p.shape[0])]
-            idx = torch.from_numpy(np.stack(rows)).to(p.device)
-        elif backend == 'torch':
-            idx = _fps_torch(p, int(n), start_t)
-        else:
-            raise ConfigError(
-                f'farthest_point_sampling: unknown backend {backend!r}'
-                " ('auto', 'native', 'torch', 'numpy')"
-            )
-        return idx[0] if unbatched else idx
+        return _fps_tensor(points, n, start, backend)
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise DataError(f'farthest_point_sampling: expected (N, 3), got {pts.shape}')

@@ -72,7 +72,7 @@ from relato_core.odometry.crosscheck import CrossCheck, CrossChecker, close_quie
 from relato_core.odometry.local_map import LocalMapTracker, TrackResult, TrackScan, get_tracking
 from relato_core.odometry.updates import Path, Status, TrackedUpdate, tracked_update
 from relato_core.protocol import ClosableRegistration, OdometryRegistration, RegistrationResult
-from relato_core.stages.deskew import Compensation, Compensator, Sweep, get_compensator
+from relato_core.stages.deskew import Compensation, Compensator, RawScan, get_compensator
 
 __all__ = ['TrackingOdometry', 'get_odometry', 'global_config']
 
@@ -196,8 +196,8 @@ class TrackingOdometry:
         self._tracked_since_check = 0
         self._relocalise = ''  # why the next scan must take the global path
         self._prime: np.ndarray | None = None  # the next pair's target, to prime (idle())
-        self._first_raw: Sweep | None = None  # the first scan as given (compensated later)
-        self._raw: Sweep | None = None  # this scan as given (compensated again)
+        self._first_raw: RawScan | None = None  # the first scan as given (compensated later)
+        self._raw: RawScan | None = None  # this scan as given (compensated again)
         self.compensator.reset()
         self.tracker.reset()
 
@@ -294,7 +294,7 @@ class TrackingOdometry:
         self._collect_crosschecks()
         known = self._twist if self._moving(stamp_ns, frame_id) else None
         out = self.compensator.first(points, times, known)
-        self._raw = out.sweep  # the scan as given: compensated again once registered
+        self._raw = out.raw  # the scan as given: compensated again once registered
         if self._reference is None:  # the first scan: compensated once its motion is known
             self._first_raw = self._raw
         try:
@@ -386,18 +386,22 @@ class TrackingOdometry:
         start = [track.transform]  # each registration starts at the last whole one's answer
 
         def register(points: np.ndarray, whole: bool) -> tuple[_Scan, TrackResult] | None:
-            again = self._scan_or_none(points, scan) if whole else None
-            prepared = again.prepared if again is not None else self._prepare(points)
-            if prepared is None or (whole and again is None):
-                return None
-            if whole:
+            if whole:  # the scan compensated: usable, prepared, tracked
+                again = self._scan_or_none(points, scan)
+                if again is None:
+                    return None
+                prepared = again.prepared
                 self._deskew_first(ref, twist)  # the first motion: the map's origin scan too
+            else:  # a part of it (its half in time), prepared as it is
+                again, prepared = scan, self._prepare(points)
+                if prepared is None:
+                    return None
             result = self.tracker.track(prepared, start[0], bound)
             if not result.success:
                 return None
             if whole:
                 start[0] = result.transform
-            return again or scan, result
+            return again, result
 
         got = self.compensator.converge(self._raw, twist, register, self._min_points)
         return got if got is not None else (scan, track)

@@ -12,7 +12,7 @@ time field (``auto``, ``field``; read by :mod:`relato_core.point_times`) or the 
 The compensator (:func:`get_compensator`, :data:`COMPENSATORS`) is the odometry's one entry:
 
 * :meth:`ConstantVelocity.first`: the scan as given (thinned for the repeated tracking: its
-  ``sweep``) compensated with the last motion it knows (its own estimate of the last sweep,
+  ``raw``) compensated with the last motion it knows (its own estimate of the last sweep,
   else the motion between the stamps);
 * :meth:`ConstantVelocity.converge`: given the motion the scan was just registered with, it
   compensates again and calls the registration back as often as it decides (once with that
@@ -26,7 +26,7 @@ false``) leaves every scan as it is.
 Example:
     >>> comp = get_compensator(RelatoConfig())  # doctest: +SKIP
     >>> out = comp.first(points, times, twist)  # doctest: +SKIP
-    >>> out.points, out.deskewed, out.reason, out.twist, out.sweep  # doctest: +SKIP
+    >>> out.points, out.deskewed, out.reason, out.twist, out.raw  # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ __all__ = [
     'Compensator',
     'ConstantVelocity',
     'NoCompensation',
-    'Sweep',
+    'RawScan',
     'deskew',
     'get_compensator',
 ]
@@ -62,7 +62,7 @@ _SWEEP_ITERATIONS = 2
 
 
 @dataclass(frozen=True)
-class Sweep:
+class RawScan:
     """A scan as given, kept to be compensated again: ``(N, 3+)`` points, ``(N,)`` times or
     None."""
 
@@ -83,7 +83,7 @@ class Compensation:
         times: ``(N,)`` float64 s of each point relative to the stamp, as used (checked, or
             from the azimuth), when deskewed; else None.
         twist: the motion it assumed, ``(6,)`` body twist, or None (none known).
-        sweep: the scan as given (thinned), to compensate again (:meth:`ConstantVelocity.first`
+        raw: the scan as given (thinned), to compensate again (:meth:`ConstantVelocity.first`
             only).
     """
 
@@ -92,7 +92,7 @@ class Compensation:
     reason: str = ''
     times: np.ndarray | None = None
     twist: np.ndarray | None = None
-    sweep: Sweep | None = None
+    raw: RawScan | None = None
 
 
 Register = Callable[[np.ndarray, bool], tuple[Any, Any] | None]
@@ -158,6 +158,7 @@ class Compensator(Protocol):
     """What the odometry asks of a motion compensation stage."""
 
     sections: tuple[str, ...]
+    config: DeskewConfig
     counts: dict[str, int]
     last: Compensation
 
@@ -166,10 +167,10 @@ class Compensator(Protocol):
     ) -> Compensation: ...
 
     def converge(
-        self, sweep: Sweep, twist: np.ndarray, register: Register, min_points: int
+        self, raw: RawScan, twist: np.ndarray, register: Register, min_points: int
     ) -> tuple[Any, Any] | None: ...
 
-    def __call__(self, sweep: Sweep, twist: np.ndarray | None) -> Compensation: ...
+    def __call__(self, raw: RawScan, twist: np.ndarray | None) -> Compensation: ...
 
     def note(self, out: Compensation) -> None: ...
 
@@ -201,7 +202,7 @@ class ConstantVelocity:
         """Forgets the last sweep's own motion (a new reference, a reset)."""
         self._sweep = None
 
-    def _input(self, points: np.ndarray, times: np.ndarray | None) -> Sweep:
+    def _input(self, points: np.ndarray, times: np.ndarray | None) -> RawScan:
         """The scan as given; every k-th point (and time) of one with times and more than
         ``deskew.max_points``: it is tracked 3-5 times (own motion, the sweep's halves), which
         on a 120k-point HDL-64E scan cost ~150 ms a scan against a 100 ms period. The points
@@ -209,21 +210,21 @@ class ConstantVelocity:
         times that do not match, refused when compensated) are not touched."""
         cap = self.config.max_points
         if times is None or cap <= 0 or len(points) <= cap or np.shape(times) != (len(points),):
-            return Sweep(points, times)
+            return RawScan(points, times)
         k = -(-len(points) // cap)
-        return Sweep(points[::k], np.asarray(times)[::k])
+        return RawScan(points[::k], np.asarray(times)[::k])
 
     def first(
         self, points: np.ndarray, times: np.ndarray | None, twist: np.ndarray | None
     ) -> Compensation:
         """The scan (``(N, 3+)`` points, ``(N,)`` s relative to the stamp or None) compensated
         with the last sweep's own motion, else ``twist`` (the motion between the last stamps;
-        None: no motion known, the scan is left as it is); the outcome's ``sweep`` is the
+        None: no motion known, the scan is left as it is); the outcome's ``raw`` is the
         scan as given, for :meth:`converge` and :meth:`__call__`."""
-        sweep = self._input(points, times)
+        raw = self._input(points, times)
         if twist is not None and self._sweep is not None:
             twist = self._sweep
-        out = dataclasses.replace(self(sweep, twist), sweep=sweep)
+        out = dataclasses.replace(self(raw, twist), raw=raw)
         self.last = out
         if out.deskewed:
             self.counts['deskewed'] += 1
@@ -231,9 +232,9 @@ class ConstantVelocity:
             self.counts['deskew_skipped'] += 1
         return out
 
-    def __call__(self, sweep: Sweep, twist: np.ndarray | None) -> Compensation:
+    def __call__(self, raw: RawScan, twist: np.ndarray | None) -> Compensation:
         """The scan compensated with ``twist`` (not counted: see :meth:`note`)."""
-        return self._compensate(sweep, twist)
+        return self._compensate(raw, twist)
 
     def with_config(self, config: DeskewConfig) -> ConstantVelocity:
         """The compensator of a changed ``deskew`` section, with this one's counts, last
@@ -243,7 +244,7 @@ class ConstantVelocity:
         return new
 
     def converge(
-        self, sweep: Sweep, twist: np.ndarray, register: Register, min_points: int
+        self, raw: RawScan, twist: np.ndarray, register: Register, min_points: int
     ) -> tuple[Any, Any] | None:
         """The scan compensated with the motion it was just registered with (``twist``) and
         registered again; then, when its sweep turned at a rate of its own, with that
@@ -256,7 +257,7 @@ class ConstantVelocity:
         Returns:
             ``register``'s last ``(scan, result)``, or None (nothing better: keep the first).
         """
-        out = self(sweep, twist)
+        out = self(raw, twist)
         if not out.deskewed:
             self.note(out)
             return None
@@ -265,7 +266,7 @@ class ConstantVelocity:
             return None
         before = self.last.twist
         for _ in range(_SWEEP_ITERATIONS if self._yaw_rate_changed(twist, before, out) else 0):
-            better = self._sweep_corrected(sweep, out, twist, register, min_points)
+            better = self._sweep_corrected(raw, out, twist, register, min_points)
             if better is None:
                 break
             out, twist, got = better
@@ -275,8 +276,8 @@ class ConstantVelocity:
 
     # -- internals --------------------------------------------------------------------------
 
-    def _compensate(self, sweep: Sweep, twist: np.ndarray | None) -> Compensation:
-        points, times, config = sweep.points, sweep.times, self.config
+    def _compensate(self, raw: RawScan, twist: np.ndarray | None) -> Compensation:
+        points, times, config = raw.points, raw.times, self.config
         if twist is None:
             return Compensation(points, False)
         try:
@@ -327,7 +328,7 @@ class ConstantVelocity:
 
     def _sweep_corrected(
         self,
-        sweep: Sweep,
+        raw: RawScan,
         out: Compensation,
         twist: np.ndarray,
         register: Register,
@@ -347,7 +348,7 @@ class ConstantVelocity:
         if dw is None:
             return None
         new = twist + dw
-        again = self(sweep, new)
+        again = self(raw, new)
         if not again.deskewed:
             return None
         got = register(again.points, True)
@@ -392,14 +393,14 @@ class ConstantVelocity:
 class NoCompensation(ConstantVelocity):
     """Every scan registered as it arrives (``deskew.enabled: false``)."""
 
-    def _input(self, points: np.ndarray, times: np.ndarray | None) -> Sweep:
-        return Sweep(points, times)
+    def _input(self, points: np.ndarray, times: np.ndarray | None) -> RawScan:
+        return RawScan(points, times)
 
-    def _compensate(self, sweep: Sweep, twist: np.ndarray | None) -> Compensation:
-        return Compensation(sweep.points, False)
+    def _compensate(self, raw: RawScan, twist: np.ndarray | None) -> Compensation:
+        return Compensation(raw.points, False)
 
     def converge(
-        self, sweep: Sweep, twist: np.ndarray, register: Register, min_points: int
+        self, raw: RawScan, twist: np.ndarray, register: Register, min_points: int
     ) -> tuple[Any, Any] | None:
         return None
 

@@ -262,7 +262,7 @@ class TestCompensator:
         points, times = self._scan()
         twist = np.array([15.0, 0.0, 0.0, 0.0, 0.0, 0.5])
         moved = on.first(points, times, twist)
-        assert moved.deskewed and moved.twist is twist and moved.sweep.points is points
+        assert moved.deskewed and moved.twist is twist and moved.raw.points is points
         np.testing.assert_array_equal(moved.points, deskew(points, times, twist))
         kept = off.first(points, times, twist)
         assert not kept.deskewed and kept.points is points and not kept.reason
@@ -281,7 +281,7 @@ class TestCompensator:
         out = comp.first(points, times * 1e9, twist)  # nanoseconds read as seconds
         assert not out.deskewed and 'wrong unit' in out.reason and out.points is points
         calls = []
-        assert comp.converge(out.sweep, twist, lambda p, w: calls.append(p), 10) is None
+        assert comp.converge(out.raw, twist, lambda p, w: calls.append(p), 10) is None
         assert calls == [] and comp.counts == {'deskewed': 0, 'deskew_skipped': 1}
 
     def test_a_large_scan_with_times_is_thinned_alike_in_every_ring(self) -> None:
@@ -290,7 +290,7 @@ class TestCompensator:
 
         points, times = self._scan(1000)
         out = ConstantVelocity(DeskewConfig(max_points=300)).first(points, times, None)
-        np.testing.assert_array_equal(out.sweep.points, points[::4])
-        np.testing.assert_array_equal(out.sweep.times, times[::4])
+        np.testing.assert_array_equal(out.raw.points, points[::4])
+        np.testing.assert_array_equal(out.raw.times, times[::4])
         untouched = ConstantVelocity(DeskewConfig(max_points=300)).first(points, None, None)
-        assert untouched.sweep.points is points
+        assert untouched.raw.points is points
