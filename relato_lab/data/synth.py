@@ -48,8 +48,10 @@ __all__ = [
     'HDL64E',
     'KITTI_TR',
     'KITTI_P',
+    'SCENES',
     'SENSORS',
     'LidarModel',
+    'RayScene',
     'Scene',
     'SceneSimulator',
     'TRAJECTORIES',
@@ -106,6 +108,7 @@ KITTI_P = {
 }
 
 TRAJECTORIES = ('straight', 'turns', 'spin', 'drive')
+SCENES = ('street', 'building')
 
 
 # ---------------------------------------------------------------------------------------------
@@ -378,6 +381,13 @@ _MATERIALS: dict[str, tuple[float, float, float, float, float]] = {
     'trunk': (0.30, 0.05, 1.5, 0.05, 0.0),
     'foliage': (0.40, 0.08, 2.0, 0.25, 0.35),
     'fence': (0.30, 0.08, 1.0, 0.10, 0.0),
+    # indoors (relato_lab.data.building); glass is see-through there except near its normal
+    'wall': (0.45, 0.08, 1.0, 0.0, 0.0),
+    'floor': (0.30, 0.05, 1.0, 0.0, 0.0),
+    'door': (0.35, 0.10, 1.0, 0.0, 0.0),
+    'glass': (0.08, 0.02, 1.0, 0.0, 0.0),
+    'furniture': (0.40, 0.15, 1.0, 0.02, 0.0),
+    'person': (0.25, 0.10, 1.5, 0.05, 0.0),
 }
 
 
@@ -415,6 +425,7 @@ class _MeshBuilder:
         material: str,
         reflectance: float | None = None,
         lumpy: float = 0.0,
+        texture: float = 0.03,
     ) -> None:
         """Place a unit shape scaled by ``size`` (x, y, z extents; radii for round shapes).
 
@@ -425,7 +436,8 @@ class _MeshBuilder:
             verts = verts * (1.0 + lumpy * self.rng.uniform(-1.0, 1.0, (len(verts), 1)))
         c, s = np.cos(yaw), np.sin(yaw)
         R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        self.add_mesh((verts * np.asarray(size)) @ R.T + base, tris, material, reflectance)
+        verts = (verts * np.asarray(size)) @ R.T + base
+        self.add_mesh(verts, tris, material, reflectance, texture)
 
     def add_mesh(
         self,
@@ -451,7 +463,99 @@ class _MeshBuilder:
         self.count += len(verts)
 
 
-class Scene:
+class RayScene:
+    """A triangle soup with per-triangle materials, ray cast like a spinning lidar.
+
+    Subclasses (the street ``Scene``, ``relato_lab.data.building.BuildingScene``) set
+    ``vertices (V, 3)``, ``triangles (F, 3)``, ``materials (F, 4)`` (reflectance, range-noise
+    scale, extra dropout, penetration depth) and ``_scene`` (an Open3D ``RaycastingScene``).
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    materials: np.ndarray
+    _scene: object
+
+    def cast(self, origins: np.ndarray, directions: np.ndarray, threads: int = 0) -> dict:
+        """Cast rays; returns ``t_hit (R,)``, ``primitive_ids (R,)``, ``normals (R, 3)``."""
+        import open3d as o3d
+
+        rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
+        result = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=threads)
+        return {
+            't_hit': result['t_hit'].numpy(),
+            'primitive_ids': result['primitive_ids'].numpy(),
+            'normals': result['primitive_normals'].numpy(),
+        }
+
+    def scan(
+        self,
+        pose: np.ndarray,
+        sensor: LidarModel,
+        rng: np.random.Generator,
+        motion: Callable[[np.ndarray], np.ndarray] | None = None,
+        return_times: bool = False,
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """Simulate one revolution whose stamp (start) is at ``pose``.
+
+        Args:
+            pose: ``(4, 4)`` ``T_w_velo`` at the scan's stamp.
+            sensor: the sensor model.
+            rng: noise, dropout and firing phase.
+            motion: rolling acquisition: ``times (C,)`` s after the stamp -> ``(C, 4, 4)``
+                sensor poses then, in the sensor frame at the stamp; every column is cast from
+                its own pose. None: every ray from ``pose`` (the scan takes no time).
+            return_times: also return each point's firing time.
+
+        Returns:
+            ``(N, 4)`` float32 x, y, z (sensor frame at each point's firing time), reflectance in
+            [0, 1]; with ``return_times`` also ``(N,)`` float32 seconds after the stamp (zeros
+            without ``motion``).
+        """
+        pose = np.asarray(pose, dtype=np.float64)
+        phase = rng.uniform(0.0, 2 * np.pi / sensor.azimuth_steps)
+        local = sensor.directions(phase)
+        columns = sensor.azimuth_steps
+        column_times = np.zeros(columns)
+        if motion is None:
+            world = local @ pose[:3, :3].T.astype(np.float32)
+            origins = np.broadcast_to(pose[:3, 3].astype(np.float32), world.shape)
+        else:
+            column_times = sensor.column_times(phase)
+            at = pose @ np.asarray(motion(column_times), dtype=np.float64)  # (C, 4, 4)
+            rings = len(sensor.elevations_deg)
+            rot = at[:, :3, :3].astype(np.float32)
+            world = np.einsum('cij,rcj->rci', rot, local.reshape(rings, columns, 3))
+            world = np.ascontiguousarray(world.reshape(-1, 3))
+            origins = np.broadcast_to(at[None, :, :3, 3].astype(np.float32), (rings, columns, 3))
+            origins = origins.reshape(-1, 3)
+        hit = self.cast(origins, world, sensor.threads)
+        t = hit['t_hit']
+        ok = np.isfinite(t) & (t < sensor.max_range) & (t > sensor.min_range)
+        idx = np.nonzero(ok)[0]
+        t = t[idx]
+        mat = self.materials[hit['primitive_ids'][idx]]
+        frac = t / sensor.max_range
+        p_drop = sensor.dropout + mat[:, 2] + 0.3 * frac**2
+        keep = rng.random(len(idx)) >= p_drop
+        idx, t, mat, frac = idx[keep], t[keep], mat[keep], frac[keep]
+        rng_noise = rng.standard_normal(len(idx)).astype(np.float32)
+        r = t + sensor.range_noise * mat[:, 1] * rng_noise
+        r += mat[:, 3] * rng.standard_exponential(len(idx), dtype=np.float32)
+        inside = (r < sensor.max_range) & (r > sensor.min_range)
+        idx, r, mat, frac = idx[inside], r[inside], mat[inside], frac[inside]
+        cos_inc = np.abs(np.sum(hit['normals'][idx] * world[idx], axis=1))
+        refl = mat[:, 0] * (0.75 + 0.25 * cos_inc) * (1.0 - 0.2 * frac)
+        refl = refl + 0.02 * rng.standard_normal(len(idx)).astype(np.float32)
+        out = np.empty((len(idx), 4), dtype=np.float32)
+        out[:, :3] = local[idx] * r[:, None]
+        out[:, 3] = np.round(np.clip(refl, 0.0, 0.99), 2)
+        if return_times:
+            return out, column_times[idx % columns].astype(np.float32)
+        return out
+
+
+class Scene(RayScene):
     """A procedural street scene built along a trajectory, ready for ray casting.
 
     Args:
@@ -799,86 +903,6 @@ class Scene:
         base = self._base(xy, yaw, r, r)
         b.add('ellipsoid', (r * rng.uniform(1, 2), r, r * 0.7), yaw, base, 'foliage', lumpy=0.3)
 
-    # -- sensing -----------------------------------------------------------------------------
-
-    def cast(self, origins: np.ndarray, directions: np.ndarray, threads: int = 0) -> dict:
-        """Cast rays; returns ``t_hit (R,)``, ``primitive_ids (R,)``, ``normals (R, 3)``."""
-        import open3d as o3d
-
-        rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
-        result = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=threads)
-        return {
-            't_hit': result['t_hit'].numpy(),
-            'primitive_ids': result['primitive_ids'].numpy(),
-            'normals': result['primitive_normals'].numpy(),
-        }
-
-    def scan(
-        self,
-        pose: np.ndarray,
-        sensor: LidarModel,
-        rng: np.random.Generator,
-        motion: Callable[[np.ndarray], np.ndarray] | None = None,
-        return_times: bool = False,
-    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
-        """Simulate one revolution whose stamp (start) is at ``pose``.
-
-        Args:
-            pose: ``(4, 4)`` ``T_w_velo`` at the scan's stamp.
-            sensor: the sensor model.
-            rng: noise, dropout and firing phase.
-            motion: rolling acquisition: ``times (C,)`` s after the stamp -> ``(C, 4, 4)``
-                sensor poses then, in the sensor frame at the stamp; every column is cast from
-                its own pose. None: every ray from ``pose`` (the scan takes no time).
-            return_times: also return each point's firing time.
-
-        Returns:
-            ``(N, 4)`` float32 x, y, z (sensor frame at each point's firing time), reflectance in
-            [0, 1]; with ``return_times`` also ``(N,)`` float32 seconds after the stamp (zeros
-            without ``motion``).
-        """
-        pose = np.asarray(pose, dtype=np.float64)
-        phase = rng.uniform(0.0, 2 * np.pi / sensor.azimuth_steps)
-        local = sensor.directions(phase)
-        columns = sensor.azimuth_steps
-        column_times = np.zeros(columns)
-        if motion is None:
-            world = local @ pose[:3, :3].T.astype(np.float32)
-            origins = np.broadcast_to(pose[:3, 3].astype(np.float32), world.shape)
-        else:
-            column_times = sensor.column_times(phase)
-            at = pose @ np.asarray(motion(column_times), dtype=np.float64)  # (C, 4, 4)
-            rings = len(sensor.elevations_deg)
-            rot = at[:, :3, :3].astype(np.float32)
-            world = np.einsum('cij,rcj->rci', rot, local.reshape(rings, columns, 3))
-            world = np.ascontiguousarray(world.reshape(-1, 3))
-            origins = np.broadcast_to(at[None, :, :3, 3].astype(np.float32), (rings, columns, 3))
-            origins = origins.reshape(-1, 3)
-        hit = self.cast(origins, world, sensor.threads)
-        t = hit['t_hit']
-        ok = np.isfinite(t) & (t < sensor.max_range) & (t > sensor.min_range)
-        idx = np.nonzero(ok)[0]
-        t = t[idx]
-        mat = self.materials[hit['primitive_ids'][idx]]
-        frac = t / sensor.max_range
-        p_drop = sensor.dropout + mat[:, 2] + 0.3 * frac**2
-        keep = rng.random(len(idx)) >= p_drop
-        idx, t, mat, frac = idx[keep], t[keep], mat[keep], frac[keep]
-        rng_noise = rng.standard_normal(len(idx)).astype(np.float32)
-        r = t + sensor.range_noise * mat[:, 1] * rng_noise
-        r += mat[:, 3] * rng.standard_exponential(len(idx), dtype=np.float32)
-        inside = (r < sensor.max_range) & (r > sensor.min_range)
-        idx, r, mat, frac = idx[inside], r[inside], mat[inside], frac[inside]
-        cos_inc = np.abs(np.sum(hit['normals'][idx] * world[idx], axis=1))
-        refl = mat[:, 0] * (0.75 + 0.25 * cos_inc) * (1.0 - 0.2 * frac)
-        refl = refl + 0.02 * rng.standard_normal(len(idx)).astype(np.float32)
-        out = np.empty((len(idx), 4), dtype=np.float32)
-        out[:, :3] = local[idx] * r[:, None]
-        out[:, 3] = np.round(np.clip(refl, 0.0, 0.99), 2)
-        if return_times:
-            return out, column_times[idx % columns].astype(np.float32)
-        return out
-
 
 def _thin(xy: np.ndarray, spacing: float) -> np.ndarray:
     """Indices of points kept so that consecutive kept points are >= ``spacing`` apart."""
@@ -935,25 +959,29 @@ class SceneSimulator:
 
     Args:
         seed: scene, trajectory and noise seed (deterministic: same seed, same bytes).
-        trajectory: ``'straight' | 'turns' | 'spin' | 'drive'`` or a KITTI pose file.
+        trajectory: street: ``'straight' | 'turns' | 'spin' | 'drive'`` (the default), their
+            ``-step`` variants or a KITTI pose file; building: ``'walk'`` (the default).
         frames: scans along the trajectory.
         hz: scan rate (stamps ``k / hz``; a scan itself takes ``sensor.period``).
-        speed: m/s of generated trajectories.
+        speed: m/s of generated street trajectories (a walk goes at 1-1.5 m/s).
         yaw_per_scan: extra sensor yaw per scan, degrees (continuous in time when rolling).
         sensor: the sensor model (``HDL64E()`` by default; see ``SENSORS``).
         spin_rate: deg/s of the ``'spin'`` trajectory.
         rolling: rolling acquisition for the trajectory's scans (``scan``, ``pair``,
             ``random_pairs``; ``scan_at`` stays instantaneous).
+        scene: ``'street'`` (``Scene``, along the trajectory) or ``'building'``
+            (``relato_lab.data.building``: a building drawn from the seed, walked through with
+            a hand-held sensor).
 
     Attributes:
         poses: ``(frames, 4, 4)`` sensor poses ``T_w_velo`` at the scans' stamps.
-        scene: the ``Scene``.
+        scene: the ``Scene`` (or ``BuildingScene``, whose ``layout`` tells its aliases).
     """
 
     def __init__(
         self,
         seed: int = 0,
-        trajectory: str | Path = 'drive',
+        trajectory: str | Path | None = None,
         frames: int = 200,
         hz: float = 10.0,
         speed: float = 8.0,
@@ -961,21 +989,38 @@ class SceneSimulator:
         sensor: LidarModel | None = None,
         spin_rate: float = 36.0,
         rolling: bool = False,
+        scene: str = 'street',
     ) -> None:
         self.seed = int(seed)
         self.sensor = sensor or HDL64E()
         self.hz = float(hz)
         self.rolling = bool(rolling)
         self.yaw_per_scan = float(yaw_per_scan)
+        self.scene_kind = scene
+        margin = self.sensor.period if self.rolling else 0.0
+        if scene == 'building':
+            from relato_lab.data.building import BuildingLayout, BuildingScene, HandheldWalk
+
+            if trajectory not in (None, 'walk'):
+                raise DataError(f"a building is walked through ('walk'), not {trajectory!r}")
+            if frames < 1 or hz <= 0:
+                raise DataError('frames must be >= 1 and hz > 0')
+            layout = BuildingLayout.random(self.seed)
+            self._vehicle_at = HandheldWalk(layout, (frames - 1) / hz + margin, self.seed)
+            self.poses, _ = _frame_poses(self._vehicle_at, frames, hz, yaw_per_scan)
+            self.scene: Scene | RayScene = BuildingScene(layout, self.seed)
+            return
+        if scene != 'street':
+            raise DataError(f'unknown scene {scene!r}; use one of {SCENES}')
         self._vehicle_at = _vehicle_path(
-            str(trajectory),
+            str(trajectory or 'drive'),
             frames,
             hz,
             speed,
             self.seed,
             spin_rate,
             self.sensor.height,
-            self.sensor.period if self.rolling else 0.0,
+            margin,
         )
         self.poses, vehicle = _frame_poses(self._vehicle_at, frames, hz, yaw_per_scan)
         if self.rolling:  # the last revolution must be on the trajectory too
@@ -1122,7 +1167,7 @@ def simulate_sequence(
     out_dir: str | Path,
     frames: int,
     seed: int = 0,
-    trajectory: str | Path = 'drive',
+    trajectory: str | Path | None = None,
     hz: float = 10.0,
     yaw_per_scan: float = 0.0,
     sequence: str = '00',
@@ -1130,6 +1175,7 @@ def simulate_sequence(
     progress: bool | Callable[[int], None] = True,
     sensor: LidarModel | None = None,
     rolling: bool = False,
+    scene: str = 'street',
 ) -> Path:
     """Simulate a sequence and write it in KITTI odometry layout.
 
@@ -1150,12 +1196,14 @@ def simulate_sequence(
         progress: ``True`` for a tqdm bar, ``False`` for none, or a callback per scan.
         sensor: the sensor model (``HDL64E()`` by default).
         rolling: rolling acquisition (see the module docstring).
+        scene: ``'street'`` or ``'building'`` (then also ``building.json``: the layout and the
+            first scan's world pose, for ``relato_lab.data.building.read_building``).
 
     Returns:
         The sequence folder.
     """
     sim = SceneSimulator(
-        seed, trajectory, frames, hz, speed, yaw_per_scan, sensor, rolling=rolling
+        seed, trajectory, frames, hz, speed, yaw_per_scan, sensor, rolling=rolling, scene=scene
     )
     seq_dir = Path(out_dir) / 'sequences' / sequence
     velodyne = seq_dir / 'velodyne'
@@ -1166,6 +1214,12 @@ def simulate_sequence(
     write_poses(seq_dir / 'poses.txt', KITTI_TR @ rel @ Tr_inv)
     (seq_dir / 'times.txt').write_text(''.join(f'{k / hz:.6e}\n' for k in range(frames)))
     (seq_dir / SENSOR_FILE).write_text(json.dumps(sensor_info(sim.sensor, rolling), indent=1))
+    layout = getattr(sim.scene, 'layout', None)
+    if layout is not None:
+        from relato_lab.data.building import BUILDING_FILE
+
+        info = {'layout': layout.to_dict(), 'T_world_first': sim.poses[0].tolist()}
+        (seq_dir / BUILDING_FILE).write_text(json.dumps(info, indent=1))
     point_times = seq_dir / POINT_TIMES_DIR
     if rolling:
         point_times.mkdir(exist_ok=True)
