@@ -53,6 +53,12 @@ from relato_core.errors import ConfigError, DataError, RelatoError
 from relato_core.geometry import rot_z, transform_errors
 from relato_lab.data.kitti import KittiSequence, read_reference_pairs
 from relato_lab.data.real import REAL_SETS
+from relato_lab.data.sim_datasets import (
+    format_datasets,
+    is_sim_dataset,
+    sim_pairs,
+    summarise_datasets,
+)
 from relato_lab.methods import PEERS
 from relato_lab.scoring import RE_THRESHOLD_DEG, TE_THRESHOLD_M
 
@@ -103,6 +109,9 @@ class Pair:
     j: int
     T_ij: np.ndarray
     others: dict[str, np.ndarray] = field(default_factory=dict)
+    band: str = ''  # a simulated dataset's distance band
+    # a building pair's aliases: (estimate, level) -> the alias it lands on, or None
+    alias: Callable[[np.ndarray, float], str | None] | None = None
 
     @property
     def step(self) -> int:
@@ -158,8 +167,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=[],
         help='KITTI-format sequence folders or roots, or real sets by name: kitti00, raw22 '
         '(choices are made on these), raw0005 (held out; skipped with a line where it is not '
-        'built) under RELATO_DATA (default ../shared/data; raw0005 also RELATO_RAW0005); '
-        'required unless --synth',
+        'built) under RELATO_DATA (default ../shared/data; raw0005 also RELATO_RAW0005), or '
+        'simulated datasets sim-KIND-SENSOR (KIND building or street: pairs at 2-4 m and ~8 m, '
+        'simulated once under OUT/sim); required unless --synth',
     )
     parser.add_argument(
         '--synth', type=int, default=0, help='also simulate a sequence of this many scans'
@@ -494,14 +504,25 @@ def benchmark(
                     if isinstance(T, _NetworkOnly):  # after the timed loop
                         later.append((row, T, pair, float(level), gt))
                         continue
-                    rows.append(_scored(row, T, gt))
+                    rows.append(_aliased(_scored(row, T, gt), pair, T))
                 bar.update(1)
     bar.close()
     for row, net, pair, level, gt in later:
         T = net(_turned(pair.seq.scan(pair.j), level), pair.seq.scan(pair.i))
         if T is not None:
-            rows.append(_scored(row, T, gt))
+            rows.append(_aliased(_scored(row, T, gt), pair, T))
     return rows
+
+
+def _aliased(row: dict[str, Any], pair: Pair, T: np.ndarray) -> dict[str, Any]:
+    """A simulated pair's band; a building pair's aliasing: whether the world repeats
+    there, and the alias a wrong answer landed on."""
+    if pair.band:
+        row['band'] = pair.band
+    if pair.alias is not None:
+        row['aliased'] = True
+        row['at_alias'] = None if row['success'] else pair.alias(T, row['level'])
+    return row
 
 
 def _turned(raw: np.ndarray, level: float) -> np.ndarray:
@@ -903,10 +924,11 @@ def run(args: argparse.Namespace) -> int:
         set_edges = _edges(args.set_bands, '--set-bands')
         if not args.data and not args.synth:
             raise DataError('no data: give --data FOLDER|SET [...] (KITTI-format) or --synth N')
-        data, skipped = resolve_sources(args.data)
+        sims = [p for p in args.data if is_sim_dataset(p)]
+        data, skipped = resolve_sources([p for p in args.data if p not in sims])
         for line in skipped:
             print(f'relato benchmark: {line}', file=sys.stderr)
-        if not data and not args.synth:
+        if not data and not sims and not args.synth:
             raise DataError('none of the --data sets is available')
         if args.synth:
             from relato_lab.data.synth import simulate_sequence
@@ -915,7 +937,11 @@ def run(args: argparse.Namespace) -> int:
             if not (synth_root / 'sequences' / '00' / 'poses.txt').is_file():
                 simulate_sequence(synth_root, args.synth, seed=args.seed, progress=False)
             data.append(Source(synth_root))
-        pairs = collect_pairs(data, steps, args.max_pairs, args.seed, args.per_group)
+        pairs = (
+            collect_pairs(data, steps, args.max_pairs, args.seed, args.per_group) if data else []
+        )
+        simulated = sim_pairs(sims, args.out / 'sim', args.max_pairs, args.seed)
+        pairs += [Pair(*p[:5], band=p[5], alias=p[6]) for p in simulated]
         maxrss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         start = time.time()
         rows = benchmark(
@@ -968,5 +994,12 @@ def run(args: argparse.Namespace) -> int:
         print()
         print('Per set, distance band and level (network alone: METHOD:network):')
         print(format_sets(sets))
+    if sims:
+        print()
+        print(
+            'Simulated datasets: right (RE < 5 deg, TE < 0.6 m) per level; confident-wrong '
+            '(trusted by relato, yet wrong); wrong at an alias (where the world repeats):'
+        )
+        print(format_datasets(summarise_datasets(rows)))
     print(f'wrote {args.out}/results.json, summary.csv, pairs.csv, figure.png')
     return 0

@@ -33,6 +33,15 @@ along the real trajectory of KITTI odometry sequence SS (``poses/SS.txt``, 00-10
 (:func:`sim_start`), simulated once and cached under ``OUT/sequences/``. Not in the default set
 (~1.5 min to simulate and ~2 min to run per case on 2 cores).
 
+Hand-held walks (``building-SENSOR``, ``building-SENSOR-gaps``): ``SIM_FRAMES`` scans at 10 Hz
+of a sensor carried through the simulator's building (:mod:`relato_lab.data.building`: the
+aliased corridors and hall, stairs, yaw swings up to 90 deg/s), rolling acquisition; ``-gaps``
+drops the scans of ``WALK_GAPS`` (2 s each), so that the node starts cold after each gap. Run
+them at 10, 5 and 2 Hz: ``building-os0-32@1,building-os0-32@2,building-os0-32@5``.
+
+Every method's "wrong" counts the scans it posed whose pair is not a success (RE >= 5 deg or
+TE >= 0.6 m): an answer given with confidence that is wrong; a scan without an answer is not.
+
 Writes ``OUT/odometry.json``, ``OUT/odometry.md`` (the table) and ``OUT/odometry.png``.
 
 Example:
@@ -66,6 +75,7 @@ __all__ = [
     'run_case',
     'sim_start',
     'simulated_drive',
+    'simulated_walk',
 ]
 
 # name -> folder under the data root (a set built elsewhere: relato_lab.data.real)
@@ -84,6 +94,8 @@ SIM_FRAMES = 300
 SIM_START = 1200
 SIM_POSES_DIR = 'kitti_odometry_00/poses'
 SIM_SEED = 0
+# the frames a '-gaps' walk leaves out: [start, stop) at 10 Hz
+WALK_GAPS = ((100, 120), (200, 220))
 # every N-th frame of 10 Hz recordings: 10, 5, 2 and 1 Hz; then 2 Hz with +90 deg per scan
 DEFAULT_CASES = (
     'kitti00@1,kitti00@2,kitti00@5,kitti00@10,kitti00@5+90,raw@1,raw@2,raw@5,raw@10,raw@5+90,'
@@ -138,12 +150,15 @@ def parse_cases(text: str) -> list[Case]:
             case = Case(dataset, int(every), float(yaw) if yaw else 0.0)
         except ValueError as err:
             raise DataError(f'case {item!r}: expected dataset@every[+yaw_deg]') from err
-        if case.dataset not in DATASETS and _sim_sensor(case.dataset) is None:
+        known = case.dataset in DATASETS or _walk_parts(case.dataset) is not None
+        if not known and _sim_sensor(case.dataset) is None:
             raise DataError(
-                f'case {item!r}: dataset must be one of {sorted(DATASETS)} or '
-                f'simSS-SENSOR[-norolling] (SS: a KITTI trajectory 00-10; SENSOR: '
-                f'{", ".join(_sensor_names())})'
+                f'case {item!r}: dataset must be one of {sorted(DATASETS)}, '
+                f'simSS-SENSOR[-norolling] (SS: a KITTI trajectory 00-10) or '
+                f'building-SENSOR[-gaps] (SENSOR: {", ".join(_sensor_names())})'
             )
+        if case.yaw_deg and _walk_parts(case.dataset) is not None:
+            raise DataError(f'case {item!r}: a hand-held walk turns by itself (no +yaw)')
         if case.every < 1:
             raise DataError(f'case {item!r}: every must be >= 1')
         cases.append(case)
@@ -172,6 +187,56 @@ def _sim_sensor(dataset: str) -> tuple[str, bool] | None:
     False)``; None for anything else."""
     parts = _sim_parts(dataset)
     return None if parts is None else parts[1:]
+
+
+def _walk_parts(dataset: str) -> tuple[str, bool] | None:
+    """``'building-os0-32-gaps'`` -> ``('os0-32', True)``; None for anything else."""
+    if not dataset.startswith('building-'):
+        return None
+    name = dataset.removeprefix('building-')
+    gaps = name.endswith('-gaps')
+    name = name.removesuffix('-gaps')
+    return (name, gaps) if name in _sensor_names() else None
+
+
+def simulated_walk(dataset: str, cache: Path) -> Path:
+    """The sequence folder of a hand-held walk (``building-SENSOR[-gaps]``), simulated into
+    ``cache`` once; ``-gaps``: the same walk without the scans of ``WALK_GAPS`` (links)."""
+    from relato_lab.data.synth import sensor_model, simulate_sequence
+
+    parsed = _walk_parts(dataset)
+    if parsed is None:
+        raise DataError(f'{dataset!r} is not a hand-held walk')
+    sensor, gaps = parsed
+    folder = cache / f'building-{sensor}'
+    seq_dir = folder / 'sequences' / '00'
+    if not (folder / 'complete').exists():
+        simulate_sequence(folder, SIM_FRAMES, seed=SIM_SEED, hz=10.0, progress=False,
+                          sensor=sensor_model(sensor), rolling=True, scene='building')  # fmt: skip
+        (folder / 'complete').write_text(json.dumps({'sensor': sensor, 'seed': SIM_SEED}))
+    if not gaps:
+        return seq_dir
+    gapped = cache / f'{dataset}' / 'sequences' / '00'
+    if not (gapped / 'poses.txt').exists():
+        _link_without(seq_dir, gapped, WALK_GAPS)
+    return gapped
+
+
+def _link_without(seq_dir: Path, out: Path, gaps: tuple[tuple[int, int], ...]) -> None:
+    """A copy of a sequence folder without the frames in ``gaps`` (scans linked)."""
+    import shutil
+
+    dropped = {f for a, b in gaps for f in range(a, b)}
+    for sub in ('velodyne', 'point_times'):
+        if not (seq_dir / sub).is_dir():
+            continue
+        (out / sub).mkdir(parents=True, exist_ok=True)
+        for file in sorted((seq_dir / sub).iterdir()):
+            if file.stem.isdigit() and int(file.stem) not in dropped:
+                (out / sub / file.name).symlink_to(file.resolve())
+    for file in seq_dir.iterdir():
+        if file.is_file():
+            shutil.copy(file, out / file.name)
 
 
 def sim_start(sequence: str) -> int:
@@ -316,7 +381,10 @@ def run_case(case: Case, data_root: Path, out: Path, params: list[str], progress
 
     simulated = case.dataset not in DATASETS
     added_yaw = case.yaw_deg  # real scans: turned afterwards (they carry no per-point times)
-    if simulated:  # the spin simulated, so that the sweeps turn with it (simulated_drive)
+    if _walk_parts(case.dataset) is not None:
+        seq_dir = simulated_walk(case.dataset, out / 'sequences')
+        added_yaw = 0.0
+    elif simulated:  # the spin simulated, so that the sweeps turn with it (simulated_drive)
         spin = case.yaw_deg / case.every
         seq_dir = simulated_drive(case.dataset, data_root, out / 'sequences', spin)
         added_yaw = 0.0
@@ -408,6 +476,7 @@ def _row(score: Any, with_odometry: int, scans: int, counters: dict[str, float])
         'scans': scans,
         'success': score.num_success,
         'pairs': score.num_pairs,
+        'wrong': sum(r['status'] == 'failed' for r in score.per_scan),
         'ate_m': score.ate_rmse_m,
         're_median_deg': score.re_median_deg,
         'te_median_m': score.te_median_m,
@@ -448,12 +517,13 @@ def format_markdown(rows: list[dict]) -> str:
                     f'{m["path_tracking"]} / {m["path_global"]} / {m["path_fallback"]}; '
                     f'{m["crosscheck_runs"]} ({m["crosscheck_disagreed"]})'
                 )
+            wrong = f' ({m["wrong"]} wrong)' if m.get('wrong') else ''
             label = f'{row["case"]} ({row["hz"]:g} Hz' + (
                 f', +{row["yaw_deg"]:g} deg/scan)' if row['yaw_deg'] else ')'
             )
             lines.append(
                 f'| {label if name == "relato" else ""} | {name} | '
-                f'{m["scans_with_odometry"]}/{m["scans"]} | {m["success"]}/{m["pairs"]} | '
+                f'{m["scans_with_odometry"]}/{m["scans"]} | {m["success"]}/{m["pairs"]}{wrong} | '
                 f'{_fmt(m["ate_m"])} | {_fmt(m["re_median_deg"])} / {_fmt(m["te_median_m"])} | '
                 f'{_pm(m["along_mean_mm"], m.get("along_se_mm"))} / '
                 f'{_pm(m["across_mean_mm"], m.get("across_se_mm"))} | '
@@ -516,7 +586,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         '(default RELATO_DATA, else ../shared/data; raw0005\'s built scans: '
                         'RELATO_RAW0005 or DATA/kitti_raw_0005)')  # fmt: skip
     parser.add_argument('--cases', default=DEFAULT_CASES, help='dataset@every[+yaw], ... '
-                        f'(datasets: {", ".join(DATASETS)}, simSS-SENSOR[-norolling]; '
+                        f'(datasets: {", ".join(DATASETS)}, simSS-SENSOR[-norolling], '
+                        'building-SENSOR[-gaps] (hand-held); '
                         f'default {DEFAULT_CASES})')  # fmt: skip
     parser.add_argument('--out', type=Path, default=Path('odometry_benchmark'))
     parser.add_argument('--param', action='append', default=[], metavar='SECTION.FIELD:=VALUE',

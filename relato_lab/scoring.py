@@ -71,6 +71,7 @@ __all__ = [
 ]
 
 RE_THRESHOLD_DEG = 5.0  # a registration is a success below both thresholds
+CLOSE_RE_DEG = 1.0  # the score table also counts the pairs off by more than this
 TE_THRESHOLD_M = 0.6
 KITTI_SEGMENTS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 REPLAY_METADATA_KEY = 'relato.replay'
@@ -590,6 +591,16 @@ def _pm(mean: float | None, se: float | None, digits: int = 2) -> str:
     return f'{_fmt(mean, digits)} ± {_fmt(se, digits)}'
 
 
+def _off_pairs(score: Score, shown: int = 6) -> str:
+    """How many scored pairs have ``RE > CLOSE_RE_DEG`` (successes or not), and which: the
+    number of each pair's later scan (1 = the second scan)."""
+    off = [k + 1 for k, r in enumerate(score.per_scan) if r['re_deg'] > CLOSE_RE_DEG]
+    if not off:
+        return '0'
+    listed = ', '.join(str(k) for k in off[:shown]) + (', ...' if len(off) > shown else '')
+    return f'{len(off)} ({listed})'
+
+
 def format_table(scores: list[Score]) -> str:
     """The scores side by side as a plain-text table."""
     rows = [
@@ -599,6 +610,7 @@ def format_table(scores: list[Score]) -> str:
             f'success (RE<{RE_THRESHOLD_DEG:g}deg, TE<{TE_THRESHOLD_M:g}m)',
             lambda s: f'{s.num_success}/{s.num_pairs} ({100 * s.success_rate:.1f}%)',
         ),
+        (f'pairs off by > {CLOSE_RE_DEG:g} deg (scan numbers)', _off_pairs),
         ('RE median / max (deg)', lambda s: f'{_fmt(s.re_median_deg)} / {_fmt(s.re_max_deg)}'),
         ('TE median / max (m)', lambda s: f'{_fmt(s.te_median_m)} / {_fmt(s.te_max_m)}'),
         (

@@ -14,6 +14,12 @@
 #   STEP=N       keep every N-th scan (a lower frame rate: 10 Hz / N for KITTI)   [1]
 #   YAW=DEG      add DEG of yaw per scan, as if the sensor spun                   [0]
 #   FRAMES=N HZ=H SEED=S TRAJ=KIND   the simulated drive                  [36, 2, 4, drive]
+#                                    (drive, turns, straight, spin: steered smoothly, as a
+#                                    vehicle; drive-step, turns-step: the yaw rate jumps, a
+#                                    stress case for deskewing and prediction)
+#   SCENE=street|building SENSOR=S   building: a hand-held walk through a building (corridors
+#                                    that repeat, a symmetric hall, stairs) [street, hdl64;
+#                                    building: os0-32]
 #   START=I END=J                    frame range of the sequence            [all]
 #   GT=poses|reference               ground truth: KITTI's poses.txt or the dense-ICP pairs of
 #                                    reference_pairs_icp.txt [reference where it covers the
@@ -52,12 +58,25 @@ rm -rf "$BAG" "$RUN"
 SIMULATED=0
 if [ -z "${SEQ:-}" ]; then
   SIMULATED=1
-  FRAMES="${FRAMES:-36}" HZ="${HZ:-2}" SEED="${SEED:-4}" TRAJ="${TRAJ:-drive}"
-  say "1/4  Simulating a drive: $FRAMES scans of a Velodyne HDL-64E at $HZ Hz ($TRAJ, seed $SEED)"
-  note 'a procedural street scene, ray-cast like the KITTI car'"'"'s sensor, written in the'
-  note 'KITTI odometry layout (velodyne/*.bin, poses.txt, calib.txt, times.txt)'
+  FRAMES="${FRAMES:-36}" HZ="${HZ:-2}" SEED="${SEED:-4}" SCENE="${SCENE:-street}"
   rm -rf "$OUT/sim"
-  relato synth "$OUT/sim" --frames "$FRAMES" --hz "$HZ" --trajectory "$TRAJ" --seed "$SEED" --quiet
+  if [ "$SCENE" = building ]; then
+    SENSOR="${SENSOR:-os0-32}"
+    say "1/4  Simulating a hand-held walk: $FRAMES scans of a $SENSOR at $HZ Hz (seed $SEED)"
+    note 'a procedural building (corridors whose doors repeat, a hall symmetric under a half'
+    note 'turn, stairs, glass), walked through at 1-1.5 m/s with yaw swings up to 90 deg/s,'
+    note 'written in the KITTI odometry layout (velodyne/*.bin, poses.txt, calib.txt, times.txt)'
+    relato synth "$OUT/sim" --scene building --sensor "$SENSOR" --frames "$FRAMES" --hz "$HZ" \
+      --seed "$SEED" --quiet
+  else
+    TRAJ="${TRAJ:-drive}" SENSOR="${SENSOR:-hdl64}"
+    say "1/4  Simulating a drive: $FRAMES scans of a $SENSOR at $HZ Hz ($TRAJ, seed $SEED)"
+    note 'a procedural street scene, ray-cast like the KITTI car'"'"'s sensor (steered as a'
+    note 'vehicle: continuous curvature), written in the KITTI odometry layout'
+    note '(velodyne/*.bin, poses.txt, calib.txt, times.txt)'
+    relato synth "$OUT/sim" --sensor "$SENSOR" --frames "$FRAMES" --hz "$HZ" --trajectory "$TRAJ" \
+      --seed "$SEED" --quiet
+  fi
   SEQ="$OUT/sim/sequences/00"
 else
   say "1/4  Using the KITTI sequence $SEQ"
@@ -98,6 +117,8 @@ note "ROS_DOMAIN_ID=$ROS_DOMAIN_ID, rate=$RATE: each scan is published over DDS 
 note "the node's odom, /tf, relative_transform and /diagnostics are recorded into $RUN/bag"
 note '(STORAGE=mcap: an MCAP with the clouds too, which Foxglove opens as is)'
 say '4/4  Scoring against the ground truth (RE/TE per scan, success rate, ATE, KITTI metrics)'
+note 'a pair is a success at RE < 5 deg and TE < 0.6 m; the table also counts (and numbers) the'
+note 'pairs off by more than 1 deg'
 relato replay "$BAG" --out "$RUN" --rate "$RATE" --storage "${STORAGE:-sqlite3}" \
   "${param_args[@]}" "${kiss_args[@]}" --no-progress
 

@@ -48,6 +48,7 @@ __all__ = [
     'HDL64E',
     'KITTI_TR',
     'KITTI_P',
+    'MAX_YAW_ACCEL',
     'SCENES',
     'SENSORS',
     'LidarModel',
@@ -107,7 +108,7 @@ KITTI_P = {
     ],
 }
 
-TRAJECTORIES = ('straight', 'turns', 'spin', 'drive')
+TRAJECTORIES = ('straight', 'turns', 'spin', 'drive', 'turns-step', 'drive-step')
 SCENES = ('street', 'building')
 
 
@@ -115,30 +116,34 @@ SCENES = ('street', 'building')
 # Trajectories: (K, 4, 4) velodyne poses T_w_velo at times k / hz.
 
 
-def _planar_path(
-    kind: str, duration: float, speed: float, spin_rate: float, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray]:
-    """Integrate a unicycle path. Returns times ``(T,)`` and states ``(T, 3)`` x, y, yaw."""
-    dt = 0.01
-    steps = int(np.ceil(duration / dt)) + 2
-    times = np.arange(steps) * dt
-    if kind == 'spin':
-        yaw = np.radians(spin_rate) * times
-        return times, np.stack([np.zeros(steps), np.zeros(steps), yaw], axis=1)
-    # segments: (arc length m, curvature 1/m, target speed m/s)
+# the steepest change of yaw rate of the generated street trajectories (rad/s^2): a driver
+# turning the wheel into a 15 m curve at 8 m/s in about a second; ``-step`` kinds have none
+MAX_YAW_ACCEL = 0.5
+
+
+def _segments(
+    kind: str, travel: float, speed: float, rng: np.random.Generator
+) -> list[tuple[float, float, float]]:
+    """The path's segments ``(arc length m, curvature 1/m, target speed m/s)`` for ``travel``
+    m. Smooth ``'turns'`` fit their straights to the travel (a turn comes within the first
+    fifth of it); ``'turns-step'`` keeps 40-90 m straights."""
+    base, smooth = kind.removesuffix('-step'), not kind.endswith('-step')
     segments: list[tuple[float, float, float]] = []
     total = 0.0
-    needed = speed * duration * 1.5 + 50.0
+    needed = travel * 1.5 + 50.0
     while total < needed:
-        if kind == 'straight':
+        if base == 'straight':
             seg = (needed, 0.0, speed)
-        elif kind == 'turns':
+        elif base == 'turns':
             radius = rng.uniform(10.0, 20.0)
             if not segments or segments[-1][1] != 0.0:
-                seg = (rng.uniform(40.0, 90.0), 0.0, speed)
+                straight = rng.uniform(40.0, 90.0)
+                if smooth:
+                    straight = min(straight, max(3.0, 0.15 * travel))
+                seg = (straight, 0.0, speed)
             else:
                 seg = (radius * np.pi / 2, rng.choice([-1.0, 1.0]) / radius, speed)
-        elif kind == 'drive':
+        elif base == 'drive':
             roll = rng.random()
             target = speed * rng.uniform(0.6, 1.25)
             if roll < 0.4:
@@ -156,11 +161,32 @@ def _planar_path(
             raise DataError(f'unknown trajectory {kind!r}; use one of {TRAJECTORIES} or a file')
         segments.append(seg)
         total += seg[0]
+    return segments
+
+
+def _planar_path(
+    kind: str, duration: float, speed: float, spin_rate: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Integrate a unicycle path. Returns times ``(T,)`` and states ``(T, 3)`` x, y, yaw.
+
+    The yaw rate follows each segment's ``curvature * speed`` changing by at most
+    ``MAX_YAW_ACCEL`` (continuous curvature, as a steered vehicle); ``-step`` kinds jump to it
+    at once (an infinite steering rate: a stress case for deskewing and prediction).
+    """
+    dt = 0.01
+    steps = int(np.ceil(duration / dt)) + 2
+    times = np.arange(steps) * dt
+    if kind == 'spin':
+        yaw = np.radians(spin_rate) * times
+        return times, np.stack([np.zeros(steps), np.zeros(steps), yaw], axis=1)
+    segments = _segments(kind, speed * duration, speed, rng)
+    smooth = not kind.endswith('-step')
     state = np.zeros((steps, 3))
-    x = y = yaw = 0.0
+    x = y = yaw = rate = 0.0
     v = speed
     seg_i, seg_done = 0, 0.0
     accel = 1.5  # m/s^2
+    max_change = MAX_YAW_ACCEL * dt
     for k in range(steps):
         state[k] = x, y, yaw
         length, curvature, target = segments[min(seg_i, len(segments) - 1)]
@@ -172,7 +198,9 @@ def _planar_path(
             seg_done += v * dt
         x += v * np.cos(yaw) * dt
         y += v * np.sin(yaw) * dt
-        yaw += curvature * v * dt
+        wanted = curvature * v
+        rate = rate + min(max(wanted - rate, -max_change), max_change) if smooth else wanted
+        yaw += rate * dt
         if seg_done >= length:
             seg_i, seg_done = seg_i + 1, 0.0
     return times, state
@@ -280,7 +308,10 @@ def make_trajectory(
     """Generate velodyne poses along a synthetic or replayed trajectory.
 
     Args:
-        kind: ``'straight'``, ``'turns'``, ``'spin'``, ``'drive'`` or a KITTI pose file path.
+        kind: ``'straight'``, ``'turns'``, ``'spin'``, ``'drive'`` (steered smoothly: continuous
+            curvature, yaw acceleration at most ``MAX_YAW_ACCEL``), ``'turns-step'`` and
+            ``'drive-step'`` (the yaw rate jumps at every segment: a stress case) or a KITTI
+            pose file path.
         frames: number of scans.
         hz: scan rate; scans are taken every ``1 / hz`` s along the trajectory.
         speed: m/s of generated trajectories (``'drive'`` varies around it and stops now and then).

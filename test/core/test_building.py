@@ -20,8 +20,9 @@ pytest.importorskip('open3d')
 @pytest.fixture(scope='module')
 def sim() -> SceneSimulator:
     """A short rolling walk at 2 Hz with the VLP-16 (the fewest rays)."""
-    return SceneSimulator(5, scene='building', frames=40, hz=2.0, sensor=sensor_model('vlp16'),
-                          rolling=True)  # fmt: skip
+    return SceneSimulator(
+        5, scene='building', frames=40, hz=2.0, sensor=sensor_model('vlp16'), rolling=True
+    )
 
 
 def _world(sim: SceneSimulator, k: int) -> np.ndarray:
@@ -33,8 +34,9 @@ def _world(sim: SceneSimulator, k: int) -> np.ndarray:
 
 
 def test_same_seed_same_scene_and_scans(sim: SceneSimulator) -> None:
-    again = SceneSimulator(5, scene='building', frames=40, hz=2.0,
-                           sensor=sensor_model('vlp16'), rolling=True)  # fmt: skip
+    again = SceneSimulator(
+        5, scene='building', frames=40, hz=2.0, sensor=sensor_model('vlp16'), rolling=True
+    )
     assert again.scene.layout == sim.scene.layout
     np.testing.assert_array_equal(again.scene.vertices, sim.scene.vertices)
     np.testing.assert_array_equal(again.poses, sim.poses)
@@ -137,8 +139,15 @@ def test_no_alias_upstairs(sim: SceneSimulator) -> None:
 
 
 def test_sequence_on_disk_tells_its_building(tmp_path: Path) -> None:
-    seq_dir = simulate_sequence(tmp_path, frames=3, seed=5, hz=2.0, progress=False,
-                                sensor=sensor_model('vlp16'), scene='building')  # fmt: skip
+    seq_dir = simulate_sequence(
+        tmp_path,
+        frames=3,
+        seed=5,
+        hz=2.0,
+        progress=False,
+        sensor=sensor_model('vlp16'),
+        scene='building',
+    )
     layout, first = read_building(seq_dir)
     assert layout == BuildingLayout.random(5)
     seq = KittiSequence(seq_dir)

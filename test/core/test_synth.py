@@ -85,6 +85,46 @@ class TestTrajectories:
         with pytest.raises(DataError, match='unknown trajectory'):
             make_trajectory('zigzag', 5)
 
+    @staticmethod
+    def _yaw_rate_and_curvature(kind: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Yaw rate (rad/s) and curvature (1/m, where moving) of a generated path, sampled at
+        100 Hz through the same pose function the scans are taken along."""
+        from relato_lab.data.synth import _vehicle_path
+
+        vehicle_at = _vehicle_path(kind, 301, 10.0, 8.0, seed, 36.0, 1.73)
+        times = np.arange(0.0, 30.0, 0.01)
+        poses = vehicle_at(times)
+        yaw = np.unwrap(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))
+        rate = np.diff(yaw) / 0.01
+        speed = np.linalg.norm(np.diff(poses[:, :2, 3], axis=0), axis=1) / 0.01
+        moving = speed > 2.0
+        return rate, np.where(moving, rate / np.maximum(speed, 1e-9), np.nan)
+
+    @pytest.mark.parametrize('seed', [0, 4, 9])
+    def test_steered_like_a_vehicle(self, seed: int) -> None:
+        from relato_lab.data.synth import MAX_YAW_ACCEL
+
+        for kind in ('drive', 'turns'):
+            rate, curvature = self._yaw_rate_and_curvature(kind, seed)
+            accel = np.abs(np.diff(rate)) / 0.01
+            assert accel.max() <= MAX_YAW_ACCEL * 1.05  # (the terrain tilts the heading a bit)
+            jumps = np.abs(np.diff(curvature))
+            assert np.nanmax(jumps) < 0.003  # 1/m per 10 ms: continuous
+            assert np.abs(rate).max() > 0.1  # it does turn
+        # the stress case keeps the jumps of yaw rate a steered vehicle cannot make
+        rate, curvature = self._yaw_rate_and_curvature('drive-step', seed)
+        assert (np.abs(np.diff(rate)) / 0.01).max() > 10 * MAX_YAW_ACCEL
+        assert np.nanmax(np.abs(np.diff(curvature))) > 0.01
+
+    @pytest.mark.parametrize('frames', [30, 60])
+    def test_turns_turn_within_the_frames(self, frames: int) -> None:
+        for seed in range(4):
+            poses, _ = make_trajectory('turns', frames, hz=10, speed=8.0, seed=seed)
+            heading = np.degrees(np.unwrap(np.arctan2(poses[:, 1, 0], poses[:, 0, 0])))
+            assert np.abs(heading - heading[0]).max() > 45.0
+        poses, _ = make_trajectory('turns-step', 30, hz=10, speed=8.0, seed=0)
+        assert np.abs(np.arctan2(poses[:, 1, 0], poses[:, 0, 0])).max() < np.radians(1)
+
     def test_replayed_kitti_poses(self, kitti00: Path, kitti00_seq: Path) -> None:
         poses, _ = make_trajectory(str(kitti00 / 'poses' / '00.txt'), 16, hz=10)
         real = KittiSequence(kitti00_seq)
