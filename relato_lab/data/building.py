@@ -28,9 +28,10 @@ acceleration-limited heading that follows the route and swings (looking around, 
 pitch and roll up to +-15 deg, and the gait's bob and sway (a few cm).
 
 Aliasing: ``BuildingLayout.symmetries`` are the rigid motions of the world that map a region
-onto itself; ``pair_aliases`` gives, for a scan pair, the transforms a registration could
-return instead of the truth because the world repeats there, and ``alias_of`` tells whether an
-estimate is one of them (a confident-wrong answer explained by the aliasing).
+onto itself (exactly on the ground floor; the upper corridor's structure only, approximately);
+``pair_aliases`` gives, for a scan pair, the transforms a registration could return instead of
+the truth because the world repeats there, and ``alias_of`` tells whether an estimate is one of
+them (a confident-wrong answer explained by the aliasing).
 
 Example:
     >>> sim = SceneSimulator(3, scene='building', frames=40, hz=2.0)  # doctest: +SKIP
@@ -77,7 +78,9 @@ class Symmetry:
 
     ``kind``: ``'shift'`` (translations by ``k * period`` along x) or ``'turn'`` (half turns
     about vertical axes at ``x = x0 + m * period / 2`` on the line ``y = y0``; ``'turn1'``: about
-    the one axis through ``(x0, y0)``). ``box``: ``(x0, x1, y0, y1, z0, z1)``.
+    the one axis through ``(x0, y0)``). ``box``: ``(x0, x1, y0, y1, z0, z1)``. ``exact``: False
+    where only the structure repeats (the upper corridor: its walls and door openings do, the
+    doors' states, the clutter and the people do not).
     """
 
     name: str
@@ -86,6 +89,7 @@ class Symmetry:
     period: float = 0.0
     x0: float = 0.0
     y0: float = 0.0
+    exact: bool = True
 
     def contains(self, xyz: np.ndarray) -> bool:
         x0, x1, y0, y1, z0, z1 = self.box
@@ -184,6 +188,7 @@ class BuildingLayout:
     @property
     def symmetries(self) -> list[Symmetry]:
         H, w, p = self.floor_height, self.width / 2, self.period
+        upper = (self.hx + p, self.xs - p, -w, w, H, 2 * H)
         return [
             Symmetry('east corridor', 'shift', (self.hx + p, self.xs - p, -w, w, 0, H), p),
             Symmetry('east corridor', 'turn', (self.hx + p, self.xs - p, -w, w, 0, H), p, self.hx),
@@ -196,18 +201,27 @@ class BuildingLayout:
                 'turn1',
                 (-self.xs, self.xs, -self.hall[1] / 2, self.hall[1] / 2, 0, H),
             ),
+            Symmetry('upper corridor (approximate)', 'shift', upper, p, exact=False),
+            Symmetry('upper corridor (approximate)', 'turn', upper, p, self.hx, exact=False),
         ]
 
     def pair_aliases(
-        self, pose_i: np.ndarray, pose_j: np.ndarray, max_offset: float = 15.0
+        self,
+        pose_i: np.ndarray,
+        pose_j: np.ndarray,
+        max_offset: float = 15.0,
+        exact_only: bool = False,
     ) -> list[Alias]:
         """The aliases of a scan pair (world poses ``T_w_velo``): where the world repeats around
         both scans, the ``T_i_j`` of scan ``j`` moved by each symmetry (by at most
         ``max_offset`` m), which sees the same surroundings; empty where nothing repeats.
+        ``exact_only``: leave out the symmetries of the structure alone (``Symmetry.exact``).
         """
         out = []
         pi, pj = np.asarray(pose_i)[:3, 3], np.asarray(pose_j)[:3, 3]
         for sym in self.symmetries:
+            if exact_only and not sym.exact:
+                continue
             if not (sym.contains(pi) and sym.contains(pj)):
                 continue
             for label, S in sym.motions(pj, max_offset):

@@ -1,8 +1,11 @@
 """Simulated benchmark datasets by name: ``sim-KIND-SENSOR`` (``relato benchmark --data``).
 
-``KIND``: ``building`` (a hand-held walk through ``relato_lab.data.building``'s building, 2 Hz,
-rolling acquisition) or ``street`` (a smooth ``drive``, 10 Hz, rolling acquisition), the
-counterpart measured in the same run; ``SENSOR``: any of ``relato_lab.data.sensors.SENSORS``.
+``KIND``: ``building`` (a hand-held walk through ``relato_lab.data.building``'s building, 2 Hz)
+or ``street`` (a smooth ``drive``, 10 Hz), the counterpart measured in the same run; ``SENSOR``:
+any of ``relato_lab.data.sensors.SENSORS``. Every scan is taken at one instant (no rolling
+acquisition): a pair's truth is then exact for every point, as a registration benchmark needs
+(a hand-held sweep turning at up to 90 deg/s is bent by up to 9 deg; the odometry benchmark's
+hand-held walks, replayed through the deskewing node, keep it).
 Each is simulated once into a cache folder (``sim-KIND-SENSOR/sequences/00``, ``complete``
 when done) and yields pairs in two distance bands, ``2-4 m`` and ``~8 m`` (7-9 m), drawn with a
 seed, exact truth from the simulator's poses. A building pair also knows its aliases
@@ -85,7 +88,7 @@ def simulated(name: str, cache: Path, seed: int = SEED) -> Path:
     if (folder / 'complete').is_file():
         return seq_dir
     options = KINDS[kind]
-    simulate_sequence(folder, seed=seed, sensor=sensor_model(sensor), rolling=True,
+    simulate_sequence(folder, seed=seed, sensor=sensor_model(sensor), rolling=False,
                       progress=False, **options)  # fmt: skip
     (folder / 'complete').write_text(json.dumps({'name': name, 'seed': seed, **options}))
     return seq_dir

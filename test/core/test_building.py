@@ -57,6 +57,17 @@ def test_points_moved_with_the_truth_land_on_surfaces(sim: SceneSimulator) -> No
     assert np.percentile(sim.scene.surface_distance(frozen), 99) > 0.1
 
 
+def test_every_sensor_model_scans_it(sim: SceneSimulator) -> None:
+    from relato_lab.data.sensors import SENSORS
+
+    pose = sim.poses[3]
+    for name in SENSORS:
+        scan = sim.scene.scan(pose, sensor_model(name), np.random.default_rng(0))
+        world = scan[:, :3] @ pose[:3, :3].T + pose[:3, 3]
+        assert len(scan) > 5000, name
+        assert np.percentile(sim.scene.surface_distance(world), 99) < 0.08, name
+
+
 def test_glass_is_seen_through_except_head_on(sim: SceneSimulator) -> None:
     L = sim.scene.layout
     hy = L.hall[1] / 2
@@ -82,11 +93,13 @@ def test_walk_like_a_person(sim: SceneSimulator) -> None:
     assert np.all(np.abs(heights - 1.45) < 0.1)  # the first 20 s stay on the ground floor
 
 
-def test_a_long_walk_climbs_and_revisits() -> None:
+def test_a_long_walk_climbs_and_revisits(sim: SceneSimulator) -> None:
     layout = BuildingLayout.random(5)
     from relato_lab.data.building import HandheldWalk
 
     walk = HandheldWalk(layout, 600.0, 5)
+    clearance = sim.scene.surface_distance(walk.states[::10, :3])
+    assert clearance.min() > 0.25  # never through a wall, a door or a step
     z = walk.states[:, 2]
     assert z.max() > layout.floor_height + 1.0  # upstairs
     xy = walk.states[:, :2]
@@ -131,10 +144,15 @@ def test_aliases_of_the_repeating_corridor(sim: SceneSimulator) -> None:
     ]
 
 
-def test_no_alias_upstairs(sim: SceneSimulator) -> None:
+def test_upstairs_only_the_structure_repeats(sim: SceneSimulator) -> None:
     L = sim.scene.layout
     pose_i, pose_j = _corridor_pose(L, 4), _corridor_pose(L, 5)
     pose_i[2, 3] = pose_j[2, 3] = L.floor_height + 1.45
+    assert L.pair_aliases(pose_i, pose_j, exact_only=True) == []
+    # its walls and door openings repeat (not the doors, the clutter, the people)
+    labels = {a.label.split(':')[0] for a in L.pair_aliases(pose_i, pose_j)}
+    assert labels == {'upper corridor (approximate)'}
+    pose_j[:3, 3] = (L.xs + 3.0, -1.0, 1.45)  # on the stairs nothing repeats
     assert L.pair_aliases(pose_i, pose_j) == []
 
 
@@ -156,6 +174,17 @@ def test_sequence_on_disk_tells_its_building(tmp_path: Path) -> None:
     np.testing.assert_allclose(world, sim.poses[2], atol=1e-5)
     assert json.loads((seq_dir / 'building.json').read_text())['layout']['seed'] == 5
     assert read_building(tmp_path) is None
+
+
+def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from relato_lab.cli import main as relato_main
+
+    args = ['synth', str(tmp_path), '--scene', 'building', '--sensor', 'vlp16', '--frames', '2']
+    assert relato_main([*args, '--seed', '5', '--hz', '2', '--quiet']) == 0
+    assert 'a building, hand-held' in capsys.readouterr().out
+    assert read_building(tmp_path / 'sequences' / '00')[0] == BuildingLayout.random(5)
+    assert relato_main([*args, '--trajectory', 'drive', '--quiet']) != 0
+    assert 'walked through' in capsys.readouterr().err
 
 
 def test_bad_options() -> None:

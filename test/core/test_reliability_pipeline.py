@@ -274,10 +274,11 @@ def test_local_odometry_after_a_long_silence_never_publishes_a_wrong_ok_pose(kit
 
 @pytest.fixture(scope='module')
 def street():
-    """Scans 6 and 7 of ``relato synth --seed 0 --trajectory drive`` and their relative pose."""
+    """Scans 6 and 7 of ``relato synth --seed 0 --trajectory drive-step`` (the street where
+    the bug was found, before the simulator steered smoothly) and their relative pose."""
     from relato_lab.data.synth import SceneSimulator
 
-    sim = SceneSimulator(seed=0, trajectory='drive', frames=12, hz=10.0)
+    sim = SceneSimulator(seed=0, trajectory='drive-step', frames=12, hz=10.0)
     return sim.scan(7)[:, :3].astype(np.float64), sim.scan(6)[:, :3].astype(np.float64), (
         sim.relative(6, 7))  # fmt: skip
 
