@@ -258,6 +258,26 @@ SENSORS: dict[str, LidarModel] = {
         range_noise=0.02,
         source='Ouster OS0 datasheet (Rev 6/7): 90 deg vertical FoV, uniform beam spacing',
     ),
+    # Ouster OS0-64 / OS0-128 (the same datasheet: the OS0 family shares its optics): 90 deg
+    # vertical FoV, uniform beams, 1024 x 10 Hz, 0.5-75 m; the hand-held mappers' sensor.
+    'os0-64': _ouster(
+        'os0-64',
+        64,
+        90.0,
+        min_range=0.5,
+        max_range=75.0,
+        range_noise=0.02,
+        source='Ouster OS0 datasheet (Rev 6/7): 90 deg vertical FoV, uniform beam spacing',
+    ),
+    'os0-128': _ouster(
+        'os0-128',
+        128,
+        90.0,
+        min_range=0.5,
+        max_range=75.0,
+        range_noise=0.02,
+        source='Ouster OS0 datasheet (Rev 6/7): 90 deg vertical FoV, uniform beam spacing',
+    ),
     # Ouster OS1-64 / OS1-128 datasheet (Rev 6): 45 deg vertical FoV (+22.5 .. -22.5), uniform
     # beams, 1024 x 10 Hz, 0.5-120 m (80 %), precision ~1.5-3 cm.
     'os1-64': _ouster(

@@ -1,10 +1,10 @@
 """``relato synth OUT --frames N --seed S``: write a simulated KITTI odometry sequence.
 
 ``--sensor`` picks the lidar (``relato_lab.data.sensors.SENSORS``: hdl64, the default, hdl32,
-vlp16, os0-32, os1-64, os1-64-gen1, os1-128, os2-128). Rolling acquisition is on (each column
-at its own time within the revolution, the sensor moving meanwhile; per-point times in
-``point_times/``); ``--no-rolling`` takes every scan at one instant, the simulator's output
-before rolling acquisition existed (byte for byte, for the same options).
+vlp16, os0-32, os0-64, os0-128, os1-64, os1-64-gen1, os1-128, os2-128). Rolling acquisition is
+on (each column at its own time within the revolution, the sensor moving meanwhile; per-point
+times in ``point_times/``); ``--no-rolling`` takes every scan at one instant, the simulator's
+output before rolling acquisition existed (byte for byte, for the same options).
 
 ``--scene building`` walks a hand-held sensor through a two-storey building instead of driving
 a street (``relato_lab.data.building``: corridors whose doors repeat exactly, a hall symmetric
