@@ -98,7 +98,7 @@ class PreprocessConfig:
     refine_voxel_size: float = 0.5  # m; the classical refiner's cloud
     seed: int = 0  # random sampling is deterministic per pair
     fps: str = 'quick'  # 'quick': QuickFPS from a library-picked start (~10x faster); 'exact'
-    # Derived from the cloud (issue 24; False: the fixed values above, tuned for KITTI's HDL-64E):
+    # Derived from the cloud (False: the fixed values above, tuned for KITTI's HDL-64E):
     adaptive: bool = True  # min range from the range distribution, voxels from the density
     near_fraction: float = 0.01  # adaptive: the min range cuts at most this share (the ego)
     min_range_floor: float = 0.3  # m; adaptive: ...and lies in [min_range_floor, min_range]
@@ -144,7 +144,7 @@ class ArchitectureConfig:
     decoder_dim: int = 32  # width of the decoder features used by the denoising
     # 'paper': the paper's denoiser (source points relocated among their P decoder neighbours;
     # a checkpoint without the field is one); 'local': target-side local re-matching after the
-    # coarse alignment (ours, issue 15)
+    # coarse alignment (ours, not the paper's)
     refinement: str = 'paper'
     refine_neighbours: int = 8  # 'local': target decoder points re-matched per source point
     refine_source: str = 'selected'  # 'local': 'selected' (the K pairs) | 'dense' (all points)
@@ -310,7 +310,7 @@ class VerifyConfig:
     max_correction: float = 3.0  # m; ...and so is one refinement moved farther than this
     max_correction_deg: float = 10.0  # ...or turned by more than this
     covariance_scale: float = 5.42  # x s^2 H^-1, NEES-calibrated: tools/calibrate_covariance.py
-    # Sparse clouds (8-16 beams; issue 24): the gates scaled to them (adaptive: False: off)
+    # Sparse clouds (8-16 beams): the gates scaled to them (adaptive: False: off)
     adaptive: bool = True
     sparse_points: int = 12000  # fewer valid points (either scan): a sparse cloud
     sparse_ring_spacing: float = 1.6  # deg; rings farther apart (either scan): wide rings

@@ -1,5 +1,5 @@
 """Benchmark (not a test): the shipped network and the pipeline per simulated sensor model, at
-any yaw, 2-4 m and ~8 m apart (issue 24: "a table per sensor model").
+any yaw, 2-4 m and ~8 m apart (a table per sensor model).
 
 Usage:
     OMP_NUM_THREADS=1 python tools/bench_sensors.py [--pairs 4] [--seed 24]

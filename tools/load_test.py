@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Load benchmark (issue 8, not a test): scans faster than the node registers them, plus clients.
+"""Load benchmark (not a test): scans faster than the node registers them, plus clients.
 
 Starts the installed ``registration_node`` (its default QoS: SensorDataQoS, as with a driver)
 and, for ``--duration`` seconds,

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Soak benchmark (issue 8, not a test): a long simulated replay through the installed node.
+"""Soak benchmark (not a test): a long simulated replay through the installed node.
 
 Starts ``install/relato_ros/lib/relato_ros/registration_node`` in its own process (as
 ``ros2 run`` would, reliable QoS), then publishes ``--scans`` simulated HDL-64E scans lock-step
