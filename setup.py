@@ -27,7 +27,7 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'registration_node = relato_ros.node:main',
+            'registration_node = relato_ros.entry:main',
             'relato = relato_lab.cli:main',
         ],
     },

@@ -27,6 +27,7 @@ from relato_core.prepare_helper import PrepareHelper
 from relato_core.preprocess import warm_up as preprocess_warm_up
 from relato_core.protocol import RegistrationResult, failure
 from relato_core.runtime import tune_process
+from relato_core.stage_registry import reads
 from relato_core.stages import (
     Cloud,
     get_coarse,
@@ -46,6 +47,7 @@ if TYPE_CHECKING:
 __all__ = ['Network', 'Registrar', 'RegistrationResult']
 
 
+@reads('model', 'preprocess', 'pipeline', 'architecture')
 class Network:
     """The network estimator of one config, built once on first use (thread-safe).
 
@@ -73,6 +75,18 @@ class Network:
             return self._estimator
 
 
+@reads(
+    'pipeline',
+    'hypotheses',
+    Network,
+    get_preparer,
+    get_coarse,
+    get_hypotheses,
+    get_refine,
+    get_verify,
+    get_covariance,
+    get_fallback,
+)  # the sections a change of which needs a new registrar (its stages are built once)
 class Registrar:
     """Registers pairs of LiDAR scans with the configured stages.
 

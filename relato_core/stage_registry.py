@@ -4,6 +4,11 @@ A small module with no heavy import (config validation reads it; the stages' fac
 keyed by the same names, :mod:`relato_core.stages`). Code that must know what the configured
 coarse stage does asks :func:`coarse_abilities`, never its name.
 
+Each factory also declares the config sections it reads (:func:`reads`): whoever rebuilds a
+component on a parameter change asks :func:`sections_read` of its factory, so that a change to
+any section a stage reads reaches it (there is no list of "sections that need a rebuild" to
+keep beside the stages). A factory that composes others names them, and their sections count.
+
 Example:
     >>> coarse_abilities('network').needs_network
     True
@@ -11,7 +16,10 @@ Example:
 
 from __future__ import annotations
 
+import importlib
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 __all__ = [
     'COARSE_ABILITIES',
@@ -19,7 +27,11 @@ __all__ = [
     'REFINER_NAMES',
     'CoarseAbilities',
     'coarse_abilities',
+    'reads',
+    'sections_read',
 ]
+
+_T = TypeVar('_T')
 
 
 @dataclass(frozen=True)
@@ -69,3 +81,49 @@ def coarse_abilities(name: str) -> CoarseAbilities:
         KeyError: unknown name (a validated config has a known one).
     """
     return COARSE_ABILITIES[name]
+
+
+def reads(*parts: Any) -> Callable[[_T], _T]:
+    """Declares the config sections a factory (or a class built from a config) reads.
+
+    Args:
+        *parts: section names (``'verify'``), other factories or classes it builds from the
+            same config (their declared sections count), or ``'module:name'`` for one that
+            is imported lazily (resolved when asked).
+
+    Example:
+        >>> @reads('hypotheses')
+        ... def get_hypotheses(config): ...
+        >>> sorted(sections_read(get_hypotheses))
+        ['hypotheses']
+    """
+
+    def declare(factory: _T) -> _T:
+        factory.reads_parts = parts  # type: ignore[attr-defined]
+        return factory
+
+    return declare
+
+
+def sections_read(*parts: Any) -> frozenset[str]:
+    """The config sections read by ``parts`` (section names, declared factories or classes,
+    ``'module:name'`` references), composed factories included.
+
+    Raises:
+        TypeError: a factory that declares nothing (declare it with :func:`reads`).
+    """
+    out: set[str] = set()
+    for part in parts:
+        if isinstance(part, str) and ':' in part:
+            module, _, name = part.partition(':')
+            part = getattr(importlib.import_module(module), name)
+        if isinstance(part, str):
+            out.add(part)
+            continue
+        declared = getattr(part, 'reads_parts', None)
+        if declared is None:
+            raise TypeError(
+                f'{part!r} declares no config sections (relato_core.stage_registry.reads)'
+            )
+        out |= sections_read(*declared)
+    return frozenset(out)

@@ -1,7 +1,8 @@
 """The node's counters and its ``/diagnostics`` message (no node state of its own).
 
 :class:`NodeStats` is fed by the executor's callbacks and the worker (thread-safe);
-:func:`diagnostics_msg` turns one snapshot into a ``DiagnosticArray``.
+:func:`diagnostics_msg` turns one snapshot into a ``DiagnosticArray``; :class:`FailureRun`
+words the log of scans in a row without odometry.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from relato_core.config import NodeConfig
 from relato_core.odometry import OdometryUpdate, Status, TrackedUpdate
 
-__all__ = ['NodeStats', 'diagnostics_msg', 'timing']
+__all__ = ['FailureRun', 'NodeStats', 'diagnostics_msg', 'timing']
 
 _LATENCY_WINDOW = 50  # scans, for the median/max latency in diagnostics
 _RATE_WINDOW = 20  # arrivals, for the input rate
@@ -34,7 +35,7 @@ class NodeStats:
                 'dropped_reset', 'failed', 'held', 'replaced_reference', 'path_tracking',
                 'path_global', 'path_fallback', 'tracking_rejected', 'crosscheck_runs',
                 'crosscheck_agreed', 'crosscheck_disagreed', 'crosscheck_inconclusive',
-                'relocalised', 'deskewed', 'deskew_skipped')  # fmt: skip
+                'relocalised', 'deskewed', 'deskew_skipped', 'parameter_changes')  # fmt: skip
     # counted by the odometry itself (its cross-check thread), copied in by set_counts
     EXTERNAL = ('tracking_rejected', 'crosscheck_runs', 'crosscheck_agreed',
                 'crosscheck_disagreed', 'crosscheck_inconclusive', 'deskewed',
@@ -133,6 +134,55 @@ class NodeStats:
                 consecutive_failures=self.consecutive_failures,
             )
             return out
+
+
+class FailureRun:
+    """Scans in a row without odometry, as log lines that never hide the run.
+
+    The first failure of a run is always a line; later ones at most one per ``throttle_s``,
+    each saying how many scans and seconds the run has lasted and the latest reason; the end
+    of a run (a scan with odometry again) is always a line. Thread-safe (the executor rejects
+    unreadable clouds, the worker the rest).
+
+    Example:
+        >>> run = FailureRun(2.0)
+        >>> run.failed('scan failed: degenerate geometry', 0.0)
+        'no odometry for 1 scan (0.0 s): scan failed: degenerate geometry'
+    """
+
+    def __init__(self, throttle_s: float) -> None:
+        self.throttle_s = throttle_s
+        self.count = 0  # scans without odometry since the last one with
+        self._started = 0.0
+        self._logged = -float('inf')
+        self._lock = threading.Lock()
+
+    def failed(self, reason: str, now: float) -> str | None:
+        """One more scan without odometry at ``now`` (s): the line to log, or ``None``."""
+        with self._lock:
+            if self.count == 0:
+                self._started = now
+            self.count += 1
+            if self.count > 1 and now - self._logged < self.throttle_s:
+                return None
+            self._logged = now
+            return self._line(reason, now)
+
+    def succeeded(self, now: float) -> str | None:
+        """A scan with odometry: the line that ends a run (``None`` when there was none)."""
+        with self._lock:
+            if self.count == 0:
+                return None
+            count, self.count = self.count, 0
+            self._logged = -float('inf')
+            return (
+                f'odometry again after {count} scan{"s" if count > 1 else ""} without '
+                f'({now - self._started:.1f} s)'
+            )
+
+    def _line(self, reason: str, now: float) -> str:
+        scans = f'{self.count} scan{"s" if self.count > 1 else ""}'
+        return f'no odometry for {scans} ({now - self._started:.1f} s): {reason}'
 
 
 def timing(timings: Any, *keys: str) -> float:

@@ -55,20 +55,24 @@ from relato_core.odometry import (
     OdometryUpdate,
     Status,
     TrackedUpdate,
-    TrackingOdometry,
     get_crosscheck,
-    get_odometry,
-    global_config,
     to_base_frame,
 )
 from relato_core.registrar import Registrar
 from relato_core.remote import RemoteRegistrar
 from relato_interfaces.srv import RegisterClouds
-from relato_ros.diagnostics import NodeStats, diagnostics_msg
+from relato_ros.diagnostics import FailureRun, NodeStats, diagnostics_msg
 from relato_ros.executor import PoolExecutor
 from relato_ros.messages import fill_register_response, odometry_msgs
-from relato_ros.parameters import apply_changes, changed_sections, declare_config_parameters
+from relato_ros.parameters import (
+    apply_changes,
+    declare_config_parameters,
+    run_time_refusal,
+    unknown_overrides,
+    unknown_reason,
+)
 from relato_ros.pointcloud import CloudFormatError, cloud_to_numpy, ns_to_stamp
+from relato_ros.rebuild import Rebuild, build_odometry, build_registrars, plan_rebuild
 from relato_ros.tf import TfLookupError, make_node_tf
 from relato_ros.transforms_msg import (
     make_transform_stamped,
@@ -89,7 +93,6 @@ _CROSSCHECK_START_S = 60.0  # s, the longest the node waits for its cross-check 
 # one per callback group that can be busy at once: clouds, register_clouds, reset, diagnostics
 # (parameter services and /tf_static share the default group; a full pool delays, not drops)
 _EXECUTOR_THREADS = 4
-_REGISTRAR_SECTIONS = {'preprocess', 'model', 'pipeline', 'tracking'}
 _THROTTLE_S = 2.0
 
 
@@ -114,29 +117,6 @@ def _qos(cfg: RelatoConfig) -> QoSProfile:
     )
 
 
-def build_registrars(cfg: RelatoConfig) -> tuple[Registrar, Registrar]:
-    """Two registrars for ``cfg`` (odometry, service) sharing one network loaded now.
-
-    Two pipelines, so that ``register_clouds`` calls never make a scan wait (nor evict the
-    odometry's cached reference cloud); one set of weights in memory.
-
-    Raises:
-        WeightsError: the coarse stage needs the network and the weights cannot be loaded.
-    """
-    odometry = Registrar(global_config(cfg))
-    if odometry.abilities.needs_network:
-        odometry.network()  # load now: a bad checkpoint fails the parameter change, not a scan
-    return odometry, Registrar(cfg, network=odometry.network)
-
-
-def build_odometry(cfg: RelatoConfig, registrar: Registrar) -> TrackingOdometry:
-    """The tracking odometry over ``registrar``, with a cross-check sharing its network.
-
-    No cross-check without a global stage (``pipeline.coarse: none``) or without tracking.
-    """
-    return get_odometry(cfg, registrar, get_crosscheck(cfg, registrar.network))
-
-
 class RegistrationNode(Node):
     """Scan-to-scan LiDAR odometry (``odom``, ``transform``, TF) and ``register_clouds``.
 
@@ -148,8 +128,11 @@ class RegistrationNode(Node):
     """
 
     def __init__(self, **kwargs: Any) -> None:
+        # undeclared names reach _on_set_parameters, which refuses them with the closest name
+        kwargs.setdefault('allow_undeclared_parameters', True)
         super().__init__('registration_node', **kwargs)
         self._config = declare_config_parameters(self)
+        self._check_overrides()  # before the seconds the pipeline takes to build
         odometry_registrar, self._service_registrar = build_registrars(self._config)
         self._odometry = build_odometry(self._config, odometry_registrar)  # a child starts
         # once per process (torch's first calls): the first global registration is then not
@@ -157,29 +140,54 @@ class RegistrationNode(Node):
         odometry_registrar.warm_up(helper=False)  # its pairs have a cached target
         self._await_crosscheck()
         # accepted by on_set, applied by post_set (config, service registrar) and the worker
-        self._accepted: tuple[RelatoConfig, Registrar | None, Registrar | None, bool] | None = None
-        # for the worker: (config, new registrar or None, rebuild the odometry)
-        self._pending: tuple[RelatoConfig, Registrar | None, bool] | None = None
+        self._accepted: tuple[RelatoConfig, Rebuild, tuple[Registrar, Registrar] | None] | None
+        self._accepted = None
+        # for the worker: (config, new odometry registrar or None, what to rebuild)
+        self._pending: tuple[RelatoConfig, Registrar | None, Rebuild] | None = None
+        self._pending_lock = threading.Lock()
         self.stats = NodeStats()
+        self._failures = FailureRun(_THROTTLE_S)
         self._extrinsics: dict[str, np.ndarray] = {}
         self._reset_requests = 0  # incremented by the reset service
         self._resets_done = 0  # applied by the worker
         self._logged_rings: float | None = None  # the sensor's ring spacing, once logged
+        self._create_interfaces()
+        # scans waiting for the worker, oldest first (node.backlog; a full one drops its oldest)
+        self._slot: collections.deque[_Scan] = collections.deque()
+        self._slot_cond = threading.Condition()
+        self._stop = threading.Event()
+        self._worker = threading.Thread(target=self._work, name='relato-worker', daemon=True)
+        self._worker.start()
+        self.get_logger().info(self.ready_line())
 
+    def _check_overrides(self) -> None:
+        """Refuses an override (``-p``, a params file, ``parameter_overrides``) that names no
+        parameter: rclpy would ignore it and the node run on a default the user did not want.
+
+        Raises:
+            ConfigError: one line naming each, with the closest valid name.
+        """
+        # rclpy keeps the overrides it was given (command line, params files, the keyword) here
+        overrides = getattr(self, '_parameter_overrides', {})
+        reason = unknown_overrides(overrides, self.list_parameters([], 0).names)
+        if reason is not None:
+            raise ConfigError(reason)
+
+    def _create_interfaces(self) -> None:
+        """Publishers, TF, the subscription, the services, the timer, the parameter hooks."""
         self._odom_pub = self.create_publisher(Odometry, 'odom', 10)
         self._transform_pub = self.create_publisher(TransformStamped, 'transform', 10)
         self._relative_pub = self.create_publisher(TransformStamped, 'relative_transform', 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._tf = make_node_tf(self)
-
         self._input_group = MutuallyExclusiveCallbackGroup()
         self._service_group = MutuallyExclusiveCallbackGroup()
         self._points_sub = self._subscribe()
-        self.create_service(
+        self._register_srv = self.create_service(
             RegisterClouds, 'register_clouds', self._on_register_clouds,
             callback_group=self._service_group,
         )  # fmt: skip
-        self.create_service(
+        self._reset_srv = self.create_service(
             Trigger, 'reset', self._on_reset, callback_group=MutuallyExclusiveCallbackGroup()
         )
         self._diag_timer = self.create_timer(
@@ -189,21 +197,29 @@ class RegistrationNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
 
-        # scans waiting for the worker, oldest first (node.backlog; a full one drops its oldest)
-        self._slot: collections.deque[_Scan] = collections.deque()
-        self._slot_cond = threading.Condition()
-        self._stop = threading.Event()
-        self._worker = threading.Thread(target=self._work, name='relato-worker', daemon=True)
-        self._worker.start()
-        engine = (
-            f', engine={odometry_registrar.network().engine_status}'
-            if odometry_registrar.abilities.needs_network
-            else ''
-        )
-        self.get_logger().info(
-            f"registration_node ready: 'points' -> 'odom' ({self._config.node.odom_frame} -> "
-            f'{self._config.node.base_frame}), coarse={self._config.pipeline.coarse}{engine}, '
-            f'qos={"reliable" if self._config.node.reliable_qos else "sensor data"}'
+    def ready_line(self) -> str:
+        """What the node listens to and publishes (names after remapping), its frames and the
+        settings a user checks first."""
+        cfg = self._config
+        registrar = self._odometry.registrar
+        coarse = cfg.pipeline.coarse
+        if getattr(registrar, 'abilities', None) is not None and registrar.abilities.needs_network:
+            coarse += f' ({cfg.model.variant}, {registrar.network().engine_status})'
+        tf = 'off'
+        if cfg.node.publish_tf:
+            tf = (f'{cfg.node.base_frame} -> {cfg.node.odom_frame}' if cfg.node.invert_tf
+                  else f'{cfg.node.odom_frame} -> {cfg.node.base_frame}')  # fmt: skip
+        deskew = cfg.deskew.source if cfg.deskew.enabled else 'off'
+        qos = 'reliable' if cfg.node.reliable_qos else 'sensor data'
+        outputs = ', '.join(pub.topic_name for pub in (self._odom_pub, self._transform_pub,
+                                                        self._relative_pub))  # fmt: skip
+        return (
+            f'registration_node ready: {self._points_sub.topic_name} ({qos}, depth '
+            f'{cfg.node.queue_depth}) -> {outputs}; frames {cfg.node.odom_frame} -> '
+            f'{cfg.node.base_frame}, TF {tf}; coarse={coarse}, refine={cfg.pipeline.refine}, '
+            f'tracking={"on" if cfg.tracking.enabled else "off"}, deskew={deskew}, '
+            f'on_failure={cfg.node.on_failure}; services {self._register_srv.srv_name}, '
+            f'{self._reset_srv.srv_name}'
         )
 
     @property
@@ -287,7 +303,19 @@ class RegistrationNode(Node):
     def _reject_input(self, reason: str) -> None:
         self.stats.add('skipped')
         self.stats.error(reason)
-        self.get_logger().warning(f'scan skipped: {reason}', throttle_duration_sec=_THROTTLE_S)
+        self._note_failure(f'scan skipped: {reason}')
+
+    def _note_failure(self, reason: str, level: str = 'warning') -> None:
+        """One more scan without odometry: logged with the length of the run (throttled, but
+        each line counts the scans since the run began, and a new run is always logged)."""
+        line = self._failures.failed(reason, time.monotonic())
+        if line is not None:
+            getattr(self.get_logger(), level)(line)
+
+    def _note_success(self) -> None:
+        line = self._failures.succeeded(time.monotonic())
+        if line is not None:
+            self.get_logger().info(line)
 
     # -- worker -----------------------------------------------------------------------------
 
@@ -298,6 +326,7 @@ class RegistrationNode(Node):
                     self._slot_cond.wait(timeout=0.2)
                 scan = self._slot.popleft() if self._slot else None
             if scan is None:
+                self._apply_pending()  # a change made while no scan comes takes effect now
                 continue
             age = time.monotonic() - scan.arrival
             if age > self._config.node.max_scan_age:
@@ -314,10 +343,7 @@ class RegistrationNode(Node):
             except Exception as err:  # noqa: BLE001 - the worker must survive anything
                 self.stats.add('failed')
                 self.stats.error(f'{type(err).__name__}: {err}')
-                self.get_logger().error(
-                    f'scan processing raised {type(err).__name__}: {err}',
-                    throttle_duration_sec=_THROTTLE_S,
-                )
+                self._note_failure(f'scan processing raised {type(err).__name__}: {err}', 'error')
 
     def _scan_waiting(self) -> bool:
         """Whether a scan waits for the worker (idle work stops between its steps then)."""
@@ -362,11 +388,13 @@ class RegistrationNode(Node):
             self._resets_done = requests
 
     def _apply_pending(self) -> None:
-        if self._pending is None:
+        """Applies an accepted change (worker thread only: the odometry is its alone)."""
+        with self._pending_lock:
+            pending, self._pending = self._pending, None
+        if pending is None:
             return
-        cfg, registrar, rebuild = self._pending
-        self._pending = None
-        if rebuild:  # tracking changed: a new map; the pose goes on from where it was
+        cfg, registrar, plan = pending
+        if plan.odometry:  # the tracker reads a changed section: a new map, the pose goes on
             old = self._odometry
             self._odometry = build_odometry(cfg, registrar or old.registrar)
             self._odometry.reset(pose=old.pose)
@@ -374,11 +402,14 @@ class RegistrationNode(Node):
             threading.Thread(target=old.close, name='relato-close', daemon=True).start()
         else:
             crosscheck = None
-            if registrar is not None and self._odometry.checker is not None:
-                crosscheck = get_crosscheck(cfg, registrar.network)
+            if plan.crosscheck and self._odometry.checker is not None:
+                crosscheck = get_crosscheck(cfg, (registrar or self._odometry.registrar).network)
             self._odometry.reconfigure(registrar, cfg.node, crosscheck, cfg.deskew)
         self._extrinsics.clear()
-        self.get_logger().info('parameters applied')
+        self.stats.add('parameter_changes')
+        self.get_logger().info(
+            f'parameters applied ({", ".join(sorted(plan.changed))}): {plan.describe()}'
+        )
 
     def _log_update(self, update: OdometryUpdate) -> None:
         log = self.get_logger()
@@ -397,14 +428,12 @@ class RegistrationNode(Node):
                      throttle_duration_sec=_THROTTLE_S)  # fmt: skip
         if update.reference_replaced:
             log.warning(f'reference replaced: {update.reason}')
-        elif update.status is Status.HELD:
-            log.warning(
-                f'registration failed, holding a constant-velocity guess: {update.reason}',
-                throttle_duration_sec=_THROTTLE_S,
-            )
+        if update.status is Status.HELD:
+            self._note_failure(f'holding a constant-velocity guess: {update.reason}')
         elif update.status in (Status.FAILED, Status.SKIPPED):
-            log.warning(f'scan {update.status.value}: {update.reason}',
-                        throttle_duration_sec=_THROTTLE_S)  # fmt: skip
+            self._note_failure(f'scan {update.status.value}: {update.reason}')
+        else:
+            self._note_success()
 
     # -- output -----------------------------------------------------------------------------
 
@@ -512,37 +541,57 @@ class RegistrationNode(Node):
 
     def _on_set_parameters(self, params: list[Any]) -> SetParametersResult:
         """Validates a change (the whole config, and the pipeline it needs); applies nothing."""
+        unknown = [p.name for p in params if not self.has_parameter(p.name)]
+        if unknown:  # (undeclared names reach here: the node allows them only to say this)
+            known = self.list_parameters([], 0).names
+            return SetParametersResult(
+                successful=False, reason='; '.join(unknown_reason(n, known) for n in unknown)
+            )
         try:
             new = apply_changes(self._config, {p.name: p.value for p in params})
         except ConfigError as err:
             return SetParametersResult(successful=False, reason=str(err))
-        registrar = service_registrar = None
-        changed = changed_sections(self._config, new)
-        if changed & _REGISTRAR_SECTIONS:
+        refusal = run_time_refusal(self._config, new)
+        if refusal is not None:
+            return SetParametersResult(successful=False, reason=refusal)
+        plan = plan_rebuild(self._config, new)
+        registrars = None
+        if plan.registrars:
+            keep = None if plan.network else self._odometry.registrar.network
             try:  # built here: weights that cannot be loaded refuse the change
-                registrar, service_registrar = build_registrars(new)
-            except (RelatoError, OSError, ValueError, RuntimeError) as err:
+                registrars = build_registrars(new, keep)
+            except Exception as err:  # noqa: BLE001 - any failure refuses, none escapes
                 return SetParametersResult(
                     successful=False, reason=f'the pipeline cannot be built: {err}'
                 )
-        self._accepted = (new, registrar, service_registrar, 'tracking' in changed)
+        self._accepted = (new, plan, registrars)
         return SetParametersResult(successful=True)
 
     def _after_set_parameters(self, params: list[Any]) -> None:
-        """Applies the change :meth:`_on_set_parameters` accepted."""
+        """Applies the change :meth:`_on_set_parameters` accepted: the config and the service's
+        registrar here, the odometry's part in the worker (between scans, or when idle)."""
         if self._accepted is None:
             return
-        new, registrar, service_registrar, rebuild = self._accepted
+        new, plan, registrars = self._accepted
         self._accepted = None
         old, self._config = self._config, new
-        if service_registrar is not None:
+        registrar = None
+        if registrars is not None:
+            registrar, service_registrar = registrars
             replaced, self._service_registrar = self._service_registrar, service_registrar
             replaced.close()  # its helper process (a call still on it prepares here instead)
-        if self._pending is not None:  # not applied yet: keep what the earlier change needs
-            _, earlier_registrar, earlier_rebuild = self._pending
-            registrar = registrar or earlier_registrar
-            rebuild = rebuild or earlier_rebuild
-        self._pending = (new, registrar, rebuild)
+        with self._pending_lock:
+            if self._pending is not None:  # not applied yet: keep what the earlier one needs
+                _, earlier_registrar, earlier = self._pending
+                registrar = registrar or earlier_registrar
+                plan = earlier | plan
+            self._pending = (new, registrar, plan)
+        with self._slot_cond:
+            self._slot_cond.notify()  # an idle worker applies it now
+        self._recreate_ros_interfaces(old, new)
+
+    def _recreate_ros_interfaces(self, old: RelatoConfig, new: RelatoConfig) -> None:
+        """The subscription (QoS) and the diagnostics timer (period) of a changed ``node``."""
         if _qos(old) != _qos(new):
             self.destroy_subscription(self._points_sub)
             self._points_sub = self._subscribe()
@@ -561,7 +610,26 @@ def make_executor(context: Any = None) -> PoolExecutor:
 
 
 def main(args: list[str] | None = None) -> None:
-    """Entry point of ``registration_node`` (``ros2 run relato_ros registration_node``)."""
+    """Entry point of ``registration_node`` (``ros2 run relato_ros registration_node``).
+
+    Exits 2 with one line when it cannot start (an unknown or invalid parameter, missing
+    weights), 0 on Ctrl-C at any moment (while starting, running or shutting down).
+    """
+    code = 0
+    try:
+        code = _run(args)
+    except KeyboardInterrupt:  # a Ctrl-C while shutting down after a first one
+        pass
+    finally:
+        try:
+            rclpy.try_shutdown()
+        except KeyboardInterrupt:
+            pass
+    if code:
+        raise SystemExit(code)
+
+
+def _run(args: list[str] | None) -> int:
     rclpy.init(args=args)
     node = None
     try:
@@ -576,11 +644,11 @@ def main(args: list[str] | None = None) -> None:
         if 'weights' in str(err):
             hint = ' (to run without the network: -p pipeline.coarse:=fpfh)'
         rclpy.logging.get_logger('registration_node').fatal(f'cannot start: {err}{hint}')
-        raise SystemExit(2) from err
+        return 2
     finally:
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
+    return 0
 
 
 if __name__ == '__main__':

@@ -17,14 +17,17 @@ Values are checked by ``RelatoConfig.from_dict`` (types, ranges, cross-field rul
 check the CLI's YAML files get, so integers are accepted for float fields (``max_scan_age: 1``)
 and anything else is rejected with the config's own message.
 
-``python -m relato_ros.parameters`` prints the parameter table (Markdown) for the README.
+``python -m relato_ros.parameters`` prints the parameter table (Markdown) for the README;
+``--yaml`` the params file ``config/registration_node.yaml`` (:func:`params_yaml`).
 """
 
 from __future__ import annotations
 
 import array
+import difflib
 import inspect
 import re
+import textwrap
 from dataclasses import fields
 from functools import lru_cache
 from typing import Any, get_type_hints
@@ -41,6 +44,10 @@ __all__ = [
     'apply_changes',
     'changed_sections',
     'parameter_table',
+    'params_yaml',
+    'run_time_refusal',
+    'unknown_overrides',
+    'unknown_reason',
 ]
 
 SECTIONS: tuple[str, ...] = tuple(f.name for f in fields(RelatoConfig))
@@ -166,21 +173,84 @@ def apply_changes(current: RelatoConfig, changes: dict[str, Any]) -> RelatoConfi
 
 
 def _not_a_parameter(name: str, section: str, key: str, offline: bool) -> None:
-    """Raises why ``name`` is no node parameter: an offline section's field, a name the
-    ``model`` section held before (architecture or training), or unknown.
+    """Raises why ``name`` is no node parameter (:func:`unknown_reason`).
 
     Raises:
         ConfigError: always.
     """
-    weights = 'architecture setting: it comes with the weights'
     if offline:
+        weights = 'architecture setting: it comes with the weights'
         raise ConfigError(f'{name} is not a node parameter ({weights})')
+    raise ConfigError(unknown_reason(name))
+
+
+def unknown_reason(name: str, known: tuple[str, ...] | None = None) -> str:
+    """Why ``name`` is no parameter, in one line, with the closest valid name: ``unknown
+    parameter 'deskew.enable'; did you mean 'deskew.enabled'?``. Also a name a section held
+    before (``now verify.min_fitness``), an architecture field (it comes with the weights) or a
+    training setting.
+
+    Args:
+        name: the name asked for.
+        known: every name the node has (default: the config's; the node adds rclpy's own,
+            e.g. ``use_sim_time``).
+    """
+    known = tuple(known) if known is not None else tuple(s.name for s in parameter_specs())
+    section, _, key = name.partition('.')
+    weights = 'architecture setting: it comes with the weights'
     if name in MOVED:
-        raise ConfigError(f'unknown parameter {name!r} (now {MOVED[name]})')
-    if section == 'model' and key in {f.name for f in fields(ArchitectureConfig)}:
-        raise ConfigError(f'{name} is not a node parameter ({weights}: architecture.{key})')
-    hint = " (training settings are relato train's, not node parameters)"
-    raise ConfigError(f'unknown parameter {name!r}' + (hint if section == 'model' else ''))
+        return f'unknown parameter {name!r} (now {MOVED[name]})'
+    if section == 'architecture' or (
+        section == 'model' and key in {f.name for f in fields(ArchitectureConfig)}
+    ):
+        return f'{name} is not a node parameter ({weights}: architecture.{key})'
+    close = difflib.get_close_matches(name, known, n=1, cutoff=0.8)
+    if close:
+        return f'unknown parameter {name!r}; did you mean {close[0]!r}?'
+    leaf = name.rpartition('.')[2]
+    same = [k for k in known if k.rpartition('.')[2] == leaf]
+    if same:
+        return f'unknown parameter {name!r}; did you mean {" or ".join(map(repr, same))}?'
+    if section == 'model':
+        training = "training settings are relato train's, not node parameters"
+        return f'unknown parameter {name!r} ({training})'
+    return (
+        f'unknown parameter {name!r} (every parameter: ros2 param list, or python -m '
+        'relato_ros.parameters)'
+    )
+
+
+def unknown_overrides(overrides: Any, known: Any) -> str | None:
+    """One line naming each override that is no parameter (``None``: every one is).
+
+    Args:
+        overrides: the names given (``-p``, ``--params-file``, ``parameter_overrides``).
+        known: the names the node declared.
+    """
+    known = tuple(known)
+    bad = [name for name in overrides if name not in known]
+    if not bad:
+        return None
+    return '; '.join(unknown_reason(name, known) for name in sorted(bad))
+
+
+def run_time_refusal(old: RelatoConfig, new: RelatoConfig) -> str | None:
+    """Why the change ``old -> new`` cannot take effect while the node runs (``None``: it can).
+
+    The process-wide settings that the pipeline applies when it is built can be set again but
+    not undone: glibc's heap setting stays once made (``pipeline.keep_heap``), and a BLAS or
+    torch thread cap stays until another cap replaces it (``0``, "the library's own", is no cap).
+    """
+    reasons = []
+    if old.pipeline.keep_heap and not new.pipeline.keep_heap:
+        reasons.append('pipeline.keep_heap: the heap setting is process-wide and stays once made')
+    if new.pipeline.blas_threads == 0 and old.pipeline.blas_threads != 0:
+        reasons.append("pipeline.blas_threads: 0 (BLAS's own) cannot lift a cap already set")
+    if new.model.threads == 0 and old.model.threads != 0:
+        reasons.append("model.threads: 0 (torch's own) cannot lift a cap already set")
+    if not reasons:
+        return None
+    return 'cannot change at run time (restart the node with it): ' + '; '.join(reasons)
 
 
 def changed_sections(old: RelatoConfig, new: RelatoConfig) -> set[str]:
@@ -241,5 +311,43 @@ def parameter_table() -> str:
     return '\n'.join(lines)
 
 
+# the sections a robot sets (frames, mounting, QoS, failure policy, motion compensation)
+ROBOT_SECTIONS: tuple[str, ...] = ('node', 'deskew')
+_YAML_HEADER = """\
+# Parameters of registration_node (`--ros-args --params-file config/registration_node.yaml`).
+# Generated from relato_core/config.py (`python -m relato_ros.parameters --yaml`; a test checks
+# that it is): the values are the defaults, the comments the config's. Change here what your
+# robot needs; every other parameter, with its default: `python -m relato_ros.parameters`.
+# A name that is not a parameter stops the node with the closest valid one.
+"""
+
+
+def _yaml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, list):
+        return '[' + ', '.join(_yaml_value(v) for v in value) + ']'
+    if isinstance(value, str):
+        return value if re.fullmatch(r'[A-Za-z_][\w/]*', value) else repr(value)
+    return repr(value)
+
+
+def params_yaml(sections: tuple[str, ...] = ROBOT_SECTIONS) -> str:
+    """The params file of ``sections`` (``config/registration_node.yaml``): each parameter with
+    its default and the config's comment above it."""
+    lines = [_YAML_HEADER.rstrip('\n'), 'registration_node:', '  ros__parameters:']
+    for section in sections:
+        lines.append(f'    {section}:')
+        for spec in parameter_specs():
+            if spec.name.partition('.')[0] != section:
+                continue
+            lines += textwrap.wrap(spec.description, 99, initial_indent='      # ',
+                                   subsequent_indent='      # ')  # fmt: skip
+            lines.append(f'      {spec.name.partition(".")[2]}: {_yaml_value(spec.default)}')
+    return '\n'.join(lines) + '\n'
+
+
 if __name__ == '__main__':
-    print(parameter_table())
+    import sys
+
+    print(params_yaml() if sys.argv[1:] == ['--yaml'] else parameter_table(), end='')

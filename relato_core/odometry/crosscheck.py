@@ -28,7 +28,7 @@ from relato_core.config import RelatoConfig
 from relato_core.geometry import transform_errors
 from relato_core.odometry.checks import trusted
 from relato_core.protocol import ClosableRegistration
-from relato_core.stage_registry import coarse_abilities
+from relato_core.stage_registry import coarse_abilities, reads
 
 __all__ = ['CrossCheck', 'CrossChecker', 'close_quietly', 'crosscheck_config', 'get_crosscheck']
 
@@ -184,6 +184,7 @@ class CrossChecker:
         return CrossCheck(job.stamp_ns, agreed, job.increment, T, (re, te), msg)
 
 
+@reads('pipeline')
 def crosscheck_config(config: RelatoConfig) -> RelatoConfig:
     """The cross-check's registrar config: the global path without the classical fallback
     (an answer the network is not sure of is inconclusive, not a second opinion worth 1 s), on
@@ -191,6 +192,7 @@ def crosscheck_config(config: RelatoConfig) -> RelatoConfig:
     return config.replace('pipeline', fallback='none', parallel_prepare=False)
 
 
+@reads('tracking', 'pipeline', 'model', crosscheck_config, 'relato_core.registrar:Registrar')
 def get_crosscheck(config: RelatoConfig, network: Any = None) -> ClosableRegistration | None:
     """The cross-check's registrar for ``config`` (``None``: no cross-check).
 

@@ -38,6 +38,7 @@ from relato_core.geometry.se3 import rigid_inverse
 from relato_core.geometry.voxel import voxel_means
 from relato_core.odometry.threshold import AdaptiveThreshold
 from relato_core.preprocess import ring_spacing
+from relato_core.stage_registry import reads
 
 __all__ = ['LocalMapTracker', 'TrackResult', 'TrackScan', 'get_tracking']
 
@@ -353,6 +354,7 @@ class LocalMapTracker:
         return out
 
 
+@reads('tracking', 'preprocess', 'refine', 'verify', 'pipeline')
 def get_tracking(config: RelatoConfig) -> LocalMapTracker:
     """The tracker of ``config.tracking``, with the range floor, the neighbours, the fitness
     radius, the degeneracy bound and the threads of the pair pipeline's sections."""

@@ -72,6 +72,7 @@ from relato_core.odometry.crosscheck import CrossCheck, CrossChecker, close_quie
 from relato_core.odometry.local_map import LocalMapTracker, TrackResult, TrackScan, get_tracking
 from relato_core.odometry.updates import Path, Status, TrackedUpdate, tracked_update
 from relato_core.protocol import ClosableRegistration, OdometryRegistration, RegistrationResult
+from relato_core.stage_registry import reads
 from relato_core.stages.deskew import Compensation, Compensator, RawScan, get_compensator
 
 __all__ = ['TrackingOdometry', 'get_odometry', 'global_config']
@@ -201,6 +202,7 @@ class TrackingOdometry:
         self.compensator.reset()
         self.tracker.reset()
 
+    @reads('node', 'deskew')  # the sections it takes in place (the rest: a new odometry)
     def reconfigure(
         self,
         registrar: OdometryRegistration | None,
@@ -673,6 +675,7 @@ class TrackingOdometry:
                               reference_replaced=replaced)  # fmt: skip
 
 
+@reads('tracking')
 def global_config(config: RelatoConfig) -> RelatoConfig:
     """The odometry's global-path registrar config: the fallback checks a passing answer only
     below ``tracking.confident_fitness`` (the answer is verified again against the local map
@@ -680,6 +683,7 @@ def global_config(config: RelatoConfig) -> RelatoConfig:
     return config.replace('verify', confident_fitness=config.tracking.confident_fitness)
 
 
+@reads('node', 'tracking', 'deskew', get_tracking)
 def get_odometry(
     config: RelatoConfig,
     registrar: OdometryRegistration,

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 import numpy as np
 
 from relato_core.config import FpfhConfig, RelatoConfig
-from relato_core.stage_registry import CoarseAbilities, coarse_abilities
+from relato_core.stage_registry import CoarseAbilities, coarse_abilities, reads
 from relato_core.stages.prepare import Cloud
 
 if TYPE_CHECKING:
@@ -176,18 +176,22 @@ class NoCoarse(_Classical):
 Network = Callable[[], 'NetworkEstimator']  # the shared estimator, loaded on first call
 
 
+@reads()  # the network is the registrar's (relato_core.registrar.Network)
 def _network(config: RelatoConfig, network: Network) -> CoarseStage:
     return NetworkCoarse(network)
 
 
+@reads('relato_core.stages.coarse:get_fpfh')
 def _fpfh(config: RelatoConfig, network: Network) -> CoarseStage:
     return get_fpfh(config)
 
 
+@reads()
 def _none(config: RelatoConfig, network: Network) -> CoarseStage:
     return NoCoarse()
 
 
+@reads('preprocess', 'fpfh')
 def get_fpfh(config: RelatoConfig) -> FpfhCoarse:
     """FPFH + RANSAC of the ``fpfh`` section on the refiner's grid."""
     pre = config.preprocess
@@ -202,6 +206,7 @@ COARSE: dict[str, Callable[[RelatoConfig, Network], CoarseStage]] = {
 }
 
 
+@reads('pipeline', *COARSE.values())
 def get_coarse(config: RelatoConfig, network: Network) -> CoarseStage:
     """The coarse stage named by ``pipeline.coarse`` (``network`` loads the estimator lazily)."""
     return COARSE[config.pipeline.coarse](config, network)

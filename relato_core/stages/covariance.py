@@ -13,6 +13,7 @@ import numpy as np
 from relato_core import covariance as cov
 from relato_core.config import RelatoConfig, VerifyConfig
 from relato_core.geometry import apply_transform
+from relato_core.stage_registry import reads
 from relato_core.stages.hypotheses import Hypothesis
 from relato_core.stages.prepare import Cloud
 
@@ -48,6 +49,7 @@ class Covariance:
         h.residual_variance = float(np.sum(r**2) / max(len(r) - 6, 1))
 
 
+@reads('verify', 'pipeline')
 def get_covariance(config: RelatoConfig) -> Covariance:
     """The covariance stage (``verify.inlier_distance``, ``covariance_scale``; its threads)."""
     return Covariance(config.verify, config.pipeline.threads)

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from typing import Protocol
 
 from relato_core.config import RelatoConfig, VerifyConfig
-from relato_core.stage_registry import coarse_abilities
+from relato_core.stage_registry import coarse_abilities, reads
 from relato_core.stages.coarse import FpfhCoarse, get_fpfh
 from relato_core.stages.hypotheses import Hypothesis
 from relato_core.stages.prepare import Cloud
@@ -47,12 +47,14 @@ class FpfhFallback:
         return [Hypothesis('fallback', T.copy(), T.copy())]
 
 
+@reads('pipeline', 'verify', get_fpfh)
 def _fpfh(config: RelatoConfig) -> FallbackStage | None:
     if not coarse_abilities(config.pipeline.coarse).checked_by_fallback:
         return None
     return FpfhFallback(get_fpfh(config), config.verify)
 
 
+@reads()
 def _none(config: RelatoConfig) -> FallbackStage | None:
     return None
 
@@ -64,6 +66,7 @@ FALLBACKS: dict[str, Callable[[RelatoConfig], FallbackStage | None]] = {
 }
 
 
+@reads('pipeline', *FALLBACKS.values())
 def get_fallback(config: RelatoConfig) -> FallbackStage | None:
     """The fallback named by ``pipeline.fallback`` (``None`` when there is none)."""
     return FALLBACKS[config.pipeline.fallback](config)

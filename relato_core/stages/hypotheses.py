@@ -13,6 +13,7 @@ import numpy as np
 
 from relato_core.config import HypothesesConfig, RelatoConfig
 from relato_core.geometry import rot_z, transform_errors
+from relato_core.stage_registry import reads
 from relato_core.stages.coarse import Coarse
 
 __all__ = ['Hypothesis', 'Hypotheses', 'Distinct', 'get_hypotheses']
@@ -81,6 +82,7 @@ class Hypotheses:
         return out
 
 
+@reads('hypotheses')
 def get_hypotheses(config: RelatoConfig) -> Hypotheses:
     """The hypotheses stage of the ``hypotheses`` section."""
     return Hypotheses(config.hypotheses)

@@ -19,7 +19,7 @@ import small_gicp
 from relato_core.config import PipelineConfig, PreprocessConfig, RelatoConfig
 from relato_core.errors import DataError
 from relato_core.preprocess import PreparedCloud, derived_min_range, preprocess, valid_points
-from relato_core.stage_registry import coarse_abilities
+from relato_core.stage_registry import coarse_abilities, reads
 
 __all__ = ['Cloud', 'Preparer', 'ensure_points', 'get_preparer']
 
@@ -211,6 +211,7 @@ class Preparer:
         return cloud
 
 
+@reads('preprocess', 'pipeline', 'refine')
 def get_preparer(config: RelatoConfig) -> Preparer:
     """The prepare stage of ``config`` (``preprocess`` section, ``pipeline.preprocess``)."""
     return Preparer(config.preprocess, config.pipeline, config.refine.neighbours)

@@ -20,6 +20,7 @@ import small_gicp
 from relato_core.config import RefineConfig, RelatoConfig
 from relato_core.fitness import SCORE_POINTS, inlier_fitness, stride
 from relato_core.geometry import transform_errors
+from relato_core.stage_registry import reads
 from relato_core.stages.hypotheses import Hypothesis
 from relato_core.stages.prepare import Cloud
 
@@ -122,14 +123,17 @@ class PointToPlane:
         return refine_point_to_plane(s, t, T, schedule, self.iterations)
 
 
+@reads('refine', 'pipeline')
 def _gicp(config: RelatoConfig) -> LocalRefiner | None:
     return Gicp(config.refine, config.pipeline.threads)
 
 
+@reads('refine')
 def _point_to_plane(config: RelatoConfig) -> LocalRefiner | None:
     return PointToPlane(config.refine)
 
 
+@reads()
 def _none(config: RelatoConfig) -> LocalRefiner | None:
     return None
 
@@ -220,6 +224,7 @@ class Refine:
         return bool(re < self.basin[0] and te < self.basin[1])
 
 
+@reads('pipeline', 'refine', 'verify', 'hypotheses', *REFINERS.values())
 def get_refine(config: RelatoConfig) -> Refine:
     """The refine stage: the ``pipeline.refine`` method and the ``refine`` section."""
     return Refine(

@@ -47,6 +47,7 @@ from relato_core.ambiguity import (
 )
 from relato_core.config import RelatoConfig, VerifyConfig
 from relato_core.geometry import transform_errors
+from relato_core.stage_registry import reads
 from relato_core.stages.hypotheses import Distinct, Hypothesis
 from relato_core.stages.prepare import Cloud
 
@@ -273,6 +274,7 @@ def _tilt_deg(T: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(T[2, 2], -1.0, 1.0))))
 
 
+@reads('hypotheses', 'verify', 'pipeline')
 def get_verify(
     config: RelatoConfig, covariance: Callable[[Hypothesis, Cloud, Cloud], np.ndarray]
 ) -> Verify:

@@ -8,6 +8,7 @@ import random
 from pathlib import Path
 
 import pytest
+import yaml
 
 from relato_core.config import RelatoConfig, flatten, load_config
 from relato_core.errors import ConfigError
@@ -17,6 +18,7 @@ from relato_ros.parameters import (
     config_from_flat,
     parameter_specs,
     parameter_table,
+    params_yaml,
 )
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -90,10 +92,17 @@ def test_apply_changes_validates_the_whole_config():
         config_from_flat({'nosection': 1})
 
 
-def test_shipped_yaml_is_a_valid_config():
-    cfg = load_config(ROOT / 'config' / 'registration_node.yaml')
-    assert cfg.node.odom_frame == 'odom'
-    assert cfg.node.base_frame == 'base_link'
+def test_shipped_yaml_is_generated_from_the_config():
+    """The params file restates no default by hand: it is ``params_yaml()``, and reads back as
+    the default config (regenerate: python -m relato_ros.parameters --yaml > config/...)."""
+    path = ROOT / 'config' / 'registration_node.yaml'
+    assert path.read_text() == params_yaml(), 'regenerate config/registration_node.yaml'
+    assert load_config(path) == RelatoConfig().validate()
+    changed = RelatoConfig().replace('node', odom_frame='odom_x', sensor_extrinsic=[1.0] * 6)
+    text = params_yaml().replace('odom_frame: odom', 'odom_frame: odom_x')
+    text = text.replace('[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]', '[1.0, 1.0, 1.0, 1.0, 1.0, 1.0]')
+    values = yaml.safe_load(text)['registration_node']['ros__parameters']
+    assert RelatoConfig.from_dict(values) == changed
 
 
 @pytest.fixture
