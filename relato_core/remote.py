@@ -145,6 +145,9 @@ class _Child:
                 [sys.executable, '-m', 'relato_core.remote_child', *args],
                 pass_fds=tuple(fds),
                 stdin=subprocess.DEVNULL,
+                # its own process group: a Ctrl-C in the terminal reaches the parent only, which
+                # ends the child (one still importing would print a traceback otherwise)
+                process_group=0,
             )
         except OSError as err:
             mine.close()

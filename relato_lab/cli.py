@@ -4,8 +4,8 @@ Each module named in ``COMMANDS`` provides ``configure(parser)`` (adds its argum
 ``run(args) -> int``. Modules are imported only when their command runs, so ``relato --help``
 stays fast and a broken optional dependency only breaks its own command. The commands in
 ``NEEDS_ROS`` set up the ROS environment themselves (``relato_ros.environment``). A user's
-mistake (a bad argument, a missing file, no set-up) ends in one line on stderr and a non-zero
-exit, not a traceback.
+mistake (a bad argument, a missing file, no set-up) ends in one line on stderr and exit code 2,
+not a traceback; Ctrl-C in one line and 130.
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(module.run(args) or 0)
     except (RelatoError, OSError) as err:  # OSError: a missing or unreadable file
         print(f'relato {name}: error: {err}', file=sys.stderr)
-        return 1
+        return 2
     except KeyboardInterrupt:
         print(f'relato {name}: interrupted', file=sys.stderr)
         return 130

@@ -21,6 +21,7 @@ import argparse
 import csv
 import json
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -315,8 +316,8 @@ def run(args: argparse.Namespace) -> int:
         edges = [float(v) for v in args.bands.split(',') if v]
         rows = evaluate(est, seq, levels, steps, args.chain, args.per_step)
     except RelatoError as err:
-        print(f'relato evaluate: {err}')
-        return 1
+        print(f'relato evaluate: error: {err}', file=sys.stderr)
+        return 2
     summary = summarise(rows)
     title = (
         f'variant {args.variant}, weights {args.weights}, K {est.model_cfg.top_k}, '

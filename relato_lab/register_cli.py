@@ -4,6 +4,10 @@ Reads ``.bin`` (KITTI), ``.pcd``, ``.ply`` and ``.npy``. ``--method`` picks the 
 or one of the peers; ``--yaw`` rotates the source about z first (a large-rotation demo);
 ``--json`` prints one JSON object for scripts; ``--png`` writes a before/after top view.
 
+The inputs are checked before the registration's modules (torch, Open3D, small_gicp) load: a
+missing, empty or truncated file, or one whose numbers are no coordinates in metres (random
+bytes), is refused in one line within a second.
+
 Example:
     relato register 000005.bin 000000.bin --yaw 135 --png out.png
 """
@@ -11,21 +15,30 @@ Example:
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
+import os
+import re
 import sys
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from relato_core.config import load_config
-from relato_core.errors import RelatoError
-from relato_core.geometry import rot_z
-from relato_core.stages.coarse import COARSE
-from relato_lab.data.kitti import load_cloud
+from relato_core.errors import DataError, RelatoError
+from relato_core.stage_registry import COARSE_ABILITIES
 from relato_lab.methods import METHODS, make_method
 
-__all__ = ['configure', 'run', 'register_pair', 'write_png', 'METHODS']
+__all__ = ['MAX_COORDINATE', 'check_cloud', 'configure', 'read_cloud', 'register_pair',
+           'run', 'write_png', 'METHODS']  # fmt: skip
+
+# m: no LiDAR measures this far; a cloud with more than a few such points is not in metres
+MAX_COORDINATE = 10_000.0
+_SUFFIXES = ('.bin', '.npy', '.pcd', '.ply')  # what relato_lab.data.kitti.load_cloud reads
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -34,7 +47,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('target', type=Path, help='target cloud (.bin .pcd .ply .npy)')
     parser.add_argument('--method', choices=list(METHODS), default='relato', help='default relato')
     parser.add_argument('--config', type=Path, help='YAML config (sections as config.py)')
-    parser.add_argument('--coarse', choices=list(COARSE), help='override pipeline.coarse')
+    parser.add_argument(
+        '--coarse', choices=list(COARSE_ABILITIES), help='override pipeline.coarse'
+    )
     parser.add_argument('--yaw', type=float, default=0.0, help='rotate the source first (deg)')
     parser.add_argument('--json', action='store_true', help='print one JSON object')
     parser.add_argument('--png', type=Path, help='write a before/after top view here')
@@ -114,21 +129,121 @@ def write_png(
     plt.close(fig)
 
 
+def check_file(path: Path) -> None:
+    """What can be told of a cloud file without reading it: it exists, has a known suffix, is
+    not empty and (``.bin``) holds whole points.
+
+    Raises:
+        DataError: one line saying what is wrong.
+    """
+    suffix = path.suffix.lower()
+    if suffix not in _SUFFIXES:
+        raise DataError(f'unsupported cloud format {suffix!r} ({path}); use {_SUFFIXES}')
+    if not path.is_file():
+        raise DataError(f'cloud file not found: {path}')
+    size = path.stat().st_size
+    if size == 0:
+        raise DataError(f'{path}: empty file (0 bytes)')
+    if suffix == '.bin' and size % 16:
+        raise DataError(f'{path}: size {size} B is not a multiple of 16 (float32 x, y, z, r)')
+
+
+def check_cloud(points: np.ndarray, path: Path) -> None:
+    """Refuses a cloud whose numbers are no coordinates in metres (random bytes, another dtype):
+    no finite point, or more than 1 % of the finite ones beyond :data:`MAX_COORDINATE`.
+    Non-finite points alone are allowed (organised clouds mark missing returns so).
+
+    Raises:
+        DataError: one line with the counts.
+    """
+    xyz = points[:, :3]
+    finite = np.isfinite(xyz).all(axis=1)
+    n_finite = int(finite.sum())
+    if n_finite == 0:
+        raise DataError(f'{path}: none of its {len(xyz)} points is finite: not a point cloud')
+    far = int((np.abs(xyz[finite]) > MAX_COORDINATE).any(axis=1).sum())
+    if far > 0.01 * n_finite:
+        raise DataError(
+            f'{path}: {far} of {len(xyz)} points lie beyond {MAX_COORDINATE / 1000:g} km and '
+            f'{len(xyz) - n_finite} are not finite: not a point cloud in metres (random data, '
+            'or not float32 x, y, z, r?)'
+        )
+
+
+@contextmanager
+def _quiet_library() -> Iterator[list[str]]:
+    """Keeps what C++ libraries (Open3D) print on fds 1 and 2 off the terminal; the text is
+    handed back (the caller puts it in its error when the read failed)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    said: list[str] = []
+    with tempfile.TemporaryFile(mode='w+b') as sink:
+        try:
+            os.dup2(sink.fileno(), 1)
+            os.dup2(sink.fileno(), 2)
+            yield said
+        finally:
+            _flush_c_stdio()  # a pipe's C stdout is block-buffered: flushed into the sink
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            for fd in saved:
+                os.close(fd)
+            sink.seek(0)
+            said.extend(sink.read().decode(errors='replace').split('\n'))
+
+
+def _flush_c_stdio() -> None:
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):
+        pass
+
+
+def read_cloud(path: Path) -> np.ndarray:
+    """The cloud at ``path``, checked (:func:`check_file`, :func:`check_cloud`).
+
+    Raises:
+        DataError: one line saying what is wrong.
+    """
+    check_file(path)
+    from relato_lab.data.kitti import load_cloud
+
+    if path.suffix.lower() in ('.pcd', '.ply'):
+        with _quiet_library() as said:
+            try:
+                points = load_cloud(path)
+            except DataError:
+                points = None
+        if points is None:
+            lines = [re.sub(r'\x1b\[[0-9;]*m|\[Open3D \w+\]', '', line).strip() for line in said]
+            detail = next((line for line in reversed(lines) if line), 'no points')  # its cause
+            raise DataError(f'{path}: not a readable point cloud ({detail})')
+    else:
+        points = load_cloud(path)
+    check_cloud(points, path)
+    return points
+
+
 def run(args: argparse.Namespace) -> int:
     """Runs the command; 0 when the registration succeeded, 1 when untrusted, 2 on errors."""
     try:
+        for path in (args.source, args.target):
+            check_file(path)  # before anything is loaded
         config = load_config(args.config)
         if args.coarse:
             config = config.replace('pipeline', coarse=args.coarse)
-        source = load_cloud(args.source)
-        target = load_cloud(args.target)
+        source = read_cloud(args.source)
+        target = read_cloud(args.target)
         if args.yaw:
+            from relato_core.geometry import rot_z
+
             R = rot_z(np.deg2rad(args.yaw))
             source = source.copy()
             source[:, :3] = source[:, :3] @ R[:3, :3].T.astype(source.dtype)
         out = register_pair(source, target, args.method, config)
     except RelatoError as err:
-        print(f'relato register: {err}', file=sys.stderr)
+        print(f'relato register: error: {err}', file=sys.stderr)
         return 2
     out['source'], out['target'], out['yaw_deg'] = str(args.source), str(args.target), args.yaw
     if args.png:

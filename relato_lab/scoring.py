@@ -763,7 +763,7 @@ def run(args: argparse.Namespace) -> int:
         )
     except DataError as err:
         print(f'relato score: error: {err}', file=sys.stderr)
-        return 1
+        return 2
     print(format_table(scores))
     write_report(scores, gt, trajs, args.json, args.png)
     for label, path in (('JSON', args.json), ('PNG', args.png)):

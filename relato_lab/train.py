@@ -21,6 +21,7 @@ import datetime
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -788,7 +789,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         val = Trainer(args).run()
     except (RelatoError, ConfigError) as err:
-        print(f'relato train: {err}')
-        return 1
+        print(f'relato train: error: {err}', file=sys.stderr)
+        return 2
     print(json.dumps({'iterations_done': True, **val}))
     return 0

@@ -672,7 +672,7 @@ def run(args: argparse.Namespace) -> int:
         )
     except DataError as err:
         print(f'relato kitti2bag: error: {err}', file=sys.stderr)
-        return 1
+        return 2
     span = (summary.stamps_ns[-1] - summary.stamps_ns[0]) / _NS
     print(
         f'kitti2bag: wrote {len(summary.frames)} scans (frames {summary.frames[0]}..'

@@ -6,12 +6,14 @@ import argparse
 import shutil
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from relato_core.errors import DataError, RelatoError
 from relato_lab.replay.bag import STORAGES
-from relato_lab.replay.baseline import append_kiss, run_kiss_icp
 from relato_lab.replay.map import DEFAULT_VOXEL_M
-from relato_lab.replay.run import OUTPUT_FILES, ReplayResult, replay
+
+if TYPE_CHECKING:
+    from relato_lab.replay.run import ReplayResult
 
 __all__ = ['configure', 'run']
 
@@ -65,8 +67,31 @@ def print_outputs(result: ReplayResult) -> None:
         print(f'replay: MCAP for Foxglove (clouds, /tf, /odom, ground truth): {mcap}')
 
 
+def check_bag(bag: Path) -> None:
+    """What is missing for ``bag`` to be a ROS 2 bag, said before the node starts.
+
+    Raises:
+        DataError: no such path, or a folder without ``metadata.yaml``.
+    """
+    if not bag.exists():
+        raise DataError(f'cannot open bag {bag}: no such file or folder')
+    if bag.is_dir() and not (bag / 'metadata.yaml').is_file():
+        raise DataError(
+            f'cannot open bag {bag}: the folder has no metadata.yaml (a ROS 2 bag is a folder '
+            'with metadata.yaml beside its .db3 or .mcap files: relato kitti2bag, ros2 bag record)'
+        )
+
+
 def run(args: argparse.Namespace) -> int:
     """Replays, scores, prints the table and where the files are."""
+    try:
+        check_bag(args.bag)
+    except DataError as err:
+        print(f'relato replay: error: {err}', file=sys.stderr)
+        return 2
+    # the node, rclpy and the scoring load only for a bag (seconds)
+    from relato_lab.replay.baseline import append_kiss, run_kiss_icp
+    from relato_lab.replay.run import OUTPUT_FILES, replay
     from relato_lab.scoring import format_table, read_odometry, score_bags, write_report
 
     out = args.out or args.bag.with_name(args.bag.name + '_replay')
@@ -116,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
         scores, gt, trajs = score_bags(result.out_bag, result.out_bag)
     except (RelatoError, DataError) as err:
         print(f'relato replay: error: {err}', file=sys.stderr)
-        return 1
+        return 2
     print(format_table(scores))
     print(f'node parameters: {" ".join(args.param) or "(the defaults)"}')
     json_path, png_path = out / 'score.json', out / 'trajectory.png'

@@ -229,7 +229,7 @@ def test_cli(kitti00_seq: Path, tmp_path: Path, capsys) -> None:
     out = capsys.readouterr().out
     assert 'skipped 4 missing frame(s): [11, 12, 13, 14]' in out
     assert 'k * 90 deg' in out
-    assert cli_main([*argv, '--no-progress']) == 1  # exists already
+    assert cli_main([*argv, '--no-progress']) == 2  # exists already
     assert 'exists already' in capsys.readouterr().err  # one line on stderr
 
 

@@ -189,5 +189,5 @@ def test_score_bags_and_cli(kitti00_seq: Path, tmp_path: Path, capsys) -> None:
     data = json.loads(json_path.read_text())
     assert data['relato']['num_success'] == 6 and len(data['relato']['per_scan']) == 6
     assert png_path.stat().st_size > 10_000
-    assert cli_main(['score', str(gt_bag)]) == 1  # no estimate in a ground-truth bag
+    assert cli_main(['score', str(gt_bag)]) == 2  # no estimate in a ground-truth bag
     assert 'no estimate' in capsys.readouterr().err  # one line on stderr

@@ -197,7 +197,7 @@ class TestCli:
     def test_cli_rejects_bad_trajectory(
         self, tmp_path: Path, capsys: pytest.CaptureFixture
     ) -> None:
-        assert relato_main(['synth', str(tmp_path), '--trajectory', 'nope.txt']) == 1
+        assert relato_main(['synth', str(tmp_path), '--trajectory', 'nope.txt']) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith('relato synth: error:') and 'neither' in err[0]
 
