@@ -210,6 +210,10 @@ def read_cloud(path: Path) -> np.ndarray:
     from relato_lab.data.kitti import load_cloud
 
     if path.suffix.lower() in ('.pcd', '.ply'):
+        import open3d as o3d
+
+        # its warnings are C++ streams that a pipe buffers past any capture: off for the read
+        o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
         with _quiet_library() as said:
             try:
                 points = load_cloud(path)
@@ -217,7 +221,7 @@ def read_cloud(path: Path) -> np.ndarray:
                 points = None
         if points is None:
             lines = [re.sub(r'\x1b\[[0-9;]*m|\[Open3D \w+\]', '', line).strip() for line in said]
-            detail = next((line for line in reversed(lines) if line), 'no points')  # its cause
+            detail = next((line for line in reversed(lines) if line), 'Open3D read no points')
             raise DataError(f'{path}: not a readable point cloud ({detail})')
     else:
         points = load_cloud(path)

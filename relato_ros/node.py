@@ -218,8 +218,9 @@ class RegistrationNode(Node):
             f'{cfg.node.queue_depth}) -> {outputs}; frames {cfg.node.odom_frame} -> '
             f'{cfg.node.base_frame}, TF {tf}; coarse={coarse}, refine={cfg.pipeline.refine}, '
             f'tracking={"on" if cfg.tracking.enabled else "off"}, deskew={deskew}, '
-            f'on_failure={cfg.node.on_failure}; services {self._register_srv.srv_name}, '
-            f'{self._reset_srv.srv_name}'
+            f'on_failure={cfg.node.on_failure}; services '
+            f'{self.resolve_service_name(self._register_srv.srv_name)}, '
+            f'{self.resolve_service_name(self._reset_srv.srv_name)}'
         )
 
     @property

@@ -160,6 +160,7 @@ from relato_lab.cli import main
 code = main(['register', *sys.argv[1:]])
 heavy = [m for m in ('torch', 'open3d', 'small_gicp', 'numba', 'rclpy') if m in sys.modules]
 print('exit', code, 'loaded', ','.join(heavy) or 'none')
+sys.exit(code)
 """
 
 

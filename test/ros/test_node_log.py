@@ -77,7 +77,7 @@ def test_the_ready_line_names_the_topics_after_remapping_and_the_settings(remapp
     assert '/velodyne_points (reliable, depth 5) -> /lidar/odom, /transform' in line
     assert 'frames world -> base_link, TF world -> base_link' in line
     assert 'coarse=none' in line and 'refine=gicp' in line and 'deskew=auto' in line
-    assert "'points'" not in line
+    assert 'services /register_clouds, /reset' in line and "'points'" not in line
 
 
 def test_failed_scans_in_a_row_are_logged_with_their_count(remapped, capfd):
