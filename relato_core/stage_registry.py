@@ -121,6 +121,8 @@ def sections_read(*parts: Any) -> frozenset[str]:
             out.add(part)
             continue
         declared = getattr(part, 'reads_parts', None)
+        if declared is None and isinstance(getattr(part, 'sections', None), tuple):
+            declared = part.sections  # a stage class that names its sections as an attribute
         if declared is None:
             raise TypeError(
                 f'{part!r} declares no config sections (relato_core.stage_registry.reads)'

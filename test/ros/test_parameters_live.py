@@ -128,7 +128,7 @@ def _check_applied(node: Any, old: dict[str, Any], sections: set[str], cfg: Rela
             assert _section(new[name].config, section) == _section(want, section), name
     odometry = new['odometry']
     assert odometry.config == cfg.tracking and odometry.tracker.config == cfg.tracking
-    assert odometry.deskew == cfg.deskew
+    assert odometry.compensator.config == cfg.deskew
     assert odometry._cfg == cfg.node  # noqa: SLF001 - the failure policy it applies
     assert node.config == cfg
 
