@@ -200,6 +200,23 @@ def _flush_c_stdio() -> None:
         pass
 
 
+def _raw_points(path: Path) -> np.ndarray | None:
+    """The numbers of a ``.bin`` or ``.npy`` file as ``(N, 3+)``, read with numpy alone for
+    :func:`check_cloud` (``None``: another format, or not an ``(N, 3+)`` array, which the
+    loader then refuses)."""
+    suffix = path.suffix.lower()
+    try:
+        if suffix == '.bin':
+            return np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+        if suffix == '.npy':
+            array = np.load(path, mmap_mode='r', allow_pickle=False)
+            if array.ndim == 2 and array.shape[1] >= 3 and array.dtype.kind == 'f':
+                return np.asarray(array)
+    except (OSError, ValueError):
+        return None
+    return None
+
+
 def read_cloud(path: Path) -> np.ndarray:
     """The cloud at ``path``, checked (:func:`check_file`, :func:`check_cloud`).
 
@@ -207,6 +224,9 @@ def read_cloud(path: Path) -> np.ndarray:
         DataError: one line saying what is wrong.
     """
     check_file(path)
+    raw = _raw_points(path)
+    if raw is not None:  # refused before the loader (and what it imports) is loaded
+        check_cloud(raw, path)
     from relato_lab.data.kitti import load_cloud
 
     if path.suffix.lower() in ('.pcd', '.ply'):
