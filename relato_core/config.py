@@ -53,6 +53,7 @@ __all__ = [
     'DeskewConfig',
     'DESKEW_SOURCES',
     'NodeConfig',
+    'MapConfig',
     'RelatoConfig',
     'build_section',
     'flatten',
@@ -515,6 +516,47 @@ class DeskewConfig:
 
 
 @dataclass
+class MapConfig:
+    """Saved maps and relocalisation in them (``relato map build``, ``relato relocalise``, the
+    node's ``relocalise`` service; relato_core/localisation)."""
+
+    path: str = ''  # the node's map file ('': no map, odometry only)
+    frame: str = 'map'  # the map's TF frame (map -> node.odom_frame is published)
+    relocalise_on_start: bool = True  # the node relocalises its first scans until one verifies
+    keyframe_distance: float = 4.0  # m; map build: a keyframe every this far ...
+    keyframe_angle_deg: float = 30.0  # ... or this much turn (whichever first)
+    voxel_size: float = 0.3  # m; the merged map's grid (refinement and verification target)
+    retrieval_keys: int = 24  # keyframes nearest by the ring key, re-ranked by Scan Context
+    candidates: int = 4  # the best re-ranked keyframes registered against
+    extra_candidates: int = 4  # more when none of those verified (0: none)
+    min_fitness: float = 0.55  # share of the query's structure (off the ground) on the map
+    inlier_distance: float = 0.3  # m; ... within this of a map point
+    max_inlier_rmse: float = 0.2  # m; their RMSE above this: refused (0.3 m map: ~0.12)
+    ambiguity_margin: float = 0.08  # a distinct place this close in fitness: refused
+    distinct_translation: float = 2.0  # m; answers farther apart are distinct places
+    distinct_rotation_deg: float = 10.0  # ...or turned by more than this
+    crop_radius: float = 70.0  # m; the map around the answer that it is refined against
+    max_initialpose_distance: float = 10.0  # m; /initialpose: candidates within this of it first
+
+    def validate(self) -> None:
+        _check(bool(self.frame), 'map.frame must not be empty')
+        _check(self.keyframe_distance > 0.0, 'map.keyframe_distance must be > 0')
+        _check(self.keyframe_angle_deg > 0.0, 'map.keyframe_angle_deg must be > 0')
+        _check(self.voxel_size > 0.0, 'map.voxel_size must be > 0')
+        _check(self.retrieval_keys >= 1, 'map.retrieval_keys must be >= 1')
+        _check(1 <= self.candidates <= self.retrieval_keys, 'map.candidates in [1, keys]')
+        _check(self.extra_candidates >= 0, 'map.extra_candidates must be >= 0')
+        _check(0.0 < self.min_fitness <= 1.0, 'map.min_fitness must be in (0, 1]')
+        _check(self.inlier_distance > 0.0, 'map.inlier_distance must be > 0')
+        _check(self.max_inlier_rmse > 0.0, 'map.max_inlier_rmse must be > 0')
+        _check(0.0 <= self.ambiguity_margin <= 1.0, 'map.ambiguity_margin must be in [0, 1]')
+        _check(self.distinct_translation > 0.0, 'map.distinct_translation must be > 0')
+        _check(self.distinct_rotation_deg > 0.0, 'map.distinct_rotation_deg must be > 0')
+        _check(self.crop_radius > 0.0, 'map.crop_radius must be > 0')
+        _check(self.max_initialpose_distance > 0.0, 'map.max_initialpose_distance must be > 0')
+
+
+@dataclass
 class RelatoConfig:
     """All sections together (``architecture`` is offline: see :data:`OFFLINE_SECTIONS`)."""
 
@@ -529,6 +571,7 @@ class RelatoConfig:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     deskew: DeskewConfig = field(default_factory=DeskewConfig)
     node: NodeConfig = field(default_factory=NodeConfig)
+    map: MapConfig = field(default_factory=MapConfig)
 
     def validate(self) -> RelatoConfig:
         for f in fields(self):

@@ -30,6 +30,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'kitti2bag': ('relato_lab.data.kitti2bag', 'convert a KITTI sequence to a ROS 2 bag'),
     'replay': ('relato_lab.replay.cli', 'replay a bag through the live node and score it'),
     'score': ('relato_lab.scoring', 'score an output bag against ground truth'),
+    'map': ('relato_lab.map_cli', 'build a saved map (build) or look at one (show)'),
+    'relocalise': ('relato_lab.relocalise_cli', 'where is this scan in a map (any yaw, no guess)'),
+    'benchmark-relocalise': (
+        'relato_lab.relocalise_benchmark',
+        'relocalisation in maps vs FPFH+RANSAC, KISS-Matcher, Scan Context + ICP',
+    ),
 }
 NEEDS_ROS = frozenset({'replay'})
 

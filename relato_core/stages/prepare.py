@@ -104,7 +104,7 @@ def ensure_points(points: np.ndarray) -> np.ndarray:
 
 
 class Preparer:
-    """Prepares scans for one configuration (thread-safe cache of the last two).
+    """Prepares scans for one configuration (thread-safe cache of the last ``capacity``, two).
 
     Args:
         pre: the preprocess section.
@@ -125,6 +125,7 @@ class Preparer:
         self.neighbours = neighbours
         self.threads = pipeline.threads
         self.cache = pipeline.cache_clouds
+        self.capacity = 2  # clouds kept (odometry: the pair); a map's keyframes need more
         self._lock = threading.Lock()
         self._clouds: dict[tuple, Cloud] = {}  # fingerprint -> prepared cloud (at most 2)
 
@@ -168,7 +169,7 @@ class Preparer:
         with self._lock:
             self._clouds.pop(key, None)
             self._clouds[key] = cloud
-            while len(self._clouds) > 2:
+            while len(self._clouds) > self.capacity:
                 self._clouds.pop(next(iter(self._clouds)))
 
     def cached(self, points: np.ndarray) -> bool:
