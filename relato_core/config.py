@@ -526,7 +526,7 @@ class MapConfig:
     keyframe_distance: float = 4.0  # m; map build: a keyframe every this far ...
     keyframe_angle_deg: float = 30.0  # ... or this much turn (whichever first)
     voxel_size: float = 0.3  # m; the merged map's grid (refinement and verification target)
-    retrieval_keys: int = 24  # keyframes nearest by the ring key, re-ranked by Scan Context
+    retrieval_keys: int = 100  # keyframes nearest by the ring key, re-ranked by Scan Context
     candidates: int = 4  # the best re-ranked keyframes registered against
     extra_candidates: int = 4  # more when none of those verified (0: none)
     min_fitness: float = 0.55  # share of the query's structure (off the ground) on the map
@@ -535,7 +535,6 @@ class MapConfig:
     ambiguity_margin: float = 0.08  # a distinct place this close in fitness: refused
     distinct_translation: float = 2.0  # m; answers farther apart are distinct places
     distinct_rotation_deg: float = 10.0  # ...or turned by more than this
-    crop_radius: float = 70.0  # m; the map around the answer that it is refined against
     max_initialpose_distance: float = 10.0  # m; /initialpose: candidates within this of it first
 
     def validate(self) -> None:
@@ -552,7 +551,6 @@ class MapConfig:
         _check(0.0 <= self.ambiguity_margin <= 1.0, 'map.ambiguity_margin must be in [0, 1]')
         _check(self.distinct_translation > 0.0, 'map.distinct_translation must be > 0')
         _check(self.distinct_rotation_deg > 0.0, 'map.distinct_rotation_deg must be > 0')
-        _check(self.crop_radius > 0.0, 'map.crop_radius must be > 0')
         _check(self.max_initialpose_distance > 0.0, 'map.max_initialpose_distance must be > 0')
 
 

@@ -8,6 +8,7 @@ find_package(sensor_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/RegisterClouds.srv"
+  "srv/Relocalise.srv"
   DEPENDENCIES geometry_msgs sensor_msgs
 )
 

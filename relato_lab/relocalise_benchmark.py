@@ -232,6 +232,8 @@ def _run_scenario(
     tic = time.perf_counter()
     reloc.warm_up(keyframes=True)
     sc.notes['relato_load_s'] = round(time.perf_counter() - tic, 1)
+    sc.notes['retrieval'] = _recall(reloc, sc)
+    print(f'  Scan Context retrieval: {sc.notes["retrieval"]}', flush=True)
     methods: list[tuple[str, Callable[[np.ndarray], tuple[np.ndarray, bool]], int]] = [
         ('relato', lambda p: _relato(reloc, p), 10**9)
     ]
@@ -255,6 +257,20 @@ def _run_scenario(
               f'wrong of {len(mine)}, median {np.median([o.ms for o in mine]):.0f} ms',
               flush=True)  # fmt: skip
     return out
+
+
+def _recall(reloc: Relocaliser, sc: Scenario, near: float = 8.0) -> dict[str, float]:
+    """The share of in-map queries with a keyframe within ``near`` m of the truth among the
+    first 1, the first ``map.candidates`` and all ``map.retrieval_keys`` retrieved."""
+    hits = {1: 0, reloc.config.map.candidates: 0, 'any': 0}
+    xyz = sc.data.kf_poses[:, :3, 3]
+    for q in sc.inside:
+        order = [kf for kf, _ in reloc.retrieve(q.points)]
+        close = np.linalg.norm(xyz[order] - q.truth[:3, 3], axis=1) <= near
+        for n in hits:
+            hits[n] += bool(close.any() if n == 'any' else close[:n].any())
+    n = max(len(sc.inside), 1)
+    return {f'recall@{k}': round(v / n, 3) for k, v in hits.items()}
 
 
 def _relato(reloc: Relocaliser, points: np.ndarray) -> tuple[np.ndarray, bool]:

@@ -35,11 +35,15 @@ class NodeStats:
                 'dropped_reset', 'failed', 'held', 'replaced_reference', 'path_tracking',
                 'path_global', 'path_fallback', 'tracking_rejected', 'crosscheck_runs',
                 'crosscheck_agreed', 'crosscheck_disagreed', 'crosscheck_inconclusive',
-                'relocalised', 'deskewed', 'deskew_skipped', 'parameter_changes')  # fmt: skip
+                'relocalised', 'deskewed', 'deskew_skipped', 'parameter_changes',
+                'map_relocalise_tried', 'map_relocalise_verified',
+                'map_relocalise_refused')  # fmt: skip
+    # map_relocalise_tried = verified + refused (relocalisation in map.path, localisation.py)
     # counted by the odometry itself (its cross-check thread), copied in by set_counts
     EXTERNAL = ('tracking_rejected', 'crosscheck_runs', 'crosscheck_agreed',
                 'crosscheck_disagreed', 'crosscheck_inconclusive', 'deskewed',
-                'deskew_skipped')  # fmt: skip
+                'deskew_skipped', 'map_relocalise_tried', 'map_relocalise_verified',
+                'map_relocalise_refused')  # fmt: skip
 
     def __init__(self) -> None:
         self._lock = threading.Lock()

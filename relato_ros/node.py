@@ -63,6 +63,7 @@ from relato_core.remote import RemoteRegistrar
 from relato_interfaces.srv import RegisterClouds
 from relato_ros.diagnostics import FailureRun, NodeStats, diagnostics_msg
 from relato_ros.executor import PoolExecutor
+from relato_ros.localisation import MapLocalisation
 from relato_ros.messages import fill_register_response, odometry_msgs
 from relato_ros.parameters import (
     apply_changes,
@@ -180,6 +181,11 @@ class RegistrationNode(Node):
         self._relative_pub = self.create_publisher(TransformStamped, 'relative_transform', 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._tf = make_node_tf(self)
+        self._localisation = MapLocalisation(
+            self, self._config, self._service_registrar.network, self._tf,
+            lambda frame: self._extrinsic(frame, self._config),
+        )  # fmt: skip
+
         self._input_group = MutuallyExclusiveCallbackGroup()
         self._service_group = MutuallyExclusiveCallbackGroup()
         self._points_sub = self._subscribe()
@@ -242,6 +248,7 @@ class RegistrationNode(Node):
             self._slot_cond.notify_all()
         if self._worker.is_alive() and threading.current_thread() is not self._worker:
             self._worker.join(timeout=10.0)
+        self._localisation.close()
         self._odometry.close()
         self._service_registrar.close()
         super().destroy_node()
@@ -368,7 +375,9 @@ class RegistrationNode(Node):
             return
         cfg = self._config
         if update.publishable:
-            self._publish(update, cfg)
+            T_odom_base = self._publish(update, cfg)
+            extrinsic = self._extrinsic(update.frame_id, cfg)
+            self._localisation.on_scan(scan.xyz, update, extrinsic, T_odom_base)
         latency_ms = (time.monotonic() - scan.arrival) * 1e3
         self.stats.finished(update, latency_ms)
         self.stats.set_counts(self._odometry_counts())
@@ -380,12 +389,14 @@ class RegistrationNode(Node):
         checker = self._odometry.checker
         if checker is not None:
             counts.update({f'crosscheck_{k}': v for k, v in checker.counts.items()})
+        counts.update(self._localisation.counts)
         return counts
 
     def _apply_reset(self) -> None:
         requests = self._reset_requests
         if requests != self._resets_done:
             self._odometry.reset()
+            self._localisation.on_reset()
             self._resets_done = requests
 
     def _apply_pending(self) -> None:
@@ -462,7 +473,7 @@ class RegistrationNode(Node):
         self._extrinsics[frame_id] = T
         return T
 
-    def _publish(self, update: OdometryUpdate, cfg: RelatoConfig) -> None:
+    def _publish(self, update: OdometryUpdate, cfg: RelatoConfig) -> np.ndarray:
         base = to_base_frame(update, self._extrinsic(update.frame_id, cfg))
         stamp = ns_to_stamp(update.stamp_ns)
         odom, pose = odometry_msgs(base, stamp, cfg.node)
@@ -475,6 +486,7 @@ class RegistrationNode(Node):
                     update.increment, stamp, update.prev_frame_id, update.frame_id
                 )
             )
+        return base.pose
 
     def _publish_diagnostics(self) -> None:
         try:

@@ -193,6 +193,14 @@ class NodeTf:
     def can_lookup(self) -> bool:
         return self._lookup is not None
 
+    def send(self, msg: Any) -> bool:
+        """Publishes one ``TransformStamped`` on ``/tf`` (the map's ``map -> odom``); whether
+        there is a TF to publish on."""
+        if self._send is None:
+            return False
+        self._send(msg)
+        return True
+
     def publish_odometry(self, T_odom_base: np.ndarray, stamp: Any, cfg: NodeConfig) -> Any:
         """Publishes the TF of one odometry (``node.publish_tf``); returns it, or None."""
         if self._send is None or not cfg.publish_tf:

@@ -83,7 +83,7 @@ class MapBuilder:
             return False
         xyz = valid_points(scan, prepared.min_range, pre.max_range)
         self._poses.append(pose)
-        self._contexts.append(scan_context(xyz))
+        self._contexts.append(scan_context(prepared.refine_points))
         self._prepared.append(prepared)
         self._frames.append(int(frame))
         self._pending.append(xyz @ pose[:3, :3].T + pose[:3, 3])

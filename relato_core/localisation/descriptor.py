@@ -3,10 +3,14 @@
 A scan is binned in a polar grid about the sensor (``RINGS`` rings out to ``MAX_RADIUS``,
 ``SECTORS`` sectors); each bin holds the highest point's height above the ground under the
 sensor (the ground plane of :mod:`relato_core.geometry.ground`, so that sensors mounted at
-other heights describe a place alike). A turn of the sensor about z shifts the sectors
-circularly, so the ring key (each ring's occupied share and mean height) does not change with
-yaw: keyframes are retrieved by it with a KD-tree, then re-ranked by the Scan Context distance
-minimised over the sector shifts, whose best shift is also a yaw estimate.
+other heights describe a place alike), counting only the points ``_LOW`` to ``_HIGH`` metres
+over it: the ground (whose coverage follows the sensor's beams) and what only a wide vertical
+field of view sees (an OS1-64's treetops, absent from an HDL-64E's map) are left out, so that
+one place looks alike to different sensors. It is computed on the registrar's prepared cloud
+(the refiner's voxel grid), which the map stores for every keyframe. A turn of the sensor
+about z shifts the sectors circularly, so the ring key (each ring's occupied share and mean
+height) does not change with yaw: the keyframes nearest by it are re-ranked by the Scan
+Context distance minimised over the sector shifts, whose best shift is also a yaw estimate.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ MAX_RADIUS = 60.0  # m
 _MIN_RADIUS = 1.0  # m; nearer points (the vehicle, the ground under it) are left out
 _EMPTY = -1.0  # an empty bin (heights are clipped at 0: nothing is below the ground)
 _SENSOR_HEIGHT = 1.73  # m; assumed where no ground plane is found
+_LOW, _HIGH = 0.3, 2.5  # m over the ground: the band that is described
 
 
 def scan_context(xyz: np.ndarray, seed: int = 0) -> np.ndarray:
@@ -53,7 +58,8 @@ def scan_context(xyz: np.ndarray, seed: int = 0) -> np.ndarray:
     else:
         a, b, c = plane
         height = pts[:, 2] - (a * pts[:, 0] + b * pts[:, 1] + c)
-    height = np.clip(height, 0.0, None)
+    band = height >= _LOW
+    pts, r, height = pts[band], r[band], np.minimum(height[band], _HIGH)
     ring = np.minimum((r * (RINGS / MAX_RADIUS)).astype(np.intp), RINGS - 1)
     angle = np.arctan2(pts[:, 1], pts[:, 0]) + np.pi
     sector = np.minimum((angle * (SECTORS / (2 * np.pi))).astype(np.intp), SECTORS - 1)

@@ -39,7 +39,6 @@ from relato_core.geometry import rot_z, transform_errors
 from relato_core.geometry.ground import ground_plane
 from relato_core.localisation.descriptor import context_distance, ring_key, scan_context
 from relato_core.localisation.mapfile import MapData
-from relato_core.preprocess import valid_points
 from relato_core.registrar import Registrar
 from relato_core.stages import ensure_points
 
@@ -120,11 +119,11 @@ class Relocaliser:
         data: the map (:func:`~relato_core.localisation.mapfile.load_map`).
         config: run-time settings (default: the map's own); its ``preprocess`` section is
             always the map's (the keyframes were prepared with it).
-        registrar: a registrar to share (its config must prepare as the map's does).
+        network: a :class:`~relato_core.registrar.Network` to share (the node's).
     """
 
     def __init__(
-        self, data: MapData, config: RelatoConfig | None = None, registrar: Registrar | None = None
+        self, data: MapData, config: RelatoConfig | None = None, network: Any = None
     ) -> None:
         stored = RelatoConfig.from_dict(_runtime_sections(data.config))
         base = config or stored
@@ -132,7 +131,7 @@ class Relocaliser:
         # the map verifies: the pair's classical fallback would only cost time
         self.config = self.config.replace('pipeline', fallback='none', parallel_prepare=False)
         self.data = data
-        self.registrar = registrar or Registrar(self.config)
+        self.registrar = Registrar(self.config, network=network)
         self._keys = ring_key(data.kf_context)
         self._targets: list[np.ndarray | None] = [None] * len(data)
         self._map: tuple[Any, Any] | None = None
@@ -187,8 +186,7 @@ class Relocaliser:
     ) -> list[tuple[int, np.ndarray | None]]:
         """Keyframes to register against, best first, each with a guess ``T_kf_sensor``."""
         m = self.config.map
-        xyz = valid_points(pts, query.prepared.min_range if query.prepared else 0.0, 1e9)
-        ctx = scan_context(xyz)
+        ctx = scan_context(query.points)
         key = ring_key(ctx)
         n = min(m.retrieval_keys, len(self._keys))
         near = np.argsort(np.linalg.norm(self._keys - key, axis=1), kind='stable')[:n]
@@ -197,7 +195,7 @@ class Relocaliser:
         if hint is None:
             return ranked
         poses = self.data.kf_poses
-        gap = np.linalg.norm(poses[:, :3, 3] - hint[:3, 3], axis=1)
+        gap = np.linalg.norm(poses[:, :2, 3] - hint[:2, 3], axis=1)  # a 2-D pose estimate
         close = [int(k) for k in np.argsort(gap)[: m.candidates]
                  if gap[k] <= m.max_initialpose_distance]  # fmt: skip
         first = [(k, np.linalg.inv(poses[k]) @ hint) for k in close]
