@@ -145,3 +145,18 @@ def test_real_drive_cli(tmp_path):
     rot, trans = transform_errors(np.array(answer['transform']), gt)
     assert rot < 1.0 and trans < 0.3
     assert {'message', 'candidates', 'ms'} <= set(answer)
+
+
+def test_a_place_that_fits_twice_is_refused_as_ambiguous(sim):
+    """Two copies of one place 150 m apart (a repeated street): the scan fits both equally."""
+    scan = sim.scan(40)
+    builder = MapBuilder(RelatoConfig(), source='twice')
+    far = np.eye(4)
+    far[:3, 3] = [150.0, 0.0, 0.0]
+    builder.add(scan, np.eye(4), 0)
+    builder.add(scan, far @ rot_z(np.radians(70.0)), 1)
+    reloc = Relocaliser(builder.finish())
+    res = reloc.relocalise(_turned(scan, np.radians(-120.0)))
+    assert not res.success
+    assert res.message.startswith('ambiguous'), res.message
+    assert sum(a.verified for a in res.answers) >= 2
