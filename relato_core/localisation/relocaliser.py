@@ -451,6 +451,11 @@ def _refused(
 
 
 def _runtime_sections(config: dict[str, Any]) -> dict[str, Any]:
-    """The stored config's sections this relato knows (a map of a newer relato may hold more)."""
-    known = set(RelatoConfig().to_dict())
-    return {k: v for k, v in (config or {}).items() if k in known}
+    """The stored config's sections and fields this relato knows (a map of another relato may
+    hold more, or fewer: the defaults fill in)."""
+    known = RelatoConfig().to_dict()
+    return {
+        name: {k: v for k, v in values.items() if k in known[name]}
+        for name, values in (config or {}).items()
+        if name in known and isinstance(values, dict)
+    }
