@@ -345,7 +345,7 @@ def _figure(path: Path, outcomes: list[Outcome], scenarios: list[Scenario]) -> N
         row[0].legend(fontsize=7, loc='lower right')
         data = [[o.ms for o in outcomes if o.scenario == sc.name and o.method == m]
                 for m in methods]  # fmt: skip
-        row[1].boxplot(data, vert=False, labels=methods, showfliers=True)
+        row[1].boxplot(data, vert=False, tick_labels=methods, showfliers=True)
         row[1].set_xscale('log')
         row[1].set_xlabel('ms per query')
         row[1].set_title('latency')
