@@ -147,6 +147,8 @@ def sim_pairs(names: list[str], cache: Path, max_pairs: int, seed: int) -> list[
     over the datasets and their bands (0: 12 per band)."""
     from relato_lab.data.kitti import KittiSequence
 
+    if not names:
+        return []
     per_band = max(1, max_pairs // (len(names) * len(BANDS))) if max_pairs else 12
     pairs = []
     for name in names:
