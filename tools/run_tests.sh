@@ -9,7 +9,9 @@
 #                                         the numerics-sensitive tests (or, with --full, the
 #                                         whole suite) under every torch kernel set this CPU
 #                                         has (ATEN_CPU_CAPABILITY=default, avx2, avx512) x 1
-#                                         and 2 torch threads; prints a table, fails if any did
+#                                         and 2 torch threads (each test begins on them:
+#                                         RELATO_TEST_THREADS); prints a table with the threads
+#                                         the tests began on, fails if any leg did
 #   tools/run_tests.sh --jobs N [...]     N pytest-xdist workers, each its own ROS domain
 #                                         (default: one per core, at most 2; RELATO_TEST_JOBS
 #                                         sets it too; --jobs 1: one process, as before)
@@ -77,13 +79,17 @@ for cap in "${caps[@]}"; do
     log="$ROOT/log/cpu-matrix-$cap-$threads.txt"
     mkdir -p log
     set +e
-    ATEN_CPU_CAPABILITY=$cap OMP_NUM_THREADS=$threads \
+    # RELATO_TEST_THREADS: every test begins on $threads torch threads (test/conftest.py),
+    # whatever a module fixture (an estimator's model.threads) set; the log's [threads] line
+    # counts the tests by the threads they began on
+    ATEN_CPU_CAPABILITY=$cap OMP_NUM_THREADS=$threads RELATO_TEST_THREADS=$threads \
       python -m pytest "${files[@]}" -q -p no:randomly "${par[@]}" "${args[@]}" >"$log" 2>&1
     rc=$?
     set -e
     [ $rc -ne 0 ] && status=1
     summary=$(grep -E '^[0-9]+ (passed|failed)|^=+ .*(passed|failed|error)' "$log" | tail -1 | tr -d '=')
-    rows+=("$(printf '%-8s %-7s %-6s %s (%d s)' "$cap" "$threads" "$([ $rc -eq 0 ] && echo ok || echo FAIL)" "$summary" $(( $(date +%s) - ts )))")
+    began=$(grep -m1 '^\[threads\]' "$log" | sed 's/.*began[^:]*: //')
+    rows+=("$(printf '%-8s %-7s %-6s %s (%d s); tests began on: %s' "$cap" "$threads" "$([ $rc -eq 0 ] && echo ok || echo FAIL)" "$summary" $(( $(date +%s) - ts )) "${began:-?}")")
     echo "[cpu-matrix] $cap, $threads thread(s): rc $rc  ($log)"
   done
 done

@@ -64,7 +64,11 @@ class TestGroundPlane:
         # a hand-held sensor pitched 40 deg: what is under it is no level floor
         xyz = street(tilt_deg=40.0, walls=False)
         assert ground_plane(xyz, np.random.default_rng(2)) is None
-        assert not ground_mask(xyz, None).any()
+        # and the network's input, ground removal on, marks none of the points as ground (a
+        # plane found there would mark about half: the tilted floor is most of the cloud)
+        removed = preprocess(xyz, PreprocessConfig(ground='remove'), 0)
+        assert removed.ground_share == 0.0
+        assert preprocess(street(tilt_deg=8.0), PreprocessConfig(ground='remove'), 0).ground_share
 
     def test_plane_above_the_sensor_is_not_ground(self) -> None:
         # only a ceiling 2 m up (the floor out of view): its points are the lower half

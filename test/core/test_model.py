@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 
 import numpy as np
 import pytest
@@ -78,8 +77,8 @@ def pair(yaw_deg: float = 30.0, seed: int = 0) -> tuple[torch.Tensor, torch.Tens
 
 
 @pytest.fixture(autouse=True)
-def _threads():
-    torch.set_num_threads(1)
+def _threads(torch_threads: int):
+    torch.set_num_threads(torch_threads)  # 1, or the --cpu-matrix leg's (test/conftest.py)
     torch.manual_seed(0)
 
 
@@ -245,9 +244,8 @@ class TestTraining:
         opt = torch.optim.Adam(net.parameters(), lr=train.lr, betas=tuple(train.adam_betas))
         src, tgt, T = pair(yaw_deg=100.0)
         lam = train.loss_lambda
-        start = time.monotonic()
         pose, total = [], []
-        while len(pose) < 200:  # about 10 s on one free core; bounded by steps, not time
+        while len(pose) < 200:  # bounded by steps (about 10 s on one free core), never by time
             loss, terms = total_loss(net(src, tgt), T, train)
             opt.zero_grad()
             loss.backward()
@@ -260,7 +258,6 @@ class TestTraining:
             if len(pose) > 20 and max(pose[-3:]) < pose[0] / 10 and min(total) < total[0] / 5:
                 break
         assert max(pose[-3:]) < pose[0] / 10, (pose[0], pose[-3:], len(pose))
-        assert time.monotonic() - start < 120.0  # 30 s budget x contention of the shared CPU
         assert min(total) < total[0] / 5, (total[0], min(total))
 
 

@@ -29,8 +29,8 @@ from test_train_ddp import TINY, _toy_cache  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
-def _threads():
-    torch.set_num_threads(1)
+def _threads(torch_threads: int):
+    torch.set_num_threads(torch_threads)  # 1, or the --cpu-matrix leg's (test/conftest.py)
     torch.manual_seed(0)
 
 

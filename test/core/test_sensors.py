@@ -125,12 +125,20 @@ def test_models_match_the_real_ouster_samples() -> None:
     if not info_path.is_file():
         pytest.skip(f'no Ouster samples at {OUSTER_SAMPLES}')
     info = json.loads(info_path.read_text())
-    for sample, name, tolerance in (
-        ('OS-0-32-U1_v2.2.0_1024x10', 'os0-32', 1.2),
-        ('OS-1-64_1024x10_fw20', 'os1-64-gen1', 0.2),
+    for sample, name in (
+        ('OS-0-32-U1_v2.2.0_1024x10', 'os0-32'),
+        ('OS-1-64_1024x10_fw20', 'os1-64-gen1'),
     ):
         real, model = info[sample], SENSORS[name]
         assert real['beams'] == len(model.elevations_deg)
         assert real['columns'] == model.azimuth_steps
-        assert real['alt_max'] == pytest.approx(model.elevations_deg[0], abs=tolerance)
-        assert real['alt_min'] == pytest.approx(model.elevations_deg[-1], abs=tolerance)
+        # The model is the datasheet's (uniform beams, centred on 0); a real unit's beams sit
+        # off it by its calibration. What the simulator needs: beam k of the model is beam k of
+        # the sensor, i.e. each real beam (uniform from alt_max to alt_min, as Ouster spaces
+        # them) is nearer its own model beam than half the spacing, where the neighbour begins.
+        # A tolerance from the geometry, not from these two units' offsets.
+        table = np.asarray(model.elevations_deg)
+        spacing = float(np.mean(-np.diff(table)))
+        beams = np.linspace(real['alt_max'], real['alt_min'], real['beams'])
+        assert np.abs(beams - table).max() < 0.5 * spacing, (sample, beams - table)
+        assert real['vfov_deg'] == pytest.approx(table[0] - table[-1], rel=0.02)

@@ -22,6 +22,19 @@ def by_rows(a: np.ndarray) -> np.ndarray:
     return a[np.lexsort(a.T[::-1])]
 
 
+def numpy_grid(xyz: np.ndarray, size: float, origin: bool = False) -> np.ndarray:
+    """Cell centroids the plain numpy way, written from the two libraries' documented grids:
+    open3d's cells start half a cell below the cloud's minimum, small_gicp's at 0 (``origin``).
+    Independent of both and of relato's kernel; centroids in lexicographic cell order."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    corner = 0.0 if origin else xyz.min(axis=0) - 0.5 * size
+    keys = np.floor((xyz - corner) / size).astype(np.int64)
+    _, cell = np.unique(keys, axis=0, return_inverse=True)
+    cell = cell.reshape(-1)
+    count = np.bincount(cell)
+    return np.stack([np.bincount(cell, xyz[:, k]) / count for k in range(3)], axis=1)
+
+
 def street(n: int, seed: int, dtype: type = np.float32) -> np.ndarray:
     rng = np.random.default_rng(seed)
     r = rng.uniform(1.0, 70.0, n)
@@ -62,15 +75,20 @@ def test_no_grid_or_no_points_returns_the_points() -> None:
 
 
 def test_a_grid_too_fine_for_the_keys_falls_back_to_open3d() -> None:
-    xyz = np.array([[0.0, 0.0, 0.0], [3.0e6, 0.0, 0.0], [0.0, 0.05, 0.0]])
+    xyz = np.array([[0.0, 0.0, 0.0], [3.0e6, 0.0, 0.0], [0.0, 0.03, 0.0]])
     got = voxel_means(xyz, 0.1)  # 30 M cells along x: more than 21 bits
-    np.testing.assert_array_equal(by_rows(got), by_rows(open3d_grid(xyz, 0.1)))
+    # by hand: the two points near 0 share a cell (cells start at -0.05), the far one its own
+    want = [[0.0, 0.015, 0.0], [3.0e6, 0.0, 0.0]]
+    np.testing.assert_allclose(by_rows(got), want, rtol=0.0, atol=1e-12)
 
 
 def test_without_numba_open3d_serves(monkeypatch) -> None:
     monkeypatch.setattr(voxel, 'HAVE_NUMBA', False)
     xyz = street(5000, 3)
-    np.testing.assert_array_equal(voxel_means(xyz, 0.3), open3d_grid(xyz, 0.3))
+    got = voxel_means(xyz, 0.3)
+    want = numpy_grid(xyz, 0.3)
+    assert got.shape == want.shape
+    np.testing.assert_allclose(by_rows(got), by_rows(want), rtol=0.0, atol=1e-9)
 
 
 def small_gicp_grid(xyz: np.ndarray, size: float) -> np.ndarray:
@@ -91,5 +109,21 @@ def test_origin_cells_and_centroids_are_small_gicps(size: float) -> None:
 
 def test_without_numba_small_gicp_serves_the_origin_grid(monkeypatch) -> None:
     monkeypatch.setattr(voxel, 'HAVE_NUMBA', False)
-    xyz = street(5000, 5, np.float64)
-    np.testing.assert_array_equal(voxel_means(xyz, 0.5, origin=True), small_gicp_grid(xyz, 0.5))
+    xyz = street(5000, 5, np.float64) + np.array([-3.3, 7.1, 0.2])  # cells on both sides of 0
+    got = voxel_means(xyz, 0.5, origin=True)
+    want = numpy_grid(xyz, 0.5, origin=True)
+    assert got.shape == want.shape
+    np.testing.assert_allclose(by_rows(got), by_rows(want), rtol=0.0, atol=1e-9)
+
+
+def test_the_numpy_reference_is_a_grid_of_its_own() -> None:
+    """The reference above against centroids worked out by hand (so that the fallbacks are not
+    checked against a second copy of a mistake)."""
+    xyz = np.array([[0.1, 0.1, 0.1], [0.3, 0.1, 0.1], [1.5, 0.0, 0.0], [-0.2, 0.0, 0.0]])
+    np.testing.assert_allclose(
+        numpy_grid(xyz, 1.0, origin=True), [[-0.2, 0.0, 0.0], [0.2, 0.1, 0.1], [1.5, 0.0, 0.0]]
+    )
+    # open3d's grid starts at min - size / 2 = -0.7: -0.2 and 0.1 share [-0.7, 0.3), 0.3 not
+    np.testing.assert_allclose(
+        numpy_grid(xyz, 1.0), [[-0.05, 0.05, 0.05], [0.3, 0.1, 0.1], [1.5, 0.0, 0.0]]
+    )

@@ -1,7 +1,7 @@
 """The replay's map (relato_lab.replay.map): voxels, accumulation, PLY, PNG; crisp vs smeared.
 
 The map's voxels are relato_core's ``voxel_downsample`` (no copy of its own): checked here for
-what the map needs of them.
+what the map needs of them, against a plain numpy grid and centroids worked out by hand.
 """
 
 from __future__ import annotations
@@ -19,11 +19,17 @@ from relato_lab.replay.map import accumulate, height_colors, read_ply, write_map
 
 
 class TestVoxelDownsample:
-    def test_the_map_uses_the_core_voxels(self):
+    def test_the_map_is_one_centroid_per_cell(self):
+        """Against the plain numpy grid (cells ``floor(p / size)``, their points' mean)."""
         xyz = np.random.default_rng(5).uniform(-30, 30, size=(5000, 3))
         points, used = accumulate([(xyz, np.eye(4))], voxel=1.5, max_range=1e9)
-        once = voxel_downsample(xyz, 1.5)
-        assert used == 1 and np.array_equal(points, voxel_downsample(once, 1.5))
+        keys, cell = np.unique(np.floor(xyz / 1.5), axis=0, return_inverse=True)
+        cell = cell.reshape(-1)
+        want = np.stack([np.bincount(cell, xyz[:, k]) / np.bincount(cell) for k in range(3)], 1)
+        assert used == 1 and points.shape == want.shape
+        got = points[np.lexsort(np.floor(points / 1.5).T[::-1])]  # into the order of the keys
+        np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-9)
+        np.testing.assert_array_equal(np.floor(got / 1.5), keys)  # each centroid in its cell
 
     def test_centroid_per_voxel(self):
         xyz = np.array([[0.1, 0.1, 0.1], [0.3, 0.1, 0.1], [1.5, 0.0, 0.0], [1.7, 0.2, 0.0]])
