@@ -9,6 +9,10 @@ Three generators:
 
 Property everywhere: ``cloud_to_numpy`` returns a consistent Cloud (finite xyz, counts that add
 up) or raises CloudFormatError; never another exception, never a hang (hypothesis ``deadline``).
+Each generator also reads with ``with_times=True`` (what the node does while deskew is on): the
+drivers' time fields (Ouster ``t``, Velodyne ``time``, Hesai ``timestamp``, Livox
+``offset_time``) in their own datatypes or in wrong ones, NaN and huge values among them; the
+well-formed layouts' times must equal a per-point ``struct`` decoding of the field.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from rosbags.typesys import Stores, get_typestore
 
+from relato_core.pointcloud2 import TIME_FIELDS
 from relato_ros.pointcloud import (
     DATATYPES,
     INTENSITY_NAMES,
@@ -63,6 +68,11 @@ def check_cloud(cloud: Cloud, msg: object, drop_invalid: bool = True) -> None:
         assert cloud.num_dropped == 0
     if cloud.intensity is not None:
         assert cloud.intensity.dtype == np.float32 and cloud.intensity.shape == (n,)
+    if cloud.times is not None:
+        assert cloud.times.dtype == np.float64 and cloud.times.shape == (n,)
+        assert cloud.time_field in TIME_FIELDS
+    else:
+        assert cloud.time_field is None
     assert isinstance(cloud.frame_id, str) and isinstance(cloud.stamp_ns, int)
 
 
@@ -107,8 +117,12 @@ def layouts(draw: st.DrawFn) -> Layout:
     ]
     for name in draw(st.lists(st.sampled_from(INTENSITY_NAMES), max_size=2, unique=True)):
         specs.append((name, draw(st.integers(1, 8)), draw(st.integers(1, 2))))
-    for name in draw(st.lists(st.sampled_from(['ring', 't', 'time', 'pad', '']), max_size=3)):
-        specs.append((name, draw(st.integers(1, 8)), draw(st.integers(0, 3))))
+    others = ['ring', 'pad', '', *TIME_FIELDS]
+    for name in draw(st.lists(st.sampled_from(others), max_size=3)):
+        if name in TIME_FIELDS and draw(st.booleans()):  # the driver's own datatype
+            specs.append((name, draw(st.sampled_from(TIME_FIELDS[name].datatypes)), 1))
+        else:
+            specs.append((name, draw(st.integers(1, 8)), draw(st.integers(0, 3))))
     specs = draw(st.permutations(specs))
     fields, offset = [], draw(st.integers(0, 3))
     for name, datatype, count in specs:
@@ -160,6 +174,36 @@ def to_bag(layout: Layout, container: str = 'numpy', frame: str = 'lidar') -> ob
     )
 
 
+def reference_times(layout: Layout) -> tuple[bool, np.ndarray | None]:
+    """``with_times=True`` the slow obvious way: (readable, times before dropping). Unreadable:
+    a time field with count >= 1 in another datatype than its driver's, or declared twice."""
+    declared = [(n, o, d, c) for n, o, d, c in layout.fields if n in TIME_FIELDS and c >= 1]
+    names = [n for n, _, _, _ in declared]
+    if len(set(names)) < len(names) or any(
+        d not in TIME_FIELDS[n].datatypes or c != 1 for n, _, d, c in declared
+    ):
+        return False, None
+    name = next((n for n in TIME_FIELDS if n in names), None)
+    if name is None:
+        return True, None
+    order = '>' if layout.bigendian else '<'
+    off, dt = next((o, d) for n, o, d, _ in declared if n == name)
+    values = [
+        struct.unpack_from(
+            order + _STRUCT[dt], layout.data, r * layout.row_step + c * layout.point_step + off
+        )[0]
+        for r in range(layout.height)
+        for c in range(layout.width)
+    ]
+    convention = TIME_FIELDS[name]
+    seconds = np.array(values, dtype=np.float64).reshape(-1)
+    if convention.per_second != 1.0:
+        seconds /= convention.per_second
+    if convention.absolute:  # the header of to_bag: 12 s 34 ns
+        seconds = (seconds - 12.0) - 34 * 1e-9
+    return True, seconds
+
+
 def reference(layout: Layout) -> tuple[np.ndarray, np.ndarray | None]:
     """Per-point ``struct`` decoding, the slow obvious way (before dropping)."""
     order = '>' if layout.bigendian else '<'
@@ -190,16 +234,26 @@ def reference(layout: Layout) -> tuple[np.ndarray, np.ndarray | None]:
     layout=layouts(),
     container=st.sampled_from(['numpy', 'bytes', 'bytearray', 'array', 'list']),
     drop=st.booleans(),
+    with_times=st.booleans(),
 )
-def test_well_formed_layouts_match_reference(layout, container, drop):
-    cloud = convert(to_bag(layout, container), drop_invalid=drop)
+def test_well_formed_layouts_match_reference(layout, container, drop, with_times):
+    cloud = convert(to_bag(layout, container), drop_invalid=drop, with_times=with_times)
+    readable, times = reference_times(layout) if with_times else (True, None)
+    if not readable:
+        assert cloud is None, 'a time field of the wrong datatype was read'
+        return
     assert cloud is not None, 'a well-formed layout was rejected'
     xyz, intensity = reference(layout)
     if drop:
         keep = np.isfinite(xyz).all(axis=1) & (xyz != 0).any(axis=1)
         xyz = xyz[keep]
         intensity = intensity[keep] if intensity is not None else None
+        times = times[keep] if times is not None else None
     np.testing.assert_array_equal(cloud.xyz, xyz)
+    if times is None:
+        assert cloud.times is None
+    else:
+        np.testing.assert_array_equal(cloud.times, times)  # NaN where the field holds NaN
     if intensity is None:
         assert cloud.intensity is None
     else:
@@ -276,7 +330,9 @@ anything = st.one_of(
     st.lists(st.integers(-3, 300), max_size=3),
 )
 small_int = st.one_of(st.integers(-4, 64), st.sampled_from([2**31, 2**32 - 1, 2**63, 1 << 20]))
-field_name = st.sampled_from(['x', 'y', 'z', 'intensity', 'i', 'reflectance', 'ring', 't', ''])
+field_name = st.sampled_from(
+    ['x', 'y', 'z', 'intensity', 'i', 'reflectance', 'ring', *TIME_FIELDS, '']
+)
 _MISSING = object()
 CHAOS_KEYS = [
     *'header stamp sec nanosec frame_id height width fields is_bigendian'.split(),
@@ -365,9 +421,14 @@ def chaos_messages(draw: st.DrawFn) -> SimpleNamespace:
 
 
 @settings(FUZZ, max_examples=400)
-@given(msg=chaos_messages(), drop=st.booleans(), max_points=st.sampled_from([5_000_000, 10]))
-def test_chaos_messages_only_raise_cloud_format_error(msg, drop, max_points):
-    convert(msg, drop_invalid=drop, max_points=max_points)
+@given(
+    msg=chaos_messages(),
+    drop=st.booleans(),
+    max_points=st.sampled_from([5_000_000, 10]),
+    with_times=st.booleans(),
+)
+def test_chaos_messages_only_raise_cloud_format_error(msg, drop, max_points, with_times):
+    convert(msg, drop_invalid=drop, max_points=max_points, with_times=with_times)
 
 
 @FUZZ
@@ -450,9 +511,9 @@ def rclpy_messages(draw: st.DrawFn) -> object:
 
 
 @settings(FUZZ, max_examples=200)
-@given(msg=rclpy_messages())
-def test_rclpy_messages_only_raise_cloud_format_error(msg):
-    convert(msg)
+@given(msg=rclpy_messages(), with_times=st.booleans())
+def test_rclpy_messages_only_raise_cloud_format_error(msg, with_times):
+    convert(msg, with_times=with_times)
 
 
 @pytest.mark.parametrize('value', [np.nan, np.inf, -np.inf, 1e300, -1e300, 3.5e38])
