@@ -275,12 +275,20 @@ def test_overload_at_20_hz_stays_bounded(system, kitti):
     for m, index in zip(odoms, indices, strict=True):
         re, te = transform_errors(pose_matrix(m.pose.pose), rot_z(-index * step))
         assert re < 0.5 and te < 0.2, f'scan {index}: {re:.2f} deg {te:.2f} m'
-    # RSS is printed, not asserted (an allocator's figure; tools/soak.py measures it over
-    # 2,000 scans): that nothing queues is what the counts above assert
+    # Memory stays flat: over the last two thirds of the stream the process grows by less
+    # than half of what holding the scans shed then would take (their xyz alone: had the
+    # node kept them, RSS would grow by at least that). Tied to the stimulus, not to an
+    # allocator's figure: the heap is kept (pipeline.keep_heap), so the first third (the
+    # warm-up's peak) is left out, and a leak of a scan's worth per scan fails by 2x.
+    # (tools/soak.py measures RSS over 2,000 scans.)
     growth = rss[-1][1] - min(r for _, r in rss[len(rss) // 3 :])
+    shed = sum(1 for _, (index, _) in sent.items() if index >= k // 3) - tokens * 2 // 3
+    held_mb = shed * 0.5 * len(base) * 3 * 8 / 2**20  # half of base's points, float64 xyz
+    assert growth < 0.5 * held_mb, f'RSS +{growth:.0f} MB over the last two thirds ({held_mb:.0f})'
     stamps = [st for st in sorted(seen) if st in sent]
     latencies = np.array([1e3 * (seen[st] - sent[st][1]) for st in stamps])
     print(f'\n20 Hz x {k} scans, {tokens} registrations let through: processed '
           f'{new["processed"]}, dropped busy {new["dropped_busy"]}; latency median '
           f'{np.median(latencies):.0f} ms, max {latencies.max():.0f} ms; '
-          f'RSS {rss[0][1]:.0f} -> {rss[-1][1]:.0f} MB (last third +{growth:.0f} MB)')  # fmt: skip
+          f'RSS {rss[0][1]:.0f} -> {rss[-1][1]:.0f} MB (last two thirds +{growth:.0f} MB, '
+          f'bound {0.5 * held_mb:.0f} MB)')  # fmt: skip
