@@ -21,7 +21,7 @@ HERE = Path(__file__).resolve().parent
 
 # A module whose module fixture changes everything the conftest restores.
 CHANGES = """
-import numpy as np, pytest, random, torch
+import numpy as np, os, pytest, random, torch
 from relato_core.runtime import limit_blas_threads
 
 @pytest.fixture(scope='module')
@@ -31,8 +31,8 @@ def changed():
     torch.rand(5); np.random.seed(123); random.seed(123)
     return True
 
-def test_uses_it(changed):
-    assert torch.get_num_threads() == 1
+def test_uses_it(changed):  # a leg's threads win over a module's (the leg is about threads)
+    assert torch.get_num_threads() == int(os.environ.get('RELATO_TEST_THREADS') or 1)
 """
 
 # The next module: each test must begin as the first one did. Read at collection, before any
