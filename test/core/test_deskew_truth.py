@@ -5,16 +5,17 @@ The simulator writes every point in the sensor frame at its own firing time and 
 pose at that time (``SceneSimulator.motion_during``), so the exact deskewed scan is
 ``motion_during(k, t_i) @ p_i``, point by point. Two levels:
 
-* ``relato_core.deskew.deskew`` with the true motion over the scan: all that is left is the
+* ``relato_core.stages.deskew.deskew`` with the true motion over the scan (as a twist: the
+  SE(3) log of the sweep's motion over its period): all that is left is the
   constant-velocity model's own error (the drive accelerates at 1.5 m/s^2 and turns at up to
   76 deg/s): under 1 mm per metre of range (measured 0.39 mm/m at most).
 * The tracker (``TrackingOdometry``, the facade the node drives) with the motion it estimates
   itself: median under 3 cm, 95th percentile under 10 cm per scan (measured at most 2.1 cm and
   7 cm, in the first scans; then 0.3-1 cm and 1.5-2.5 cm).
 
-Each bound is then shown to have power: half the motion, the motion over twice the interval,
-the times taken from the middle of the sweep, and the tracker run with the azimuth's period
-doubled all fail the same bound (by 10x and more), as does no deskew at all.
+Each bound is then shown to have power: half the motion, the motion spread over twice the
+interval, times off by half a sweep, the motion reversed, and the tracker run with the azimuth's
+period doubled all fail the same bound (by 10x and more), as does no deskew at all.
 """
 
 from __future__ import annotations
@@ -23,9 +24,10 @@ import numpy as np
 import pytest
 
 from relato_core.config import DeskewConfig, RelatoConfig
-from relato_core.deskew import deskew, motion_twist
+from relato_core.geometry.se3 import se3_log
 from relato_core.odometry import Status, TrackingOdometry, global_config
 from relato_core.registrar import Registrar
+from relato_core.stages.deskew import deskew
 from relato_lab.data.sensors import sensor_model
 from relato_lab.data.synth import SceneSimulator
 
@@ -40,6 +42,11 @@ _TRACKED = 10  # frames 0..9 through the tracker
 # The bounds, metres (see the module docstring for what was measured).
 _PER_METRE = 1e-3  # the deskew function with the true motion: error / range
 _MEDIAN, _P95 = 0.03, 0.10  # the tracker
+
+
+def motion_twist(T: np.ndarray, period: float) -> np.ndarray:
+    """The constant body twist that moves by ``T`` in ``period`` s."""
+    return se3_log(T) / period
 
 
 @pytest.fixture(scope='module')
@@ -80,21 +87,19 @@ def scan(request, sim) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
 def test_the_true_motion_deskews_to_the_truth(scan) -> None:
     xyz, times, truth, T = scan
-    assert per_metre(deskew(xyz, times, T, period=_PERIOD), truth) < _PER_METRE
-    twist = motion_twist(T, _PERIOD)  # the same as a twist
-    assert per_metre(deskew(xyz, times, twist), truth) < _PER_METRE
+    assert per_metre(deskew(xyz, times, motion_twist(T, _PERIOD)), truth) < _PER_METRE
 
 
 @pytest.mark.parametrize(
     'wrong',
     [
         lambda x, t, T: deskew(x, t, 0.5 * motion_twist(T, _PERIOD)),  # half strength
-        lambda x, t, T: deskew(x, t, T, period=2 * _PERIOD),  # the motion over twice the time
-        lambda x, t, T: deskew(x, t, T, period=_PERIOD, reference_time=0.5 * _PERIOD),
-        lambda x, t, T: deskew(x, t - 0.5 * _PERIOD, T, period=_PERIOD),  # times off by half
+        lambda x, t, T: deskew(x, t, motion_twist(T, 2 * _PERIOD)),  # over twice the time
+        lambda x, t, T: deskew(x, t - 0.5 * _PERIOD, motion_twist(T, _PERIOD)),  # times off
+        lambda x, t, T: deskew(x, t, -motion_twist(T, _PERIOD)),  # the wrong way round
         lambda x, t, T: x,  # no deskew
     ],
-    ids=['half', 'twice-the-interval', 'mid-sweep-reference', 'shifted-times', 'none'],
+    ids=['half', 'twice-the-interval', 'shifted-times', 'reversed', 'none'],
 )
 def test_a_half_right_deskew_fails_the_bound(scan, wrong) -> None:
     xyz, times, truth, T = scan
