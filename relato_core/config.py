@@ -310,7 +310,7 @@ class VerifyConfig:
     confident_fitness: float = 0.45  # a passing answer below this is checked by the fallback
     max_correction: float = 3.0  # m; ...and so is one refinement moved farther than this
     max_correction_deg: float = 10.0  # ...or turned by more than this
-    covariance_scale: float = 5.42  # x s^2 H^-1, NEES-calibrated: tools/calibrate_covariance.py
+    covariance_scale: float = 7.18  # x s^2 H^-1, NEES-calibrated: tools/calibrate_covariance.py
     # Sparse clouds (8-16 beams): the gates scaled to them (adaptive: False: off)
     adaptive: bool = True
     sparse_points: int = 12000  # fewer valid points (either scan): a sparse cloud
