@@ -83,6 +83,8 @@ class AmbiguitySettings:
             overlaps nearly as much (0.84-1.0 measured on the aliased scenes; the grid is
             coarse and dilated, so the overlap over-rates a false one: streets 0.4-0.66). 0:
             every peak is compared (the benchmark's full ratios).
+        all_walls: also search the shifts of every source point's walls (not only the
+            inliers at the pose): a wrong pose's truth, whose walls are outliers there.
         threads: KD-tree and ICP threads.
     """
 
@@ -94,6 +96,7 @@ class AmbiguitySettings:
     min_turn_deg: float = 5.0
     half_turn: bool = True
     plan_keep: float = 0.6
+    all_walls: bool = True
     threads: int = 1
 
 
@@ -291,19 +294,25 @@ def _plan_starts(
     target: AmbiguityTarget,
     T: np.ndarray,
     s: AmbiguitySettings,
+    every: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> list[tuple[str, str, np.ndarray]]:
     """Starts of the aliases in the plan view: the best horizontal shifts of the pose (a
     corridor's doors) and of its half turn about the vertical through the walls' centre (a
     symmetric hall; a half turn about any other vertical axis is that turn and a shift, so
-    the centres within ``search_range / 2`` of the walls' are searched)."""
-    moved = apply_transform(pts, T)
-    near = np.linalg.norm(moved[:, :2] - T[:2, 3], axis=1) <= _PLAN_RADIUS
-    walls = moved[(np.abs(normals[:, 2]) < _WALL_NZ) & near, :2]
+    the centres within ``search_range / 2`` of the walls' are searched). ``every``: all
+    source points and their own normals, whose plan view's shifts are searched too (the truth
+    of a wrong ``T``: its walls are outliers at ``T``)."""
+    walls = _plan_walls(pts, normals, T)
     if len(walls) < 10:
         return []
     out: list[tuple[str, str, np.ndarray]] = []
     peaks, own = _plan_peaks(walls, target, s, s.min_separation)
     keep = min(s.plan_keep, s.max_ratio) * own
+    if every is not None and len(every[0]) >= 10:
+        # the walls of every source point, inliers at T or not: a wrong T leaves out exactly
+        # the walls that fit the truth, so the inliers' plan view misses it
+        more, mine = _plan_peaks(_plan_walls(*every, T), target, s, s.min_separation)
+        peaks += [(v, overlap * own / max(mine, 1e-9)) for v, overlap in more]
     for v, overlap in peaks:
         if overlap < keep:
             continue
@@ -322,6 +331,22 @@ def _plan_starts(
             P[:2, 3] += v
             out.append(('half_turn', 'half turn', P))
     return out
+
+
+def _plan_walls(pts: np.ndarray, normals: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """``(K, 2)`` plan-view positions at ``T`` of the points of ``pts`` whose normal is not
+    vertical, within ``_PLAN_RADIUS`` of the sensor."""
+    moved = apply_transform(pts, T)
+    near = np.linalg.norm(moved[:, :2] - T[:2, 3], axis=1) <= _PLAN_RADIUS
+    return moved[(np.abs(normals[:, 2]) < _WALL_NZ) & near, :2]
+
+
+def _source_normals(src: np.ndarray, threads: int) -> np.ndarray:
+    """Unit normals of the ``(N, 3)`` source points in their own frame (10 neighbours)."""
+    cloud = small_gicp.PointCloud(src)
+    tree = small_gicp.KdTree(cloud, num_threads=threads)
+    small_gicp.estimate_normals(cloud, tree, 10, num_threads=threads)
+    return np.asarray(cloud.normals())[:, :3]
 
 
 def _icp(
@@ -370,7 +395,8 @@ def ambiguity(
     if inl.sum() < 10:
         return Ambiguity()
     pts, normals = src[inl], target.normals[idx[inl]]
-    starts = _plan_starts(pts, normals, target, T, s)
+    every = (src, _source_normals(src, s.threads) @ T[:3, :3].T) if s.all_walls else None
+    starts = _plan_starts(pts, normals, target, T, s, every)
     candidates = [(kind, label, _icp(src, target, P, s, (1.0,))) for kind, label, P in starts]
     candidates += [('rival', label, np.asarray(P, np.float64)) for label, P in rivals]
     return _compare(src, target, T, candidates, s)
