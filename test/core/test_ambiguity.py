@@ -190,6 +190,36 @@ class TestThePipeline:
             RelatoConfig.from_dict({'verify': {'ambiguity_range': 0.5}})
 
 
+def test_a_wrong_pose_in_the_building_meets_its_truth():
+    """A 32-beam pair 3 m apart in the simulated building (the benchmark's
+    sim-building-os0-32 scans 199 and 204) at a pose 3.6 m off along the corridor, a local
+    minimum that the network and the fallback both returned. The alias that refuses it must be
+    the truth, not a chance half turn that scored just past the threshold: the walls that fit
+    the truth are outliers at the wrong pose, so the plan view of the inliers alone misses it
+    (it compared only poses farther off, at ratios 0.58-0.69 in the pipeline)."""
+    from relato_lab.data.synth import SceneSimulator, sensor_model
+
+    sensor = sensor_model('os0-32')
+    sim = SceneSimulator(0, scene='building', frames=240, hz=2.0, sensor=sensor, rolling=False)
+    src, tgt = voxels(sim.scan(204)[:, :3]), voxels(sim.scan(199)[:, :3])
+    truth = np.linalg.inv(sim.poses[199]) @ sim.poses[204]
+    target = target_from_points(tgt)
+    start = truth.copy()
+    start[0, 3] -= 3.0
+    res = small_gicp.align(
+        target.cloud, small_gicp.PointCloud(src), target.tree, start, 'PLANE_ICP',
+        max_correspondence_distance=1.0,
+    )  # fmt: skip
+    wrong = np.asarray(res.T_target_source)
+    assert transform_errors(wrong, truth)[1] > 2.0  # the local minimum, metres off
+    found = ambiguity(src, target, wrong, AmbiguitySettings())
+    re, te = transform_errors(found.alias.transform, truth)
+    assert found.ambiguous and found.ratio > 1.5, found.message()
+    assert re < 2.0 and te < 0.3, found.message()  # the alias is the truth
+    inliers_only = ambiguity(src, target, wrong, AmbiguitySettings(all_walls=False))
+    assert all(transform_errors(a.transform, truth)[1] > 1.0 for a in inliers_only.aliases)
+
+
 @pytest.mark.data
 def test_real_streets_are_unique(kitti00_seq):
     """KITTI 00 pairs at their reference and turned by 150 deg: alias ratios measured
