@@ -324,7 +324,6 @@ class VerifyConfig:
     ambiguity_ratio: float = 0.55  # an alias with this share of the support refuses the answer
     ambiguity_range: float = 12.0  # m; aliases are searched this far in the plan view
     ambiguity_half_turn: bool = True  # also the half turn about the vertical (symmetric halls)
-    ambiguity_all_walls: bool = True  # also shifts of every source wall (a wrong pose's truth)
     ambiguity_guess_radius: float = 1.0  # m; an answer this near the guess ignores aliases 2x off
     ambiguity_guess_deg: float = 5.0  # deg; ...and this near it (tracking's prior; radius 0: off)
     max_tilt_deg: float = 60.0  # deg; an answer tilting the vertical more is no motion (180: off)

@@ -101,7 +101,6 @@ class Verify:
             min_separation=distinct.translation,
             min_turn_deg=distinct.rotation_deg,
             half_turn=config.ambiguity_half_turn,
-            all_walls=config.ambiguity_all_walls,
             threads=threads,
         )
 
