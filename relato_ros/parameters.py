@@ -24,6 +24,7 @@ and anything else is rejected with the config's own message.
 from __future__ import annotations
 
 import array
+import dataclasses
 import difflib
 import inspect
 import re
@@ -248,6 +249,10 @@ def run_time_refusal(old: RelatoConfig, new: RelatoConfig) -> str | None:
         reasons.append("pipeline.blas_threads: 0 (BLAS's own) cannot lift a cap already set")
     if new.model.threads == 0 and old.model.threads != 0:
         reasons.append("model.threads: 0 (torch's own) cannot lift a cap already set")
+    if new.map != old.map:
+        names = sorted(k for k, v in dataclasses.asdict(new.map).items()
+                       if getattr(old.map, k) != v)  # fmt: skip
+        reasons.append(f'map.{", map.".join(names)}: the map is loaded and set up at start')
     if not reasons:
         return None
     return 'cannot change at run time (restart the node with it): ' + '; '.join(reasons)

@@ -55,6 +55,8 @@ TEXT_VALUES = {
     'node.odom_frame': 'odom_changed',
     'node.base_frame': 'base_changed',
     'node.on_failure': 'constant_velocity',
+    'map.path': 'other.npz',
+    'map.frame': 'map_changed',
 }
 # refusals that say why the value cannot take effect while the node runs
 REFUSED = {
@@ -195,13 +197,18 @@ def test_every_parameter_takes_effect_or_is_refused_with_why(live):
         if refusal is None:
             applied.append(spec.name)
             continue
+        if spec.name.startswith('map.'):  # the map is loaded at start: restart with it
+            assert 'the map is loaded and set up at start' in refusal.reason, refusal.reason
+            refused.append(spec.name)
+            continue
         assert spec.name in REFUSED, f'{spec.name}={value!r} refused: {refusal.reason}'
         assert REFUSED[spec.name] in refusal.reason, refusal.reason
         refused.append(spec.name)
     assert len(applied) + len(refused) == len(parameter_specs())
-    assert 'pipeline.keep_heap' in refused
+    assert 'pipeline.keep_heap' in refused and 'map.path' in refused
     sections = {name.split('.')[0] for name in applied}
-    assert sections == {s.name.split('.')[0] for s in parameter_specs()}
+    # every section but the map (loaded at start, every change refused) has changes applied
+    assert sections == {s.name.split('.')[0] for s in parameter_specs()} - {'map'}
 
 
 def test_process_wide_caps_cannot_be_lifted_at_run_time(live):
