@@ -25,7 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'benchmark': ('relato_lab.benchmark', 'relato against peers, per rotation level'),
     'benchmark-odometry': (
         'relato_lab.odometry_benchmark',
-        'the live node vs KISS-ICP and GenZ-ICP per scan rate (issue 12)',
+        'the live node vs KISS-ICP and GenZ-ICP per scan rate',
     ),
     'kitti2bag': ('relato_lab.data.kitti2bag', 'convert a KITTI sequence to a ROS 2 bag'),
     'replay': ('relato_lab.replay.cli', 'replay a bag through the live node and score it'),

@@ -29,7 +29,7 @@ class NodeStats:
 
     # received = processed + skipped + failed + dropped_busy + dropped_stale + dropped_reset
     # (held counts the failed scans published as a constant-velocity guess)
-    # processed = path_tracking + path_global + path_fallback + the first scans (issue 12);
+    # processed = path_tracking + path_global + path_fallback + the first scans;
     # crosscheck_runs = crosscheck_agreed + crosscheck_disagreed + crosscheck_inconclusive
     COUNTERS = ('received', 'processed', 'skipped', 'dropped_busy', 'dropped_stale',
                 'dropped_reset', 'failed', 'held', 'replaced_reference', 'path_tracking',

@@ -21,7 +21,7 @@ each callback over once: rclpy's MultiThreadedExecutor held clouds up to 480 ms 
 only converts each cloud and puts it into a backlog of ``node.backlog`` scans; a worker
 thread takes them oldest first, tracks each against the local map or, when tracking cannot be
 trusted, registers it globally (``TrackingOdometry.process``), and publishes; a cross-check
-thread re-registers some tracked scans globally meanwhile (issue 12). A full backlog drops its
+thread re-registers some tracked scans globally meanwhile. A full backlog drops its
 oldest scan (counted, ``dropped_busy``), and a scan older than ``node.max_scan_age`` (by arrival
 time, so bag replays with old stamps work) when the worker picks it up is dropped too.
 Services and parameter changes stay responsive meanwhile.

@@ -144,7 +144,7 @@ def test_shipped_weights_of_either_layout_load_and_round_trip_bit_identically(
 ) -> None:
     path = default_weights_path(variant)
     data = load_checkpoint(path)
-    # paper: the flat layout of before (read by field name); yaw: re-shipped in session 10 in
+    # paper: the flat layout of before (read by field name); yaw: re-shipped later in
     # today's sections
     flat = 'architecture_config' not in data
     assert flat == (variant == 'paper')

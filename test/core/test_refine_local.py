@@ -1,4 +1,4 @@
-"""``model.refinement: 'local'``: target-side re-matching after the coarse alignment (issue 15).
+"""``model.refinement: 'local'``: target-side re-matching after the coarse alignment.
 
 And ``relato train --freeze-encoder``: the encoder (hence the coarse estimate) stays as loaded
 while the decoder and the refinement head train.

@@ -1,6 +1,6 @@
 """Reliability of the pipeline and the odometry core on degenerate scenes and faulty streams.
 
-Issue 8 (faults, degenerate scenes), below ROS: the registrar must say it is unsure
+Faults and degenerate scenes, below ROS: the registrar must say it is unsure
 (``success=False``) rather than return a confident wrong pose, and the odometry must never
 integrate a scan it does not trust (gaps, duplicate and out-of-order stamps, a silent sensor, a
 reset, a tunnel in the middle of a drive). The pipeline runs with ``pipeline.coarse='none'``

@@ -1,4 +1,4 @@
-"""Sparse and near-range clouds (issue 24): the minimum range and grids derived from the cloud,
+"""Sparse and near-range clouds: the minimum range and grids derived from the cloud,
 the sparse-cloud gates of verify, and the per-point time conventions defined once."""
 
 from __future__ import annotations

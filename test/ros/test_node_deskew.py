@@ -1,4 +1,4 @@
-"""registration_node deskews clouds that carry a per-point time field (issue 24)."""
+"""registration_node deskews clouds that carry a per-point time field."""
 
 from __future__ import annotations
 

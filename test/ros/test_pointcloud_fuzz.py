@@ -1,4 +1,4 @@
-"""Property-based fuzzing of the PointCloud2 conversion layer (issue 8, conversion part).
+"""Property-based fuzzing of the PointCloud2 conversion layer (the conversion layer).
 
 Three generators:
 

@@ -1,4 +1,4 @@
-"""registration_node under stream faults (issue 8), over DDS on a private domain.
+"""registration_node under stream faults, over DDS on a private domain.
 
 Fast (in-process node):
 

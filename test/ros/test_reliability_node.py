@@ -1,4 +1,4 @@
-"""The live registration_node under hostile input and overload (issue 8), in-process over DDS.
+"""The live registration_node under hostile input and overload, in-process over DDS.
 
 * Fuzzing: malformed PointCloud2 messages (the strategies of ``test_pointcloud_fuzz``: real
   rclpy messages with wrong in-range values, and random well-formed layouts full of NaN, inf and

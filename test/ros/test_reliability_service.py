@@ -1,4 +1,4 @@
-"""``register_clouds`` under malformed requests and concurrent clients (issue 8), over DDS.
+"""``register_clouds`` under malformed requests and concurrent clients, over DDS.
 
 * Malformed requests: clouds from the fuzzing strategies of ``test_pointcloud_fuzz``, empty,
   all-NaN and too-small clouds, non-finite / zero / non-unit quaternions and non-finite

@@ -1,4 +1,4 @@
-"""TF with the PyPI wheels alone (issue 14): tf2_msgs built here, /tf per odometry, /tf_static.
+"""TF with the PyPI wheels alone: tf2_msgs built here, /tf per odometry, /tf_static.
 
 * The ``tf2_msgs`` in use (third_party/tf2_msgs, built by tools/setup.sh where there is none,
   or the system's) has the standard Jazzy type hash of ``tf2_msgs/msg/TFMessage``: rosbags'
