@@ -129,5 +129,6 @@ note "map (PNG, top view)    $RUN/map.png    (the registered scans, coloured by 
 note "map (PLY)              $RUN/map.ply    (open3d, CloudCompare, MeshLab)"
 note "recorded bag           $RUN/bag    (re-score with: relato score $RUN/bag)"
 note "node log               $RUN/node.log"
-note 'Try a real KITTI sequence at 2 Hz with a spinning sensor:'
-note '  SEQ=../shared/data/kitti_odometry_00/sequences/00 STEP=5 YAW=90 make demo'
+note 'Try a real KITTI sequence at 2 Hz with a spinning sensor (any KITTI-format folder;'
+note '  RELATO_DATA, default ../shared/data, is where the shared scans live):'
+note '  SEQ=${RELATO_DATA:-../shared/data}/kitti_odometry_00/sequences/00 STEP=5 YAW=90 make demo'
