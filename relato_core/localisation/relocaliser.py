@@ -128,8 +128,10 @@ class Relocaliser:
         stored = RelatoConfig.from_dict(_runtime_sections(data.config))
         base = config or stored
         self.config = base.replace('preprocess', **stored.to_dict()['preprocess'])
-        # the map verifies: the pair's classical fallback would only cost time
+        # the map verifies: the pair's classical fallback and its alias search would only cost
+        # time (only the pair's hypotheses are used; distinct places are compared in the map)
         self.config = self.config.replace('pipeline', fallback='none', parallel_prepare=False)
+        self.config = self.config.replace('verify', ambiguity=False)
         self.data = data
         self.registrar = Registrar(self.config, network=network)
         self._keys = ring_key(data.kf_context)
