@@ -646,8 +646,11 @@ def _run(args: list[str] | None) -> int:
     rclpy.init(args=args)
     node = None
     try:
-        node = RegistrationNode()
+        # the executor first: the node logs 'ready' when it is built, and a Ctrl-C right after
+        # must not land inside the executor's construction (rclpy then prints a traceback from
+        # a half-built guard condition's __del__)
         executor = make_executor()
+        node = RegistrationNode()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
