@@ -42,8 +42,11 @@ fi
 # shellcheck disable=SC1091
 source tools/env.sh
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}"
-# a private DDS domain, so that other ROS 2 systems on this machine do not interfere
-export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( (RANDOM % 60) + 140 ))}"
+# a private DDS domain, held for the demo (tools/domains.sh), so that other ROS 2 runs on this
+# machine (a test suite, a second demo) do not interfere
+# shellcheck disable=SC1091
+source tools/domains.sh
+if [ -z "${ROS_DOMAIN_ID:-}" ]; then reserve_domains 1; fi
 
 OUT="${OUT:-$ROOT/out/demo}"
 STEP="${STEP:-1}"

@@ -20,8 +20,6 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 # shellcheck disable=SC1091
 source tools/env.sh
-# A private DDS domain per run, so parallel runs and other ROS systems do not interfere.
-export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( (RANDOM % 90) + 101 ))}"
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}"
 
 # The tests whose outcome rests on float arithmetic (torch kernels, summation orders).
@@ -53,6 +51,13 @@ while [ $# -gt 0 ]; do
 done
 par=()
 [ "$jobs" -gt 1 ] && par=(-n "$jobs" --dist loadfile)
+
+# Private DDS domains (tools/domains.sh): this run uses ROS_DOMAIN_ID and, under xdist, the
+# next $jobs ids (test/conftest.py), each held with a lock for the whole run.
+# shellcheck disable=SC1091
+source tools/domains.sh
+if [ -z "${ROS_DOMAIN_ID:-}" ]; then reserve_domains $(( jobs + 1 )); fi
+echo "[tests] ROS_DOMAIN_ID $ROS_DOMAIN_ID (+$(( jobs > 1 ? jobs : 0 )) for the workers)"
 
 targets=(test)
 for a in "${args[@]}"; do case "$a" in test/*|./test/*) targets=(); break;; esac; done
