@@ -6,7 +6,7 @@ target is not encoded) is prepared on both cores: the source (prepared and encod
 network then matches the pair in the child while this process builds the refiner's side of
 both clouds. Threads would not do: the voxel grids, covariances and the encoder's many small
 torch calls hold the GIL (two threads were measured no faster than one,
-docs/notes/issue12.md). A helper that fails is restarted by a later call; the pair is then
+docs/notes/2026-12-16-every-scan-at-10hz.md). A helper that fails is restarted by a later call; the pair is then
 done here. The :class:`~relato_core.registrar.Registrar` composes the stages; this module only
 schedules their work between the processes (``pipeline.parallel_prepare``).
 
@@ -38,7 +38,7 @@ _HELPER_TIMEOUT_S = 120.0  # the helper's start (a fresh interpreter importing t
 # other core taken by another process, a 2-thread OpenMP region waits for its descheduled
 # thread (one CPU-bound process beside the benchmark: refine + verify 12-62 ms on 2 threads, 9-12
 # on 1; quiet: 2 threads ~4 ms faster). Measured per cold pair: quiet 0.86-1.0 (most 1.0), with
-# one such process 0.50-0.79 (docs/notes/issue12.md).
+# one such process 0.50-0.79 (docs/notes/2026-12-16-every-scan-at-10hz.md).
 _QUIET_CPU_SHARE = 0.8
 
 

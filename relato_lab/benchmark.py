@@ -298,7 +298,7 @@ class _PeakRss:
     ``/proc/self/clear_refs`` (Linux): nothing runs beside the measured call. Where that is not
     available, a thread samples the RSS every 2 ms (psutil); that thread takes the GIL 500
     times a second, which costs a Python-heavy method ~10 % of its time (measured:
-    docs/notes/issue12.md), so it is only the fallback.
+    docs/notes/2026-12-16-every-scan-at-10hz.md), so it is only the fallback.
     """
 
     def __init__(self, period: float = 0.002) -> None:

@@ -19,7 +19,7 @@ Time conventions (each scored against the truth at the time its poses are of):
 
 Usage:
     python tools/bench_deskew.py [--frames 30] [--only vlp16-drive-1] [--no-kiss]
-        [--cache /tmp/bench_deskew] [--plot docs/deskew_odometry.png]
+        [--cache /tmp/bench_deskew] [--plot /tmp/deskew_odometry.png]
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ machine's load): while a callback waits for a pool thread, the spinning thread w
 (blocked, using no CPU) rather than looking for work again; callbacks of different groups run
 side by side; exceptions and futures behave as with rclpy's executors. What the executor is for
 (rclpy#1452: 2 MB clouds held 110-480 ms in the node on two cores) is measured by replaying
-bags through the node, not here: docs/notes/issue12.md, session 7.
+bags through the node, not here: docs/notes/2026-12-16-every-scan-at-10hz.md.
 """
 
 from __future__ import annotations
