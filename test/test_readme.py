@@ -98,3 +98,29 @@ def test_relative_links_lead_somewhere(doc: Path):
         elif anchor and dest.suffix == '.md' and anchor not in _anchors(dest):
             broken.append(target)
     assert not broken, f'{doc.relative_to(ROOT)}: links to nothing: {broken}'
+
+
+# our own tracker's numbering (the word issue or session, then a number); an upstream library's
+# "issue #2" is a reference a reader can follow, so the '#' form is allowed
+_OWN_NUMBERING = re.compile(r'\b(session|issue)s?\s+[0-9]+', re.I)
+_CODE_DIRS = ('relato_core', 'relato_ros', 'relato_lab', 'relato_interfaces', 'tools', 'test')
+
+
+def test_code_and_file_names_name_no_session_or_issue():
+    """A comment explains the code as it is; history lives in docs/notes/, named by date and
+    topic."""
+    hits = []
+    for folder in _CODE_DIRS:
+        for path in sorted((ROOT / folder).rglob('*')):
+            if path.suffix not in {'.py', '.sh', '.srv', '.yaml'} or '__pycache__' in path.parts:
+                continue
+            for k, line in enumerate(path.read_text(errors='replace').splitlines(), 1):
+                if _OWN_NUMBERING.search(line) and '_OWN_NUMBERING' not in line:
+                    hits.append(f'{path.relative_to(ROOT)}:{k}: {line.strip()[:80]}')
+    named = [
+        str(p.relative_to(ROOT))
+        for p in (ROOT / 'docs').rglob('*')
+        if re.search(r'session|issue', p.name, re.I)
+    ]
+    assert not hits, 'comments naming a session or issue:\n' + '\n'.join(hits)
+    assert not named, f'files named after a session or issue: {named}'
