@@ -133,7 +133,28 @@ def deskew(points: np.ndarray, times: np.ndarray, twist: np.ndarray) -> np.ndarr
     return se3_exp_points(twist, t, np.ascontiguousarray(pts[:, :3]))
 
 
-def _checked_times(times: np.ndarray, n: int, max_span: float) -> np.ndarray:
+# A spinning sensor takes 25-200 ms for a turn; times spread over less than this across a full turn
+# of bearings are in a unit the field's convention does not say (microseconds read as nanoseconds
+# give 0.1 ms), or are all one value: compensating with them would change nothing and claim it had.
+_MIN_TURN_S = 2e-3
+_TURN_DEG = 300.0  # bearings this wide count as a full turn (a scan cropped behind keeps ~300)
+
+
+def _covers_a_turn(points: np.ndarray) -> bool:
+    """Whether the points' bearings about z span at least :data:`_TURN_DEG` (the widest gap
+    between sorted bearings is at most 360 - that)."""
+    xy = np.asarray(points[:, :2], np.float64)
+    xy = xy[np.isfinite(xy).all(axis=1)]
+    if len(xy) < 16:
+        return False
+    bearings = np.sort(np.degrees(np.arctan2(xy[:, 1], xy[:, 0])))
+    gaps = np.diff(np.concatenate([bearings, bearings[:1] + 360.0]))
+    return float(gaps.max()) <= 360.0 - _TURN_DEG
+
+
+def _checked_times(
+    times: np.ndarray, n: int, max_span: float, points: np.ndarray | None = None
+) -> np.ndarray:
     t = np.asarray(times)
     if t.shape != (n,):
         raise DataError(f'{t.shape} times for {n} points')
@@ -150,6 +171,12 @@ def _checked_times(times: np.ndarray, n: int, max_span: float) -> np.ndarray:
         raise DataError(
             f'times {lo:.6g} .. {hi:.6g} s from the stamp, outside +/- {max_span} s or spread '
             'wider (a wrong unit?)'
+        )
+    if points is not None and hi - lo < _MIN_TURN_S and _covers_a_turn(points):
+        raise DataError(
+            f'times spread over {(hi - lo) * 1e3:.3g} ms across a full turn of bearings (a turn '
+            'takes 25-200 ms): a wrong unit (e.g. microseconds in a nanosecond field) or one '
+            'time for every point'
         )
     return t
 
@@ -293,7 +320,7 @@ class ConstantVelocity:
                 why = why if config.source == 'field' else ''
                 return Compensation(points, False, why, twist=twist)
             else:
-                t = _checked_times(times, len(arr), config.max_span)
+                t = _checked_times(times, len(arr), config.max_span, arr)
             with np.errstate(invalid='ignore', over='ignore'):
                 out = deskew(arr, t, np.asarray(twist, np.float64))
         except (DataError, ValueError, TypeError, FloatingPointError) as err:

@@ -284,6 +284,24 @@ class TestCompensator:
         assert comp.converge(out.raw, twist, lambda p, w: calls.append(p), 10) is None
         assert calls == [] and comp.counts == {'deskewed': 0, 'deskew_skipped': 1}
 
+    @pytest.mark.parametrize('scale', [1e-3, 0.0])
+    def test_times_too_short_for_a_turn_are_refused(self, scale: float) -> None:
+        """Microseconds in a nanosecond field (a 0.1 ms sweep) or one time for every point:
+        compensating would change nothing and count the scan as deskewed."""
+        from relato_core.config import DeskewConfig
+        from relato_core.stages.deskew import ConstantVelocity
+
+        comp = ConstantVelocity(DeskewConfig())
+        points, times = self._scan()
+        twist = np.array([15.0, 0.0, 0.0, 0.0, 0.0, 0.5])
+        out = comp.first(points, times * scale, twist)
+        assert not out.deskewed and 'a full turn' in out.reason and out.points is points
+        assert comp.counts == {'deskewed': 0, 'deskew_skipped': 1}
+        # the same short span over a sector (a solid-state or cropped scan) is taken as it is
+        sector = points[np.abs(np.arctan2(points[:, 1], points[:, 0])) < 1.0]
+        short = np.linspace(0.0, 1e-4, len(sector))
+        assert ConstantVelocity(DeskewConfig()).first(sector, short, twist).deskewed
+
     def test_a_large_scan_with_times_is_thinned_alike_in_every_ring(self) -> None:
         from relato_core.config import DeskewConfig
         from relato_core.stages.deskew import ConstantVelocity

@@ -8,9 +8,8 @@ its ``time`` field broken in one way. What each must give:
   is registered as it is: the same poses as with deskewing off, nothing skipped or failed.
 * The points in another order than their firing (with their times): deskewed as usual, the same
   poses as in firing order.
-* Ouster's ``t`` in microseconds where it holds nanoseconds: the times fit one scan (a 0.1 ms
-  sweep), so they are used: the scan is all but undeskewed, and the poses are no worse than
-  deskewing off (not caught: a span that short is not told from a fast sensor).
+* Ouster's ``t`` in microseconds where it holds nanoseconds (a 0.1 ms sweep), or one time for
+  every point: too short for a full turn of bearings, refused the same way.
 
 After each, the node is still up: the next case's scans (and a last good drive) are registered.
 """
@@ -124,6 +123,7 @@ REFUSED = {
     'nan': (_nan, '<f4', 'non-finite times'),
     'ms-as-s': (lambda xyz, t: (xyz, t * 1e3), '<f4', 'wrong unit'),
     'ns-as-s': (lambda xyz, t: (xyz, t * 1e9), '<f8', 'wrong unit'),
+    'one-time': (lambda xyz, t: (xyz, np.zeros_like(t)), '<f4', 'a full turn'),
     'seconds-after': (lambda xyz, t: (xyz, t + 3.0), '<f4', 'outside'),
     'seconds-before': (lambda xyz, t: (xyz, t - 2.0), '<f4', 'outside'),
 }
@@ -131,11 +131,25 @@ REFUSED = {
 
 @pytest.mark.parametrize('case', sorted(REFUSED))
 def test_refused_times_leave_the_scan_as_it_is(system, drive, references, case) -> None:
+    change, dtype, why = REFUSED[case]
+    _check_refused(system, drive, references, lambda scans: _velodyne(scans, change, dtype), why)
+
+
+def test_ouster_microseconds_as_nanoseconds_are_refused(system, drive, references) -> None:
+    def clouds(scans):
+        return [
+            (lambda s, xyz=xyz, t=t: _cloud(xyz[:, :3], np.round(t * 1e6), s, 't', '<u4'))
+            for xyz, t in scans
+        ]
+
+    _check_refused(system, drive, references, clouds, 'a full turn')
+
+
+def _check_refused(system, drive, references, clouds, why) -> None:
     node, client = system
     scans, truth = drive
-    change, dtype, why = REFUSED[case]
     before, odometry = settle(node), dict(node._odometry.counts)
-    poses = _send(node, client, _velodyne(scans, change, dtype))
+    poses = _send(node, client, clouds(scans))
     after = settle(node, before, _FRAMES)
     new = {k: after[k] - before[k] for k in after}
     assert new['received'] == new['processed'] == _FRAMES
@@ -168,18 +182,6 @@ def test_points_out_of_firing_order_are_deskewed_alike(system, drive, references
     for got, want in zip(poses, good, strict=True):  # a voxel grid's sums in another order
         assert transform_errors(got, want)[1] < 0.005
     assert _errors(poses, truth).mean() < 0.75 * _errors(off, truth).mean()
-
-
-def test_ouster_microseconds_as_nanoseconds_are_no_worse_than_none(system, drive, references):
-    node, client = system
-    scans, truth = drive
-    clouds = [
-        (lambda s, xyz=xyz, t=t: _cloud(xyz[:, :3], np.round(t * 1e6), s, 't', '<u4'))
-        for xyz, t in scans
-    ]
-    poses = _send(node, client, clouds)
-    _, off = references
-    assert _errors(poses, truth).mean() < _errors(off, truth).mean() + 0.005
 
 
 def test_the_node_is_still_registering(system, drive, references) -> None:
