@@ -130,10 +130,11 @@ def _ranges(points: np.ndarray) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise DataError(f'a cloud must be (N, 3+), got {pts.shape}')
-    cols = tuple(pts[:, k].astype(np.float32, copy=False) for k in range(3))
-    r2 = cols[0] * cols[0]
-    r2 += cols[1] * cols[1]
-    r2 += cols[2] * cols[2]
+    with np.errstate(over='ignore'):  # float64 beyond float32's range: inf, cropped as such
+        cols = tuple(pts[:, k].astype(np.float32, copy=False) for k in range(3))
+        r2 = cols[0] * cols[0]
+        r2 += cols[1] * cols[1]
+        r2 += cols[2] * cols[2]
     return cols, r2
 
 
