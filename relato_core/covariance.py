@@ -18,6 +18,7 @@ import numpy as np
 
 __all__ = [
     'from_small_gicp',
+    'point_to_plane',
     'point_to_plane_hessian',
     'covariance_from_hessian',
     'degeneracy',
@@ -62,6 +63,32 @@ def point_to_plane_hessian(
     n_src = np.asarray(normals, dtype=np.float64) @ transform[:3, :3]  # rows: R^T n
     J = np.concatenate([n_src, np.cross(np.asarray(source, np.float64), n_src)], axis=1)
     return J.T @ J
+
+
+def point_to_plane(
+    source: np.ndarray,
+    normals: np.ndarray,
+    transform: np.ndarray,
+    residuals: np.ndarray,
+    length: float,
+) -> tuple[np.ndarray, float]:
+    """The covariance and the degeneracy of a point-to-plane fit, from its inliers.
+
+    Args:
+        source: ``(N, 3)`` inlier source points (source frame), ``N > 6``.
+        normals: ``(N, 3)`` unit normals of their target correspondences (target frame).
+        transform: ``(4, 4)`` ``T_target_source``.
+        residuals: ``(N,)`` point-to-plane residuals (m); their variance per degree of freedom
+            scales the covariance.
+        length: characteristic length (m) of the source (see :func:`degeneracy`).
+
+    Returns:
+        ``(covariance, ratio)``: :func:`covariance_from_hessian` of
+        :func:`point_to_plane_hessian`, and :func:`degeneracy`'s ratio of the same Hessian.
+    """
+    H = point_to_plane_hessian(source, normals, transform)
+    variance = float(np.sum(residuals**2) / (len(residuals) - 6))
+    return covariance_from_hessian(H, variance), degeneracy(H, length)[0]
 
 
 def covariance_from_hessian(H: np.ndarray, residual_variance: float) -> np.ndarray:

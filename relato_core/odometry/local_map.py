@@ -324,9 +324,9 @@ class LocalMapTracker:
             j = idx[inl, 0].astype(np.int64)
             normals = ref.cloud.normals()[j, :3]
             r = np.einsum('ij,ij->i', moved[inl] - ref.points[j], normals)
-            H = cov.point_to_plane_hessian(pts[inl], normals, T_ref)
-            out.covariance = cov.covariance_from_hessian(H, float(np.sum(r**2) / (len(r) - 6)))
-            out.degeneracy = cov.degeneracy(H, scan.length)[0]
+            out.covariance, out.degeneracy = cov.point_to_plane(
+                pts[inl], normals, T_ref, r, scan.length
+            )
         if out.fitness < c.min_fitness:
             reasons['low_fitness'] = f'low fitness {out.fitness:.3f} < {c.min_fitness}'
         margins.append(out.fitness / c.min_fitness - 1.0 if c.min_fitness > 0 else 1.0)
