@@ -5,8 +5,8 @@ One module per concept:
 * :mod:`~relato_core.odometry.tracking`: :class:`TrackingOdometry`, the state machine (predict,
   track, the global path, failures) and its factory :func:`get_odometry`;
 * :mod:`~relato_core.odometry.local_map`: :class:`LocalMapTracker`, scan-to-local-map VGICP and
-  its verification (:func:`get_tracking`); :mod:`~relato_core.odometry.threshold` its adaptive
-  correspondence distance;
+  its verification (:func:`get_tracking`), with its adaptive correspondence distance
+  (:class:`AdaptiveThreshold`);
 * :mod:`~relato_core.odometry.crosscheck`: :class:`CrossChecker`, the global re-check of
   tracked scans off the scan path (:func:`get_crosscheck`);
 * :mod:`~relato_core.odometry.updates`: what it answers (:class:`Status`, :class:`Path`,
@@ -32,8 +32,13 @@ from relato_core.odometry.crosscheck import (
     crosscheck_config,
     get_crosscheck,
 )
-from relato_core.odometry.local_map import LocalMapTracker, TrackResult, TrackScan, get_tracking
-from relato_core.odometry.threshold import AdaptiveThreshold
+from relato_core.odometry.local_map import (
+    AdaptiveThreshold,
+    LocalMapTracker,
+    TrackResult,
+    TrackScan,
+    get_tracking,
+)
 from relato_core.odometry.tracking import TrackingOdometry, get_odometry, global_config
 from relato_core.odometry.updates import OdometryUpdate, Path, Status, TrackedUpdate
 

@@ -4,7 +4,7 @@ The map is small_gicp's ``GaussianVoxelMap`` (one Gaussian per voxel, VGICP; lea
 used voxels are dropped), chosen by measurement over KISS-ICP's ``VoxelHashMap`` on KITTI 00 and
 the raw drive (docs/notes/2026-12-16-every-scan-at-10hz.md): as accurate or better at the same voxel size and
 ~1.5x faster than rebuilding a KD-tree over the hash map's points each scan. The correspondence
-distance adapts as in KISS-ICP (:class:`~relato_core.odometry.threshold.AdaptiveThreshold`).
+distance adapts as in KISS-ICP (:class:`AdaptiveThreshold`, below).
 
 Each result is verified before it is trusted: fitness and inlier RMSE against the previous
 trusted scan (the same honest score as the pair pipeline), degeneracy of the point-to-plane
@@ -36,11 +36,10 @@ from relato_core.fitness import SCORE_POINTS, stride
 from relato_core.geometry import finite_mask, transform_errors
 from relato_core.geometry.se3 import rigid_inverse
 from relato_core.geometry.voxel import voxel_means
-from relato_core.odometry.threshold import AdaptiveThreshold
 from relato_core.preprocess import ring_spacing
 from relato_core.stage_registry import reads
 
-__all__ = ['LocalMapTracker', 'TrackResult', 'TrackScan', 'get_tracking']
+__all__ = ['AdaptiveThreshold', 'LocalMapTracker', 'TrackResult', 'TrackScan', 'get_tracking']
 
 # The refiner's own constants (not settings): VGICP iterations, the adaptive threshold's sigma
 # before any motion and the model error it ignores, the floor of the correspondence distance.
@@ -49,6 +48,38 @@ _INITIAL_SIGMA = 2.0  # m
 _MIN_MOTION = 0.1  # m
 _MIN_CORRESPONDENCE = 0.5  # m
 _LRU_CLEAR_CYCLE = 10
+
+
+class AdaptiveThreshold:
+    """KISS-ICP's adaptive correspondence threshold (Vizzo et al., RA-L 2023, ``threshold.py``):
+    ``sigma`` is the RMS of past model deviations (prediction vs. result) that exceeded
+    ``min_motion``; the tracker matches within ``3 sigma``.
+
+    Args:
+        initial: sigma (m) before any motion has been seen.
+        min_motion: deviations whose model error (m) is at most this are not counted.
+        max_range: m; turns a rotation error into metres (``2 r sin(theta / 2)``).
+    """
+
+    def __init__(self, initial: float, min_motion: float, max_range: float) -> None:
+        self.initial, self.min_motion, self.max_range = initial, min_motion, max_range
+        self.reset()
+
+    def reset(self) -> None:
+        self._sse, self._count = 0.0, 0
+
+    @property
+    def sigma(self) -> float:
+        return self.initial if self._count == 0 else float(np.sqrt(self._sse / self._count))
+
+    def update(self, deviation: np.ndarray) -> None:
+        """Counts one ``(4, 4)`` deviation ``inv(prediction) @ result``."""
+        cos = np.clip((np.trace(deviation[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        theta = float(np.arccos(cos))
+        error = float(np.linalg.norm(deviation[:3, 3])) + 2.0 * self.max_range * np.sin(theta / 2)
+        if error > self.min_motion:
+            self._sse += error * error
+            self._count += 1
 
 
 @dataclass
