@@ -122,7 +122,7 @@ class _Answer:
     """A trusted increment of the current scan, from one path."""
 
     increment: np.ndarray  # (4, 4) T_ref_curr
-    covariance: np.ndarray  # (6, 6)
+    covariance: np.ndarray  # (6, 6) clean: the tracker's, or the registrar's cleaned
     path: Path  # TRACKING; GLOBAL or FALLBACK (these re-anchor the map)
     track: TrackResult | None  # the tracker's result, when it ran
     result: RegistrationResult | None = None  # the global path's
@@ -541,7 +541,7 @@ class TrackingOdometry:
         # in a non-orthonormal pose would compound through it (x3 per scan, measured)
         pose = orthonormalize(ref.pose @ answer.increment)
         increment = rigid_inverse(ref.pose) @ pose
-        covariance = clean_covariance(answer.covariance)
+        covariance = answer.covariance.copy()
         self._twist = se3_log(increment) / dt
         self._deskew_first(ref, self._twist)
         if answer.path is not Path.TRACKING:  # the map and the reference get the scan
