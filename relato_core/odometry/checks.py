@@ -49,9 +49,8 @@ def usable_points(points: Any, min_points: int) -> np.ndarray:
     if arr.dtype.kind not in 'fiu':
         raise DataError(f'points must be numeric, got dtype {arr.dtype}')
     xyz = arr[:, :3]
-    finite = finite_mask(xyz)
-    if not finite.all():
-        xyz = xyz[finite]
+    if not np.isfinite(xyz.sum()):  # some row is not finite (or the sum overflowed): the mask
+        xyz = xyz[finite_mask(xyz)]
     n = xyz.shape[0]
     if n == 0:
         raise DataError('empty scan (no finite points)')
