@@ -113,7 +113,8 @@ class TrackResult:
         covariance: ``(6, 6)`` x, y, z, roll, pitch, yaw in the sensor frame.
         success: every check passed.
         reasons: the checks that failed (``low_fitness``, ``high_rmse``, ``degenerate``,
-            ``large_correction``, ``not_converged``, ``empty_map``).
+            ``large_correction``, ``not_converged``, ``empty_map``), or ``out_of_reach``
+            alone (not refined: :meth:`LocalMapTracker.reach`; ``message`` says why).
         margin: the smallest relative margin over the passed checks (0: at a limit).
         message: ``'ok'`` or why not.
         timings: ms: ``align``, ``verify``.
@@ -267,15 +268,41 @@ class LocalMapTracker:
         spacing = self.ring_spacing
         return spacing is not None and 0.0 < self._wide_rings <= spacing
 
+    def reach(self, predicted: np.ndarray) -> str:
+        """Why local refinement cannot start from a prediction that moves the sensor by
+        ``predicted`` (``(4, 4)``, from the last trusted scan): no map yet, or a motion beyond
+        ``max_predicted_translation`` / ``max_predicted_rotation_deg``; ``''`` when it can."""
+        if self.empty:
+            return 'no local map'
+        c = self.config
+        re, te = transform_errors(predicted, np.eye(4))
+        if re > c.max_predicted_rotation_deg or te > c.max_predicted_translation:
+            return (
+                f'predicted motion {te:.2f} m / {re:.1f} deg is beyond local refinement '
+                f'({c.max_predicted_translation} m / {c.max_predicted_rotation_deg} deg)'
+            )
+        return ''
+
     def track(
-        self, scan: TrackScan, initial: np.ndarray, max_correction: float | None = None
+        self,
+        scan: TrackScan,
+        initial: np.ndarray,
+        max_correction: float | None = None,
+        predicted: np.ndarray | None = None,
     ) -> TrackResult:
         """Refines ``initial`` (T_odom_sensor, e.g. the constant-velocity prediction).
 
         The correspondence distance is ``3 sigma`` (adaptive). Nothing is changed: call
         :meth:`integrate` with the pose to keep. ``max_correction`` (m) overrides the
         translation bound once (the first scans, when there is no motion model yet).
+        ``predicted``: the predicted motion from the last trusted scan (``(4, 4)``); when it
+        is out of :meth:`reach` nothing is refined (``out_of_reach``, the reason its message).
         """
+        why = self.reach(predicted) if predicted is not None else ''
+        if why:
+            initial = np.asarray(initial, np.float64)
+            return TrackResult(initial.copy(), initial.copy(), reasons=['out_of_reach'],
+                               message=why)  # fmt: skip
         distance = 3.0 * self.threshold.sigma
         return self._refine(scan, initial, distance, True, max_correction)
 

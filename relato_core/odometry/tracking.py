@@ -139,7 +139,8 @@ class TrackingOdometry:
         registrar: the global path (``relato_core.registrar.Registrar``).
         node_cfg: ``on_failure``, ``failure_covariance_scale``, ``max_consecutive_failures``.
         tracker: the local-map tracker (default: :func:`get_tracking` of ``config`` and the
-            other sections' defaults).
+            other sections' defaults); its ``tracking`` section bounds the predicted motion it
+            refines (``max_predicted_*``).
         config: the ``tracking`` section (default: its defaults); validated here.
         crosscheck_registrar: a second registrar for the cross-check thread (None: no
             cross-check).
@@ -318,11 +319,15 @@ class TrackingOdometry:
         dt = (stamp_ns - ref.stamp_ns) * _NS
         predicted = self.predict(stamp_ns)  # T_ref_curr
         gap = self._has_motion and dt > _GAP_FACTOR * self._last_dt
-        reason = self._global_reason(predicted)
+        reason = self._global_reason()
         track = None
-        if not reason and scan.prepared is not None:
+        if not reason and scan.prepared is None:
+            reason = self.tracker.reach(predicted)
+        elif not reason:  # the tracker refuses a prediction out of its reach (out_of_reach)
             bound = None if self._has_motion else self.config.start_correction
-            track = self.tracker.track(scan.prepared, ref.pose @ predicted, bound)
+            track = self.tracker.track(scan.prepared, ref.pose @ predicted, bound, predicted)
+            if track.reasons == ['out_of_reach']:
+                return self._global(scan, predicted, track.message, None)
             if track.success:
                 scan, track = self._converged(scan, track, dt, bound)
                 check = gap or not self._has_motion or track.margin < self.config.crosscheck_margin
@@ -454,21 +459,12 @@ class TrackingOdometry:
 
     # -- paths ------------------------------------------------------------------------------
 
-    def _global_reason(self, predicted: np.ndarray) -> str:
-        c = self.config
-        if not c.enabled:
+    def _global_reason(self) -> str:
+        """Why the scan takes the global path whatever the prediction (``''``: it may track;
+        the tracker says whether the prediction is within its reach)."""
+        if not self.config.enabled:
             return 'tracking disabled'
-        if self._relocalise:
-            return self._relocalise
-        if self.tracker.empty:
-            return 'no local map'
-        re, te = transform_errors(predicted, np.eye(4))
-        if re > c.max_predicted_rotation_deg or te > c.max_predicted_translation:
-            return (
-                f'predicted motion {te:.2f} m / {re:.1f} deg is beyond local refinement '
-                f'({c.max_predicted_translation} m / {c.max_predicted_rotation_deg} deg)'
-            )
-        return ''
+        return self._relocalise
 
     def _global(
         self, scan: _Scan, predicted: np.ndarray, reason: str, track: TrackResult | None
