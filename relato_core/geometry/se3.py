@@ -22,6 +22,7 @@ __all__ = [
     'se3_exp_points',
     'adjoint',
     'rigid_inverse',
+    'body_twist',
     'orthonormalize',
     'is_rigid',
 ]
@@ -168,6 +169,12 @@ def rigid_inverse(T: np.ndarray) -> np.ndarray:
     out[:3, :3] = T[:3, :3].T
     out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
     return out
+
+
+def body_twist(T_from: np.ndarray, T_to: np.ndarray, dt: float) -> np.ndarray:
+    """The constant body twist ``(6,)`` that moves ``T_from`` to ``T_to`` (``(4, 4)`` each) in
+    ``dt`` s: ``se3_log(inv(T_from) @ T_to) / dt``."""
+    return se3_log(rigid_inverse(T_from) @ T_to) / dt
 
 
 def orthonormalize(T: np.ndarray) -> np.ndarray:

@@ -185,7 +185,9 @@ class LocalMapTracker:
     def reset(self) -> None:
         """Empties the map and forgets the motion statistics."""
         self._map = self._new_map()
-        self._last: tuple[TrackScan, np.ndarray] | None = None  # previous trusted scan, pose
+        # the previous trusted scan, its pose and the pose's inverse (every verification maps
+        # the scan into its frame)
+        self._last: tuple[TrackScan, np.ndarray, np.ndarray] | None = None
         self.threshold.reset()
         self.insertions = 0
         self.neighbours = self._neighbours  # wide_ring_neighbours once the sensor is known
@@ -327,7 +329,8 @@ class LocalMapTracker:
 
     def _insert(self, scan: TrackScan, pose: np.ndarray) -> None:
         self._map.insert(scan.cloud, np.asarray(pose, np.float64))
-        self._last = (scan, np.asarray(pose, np.float64).copy())
+        pose = np.asarray(pose, np.float64).copy()
+        self._last = (scan, pose, rigid_inverse(pose))
         self.insertions += 1
 
     def _refine(
@@ -365,8 +368,8 @@ class LocalMapTracker:
         """Scores ``T`` against the previous trusted scan (its plane normals and KD-tree)."""
         assert self._last is not None
         c = self.config
-        ref, ref_pose = self._last
-        T_ref = rigid_inverse(ref_pose) @ T  # this scan in the reference scan's frame
+        ref, _, ref_inverse = self._last
+        T_ref = ref_inverse @ T  # this scan in the reference scan's frame
         pts = stride(scan.points, SCORE_POINTS)  # the pair pipeline's score sample
         moved = pts @ T_ref[:3, :3].T + T_ref[:3, 3]
         idx, sq = ref.tree.batch_knn_search(moved, 1, num_threads=self.threads)

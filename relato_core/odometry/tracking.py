@@ -65,7 +65,14 @@ import numpy as np
 from relato_core.config import DeskewConfig, NodeConfig, RelatoConfig, TrackingConfig
 from relato_core.errors import DataError, RelatoError
 from relato_core.geometry import transform_errors
-from relato_core.geometry.se3 import is_rigid, orthonormalize, rigid_inverse, se3_exp, se3_log
+from relato_core.geometry.se3 import (
+    body_twist,
+    is_rigid,
+    orthonormalize,
+    rigid_inverse,
+    se3_exp,
+    se3_log,
+)
 from relato_core.odometry.checks import resolve_min_points, trusted, usable_points
 from relato_core.odometry.covariance import clean_covariance, fallback_covariance
 from relato_core.odometry.crosscheck import CrossCheck, CrossChecker, close_quietly
@@ -389,7 +396,7 @@ class TrackingOdometry:
         ref = self._reference
         if ref is None or dt <= 0.0 or self._raw is None:
             return scan, track
-        twist = se3_log(rigid_inverse(ref.pose) @ track.transform) / dt
+        twist = body_twist(ref.pose, track.transform, dt)
         start = [track.transform]  # each registration starts at the last whole one's answer
 
         def register(points: np.ndarray, whole: bool) -> tuple[_Scan, TrackResult] | None:

@@ -41,7 +41,7 @@ import numpy as np
 from relato_core.config import DeskewConfig, RelatoConfig
 from relato_core.errors import DataError
 from relato_core.geometry import finite_mask
-from relato_core.geometry.se3 import rigid_inverse, se3_exp_points, se3_log
+from relato_core.geometry.se3 import body_twist, se3_exp_points
 from relato_core.point_times import times_from_azimuth
 
 __all__ = [
@@ -409,7 +409,7 @@ class ConstantVelocity:
         # the yaw rate only: half a sweep constrains the rest too little (measured on VLP-16:
         # +/- 1 m/s, +/- 0.2 rad/s roll/pitch rate noise against +/- 0.02 rad/s in yaw)
         dw = np.zeros(6)
-        dw[5] = se3_log(rigid_inverse(p1) @ p2)[5] / (t2 - t1)
+        dw[5] = body_twist(p1, p2, t2 - t1)[5]
         span = float(t.max() - t.min())
         moved = 0.0, np.degrees(abs(dw[5]) * span)
         if moved[0] < _SWEEP_MIN[1] and moved[1] < _SWEEP_MIN[0]:
