@@ -3,7 +3,8 @@
 One module per concept:
 
 * :mod:`~relato_core.odometry.tracking`: :class:`TrackingOdometry`, the state machine (predict,
-  track, the global path, failures) and its factory :func:`get_odometry`;
+  track, the global path, failures) and its factory :func:`get_odometry`; the input check of
+  a scan (:func:`usable_points`);
 * :mod:`~relato_core.odometry.local_map`: :class:`LocalMapTracker`, scan-to-local-map VGICP and
   its verification (:func:`get_tracking`), with its adaptive correspondence distance
   (:class:`AdaptiveThreshold`);
@@ -11,7 +12,7 @@ One module per concept:
   tracked scans off the scan path (:func:`get_crosscheck`);
 * :mod:`~relato_core.odometry.updates`: what it answers (:class:`Status`, :class:`Path`,
   :class:`OdometryUpdate`, :class:`TrackedUpdate`, built by :func:`tracked_update`);
-* :mod:`~relato_core.odometry.checks`: usable scans, trusted registrations;
+* :mod:`~relato_core.odometry.checks`: the registrar's floor of points, trusted registrations;
 * :mod:`~relato_core.odometry.covariance`: the origin's, the fallback, cleaning;
 * :mod:`~relato_core.odometry.base_frame`: :func:`to_base_frame` (sensor -> vehicle base).
 
@@ -25,7 +26,7 @@ Example:
 """
 
 from relato_core.odometry.base_frame import BaseOdometry, to_base_frame
-from relato_core.odometry.checks import resolve_min_points, trusted, usable_points
+from relato_core.odometry.checks import resolve_min_points, trusted
 from relato_core.odometry.crosscheck import (
     CrossCheck,
     CrossChecker,
@@ -39,7 +40,12 @@ from relato_core.odometry.local_map import (
     TrackScan,
     get_tracking,
 )
-from relato_core.odometry.tracking import TrackingOdometry, get_odometry, global_config
+from relato_core.odometry.tracking import (
+    TrackingOdometry,
+    get_odometry,
+    global_config,
+    usable_points,
+)
 from relato_core.odometry.updates import OdometryUpdate, Path, Status, TrackedUpdate
 
 __all__ = [

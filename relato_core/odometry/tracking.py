@@ -59,12 +59,13 @@ from __future__ import annotations
 import collections
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from relato_core.config import DeskewConfig, NodeConfig, RelatoConfig, TrackingConfig
 from relato_core.errors import DataError, RelatoError
-from relato_core.geometry import transform_errors
+from relato_core.geometry import finite_mask, transform_errors
 from relato_core.geometry.se3 import (
     body_twist,
     is_rigid,
@@ -73,7 +74,7 @@ from relato_core.geometry.se3 import (
     se3_exp,
     se3_log,
 )
-from relato_core.odometry.checks import resolve_min_points, trusted, usable_points
+from relato_core.odometry.checks import resolve_min_points, trusted
 from relato_core.odometry.covariance import clean_covariance, fallback_covariance
 from relato_core.odometry.crosscheck import CrossCheck, CrossChecker, close_quietly
 from relato_core.odometry.local_map import LocalMapTracker, TrackResult, TrackScan, get_tracking
@@ -82,7 +83,7 @@ from relato_core.protocol import ClosableRegistration, OdometryRegistration, Reg
 from relato_core.stage_registry import reads
 from relato_core.stages.deskew import Compensation, Compensator, RawScan, get_compensator
 
-__all__ = ['TrackingOdometry', 'get_odometry', 'global_config']
+__all__ = ['TrackingOdometry', 'get_odometry', 'global_config', 'usable_points']
 
 _NS = 1e-9
 # A scan later than this many times the last trusted interval is after a gap: the constant-
@@ -424,7 +425,7 @@ class TrackingOdometry:
         """The scan's usable points, prepared for the tracker (None: too sparse to track).
 
         Raises:
-            DataError: unusable (:func:`~relato_core.odometry.checks.usable_points`).
+            DataError: unusable (:func:`usable_points`).
         """
         xyz = usable_points(points, self._min_points)
         return _Scan(xyz, self._prepare(xyz), stamp_ns, frame_id)
@@ -676,6 +677,33 @@ class TrackingOdometry:
                               increment=increment, covariance=inflated, dt=dt, result=result,
                               track=track, consecutive_failures=failures,
                               reference_replaced=replaced)  # fmt: skip
+
+
+def usable_points(points: Any, min_points: int) -> np.ndarray:
+    """The finite xyz rows ``(M, 3)`` of a scan ``(N, 3+)``: the odometry's input check (the
+    floor ``min_points`` from :func:`~relato_core.odometry.checks.resolve_min_points`).
+
+    Raises:
+        DataError: not a numeric ``(N, 3+)`` array, no finite point, or fewer than
+            ``min_points``.
+    """
+    try:
+        arr = np.asarray(points)
+    except (TypeError, ValueError) as err:
+        raise DataError(f'points are not an array: {err}') from err
+    if arr.ndim != 2 or arr.shape[1] < 3:
+        raise DataError(f'points must be (N, 3+), got shape {arr.shape}')
+    if arr.dtype.kind not in 'fiu':
+        raise DataError(f'points must be numeric, got dtype {arr.dtype}')
+    xyz = arr[:, :3]
+    if not np.isfinite(xyz.sum()):  # some row is not finite (or the sum overflowed): the mask
+        xyz = xyz[finite_mask(xyz)]
+    n = xyz.shape[0]
+    if n == 0:
+        raise DataError('empty scan (no finite points)')
+    if n < min_points:
+        raise DataError(f'too few points: {n} finite, need {min_points}')
+    return xyz
 
 
 @reads('tracking')
