@@ -392,8 +392,8 @@ class TrackingOdometry:
         self, scan: _Scan, track: TrackResult, dt: float, bound: float | None
     ) -> tuple[_Scan, TrackResult]:
         """The scan compensated again with the motion it was just tracked with and tracked
-        again, as often as the compensation stage asks (``register``); ``(scan, track)`` when
-        that gives nothing."""
+        again; the compensation stage then asks for more (``register``) when its sweep turned
+        at a rate of its own. ``(scan, track)`` when that gives nothing."""
         ref = self._reference
         if ref is None or dt <= 0.0 or self._raw is None:
             return scan, track
@@ -418,7 +418,9 @@ class TrackingOdometry:
                 start[0] = result.transform
             return again, result
 
-        got = self.compensator.converge(self._raw, twist, register, self._min_points)
+        out = self.compensator(self._raw, twist)  # this attempt's cloud
+        got = register(out.points, True) if out.deskewed else None
+        got = self.compensator.converge(self._raw, out, got, register, self._min_points)
         return got if got is not None else (scan, track)
 
     def _scan(self, points: np.ndarray, stamp_ns: int, frame_id: str) -> _Scan:

@@ -14,10 +14,11 @@ The compensator (:func:`get_compensator`, :data:`COMPENSATORS`) is the odometry'
 * :meth:`ConstantVelocity.first`: the scan as given (thinned for the repeated tracking: its
   ``raw``) compensated with the last motion it knows (its own estimate of the last sweep,
   else the motion between the stamps);
-* :meth:`ConstantVelocity.converge`: given the motion the scan was just registered with, it
-  compensates again and calls the registration back as often as it decides (once with that
-  motion; twice more when the sweep's own yaw rate differs, measured from its two halves);
-* :meth:`ConstantVelocity.__call__`: compensated with one given motion.
+* :meth:`ConstantVelocity.__call__`: compensated with one given motion (the odometry asks it
+  once per registration attempt: with the motion the scan was just registered with);
+* :meth:`ConstantVelocity.converge`: given that attempt and its registration, it calls the
+  registration back as often as it decides (twice more when the sweep's own yaw rate differs,
+  measured from its two halves) and keeps the outcome.
 
 Nothing here raises for bad times: they leave the scan as it is, and the
 :class:`Compensation` says why (for the node to log). :class:`NoCompensation` (``deskew.enabled:
@@ -194,7 +195,12 @@ class Compensator(Protocol):
     ) -> Compensation: ...
 
     def converge(
-        self, raw: RawScan, twist: np.ndarray, register: Register, min_points: int
+        self,
+        raw: RawScan,
+        out: Compensation,
+        got: tuple[Any, Any] | None,
+        register: Register,
+        min_points: int,
     ) -> tuple[Any, Any] | None: ...
 
     def __call__(self, raw: RawScan, twist: np.ndarray | None) -> Compensation: ...
@@ -271,11 +277,18 @@ class ConstantVelocity:
         return new
 
     def converge(
-        self, raw: RawScan, twist: np.ndarray, register: Register, min_points: int
+        self,
+        raw: RawScan,
+        out: Compensation,
+        got: tuple[Any, Any] | None,
+        register: Register,
+        min_points: int,
     ) -> tuple[Any, Any] | None:
-        """The scan compensated with the motion it was just registered with (``twist``) and
-        registered again; then, when its sweep turned at a rate of its own, with that
-        (``min_points``: the least points of a scan that ``register`` takes).
+        """After the scan was compensated with the motion it was just registered with
+        (``out = self(raw, twist)``) and registered again (``got``: ``register(out.points,
+        True)``, None when that failed or ``out`` was not deskewed): when its sweep turned at a
+        rate of its own, compensated with that and registered again (``min_points``: the least
+        points of a scan that ``register`` takes); the outcome is kept for the next scan.
 
         Compensated with the previous increment's twist alone, an error in that twist shifts
         this scan's pose by half of it, which the next twist carries on (an oscillation that
@@ -284,13 +297,13 @@ class ConstantVelocity:
         Returns:
             ``register``'s last ``(scan, result)``, or None (nothing better: keep the first).
         """
-        out = self(raw, twist)
         if not out.deskewed:
             self.note(out)
             return None
-        got = register(out.points, True)
         if got is None:
             return None
+        twist = out.twist
+        assert twist is not None  # a deskewed outcome has its motion
         before = self.last.twist
         for _ in range(_SWEEP_ITERATIONS if self._yaw_rate_changed(twist, before, out) else 0):
             better = self._sweep_corrected(raw, out, twist, register, min_points)
@@ -427,7 +440,12 @@ class NoCompensation(ConstantVelocity):
         return Compensation(raw.points, False)
 
     def converge(
-        self, raw: RawScan, twist: np.ndarray, register: Register, min_points: int
+        self,
+        raw: RawScan,
+        out: Compensation,
+        got: tuple[Any, Any] | None,
+        register: Register,
+        min_points: int,
     ) -> tuple[Any, Any] | None:
         return None
 

@@ -281,7 +281,9 @@ class TestCompensator:
         out = comp.first(points, times * 1e9, twist)  # nanoseconds read as seconds
         assert not out.deskewed and 'wrong unit' in out.reason and out.points is points
         calls = []
-        assert comp.converge(out.raw, twist, lambda p, w: calls.append(p), 10) is None
+        again = comp(out.raw, twist)  # the odometry's second attempt: refused again
+        assert not again.deskewed
+        assert comp.converge(out.raw, again, None, lambda p, w: calls.append(p), 10) is None
         assert calls == [] and comp.counts == {'deskewed': 0, 'deskew_skipped': 1}
 
     @pytest.mark.parametrize('scale', [1e-3, 0.0])
