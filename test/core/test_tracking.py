@@ -164,3 +164,31 @@ def test_wide_rings_get_more_covariance_neighbours_until_a_reset() -> None:
     off = get_tracking(cfg.replace('tracking', wide_ring_neighbours=0))
     off.prepare(_ring_scan(16, 30.0, rng))
     assert off.neighbours == cfg.refine.neighbours
+
+
+def test_a_prediction_out_of_reach_is_refused_before_refining() -> None:
+    """The tracker says what it reaches: no map yet, or a predicted motion beyond the section's
+    ``max_predicted_*``; given the prediction, ``track`` refuses such a start unrefined."""
+    cfg = RelatoConfig().replace(
+        'tracking', max_predicted_translation=2.0, max_predicted_rotation_deg=10.0
+    )
+    tracker = get_tracking(cfg)
+    scan = tracker.prepare(np.random.default_rng(1).uniform(-30, 30, (5000, 3)))
+    assert tracker.reach(np.eye(4)) == 'no local map'
+    refused = tracker.track(scan, np.eye(4), None, np.eye(4))
+    assert refused.reasons == ['out_of_reach'] and refused.message == 'no local map'
+    tracker.integrate(scan, np.eye(4))
+    assert tracker.reach(np.eye(4)) == ''
+    far = np.eye(4)
+    far[:3, 3] = [2.5, 0.0, 0.0]
+    for predicted in (far, rot_z(np.radians(12.0))):
+        why = tracker.reach(predicted)
+        assert 'beyond local refinement' in why and '(2.0 m / 10.0 deg)' in why
+        res = tracker.track(scan, predicted, None, predicted)
+        assert res.reasons == ['out_of_reach'] and res.message == why and not res.success
+        np.testing.assert_array_equal(res.transform, predicted)  # not refined
+        assert not res.timings
+    near = np.eye(4)
+    near[:3, 3] = [1.5, 0.0, 0.0]
+    assert tracker.reach(near) == ''
+    assert 'out_of_reach' not in tracker.track(scan, near, None, near).reasons
