@@ -2,9 +2,9 @@
 
 The map is small_gicp's ``GaussianVoxelMap`` (one Gaussian per voxel, VGICP; least recently
 used voxels are dropped), chosen by measurement over KISS-ICP's ``VoxelHashMap`` on KITTI 00 and
-the raw drive (docs/notes/2026-12-16-every-scan-at-10hz.md): as accurate or better at the same voxel size and
-~1.5x faster than rebuilding a KD-tree over the hash map's points each scan. The correspondence
-distance adapts as in KISS-ICP (:class:`AdaptiveThreshold`, below).
+the raw drive (docs/notes/2026-12-16-every-scan-at-10hz.md): as accurate or better at the same
+voxel size and ~1.5x faster than rebuilding a KD-tree over the hash map's points each scan. The
+correspondence distance adapts as in KISS-ICP (:class:`AdaptiveThreshold`, below).
 
 Each result is verified before it is trusted: fitness and inlier RMSE against the previous
 trusted scan (the same honest score as the pair pipeline), degeneracy of the point-to-plane
