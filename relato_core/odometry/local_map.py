@@ -48,6 +48,14 @@ _INITIAL_SIGMA = 2.0  # m
 _MIN_MOTION = 0.1  # m
 _MIN_CORRESPONDENCE = 0.5  # m
 _LRU_CLEAR_CYCLE = 10
+# A refinement that ran out of iterations is run this many more from where it stopped: when
+# that moves the pose less than _SETTLED it had settled, not diverged. The voxel map's
+# correspondences can flip between two sets at the minimum, and the pose then cycles between
+# two states forever, never under small_gicp's convergence bounds (1 mm, 0.1 deg): measured on
+# the real drive 0005, a 2-cycle of 2.6 mm and 0.002 deg that sent a right pose (fitness 0.77)
+# to the global path. 1 cm is a twentieth of the fitness radius.
+_SETTLE_ITERATIONS = 3
+_SETTLED = (0.05, 0.01)  # deg, m
 
 
 class AdaptiveThreshold:
@@ -355,11 +363,26 @@ class LocalMapTracker:
             max_iterations=_MAX_ITERATIONS,
         )
         T = np.asarray(res.T_target_source, np.float64)
+        converged = bool(res.converged) or self._settled(scan, T, distance)
         t1 = time.perf_counter()
         bound = self.config.max_correction if max_correction is None else max_correction
-        out = self._verify(scan, T, initial, check_correction, bool(res.converged), bound)
+        out = self._verify(scan, T, initial, check_correction, converged, bound)
         out.timings = {'align': 1e3 * (t1 - t0), 'verify': 1e3 * (time.perf_counter() - t1)}
         return out
+
+    def _settled(self, scan: TrackScan, T: np.ndarray, distance: float) -> bool:
+        """Whether a refinement that ran out of iterations at ``T`` had settled there: a few
+        more iterations from ``T`` move it less than ``_SETTLED``."""
+        res = small_gicp.align(
+            self._map,
+            scan.cloud,
+            T,
+            max_correspondence_distance=max(distance, _MIN_CORRESPONDENCE),
+            num_threads=self.threads,
+            max_iterations=_SETTLE_ITERATIONS,
+        )
+        re, te = transform_errors(np.asarray(res.T_target_source, np.float64), T)
+        return bool(re < _SETTLED[0] and te < _SETTLED[1])
 
     def _verify(
         self, scan: TrackScan, T: np.ndarray, initial: np.ndarray, check_correction: bool,
