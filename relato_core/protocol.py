@@ -85,6 +85,17 @@ class ClosableRegistration(Registration, Protocol):
 class OdometryRegistration(Registration, Protocol):
     """What the odometry's global path needs of a registrar (``Registrar``)."""
 
+    def register(
+        self,
+        source: np.ndarray,
+        target: np.ndarray,
+        initial_guess: np.ndarray | None = None,
+        guess_radius: tuple[float, float] | None = None,
+    ) -> RegistrationResult:
+        """``T_target_source``; ``guess_radius`` ``(deg, m)``: how far the guess may be off
+        (an answer within it is not refused for aliases beyond twice it)."""
+        ...
+
     @property
     def min_points(self) -> int:
         """Scans with fewer valid points are not registered."""

@@ -119,7 +119,11 @@ class Registrar:
         return self.verify.min_points
 
     def register(
-        self, source: np.ndarray, target: np.ndarray, initial_guess: np.ndarray | None = None
+        self,
+        source: np.ndarray,
+        target: np.ndarray,
+        initial_guess: np.ndarray | None = None,
+        guess_radius: tuple[float, float] | None = None,
     ) -> RegistrationResult:
         """Estimates ``T_target_source``.
 
@@ -127,6 +131,9 @@ class Registrar:
             source: ``(N, 3+)`` float array (m).
             target: ``(M, 3+)`` float array (m).
             initial_guess: optional ``(4, 4)`` ``T_target_source`` tried as one more hypothesis.
+            guess_radius: ``(deg, m)``, how far the guess may be off (the odometry's motion
+                prior): an answer within it is not refused for aliases beyond twice it
+                (default ``verify.ambiguity_guess_deg`` / ``_radius``; ``(0, 0)``: none is).
 
         Returns:
             The :class:`RegistrationResult` (``success=False`` with a reason rather than a
@@ -164,7 +171,7 @@ class Registrar:
         with _timed(ms, 'refine'):
             refined = refine(self.hypotheses(coarse, initial_guess), src, tgt)
         with _timed(ms, 'verify'):
-            verdict = verify(refined, src, tgt, initial_guess)
+            verdict = verify(refined, src, tgt, initial_guess, guess_radius)
         if coarse.unfinished and not_clearly_right(verdict, self.config.verify):
             # the network's passes left (its encodings are cached); their hypotheses replace
             # the first pass's, so what is verified is what the eager pipeline verifies (more
@@ -172,11 +179,11 @@ class Registrar:
             with _timed(ms, 'passes'):
                 coarse = self.coarse(src, tgt, seed=seed)
                 refined = refine(self.hypotheses(coarse, initial_guess), src, tgt)
-                verdict = verify(refined, src, tgt, initial_guess)
+                verdict = verify(refined, src, tgt, initial_guess, guess_radius)
         if self.fallback is not None and self.fallback.wanted(verdict):
             with _timed(ms, 'fallback'):
                 refined += refine(self.fallback(src, tgt), src, tgt)
-                verdict = verify(refined, src, tgt, initial_guess)
+                verdict = verify(refined, src, tgt, initial_guess, guess_radius)
         ms['total'] = (time.perf_counter() - start) * 1e3
         ranked = sorted(refined, key=lambda h: (-h.fitness, h.rmse))
         return RegistrationResult(

@@ -63,7 +63,14 @@ from typing import Any
 
 import numpy as np
 
-from relato_core.config import DeskewConfig, NodeConfig, RelatoConfig, TrackingConfig
+from relato_core.ambiguity import AmbiguitySettings
+from relato_core.config import (
+    DeskewConfig,
+    NodeConfig,
+    RelatoConfig,
+    TrackingConfig,
+    VerifyConfig,
+)
 from relato_core.errors import DataError, RelatoError
 from relato_core.geometry import finite_mask, transform_errors
 from relato_core.geometry.se3 import (
@@ -78,10 +85,13 @@ from relato_core.odometry.checks import resolve_min_points, trusted
 from relato_core.odometry.covariance import clean_covariance, fallback_covariance
 from relato_core.odometry.crosscheck import CrossCheck, CrossChecker, close_quietly
 from relato_core.odometry.local_map import LocalMapTracker, TrackResult, TrackScan, get_tracking
+from relato_core.odometry.prior import MotionPrior, get_prior, hypotheses
+from relato_core.odometry.start_check import start_alias
 from relato_core.odometry.updates import Path, Status, TrackedUpdate, tracked_update
 from relato_core.protocol import ClosableRegistration, OdometryRegistration, RegistrationResult
 from relato_core.stage_registry import reads
 from relato_core.stages.deskew import Compensation, Compensator, RawScan, get_compensator
+from relato_core.stages.verify import get_alias_settings
 
 __all__ = ['TrackingOdometry', 'get_odometry', 'global_config', 'usable_points']
 
@@ -91,6 +101,8 @@ _NS = 1e-9
 _GAP_FACTOR = 1.5
 # Trusted scans remembered for re-anchoring and cross-check corrections.
 _HISTORY = 8
+# A motion hypothesis this close to one already tracked from is not tried (deg, m).
+_SAME_START = (1.0, 0.1)
 # The global answer refined against the local map is kept when it stays this close (deg, m).
 _REFINED_BASIN = (2.0, 0.5)
 # What a registrar may raise for a scan that it cannot register (the scan is then rejected).
@@ -155,6 +167,11 @@ class TrackingOdometry:
         min_points: see :func:`~relato_core.odometry.checks.resolve_min_points`.
         deskew: the ``deskew`` section of the motion compensation stage (default: its
             defaults); validated here.
+        prior: how far the prediction may be off, for the global path's alias search
+            (default: :func:`~relato_core.odometry.prior.get_prior` of the ``verify``
+            defaults).
+        aliases: the search for aliases of a scan tracked without a motion model
+            (:mod:`~relato_core.odometry.start_check`; default: its defaults; None: none).
     """
 
     def __init__(
@@ -166,7 +183,11 @@ class TrackingOdometry:
         crosscheck_registrar: ClosableRegistration | None = None,
         min_points: int | None = None,
         deskew: DeskewConfig | None = None,
+        prior: MotionPrior | None = None,
+        aliases: AmbiguitySettings | None = AmbiguitySettings(),  # noqa: B008 (frozen)
     ) -> None:
+        self.aliases = aliases
+        self.prior = prior if prior is not None else get_prior(VerifyConfig())
         self.config = config if config is not None else TrackingConfig()
         self.config.validate()
         deskew = deskew if deskew is not None else DeskewConfig()
@@ -199,6 +220,7 @@ class TrackingOdometry:
         self._history: collections.deque[_Trusted] = collections.deque(maxlen=_HISTORY)
         self._pose0 = np.eye(4) if pose is None else np.asarray(pose, np.float64).copy()
         self._twist = np.zeros(6)
+        self._velocity = np.zeros(3)  # m/s in odom, of the last trusted increment
         self._has_motion = False  # a trusted increment exists (the motion model is known)
         self._last_dt = 0.0
         self._last_stamp_ns: int | None = None
@@ -210,6 +232,7 @@ class TrackingOdometry:
         self._raw: RawScan | None = None  # this scan as given (compensated again)
         self.compensator.reset()
         self.tracker.reset()
+        self.prior.reset()
 
     @reads('node', 'deskew')  # the sections it takes in place (the rest: a new odometry)
     def reconfigure(
@@ -325,32 +348,88 @@ class TrackingOdometry:
             return self._reject(reason, scan, registration_failed=False)
         self._last_stamp_ns = stamp_ns
         dt = (stamp_ns - ref.stamp_ns) * _NS
-        predicted = self.predict(stamp_ns)  # T_ref_curr
+        starts = self._starts(stamp_ns)  # T_ref_curr of each motion model, best first
+        predicted = starts[0]
         gap = self._has_motion and dt > _GAP_FACTOR * self._last_dt
         reason = self._global_reason()
         track = None
         if not reason and scan.prepared is None:
             reason = self.tracker.reach(predicted)
         elif not reason:  # the tracker refuses a prediction out of its reach (out_of_reach)
-            bound = None if self._has_motion else self.config.start_correction
-            track = self.tracker.track(scan.prepared, ref.pose @ predicted, bound, predicted)
+            track, answer = self._track(scan, starts, dt, gap)
             if track.reasons == ['out_of_reach']:
                 return self._global(scan, predicted, track.message, None)
-            if track.success:
-                scan, track = self._converged(scan, track, dt, bound)
-                check = gap or not self._has_motion or track.margin < self.config.crosscheck_margin
-                answer = _Answer(
-                    rigid_inverse(ref.pose) @ track.transform,
-                    track.covariance,
-                    Path.TRACKING,
-                    track,
-                    predicted=ref.pose @ predicted,
-                    force_check=check,
-                )
-                return self._accept(scan, answer)
+            if answer is not None:
+                return self._accept(answer[0], answer[1])
             self._counts['tracking_rejected'] += 1
             reason = f'tracking not trusted: {track.message}'
         return self._global(scan, predicted, reason, track)
+
+    def _check_start(self, scan: _Scan, track: TrackResult) -> None:
+        """Marks a scan tracked without a motion model untrusted when its answer is aliased
+        (:func:`~relato_core.odometry.start_check.start_alias`)."""
+        ref = self._reference
+        if self.aliases is None or ref is None or ref.scan is None or scan.prepared is None:
+            return
+        increment = rigid_inverse(ref.pose) @ track.transform
+        why = start_alias(scan.prepared, ref.scan, increment, self.aliases)
+        if why:
+            track.success = False
+            track.reasons.append('aliased')
+            track.message = f'no motion model and {why}'
+
+    def _starts(self, stamp_ns: int) -> list[np.ndarray]:
+        """The predicted ``T_ref_curr`` of each motion model (:mod:`relato_core.odometry.prior`),
+        the best of recent scans first; identity alone while no motion is known."""
+        predicted = self._hypotheses(stamp_ns)
+        return [predicted[m] for m in self.prior.order()] if predicted else [np.eye(4)]
+
+    def _hypotheses(self, stamp_ns: int) -> dict[str, np.ndarray]:
+        """Each motion model's ``T_ref_curr`` at ``stamp_ns`` (none without a motion)."""
+        ref = self._reference
+        if ref is None or not self._has_motion:
+            return {}
+        dt = max((int(stamp_ns) - ref.stamp_ns) * _NS, 0.0)
+        return hypotheses(self._twist, self._velocity, ref.pose[:3, :3], dt)
+
+    def _track(
+        self, scan: _Scan, starts: list[np.ndarray], dt: float, gap: bool
+    ) -> tuple[TrackResult, tuple[_Scan, _Answer] | None]:
+        """Tracks from each start in turn (one close to a start already tried is skipped)
+        until one passes; ``(the first start's result, (scan, answer) or None)``. A pass from
+        any start but the first is cross-checked (its model was not the best one)."""
+        ref = self._reference
+        assert ref is not None
+        bound = None if self._has_motion else self.config.start_correction
+        # a motion beyond the tracker's reach, but predicted within it by a steady model
+        steady = not gap and self.prior.steady(self.config.max_correction_deg,
+                                               self.config.max_correction)  # fmt: skip
+        first: TrackResult | None = None
+        tried: list[np.ndarray] = []
+        for k, start in enumerate(starts):
+            if any(_close(start, t) for t in tried):
+                continue
+            tried.append(start)
+            reach = None if steady else start
+            track = self.tracker.track(scan.prepared, ref.pose @ start, bound, reach)
+            if track.reasons == ['out_of_reach'] and k == 0:
+                return track, None  # the best prediction is out of reach: the global path
+            if track.reasons == ['out_of_reach']:
+                continue
+            first = first or track
+            if track.success and not self._has_motion:
+                self._check_start(scan, track)
+            if not track.success:
+                continue
+            scan, track = self._converged(scan, track, dt, bound)
+            low = track.margin < self.config.crosscheck_margin
+            check = gap or not self._has_motion or low or k > 0
+            answer = _Answer(rigid_inverse(ref.pose) @ track.transform, track.covariance,
+                             Path.TRACKING, track, predicted=ref.pose @ start,
+                             force_check=check)  # fmt: skip
+            return first, (scan, answer)
+        assert first is not None
+        return first, None
 
     def idle(self, pending: Callable[[], bool] | None = None) -> bool:
         """Work the next scan may need, done while it is awaited (the node calls this when no
@@ -484,10 +563,15 @@ class TrackingOdometry:
         relocalised = bool(self._relocalise)
         guess = predicted if self._has_motion else None
         dt = (scan.stamp_ns - ref.stamp_ns) * _NS
+        gap = dt > _GAP_FACTOR * self._last_dt
+        # how far the prediction may be off: aliases beyond twice that do not refuse an answer
+        # within it; none after a gap or a disagreement (the full alias check)
+        radius = (0.0, 0.0) if gap or relocalised else self.prior.radius()
         try:
             # the constant-velocity prediction is one more hypothesis for the registrar
-            result = self._registrar.register(scan.points, ref.points, initial_guess=guess)
-            if guess is not None and not trusted(result) and dt > _GAP_FACTOR * self._last_dt:
+            result = self._registrar.register(scan.points, ref.points, initial_guess=guess,
+                                              guess_radius=radius)  # fmt: skip
+            if guess is not None and not trusted(result) and gap:
                 # After a gap the extrapolated guess is the least reliable part (the vehicle may
                 # have stopped): without a global stage it would be the only start. Once more
                 # without it before calling the scan a failure.
@@ -548,7 +632,10 @@ class TrackingOdometry:
         pose = orthonormalize(ref.pose @ answer.increment)
         increment = rigid_inverse(ref.pose) @ pose
         covariance = answer.covariance.copy()
+        if self._has_motion and dt <= _GAP_FACTOR * self._last_dt and not answer.relocalised:
+            self.prior.update(self._hypotheses(scan.stamp_ns), increment)
         self._twist = se3_log(increment) / dt
+        self._velocity = (pose[:3, 3] - ref.pose[:3, 3]) / dt
         self._deskew_first(ref, self._twist)
         if answer.path is not Path.TRACKING:  # the map and the reference get the scan
             scan = self._deskewed_with(scan, self._twist)  # compensated with its own motion
@@ -663,6 +750,8 @@ class TrackingOdometry:
             )
             self._has_motion = False  # the velocity is unknown again
             self._twist = np.zeros(6)
+            self._velocity = np.zeros(3)
+            self.prior.reset()
             self.compensator.reset()
             self._last_stamp_ns = scan.stamp_ns
             self._failures = 0
@@ -716,7 +805,7 @@ def global_config(config: RelatoConfig) -> RelatoConfig:
     return config.replace('verify', confident_fitness=config.tracking.confident_fitness)
 
 
-@reads('node', 'tracking', 'deskew', get_tracking)
+@reads('node', 'tracking', 'deskew', 'verify', get_tracking, get_alias_settings)
 def get_odometry(
     config: RelatoConfig,
     registrar: OdometryRegistration,
@@ -725,4 +814,11 @@ def get_odometry(
     """The odometry of ``config`` (``tracking``, ``deskew`` and ``node`` sections) over
     ``registrar``."""
     return TrackingOdometry(registrar, config.node, get_tracking(config), config.tracking,
-                            crosscheck, deskew=config.deskew)  # fmt: skip
+                            crosscheck, deskew=config.deskew, prior=get_prior(config.verify),
+                            aliases=get_alias_settings(config))  # fmt: skip
+
+
+def _close(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two starts are within ``_SAME_START`` of each other (they converge alike)."""
+    re, te = transform_errors(a, b)
+    return bool(re < _SAME_START[0] and te < _SAME_START[1])

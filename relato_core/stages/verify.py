@@ -51,7 +51,7 @@ from relato_core.stage_registry import reads
 from relato_core.stages.hypotheses import Distinct, Hypothesis
 from relato_core.stages.prepare import Cloud
 
-__all__ = ['Verdict', 'Verify', 'get_verify', 'not_clearly_right']
+__all__ = ['Verdict', 'Verify', 'get_alias_settings', 'get_verify', 'not_clearly_right']
 
 _AXES = ('x', 'y', 'z', 'roll', 'pitch', 'yaw')
 # The classical fallback's answer overrules a distinct answer of the network only by this many
@@ -94,15 +94,7 @@ class Verify:
         self.covariance = covariance
         self.distinct = distinct
         self.config = config
-        self.aliases = AmbiguitySettings(
-            max_ratio=config.ambiguity_ratio,
-            search_range=config.ambiguity_range,
-            inlier_distance=config.inlier_distance,
-            min_separation=distinct.translation,
-            min_turn_deg=distinct.rotation_deg,
-            half_turn=config.ambiguity_half_turn,
-            threads=threads,
-        )
+        self.aliases = _alias_settings(config, distinct, threads)
 
     @property
     def min_points(self) -> int:
@@ -137,9 +129,11 @@ class Verify:
         src: Cloud,
         tgt: Cloud,
         guess: np.ndarray | None = None,
+        radius: tuple[float, float] | None = None,
     ) -> Verdict:
         """The verdict on the best of ``refined`` (``guess``: the caller's initial guess; an
-        answer near it is not refused for aliases far from it, ``ambiguity_guess_radius``)."""
+        answer near it is not refused for aliases far from it; ``radius``: ``(deg, m)``, how far
+        the caller's guess may be off, default ``ambiguity_guess_deg`` / ``_radius``)."""
         ranked = sorted(refined, key=lambda h: (-h.fitness, h.rmse))
         c = self.config
         reasons: dict[str, str] = {}
@@ -200,7 +194,7 @@ class Verify:
                 )
         found = None
         if not reasons and c.ambiguity:
-            found = self.search_aliases(best, ranked[1:], src, tgt, guess)
+            found = self.search_aliases(best, ranked[1:], src, tgt, guess, radius)
             if found is not None and found.ambiguous:
                 reasons['aliased'] = found.message()
                 spread = alias_covariance(best.transform, found.aliases, c.ambiguity_ratio)
@@ -215,35 +209,40 @@ class Verify:
         src: Cloud,
         tgt: Cloud,
         guess: np.ndarray | None = None,
+        radius: tuple[float, float] | None = None,
     ) -> Ambiguity | None:
         """The search for aliases of ``best`` (:func:`relato_core.ambiguity.ambiguity`), the
-        distinct ``rivals`` compared too; aliases far from ``guess`` are dropped when ``best``
-        is near it. ``None``: the target has no normals (too few points)."""
+        distinct ``rivals`` compared too; aliases farther than twice ``radius`` from ``guess``
+        are dropped when ``best`` is within it. ``None``: the target has no normals (too few
+        points)."""
         if not tgt.usable or len(src.points) == 0:
             return None
         target = AmbiguityTarget(tgt.points, tgt.gicp.normals()[:, :3], tgt.gicp, tgt.tree)
         others = [(h.label, h.transform) for h in rivals]
         found = ambiguity(src.points, target, best.transform, self.aliases, others)
-        near = self._near_guess(guess)
+        near = self._near_guess(guess, radius)
         if near is not None and near(best.transform):
             found.keep(
                 [a for a in found.aliases if near(a.transform, 2.0)], self.aliases.max_ratio
             )
         return found
 
-    def _near_guess(self, guess: np.ndarray | None) -> Callable[..., bool] | None:
-        """Whether a transform is within ``ambiguity_guess_radius`` / ``_deg`` (times a
-        factor) of the guess; ``None`` without a guess or with the radius 0."""
+    def _near_guess(
+        self, guess: np.ndarray | None, radius: tuple[float, float] | None = None
+    ) -> Callable[..., bool] | None:
+        """Whether a transform is within ``radius`` (``(deg, m)``; default
+        ``ambiguity_guess_deg`` / ``_radius``; times a factor) of the guess; ``None`` without a
+        guess or with a translation radius 0."""
         c = self.config
-        if guess is None or c.ambiguity_guess_radius <= 0.0:
+        fixed = (c.ambiguity_guess_deg, c.ambiguity_guess_radius)
+        deg, metres = fixed if radius is None else radius
+        if guess is None or metres <= 0.0:
             return None
         G = np.asarray(guess, np.float64).reshape(4, 4)
 
         def near(T: np.ndarray, factor: float = 1.0) -> bool:
             re, te = transform_errors(T, G)
-            return bool(
-                te <= factor * c.ambiguity_guess_radius and re <= factor * c.ambiguity_guess_deg
-            )
+            return bool(te <= factor * metres and re <= factor * deg)
 
         return near
 
@@ -272,6 +271,27 @@ class Verify:
 def _tilt_deg(T: np.ndarray) -> float:
     """Degrees between the source's vertical moved by ``T`` and the target's."""
     return float(np.degrees(np.arccos(np.clip(T[2, 2], -1.0, 1.0))))
+
+
+def _alias_settings(config: VerifyConfig, distinct: Distinct, threads: int) -> AmbiguitySettings:
+    return AmbiguitySettings(
+        max_ratio=config.ambiguity_ratio,
+        search_range=config.ambiguity_range,
+        inlier_distance=config.inlier_distance,
+        min_separation=distinct.translation,
+        min_turn_deg=distinct.rotation_deg,
+        half_turn=config.ambiguity_half_turn,
+        threads=threads,
+    )
+
+
+@reads('verify', 'hypotheses', 'pipeline')
+def get_alias_settings(config: RelatoConfig) -> AmbiguitySettings | None:
+    """The search for aliases that the verify stage of ``config`` runs (None: ``ambiguity``
+    off), for a caller that verifies elsewhere (the odometry's start)."""
+    if not config.verify.ambiguity:
+        return None
+    return _alias_settings(config.verify, Distinct(config.hypotheses), config.pipeline.threads)
 
 
 @reads('hypotheses', 'verify', 'pipeline')

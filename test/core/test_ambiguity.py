@@ -170,6 +170,28 @@ class TestThePipeline:
         re, te = transform_errors(res.transform, T)
         assert re < 1.0 and te < 0.2
 
+    def test_the_callers_radius_of_its_guess_is_the_prior(self, corridor):
+        """The odometry says how far its prediction may be off (its recent errors): a
+        hand-held sensor's prediction errs by more than the fixed radius, and none after a gap
+        (the full check)."""
+        src, tgt, T, _ = corridor
+        guess = T.copy()
+        guess[:3, 3] += [0.6, -0.3, 0.0]  # 0.67 m off: beyond a fixed 0.5 m radius
+        cfg = local().replace('verify', ambiguity_guess_radius=0.5)
+        reg = Registrar(cfg)
+        res = reg.register(src, tgt, initial_guess=guess)
+        re, te = transform_errors(res.transform, T)
+        assert re < 1.0 and te < 0.2, 'GICP must reach the truth: the test tests nothing'
+        assert not res.success and 'aliased' in res.message, res.message
+        # within 0.8 m: aliases beyond 1.6 m of the guess (the doors, 3.5 m) are no contenders
+        res = reg.register(src, tgt, initial_guess=guess, guess_radius=(5.0, 0.8))
+        assert res.success, res.message
+        near = T.copy()
+        near[:3, 3] += [0.2, -0.2, 0.0]  # within the fixed radius, which a gap turns off
+        assert reg.register(src, tgt, initial_guess=near).success
+        res = reg.register(src, tgt, initial_guess=near, guess_radius=(0.0, 0.0))
+        assert not res.success and 'aliased' in res.message, res.message
+
     def test_a_room_turned_upside_down_is_no_answer(self, asymmetric_hall):
         """The hall flipped about a horizontal axis fits its walls and pillars (found by the
         network and FPFH at 7-9 m in the benchmark, fitness 0.57): no sensor moves so between
