@@ -166,7 +166,6 @@ def test_wide_rings_get_more_covariance_neighbours_until_a_reset() -> None:
     assert off.neighbours == cfg.refine.neighbours
 
 
-<<<<<<< HEAD
 def test_a_prediction_out_of_reach_is_refused_before_refining() -> None:
     """The tracker says what it reaches: no map yet, or a predicted motion beyond the section's
     ``max_predicted_*``; given the prediction, ``track`` refuses such a start unrefined."""
@@ -193,7 +192,8 @@ def test_a_prediction_out_of_reach_is_refused_before_refining() -> None:
     near[:3, 3] = [1.5, 0.0, 0.0]
     assert tracker.reach(near) == ''
     assert 'out_of_reach' not in tracker.track(scan, near, None, near).reasons
-=======
+
+
 def test_a_refinement_out_of_iterations_is_converged_only_where_it_settled(seq00) -> None:
     """The voxel map's correspondences can flip between two sets at the minimum: the pose then
     cycles by millimetres and small_gicp never reports convergence. A few more iterations from
@@ -209,4 +209,3 @@ def test_a_refinement_out_of_iterations_is_converged_only_where_it_settled(seq00
     away = res.transform.copy()
     away[:3, 3] += [0.5, 0.3, 0.0]  # metres from the minimum: three iterations still move it
     assert not tracker._settled(scan, away, distance)
->>>>>>> 74802a9 (odometry: motion models and a motion prior; the alias search judged against the prior; a start's tracked answer alias-checked)
