@@ -273,25 +273,31 @@ def _tilt_deg(T: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(T[2, 2], -1.0, 1.0))))
 
 
-def _alias_settings(config: VerifyConfig, distinct: Distinct, threads: int) -> AmbiguitySettings:
+def _alias_settings(
+    config: VerifyConfig, distinct: Distinct | None, threads: int
+) -> AmbiguitySettings:
+    """The search for aliases of the ``verify`` section; an alias nearer than ``distinct``
+    (None: :class:`AmbiguitySettings`' 1 m / 5 deg) is the pose itself."""
+    near = {} if distinct is None else {'min_separation': distinct.translation,
+                                        'min_turn_deg': distinct.rotation_deg}  # fmt: skip
     return AmbiguitySettings(
         max_ratio=config.ambiguity_ratio,
         search_range=config.ambiguity_range,
         inlier_distance=config.inlier_distance,
-        min_separation=distinct.translation,
-        min_turn_deg=distinct.rotation_deg,
         half_turn=config.ambiguity_half_turn,
         threads=threads,
+        **near,
     )
 
 
-@reads('verify', 'hypotheses', 'pipeline')
+@reads('verify', 'pipeline')
 def get_alias_settings(config: RelatoConfig) -> AmbiguitySettings | None:
-    """The search for aliases that the verify stage of ``config`` runs (None: ``ambiguity``
-    off), for a caller that verifies elsewhere (the odometry's start)."""
+    """The search for aliases of the ``verify`` section (None: ``ambiguity`` off) for a caller
+    that verifies without the pipeline's hypotheses (the odometry's start): an alias nearer
+    than 1 m / 5 deg is the pose itself (the ``hypotheses`` section's default distinctness)."""
     if not config.verify.ambiguity:
         return None
-    return _alias_settings(config.verify, Distinct(config.hypotheses), config.pipeline.threads)
+    return _alias_settings(config.verify, None, config.pipeline.threads)
 
 
 @reads('hypotheses', 'verify', 'pipeline')
