@@ -31,6 +31,7 @@ Example:
 from __future__ import annotations
 
 import collections
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -38,7 +39,7 @@ from relato_core.config import VerifyConfig
 from relato_core.geometry import transform_errors
 from relato_core.geometry.se3 import se3_exp
 
-__all__ = ['MODELS', 'MotionPrior', 'get_prior', 'hypotheses']
+__all__ = ['MODELS', 'MotionPrior', 'Prediction', 'get_prior', 'hypotheses']
 
 # The motion models, in the order tried before any error is known.
 MODELS = ('body', 'odom', 'still')
@@ -67,6 +68,24 @@ def hypotheses(
     odom = body.copy()
     odom[:3, 3] = np.asarray(rotation).T @ np.asarray(velocity, np.float64) * dt
     return {'body': body, 'odom': odom, 'still': np.eye(4)}
+
+
+@dataclass
+class Prediction:
+    """One scan's prediction (:meth:`MotionPrior.predict`).
+
+    Attributes:
+        stamp_ns: the scan it is for.
+        models: each model's ``(4, 4)`` increment ``T_ref_curr`` (empty: no motion known).
+        starts: the increments to track from, the best model's first (identity alone when no
+            motion is known).
+        steady: the best model has been steady (:meth:`MotionPrior.steady`).
+    """
+
+    stamp_ns: int
+    models: dict[str, np.ndarray] = field(default_factory=dict)
+    starts: list[np.ndarray] = field(default_factory=lambda: [np.eye(4)])
+    steady: bool = False
 
 
 class MotionPrior:
@@ -123,6 +142,22 @@ class MotionPrior:
             return False
         rms = self._rms(self.order()[0])
         return bool(rms is not None and _REACH * rms[0] <= deg and _REACH * rms[1] <= metres)
+
+    def predict(
+        self,
+        stamp_ns: int,
+        motion: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None,
+        reach: tuple[float, float],
+    ) -> Prediction:
+        """The scan at ``stamp_ns``'s :class:`Prediction`: every model's increment
+        (:func:`hypotheses` of ``motion``, ``(twist, velocity, rotation, dt)``; ``None``: no
+        motion known), the starts best first, and whether the best model is steady within
+        ``reach`` (``(deg, m)``, the refinement's correction bounds)."""
+        if motion is None:
+            return Prediction(int(stamp_ns))
+        models = hypotheses(*motion)
+        starts = [models[m] for m in self.order()]
+        return Prediction(int(stamp_ns), models, starts, self.steady(*reach))
 
     def radius(self) -> tuple[float, float]:
         """``(deg, m)``: how far the best model's next prediction may be off (``3 x`` its RMS,

@@ -85,7 +85,7 @@ from relato_core.odometry.checks import resolve_min_points, trusted
 from relato_core.odometry.covariance import clean_covariance, fallback_covariance
 from relato_core.odometry.crosscheck import CrossCheck, CrossChecker, close_quietly
 from relato_core.odometry.local_map import LocalMapTracker, TrackResult, TrackScan, get_tracking
-from relato_core.odometry.prior import MotionPrior, get_prior, hypotheses
+from relato_core.odometry.prior import MotionPrior, Prediction, get_prior
 from relato_core.odometry.start_check import start_alias
 from relato_core.odometry.updates import Path, Status, TrackedUpdate, tracked_update
 from relato_core.protocol import ClosableRegistration, OdometryRegistration, RegistrationResult
@@ -188,6 +188,7 @@ class TrackingOdometry:
     ) -> None:
         self.aliases = aliases
         self.prior = prior if prior is not None else get_prior(VerifyConfig())
+        self._prediction = Prediction(-1)  # the last scan's (:meth:`_predict`)
         self.config = config if config is not None else TrackingConfig()
         self.config.validate()
         deskew = deskew if deskew is not None else DeskewConfig()
@@ -348,8 +349,8 @@ class TrackingOdometry:
             return self._reject(reason, scan, registration_failed=False)
         self._last_stamp_ns = stamp_ns
         dt = (stamp_ns - ref.stamp_ns) * _NS
-        starts = self._starts(stamp_ns)  # T_ref_curr of each motion model, best first
-        predicted = starts[0]
+        prediction = self._predict(stamp_ns)  # T_ref_curr of each motion model, best first
+        starts, predicted = prediction.starts, prediction.starts[0]
         gap = self._has_motion and dt > _GAP_FACTOR * self._last_dt
         reason = self._global_reason()
         track = None
@@ -378,19 +379,17 @@ class TrackingOdometry:
             track.reasons.append('aliased')
             track.message = f'no motion model and {why}'
 
-    def _starts(self, stamp_ns: int) -> list[np.ndarray]:
-        """The predicted ``T_ref_curr`` of each motion model (:mod:`relato_core.odometry.prior`),
-        the best of recent scans first; identity alone while no motion is known."""
-        predicted = self._hypotheses(stamp_ns)
-        return [predicted[m] for m in self.prior.order()] if predicted else [np.eye(4)]
-
-    def _hypotheses(self, stamp_ns: int) -> dict[str, np.ndarray]:
-        """Each motion model's ``T_ref_curr`` at ``stamp_ns`` (none without a motion)."""
+    def _predict(self, stamp_ns: int) -> Prediction:
+        """Each motion model's ``T_ref_curr`` at ``stamp_ns`` and the starts they give, the best
+        of recent scans first (:mod:`relato_core.odometry.prior`); kept for :meth:`_accept`."""
         ref = self._reference
-        if ref is None or not self._has_motion:
-            return {}
-        dt = max((int(stamp_ns) - ref.stamp_ns) * _NS, 0.0)
-        return hypotheses(self._twist, self._velocity, ref.pose[:3, :3], dt)
+        motion = None
+        if ref is not None and self._has_motion:
+            dt = max((int(stamp_ns) - ref.stamp_ns) * _NS, 0.0)
+            motion = (self._twist, self._velocity, ref.pose[:3, :3], dt)
+        reach = (self.config.max_correction_deg, self.config.max_correction)
+        self._prediction = self.prior.predict(stamp_ns, motion, reach)
+        return self._prediction
 
     def _track(
         self, scan: _Scan, starts: list[np.ndarray], dt: float, gap: bool
@@ -402,8 +401,7 @@ class TrackingOdometry:
         assert ref is not None
         bound = None if self._has_motion else self.config.start_correction
         # a motion beyond the tracker's reach, but predicted within it by a steady model
-        steady = not gap and self.prior.steady(self.config.max_correction_deg,
-                                               self.config.max_correction)  # fmt: skip
+        steady = not gap and self._prediction.steady
         first: TrackResult | None = None
         tried: list[np.ndarray] = []
         for k, start in enumerate(starts):
@@ -633,7 +631,10 @@ class TrackingOdometry:
         increment = rigid_inverse(ref.pose) @ pose
         covariance = answer.covariance.copy()
         if self._has_motion and dt <= _GAP_FACTOR * self._last_dt and not answer.relocalised:
-            self.prior.update(self._hypotheses(scan.stamp_ns), increment)
+            prediction = self._prediction
+            if prediction.stamp_ns != scan.stamp_ns:  # not predicted in process (not expected)
+                prediction = self._predict(scan.stamp_ns)
+            self.prior.update(prediction.models, increment)
         self._twist = se3_log(increment) / dt
         self._velocity = (pose[:3, 3] - ref.pose[:3, 3]) / dt
         self._deskew_first(ref, self._twist)
