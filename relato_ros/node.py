@@ -50,13 +50,11 @@ from std_srvs.srv import Trigger
 
 from relato_core.config import RelatoConfig
 from relato_core.errors import ConfigError, RelatoError
-from relato_core.geometry.transforms import xyzrpy_to_transform
 from relato_core.odometry import (
     OdometryUpdate,
     Status,
     TrackedUpdate,
     get_crosscheck,
-    to_base_frame,
 )
 from relato_core.registrar import Registrar
 from relato_core.remote import RemoteRegistrar
@@ -64,7 +62,7 @@ from relato_interfaces.srv import RegisterClouds
 from relato_ros.diagnostics import FailureRun, NodeStats, diagnostics_msg
 from relato_ros.executor import PoolExecutor
 from relato_ros.localisation import MapLocalisation
-from relato_ros.messages import fill_register_response, odometry_msgs
+from relato_ros.messages import fill_register_response, scan_messages
 from relato_ros.parameters import (
     apply_changes,
     declare_config_parameters,
@@ -72,14 +70,10 @@ from relato_ros.parameters import (
     unknown_overrides,
     unknown_reason,
 )
-from relato_ros.pointcloud import CloudFormatError, cloud_to_numpy, ns_to_stamp
+from relato_ros.pointcloud import CloudFormatError, cloud_to_numpy
 from relato_ros.rebuild import Rebuild, build_odometry, build_registrars, plan_rebuild
-from relato_ros.tf import TfLookupError, make_node_tf
-from relato_ros.transforms_msg import (
-    make_transform_stamped,
-    matrix_to_transform_msg,
-    transform_msg_to_matrix,
-)
+from relato_ros.tf import Mounting, make_node_tf
+from relato_ros.transforms_msg import matrix_to_transform_msg, transform_msg_to_matrix
 
 __all__ = [
     'RegistrationNode',
@@ -148,7 +142,6 @@ class RegistrationNode(Node):
         self._pending_lock = threading.Lock()
         self.stats = NodeStats()
         self._failures = FailureRun(_THROTTLE_S)
-        self._extrinsics: dict[str, np.ndarray] = {}
         self._reset_requests = 0  # incremented by the reset service
         self._resets_done = 0  # applied by the worker
         self._logged_rings: float | None = None  # the sensor's ring spacing, once logged
@@ -181,6 +174,7 @@ class RegistrationNode(Node):
         self._relative_pub = self.create_publisher(TransformStamped, 'relative_transform', 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._tf = make_node_tf(self)
+        self._mounting = Mounting(self._tf, self.get_logger(), throttle_s=_THROTTLE_S)
         self._localisation = MapLocalisation(
             self, self._config, self._service_registrar.network, self._tf,
             lambda frame: self._extrinsic(frame, self._config),
@@ -279,7 +273,7 @@ class RegistrationNode(Node):
         except Exception as err:  # noqa: BLE001 - an exception here would stop the executor
             self._reject_input(f'unreadable PointCloud2 ({type(err).__name__}: {err})')
             return
-        if len(cloud) == 0:
+        if cloud.xyz.shape[0] == 0:
             self._reject_input(
                 f'empty scan: all {cloud.num_raw} points are non-finite or zero'
                 if cloud.num_raw else 'empty scan (0 points)'
@@ -417,7 +411,7 @@ class RegistrationNode(Node):
             if plan.crosscheck and self._odometry.checker is not None:
                 crosscheck = get_crosscheck(cfg, (registrar or self._odometry.registrar).network)
             self._odometry.reconfigure(registrar, cfg.node, crosscheck, cfg.deskew)
-        self._extrinsics.clear()
+        self._mounting.clear()
         self.stats.add('parameter_changes')
         self.get_logger().info(
             f'parameters applied ({", ".join(sorted(plan.changed))}): {plan.describe()}'
@@ -451,42 +445,17 @@ class RegistrationNode(Node):
 
     def _extrinsic(self, frame_id: str, cfg: RelatoConfig) -> np.ndarray:
         """T_base_sensor for a cloud frame: identity, TF, or ``node.sensor_extrinsic``."""
-        if frame_id == cfg.node.base_frame:
-            return np.eye(4)
-        cached = self._extrinsics.get(frame_id)
-        if cached is not None:
-            return cached
-        T = np.asarray(xyzrpy_to_transform(np.asarray(cfg.node.sensor_extrinsic)), np.float64)
-        source = 'node.sensor_extrinsic'
-        if self._tf.can_lookup and cfg.node.use_tf_extrinsic:
-            try:
-                T = self._tf.lookup(cfg.node.base_frame, frame_id)
-                source = 'TF'
-            except TfLookupError as err:
-                self.get_logger().warning(
-                    f'no TF {cfg.node.base_frame} <- {frame_id} ({err}); using '
-                    'node.sensor_extrinsic',
-                    throttle_duration_sec=_THROTTLE_S,
-                )
-                return T  # not cached: TF may appear later
-        self.get_logger().info(f'mounting {cfg.node.base_frame} <- {frame_id} from {source}')
-        self._extrinsics[frame_id] = T
-        return T
+        return self._mounting(frame_id, cfg.node)
 
     def _publish(self, update: OdometryUpdate, cfg: RelatoConfig) -> np.ndarray:
-        base = to_base_frame(update, self._extrinsic(update.frame_id, cfg))
-        stamp = ns_to_stamp(update.stamp_ns)
-        odom, pose = odometry_msgs(base, stamp, cfg.node)
-        self._odom_pub.publish(odom)
-        self._transform_pub.publish(pose)
-        self._tf.publish_odometry(base.pose, stamp, cfg.node)
-        if update.status is Status.OK and update.prev_frame_id is not None:
-            self._relative_pub.publish(
-                make_transform_stamped(
-                    update.increment, stamp, update.prev_frame_id, update.frame_id
-                )
-            )
-        return base.pose
+        out = scan_messages(update, self._extrinsic(update.frame_id, cfg), cfg.node)
+        self._odom_pub.publish(out.odom)
+        self._transform_pub.publish(out.pose)
+        if out.tf is not None:
+            self._tf.send(out.tf)
+        if out.relative is not None:
+            self._relative_pub.publish(out.relative)
+        return out.T_odom_base
 
     def _publish_diagnostics(self) -> None:
         try:

@@ -24,6 +24,7 @@ into ``target`` (a TF edge ``parent -> child`` is ``T_parent_child``).
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -31,12 +32,15 @@ import numpy as np
 
 from relato_core.config import NodeConfig
 from relato_core.errors import DataError, RelatoError
-from relato_ros.transforms_msg import make_transform_stamped, transform_msg_to_matrix
+from relato_core.geometry.transforms import xyzrpy_to_transform
+from relato_ros.messages import odometry_transform
+from relato_ros.transforms_msg import transform_msg_to_matrix
 
 __all__ = [
     'BACKENDS',
     'TF_STATIC_TOPIC',
     'TF_TOPIC',
+    'Mounting',
     'NodeTf',
     'StaticTfBuffer',
     'TfLookupError',
@@ -48,6 +52,8 @@ __all__ = [
 
 TF_TOPIC = '/tf'
 TF_STATIC_TOPIC = '/tf_static'
+# s between two lookups of a mounting TF did not have (sooner when /tf_static brings any)
+MOUNTING_RETRY_S = 1.0
 
 
 class TfLookupError(RelatoError):
@@ -84,6 +90,7 @@ class StaticTfBuffer:
     Each child frame has one parent (as in tf2): a later transform for the same child replaces
     the earlier one. Transforms with empty or equal frame names, or a zero / non-finite
     quaternion, are refused (counted in :attr:`rejected`, the reason in :attr:`last_error`).
+    :attr:`version` counts the messages that brought a transform.
     """
 
     def __init__(self) -> None:
@@ -91,6 +98,7 @@ class StaticTfBuffer:
         self._parents: dict[str, tuple[str, np.ndarray]] = {}  # child -> (parent, T_parent_child)
         self.rejected = 0
         self.last_error = ''
+        self.version = 0
 
     def add_message(self, msg: Any) -> int:
         """Adds the transforms of a ``tf2_msgs/TFMessage``; returns how many were accepted."""
@@ -113,6 +121,9 @@ class StaticTfBuffer:
             with self._lock:
                 self._parents[child] = (parent, T)
             accepted += 1
+        if accepted:
+            with self._lock:
+                self.version += 1
         return accepted
 
     def frames(self) -> set[str]:
@@ -150,20 +161,6 @@ class StaticTfBuffer:
         )
 
 
-def odometry_transform(T_odom_base: np.ndarray, stamp: Any, cfg: NodeConfig) -> Any:
-    """The ``TransformStamped`` for TF of one odometry: ``odom -> base``, or its inverse.
-
-    Args:
-        T_odom_base: ``(4, 4)`` pose of the base in the odom frame (the pose on ``odom``).
-        stamp: ``builtin_interfaces/Time`` of the scan.
-        cfg: ``node`` section (frames, ``invert_tf``).
-    """
-    if cfg.invert_tf:
-        T_base_odom = np.linalg.inv(np.asarray(T_odom_base, np.float64))
-        return make_transform_stamped(T_base_odom, stamp, cfg.base_frame, cfg.odom_frame)
-    return make_transform_stamped(T_odom_base, stamp, cfg.odom_frame, cfg.base_frame)
-
-
 class NodeTf:
     """What the node does with TF, whatever the backend (:func:`make_node_tf` builds it).
 
@@ -171,6 +168,7 @@ class NodeTf:
         backend: ``'tf2_ros'``, ``'tf2_msgs'`` or ``'none'``.
         send: publishes one ``TransformStamped`` on ``/tf`` (None: no TF).
         lookup: ``(target, source) -> T_target_source``, raising on failure (None: no TF).
+        version: how many times the transforms ``lookup`` reads changed (None: not known).
     """
 
     def __init__(
@@ -179,11 +177,19 @@ class NodeTf:
         send: Callable[[Any], None] | None = None,
         lookup: Callable[[str, str], np.ndarray] | None = None,
         keep: tuple[Any, ...] = (),
+        version: Callable[[], int] | None = None,
     ) -> None:
         self.backend = backend
         self._send = send
         self._lookup = lookup
         self._keep = keep  # publishers, subscriptions, listeners: alive as long as this
+        self._version = version
+
+    @property
+    def version(self) -> int | None:
+        """Changes seen by :meth:`lookup` so far (``/tf_static`` messages), or None where the
+        backend does not say (tf2_ros: its buffer fills behind the node's back)."""
+        return None if self._version is None else self._version()
 
     @property
     def can_publish(self) -> bool:
@@ -225,6 +231,83 @@ class NodeTf:
             raise TfLookupError(f'{type(err).__name__}: {err}') from err
 
 
+class Mounting:
+    """``T_base_sensor`` of a cloud frame: the identity for the base itself, else from TF
+    (``node.use_tf_extrinsic``), else ``node.sensor_extrinsic``.
+
+    A mounting found (in TF, or the parameter where TF is not asked) is kept until
+    :meth:`clear` (the node clears it on a parameter change) and logged once at INFO. One that
+    TF does not have (yet) is not kept, so that it is used once it appears: until then each
+    scan gets the parameter's transform (computed once per value), TF being asked again when
+    ``/tf_static`` brought anything new (:attr:`NodeTf.version`) or ``retry_s`` passed.
+
+    Args:
+        tf: the node's TF.
+        log: the node's logger.
+        retry_s: seconds between two lookups of a frame TF did not have.
+        throttle_s: the least seconds between two warnings that TF has none.
+        clock: monotonic seconds.
+    """
+
+    def __init__(
+        self,
+        tf: NodeTf,
+        log: Any,
+        retry_s: float = MOUNTING_RETRY_S,
+        throttle_s: float = 2.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._tf, self._log, self._clock = tf, log, clock
+        self._retry_s, self._throttle_s = retry_s, throttle_s
+        self._found: dict[str, np.ndarray] = {}
+        # frame -> (when TF is asked again, NodeTf.version before the failed lookup)
+        self._missing: dict[str, tuple[float, int | None]] = {}
+        self._parameter: tuple[tuple[float, ...], np.ndarray] | None = None
+
+    def clear(self) -> None:
+        """Forgets every mounting (the frames or the parameters may have changed)."""
+        self._found.clear()
+        self._missing.clear()
+
+    def __call__(self, frame_id: str, cfg: NodeConfig) -> np.ndarray:
+        """``(4, 4)`` T_base_sensor for clouds in ``frame_id`` (``cfg``: the node section)."""
+        if frame_id == cfg.base_frame:
+            return np.eye(4)
+        found = self._found.get(frame_id)
+        if found is not None:
+            return found
+        T = self._from_parameter(cfg)
+        if not (self._tf.can_lookup and cfg.use_tf_extrinsic):
+            return self._keep(frame_id, T, 'node.sensor_extrinsic', cfg)
+        now, version = self._clock(), self._tf.version
+        missing = self._missing.get(frame_id)
+        if missing is not None and now < missing[0] and (version is None or version == missing[1]):
+            return T  # TF had none a moment ago and nothing new came since
+        try:
+            found = self._tf.lookup(cfg.base_frame, frame_id)
+        except TfLookupError as err:
+            self._missing[frame_id] = (now + self._retry_s, version)
+            self._log.warning(
+                f'no TF {cfg.base_frame} <- {frame_id} ({err}); using node.sensor_extrinsic',
+                throttle_duration_sec=self._throttle_s,
+            )
+            return T
+        self._missing.pop(frame_id, None)
+        return self._keep(frame_id, found, 'TF', cfg)
+
+    def _from_parameter(self, cfg: NodeConfig) -> np.ndarray:
+        key = tuple(float(v) for v in cfg.sensor_extrinsic)
+        if self._parameter is None or self._parameter[0] != key:
+            T = xyzrpy_to_transform(np.asarray(cfg.sensor_extrinsic))
+            self._parameter = (key, np.asarray(T, np.float64))
+        return self._parameter[1]
+
+    def _keep(self, frame_id: str, T: np.ndarray, source: str, cfg: NodeConfig) -> np.ndarray:
+        self._log.info(f'mounting {cfg.base_frame} <- {frame_id} from {source}')
+        self._found[frame_id] = T
+        return T
+
+
 def _tf2_ros_backend(node: Any) -> NodeTf:
     import rclpy.time
     import tf2_ros
@@ -259,7 +342,8 @@ def _tf2_msgs_backend(node: Any) -> NodeTf:
     def send(msg: Any) -> None:
         publisher.publish(TFMessage(transforms=[msg]))
 
-    return NodeTf('tf2_msgs', send, static.lookup, (publisher, subscription, static))
+    return NodeTf('tf2_msgs', send, static.lookup, (publisher, subscription, static),
+                  lambda: static.version)  # fmt: skip
 
 
 # tried in this order; the first whose imports succeed is used

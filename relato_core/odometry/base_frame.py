@@ -10,8 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relato_core.geometry import inverse_transform
-from relato_core.geometry.se3 import adjoint
+from relato_core.geometry.se3 import adjoint, rigid_inverse
 from relato_core.odometry.covariance import symmetric
 from relato_core.odometry.updates import OdometryUpdate
 
@@ -52,7 +51,7 @@ def to_base_frame(update: OdometryUpdate, T_base_sensor: np.ndarray) -> BaseOdom
         The base-frame pose, increment, twist and covariances.
     """
     E = np.asarray(T_base_sensor, dtype=np.float64)
-    E_inv = inverse_transform(E)
+    E_inv = rigid_inverse(E)
     A = adjoint(E)
     cov = A @ update.covariance @ A.T
     twist = A @ update.twist
