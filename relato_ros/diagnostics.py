@@ -71,8 +71,14 @@ class NodeStats:
         with self._lock:
             self.last_error = message
 
-    def finished(self, update: OdometryUpdate, latency_ms: float) -> None:
+    def finished(
+        self, update: OdometryUpdate, latency_ms: float, counts: dict[str, int] | None = None
+    ) -> None:
+        """Counts one scan the worker is done with; ``counts``: those kept elsewhere, copied in
+        with it (see :meth:`set_counts`)."""
         with self._lock:
+            if counts is not None:
+                self._copy(counts)
             self.latencies_ms.append(latency_ms)
             self.last_status = update.status.value
             self.consecutive_failures = update.consecutive_failures
@@ -102,9 +108,12 @@ class NodeStats:
     def set_counts(self, counts: dict[str, int]) -> None:
         """Copies counters kept elsewhere (see :attr:`EXTERNAL`)."""
         with self._lock:
-            for key in self.EXTERNAL:
-                if key in counts:
-                    self.counts[key] = int(counts[key])
+            self._copy(counts)
+
+    def _copy(self, counts: dict[str, int]) -> None:  # (lock held)
+        for key in self.EXTERNAL:
+            if key in counts:
+                self.counts[key] = int(counts[key])
 
     def snapshot_counts(self) -> dict[str, int]:
         """A copy of the counters (does not reset the ``new_*`` counts of :meth:`snapshot`)."""

@@ -359,11 +359,8 @@ class RegistrationNode(Node):
         self._apply_reset()
         epoch = self._reset_requests
         update = self._odometry.process(scan.xyz, scan.stamp_ns, scan.frame_id, scan.times)
-        if self._odometry.last_deskew.reason:
-            self.get_logger().warning(
-                self._odometry.last_deskew.reason, throttle_duration_sec=_THROTTLE_S
-            )
         if self._reset_requests != epoch:  # reset while this scan was registered: drop it
+            self._log_deskew()
             self._apply_reset()
             self.stats.add('dropped_reset')
             return
@@ -373,8 +370,7 @@ class RegistrationNode(Node):
             extrinsic = self._extrinsic(update.frame_id, cfg)
             self._localisation.on_scan(scan.xyz, update, extrinsic, T_odom_base)
         latency_ms = (time.monotonic() - scan.arrival) * 1e3
-        self.stats.finished(update, latency_ms)
-        self.stats.set_counts(self._odometry_counts())
+        self.stats.finished(update, latency_ms, self._odometry_counts())
         self._log_update(update)
 
     def _odometry_counts(self) -> dict[str, int]:
@@ -417,7 +413,15 @@ class RegistrationNode(Node):
             f'parameters applied ({", ".join(sorted(plan.changed))}): {plan.describe()}'
         )
 
+    def _log_deskew(self) -> None:
+        """Why the compensation stage left the last scan as it was, if it did."""
+        reason = self._odometry.last_deskew.reason
+        if reason:
+            self.get_logger().warning(reason, throttle_duration_sec=_THROTTLE_S)
+
     def _log_update(self, update: OdometryUpdate) -> None:
+        """The log lines of one scan's outcome (after its messages are out)."""
+        self._log_deskew()
         log = self.get_logger()
         tracker = self._odometry.tracker
         spacing = tracker.ring_spacing

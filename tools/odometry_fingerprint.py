@@ -4,11 +4,12 @@
 one thread everywhere), in cases that take every deskew path: tracking with the sweep
 correction, thinning (``deskew.max_points``), azimuth times, deskew off, bad times (a wrong
 unit, a wrong length), the global path on every scan (refinement from the prediction, no
-RANSAC), and a drive that spins 8 deg per scan. Per case it stores every pose, status, path,
-``last_deskew.reason`` and the counters.
+RANSAC), and a drive that spins 8 deg per scan (its global path likewise). Per case it stores
+every pose, status, path, ``last_deskew.reason`` and the counters.
 
 The FPFH global stage (RANSAC) is not deterministic run to run (0.02 m between two runs of the
-same code), so it is not a case.
+same code), so no case registers with it: the drives never leave tracking, and the cases that
+take the global path (``drive_global``, ``spin``) refine from the prediction instead.
 
 Usage:
     python tools/odometry_fingerprint.py write OUT.npz [--frames 16]
@@ -45,7 +46,7 @@ def _cases(frames: int) -> dict[str, dict[str, Any]]:
             'tracking': TrackingConfig(enabled=False),
             'local': True,
         },  # fmt: skip
-        'spin': {'deskew': DeskewConfig(), 'spin': True},
+        'spin': {'deskew': DeskewConfig(), 'spin': True, 'local': True},
     }
 
 

@@ -38,9 +38,13 @@ from sensor_msgs.msg import PointCloud2  # noqa: E402
 
 from relato_core.config import NodeConfig  # noqa: E402
 from relato_core.geometry.transforms import rot_z, xyzrpy_to_transform  # noqa: E402
+from relato_core.odometry import OdometryUpdate, Status, to_base_frame  # noqa: E402
 from relato_lab.data.kitti import KittiSequence  # noqa: E402
+from relato_ros.messages import scan_messages  # noqa: E402
 from relato_ros.pointcloud import ns_to_stamp, numpy_to_cloud  # noqa: E402
 from relato_ros.tf import (  # noqa: E402
+    Mounting,
+    NodeTf,
     StaticTfBuffer,
     TfLookupError,
     make_node_tf,
@@ -142,6 +146,90 @@ def test_odometry_transform_and_its_inverse():
     assert (inv.header.frame_id, inv.child_frame_id) == ('base_link', 'odom')
     assert np.allclose(transform_msg_to_matrix(inv.transform), np.linalg.inv(T), atol=1e-12)
     assert (inv.header.stamp.sec, inv.header.stamp.nanosec) == (12, 500_000_000)
+
+
+class _Asked:
+    """The lookup of a real :class:`StaticTfBuffer`, counting how often TF is asked."""
+
+    def __init__(self, static: StaticTfBuffer) -> None:
+        self.static, self.calls = static, 0
+
+    def __call__(self, target: str, source: str) -> np.ndarray:
+        self.calls += 1
+        return self.static.lookup(target, source)
+
+
+def test_a_mounting_tf_lacks_is_asked_again_on_news_or_after_the_retry_period():
+    static = StaticTfBuffer()
+    asked, now = _Asked(static), [100.0]
+    tf = NodeTf('tf2_msgs', None, asked, version=lambda: static.version)
+    mounting = Mounting(tf, rclpy.logging.get_logger('relato_mounting_test'), retry_s=1.0,
+                        clock=lambda: now[0])  # fmt: skip
+    cfg = NodeConfig(sensor_extrinsic=[0.1, 0.0, 1.5, 0.0, 0.0, 0.2])
+    parameter = np.asarray(xyzrpy_to_transform(np.asarray(cfg.sensor_extrinsic)), np.float64)
+    for _ in range(5):  # TF has none: the parameter's, TF asked once, not per scan
+        assert np.array_equal(mounting('velodyne', cfg), parameter)
+    assert asked.calls == 1
+    now[0] += 1.0  # the retry period passed: asked again
+    assert np.array_equal(mounting('velodyne', cfg), parameter) and asked.calls == 2
+    static.add([_stamped(rot_z(0.1), 'base_link', 'imu')])  # news, not the one: asked, none
+    assert np.array_equal(mounting('velodyne', cfg), parameter) and asked.calls == 3
+    static.add([_stamped(_mount(), 'base_link', 'velodyne')])  # it appears: used at once
+    assert np.allclose(mounting('velodyne', cfg), _mount(), atol=1e-12) and asked.calls == 4
+    now[0] += 10.0
+    assert np.allclose(mounting('velodyne', cfg), _mount(), atol=1e-12) and asked.calls == 4
+    mounting.clear()  # a parameter change: asked again
+    assert np.allclose(mounting('velodyne', cfg), _mount(), atol=1e-12) and asked.calls == 5
+    assert np.array_equal(mounting('base_link', cfg), np.eye(4)) and asked.calls == 5
+    off = NodeConfig(sensor_extrinsic=cfg.sensor_extrinsic, use_tf_extrinsic=False)
+    mounting.clear()
+    assert np.array_equal(mounting('velodyne', off), parameter) and asked.calls == 5
+
+
+def test_without_news_from_the_backend_tf_is_asked_again_after_the_retry_period():
+    static = StaticTfBuffer()  # as tf2_ros: its buffer fills without telling the node
+    asked, now = _Asked(static), [0.0]
+    mounting = Mounting(NodeTf('tf2_ros', None, asked), rclpy.logging.get_logger('relato_m2'),
+                        retry_s=1.0, clock=lambda: now[0])  # fmt: skip
+    cfg = NodeConfig()
+    assert np.array_equal(mounting('velodyne', cfg), np.eye(4)) and asked.calls == 1
+    static.add([_stamped(_mount(), 'base_link', 'velodyne')])
+    now[0] = 0.5
+    assert np.array_equal(mounting('velodyne', cfg), np.eye(4)) and asked.calls == 1
+    now[0] = 1.0
+    assert np.allclose(mounting('velodyne', cfg), _mount(), atol=1e-12) and asked.calls == 2
+
+
+def _update(status: Status, prev: str | None) -> OdometryUpdate:
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(6, 6))
+    pose = np.asarray(xyzrpy_to_transform(np.array([4.0, 1.0, 0.1, 0.02, -0.01, 0.6])))
+    step = np.asarray(xyzrpy_to_transform(np.array([1.5, 0.1, 0.0, 0.0, 0.0, 0.05])))
+    return OdometryUpdate(status, 'ok', pose, step, a @ a.T * 1e-4, rng.normal(size=6),
+                          ns(7.25), 'velodyne', ns(7.15), prev, dt=0.1)  # fmt: skip
+
+
+def test_scan_messages_are_all_of_one_base_frame_result():
+    update, mount = _update(Status.OK, 'velodyne'), _mount()
+    base = to_base_frame(update, mount)
+    out = scan_messages(update, mount, NodeConfig())
+    assert np.array_equal(out.T_odom_base, base.pose)
+    assert np.allclose(pose_matrix(out.odom.pose.pose), base.pose, atol=1e-12)
+    assert np.allclose(transform_msg_to_matrix(out.pose.transform), base.pose, atol=1e-12)
+    assert np.allclose(transform_msg_to_matrix(out.tf.transform), base.pose, atol=1e-12)
+    assert np.array_equal(np.reshape(out.odom.pose.covariance, (6, 6)), base.covariance)
+    assert out.odom.twist.twist.angular.z == base.twist[5]
+    stamps = {(m.header.stamp.sec, m.header.stamp.nanosec)
+              for m in (out.odom, out.pose, out.tf, out.relative)}  # fmt: skip
+    assert stamps == {(7, 250_000_000)}
+    assert (out.relative.header.frame_id, out.relative.child_frame_id) == ('velodyne',) * 2
+    # the relative transform is the scan in the previous scan's frame (sensor frames)
+    assert np.allclose(transform_msg_to_matrix(out.relative.transform), update.increment)
+    inverted = scan_messages(update, mount, NodeConfig(invert_tf=True)).tf
+    assert (inverted.header.frame_id, inverted.child_frame_id) == ('base_link', 'odom')
+    assert scan_messages(update, mount, NodeConfig(publish_tf=False)).tf is None
+    for status, prev in ((Status.HELD, 'velodyne'), (Status.FIRST, None)):
+        assert scan_messages(_update(status, prev), mount, NodeConfig()).relative is None
 
 
 # -- over DDS ---------------------------------------------------------------------------------
