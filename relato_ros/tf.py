@@ -15,7 +15,12 @@ Three backends, the first that imports wins (:data:`BACKENDS`):
 Per odometry the node publishes one TFMessage with one transform: ``odom_frame -> base_frame``
 (REP 105), equal to the pose on ``odom``; with ``node.invert_tf`` (another node owns the base's
 parent, e.g. a localizer publishing ``map -> odom`` from a different odometry) its inverse,
-``base_frame -> odom_frame``. ``node.publish_tf`` false: nothing.
+``base_frame -> odom_frame``. ``node.publish_tf`` false: nothing. The message itself is built
+with the scan's others (:func:`relato_ros.messages.odometry_transform`).
+
+The mounting of each cloud frame (:class:`Mounting`): kept once found; a frame TF does not have
+yet gets ``node.sensor_extrinsic`` meanwhile, TF being asked again when ``/tf_static`` brings
+something new or :data:`MOUNTING_RETRY_S` passed (not on every scan).
 
 Transforms are ``(4, 4)`` named for what they map: ``T_target_source`` maps ``source`` coordinates
 into ``target`` (a TF edge ``parent -> child`` is ``T_parent_child``).
