@@ -6,7 +6,8 @@ target is not encoded) is prepared on both cores: the source (prepared and encod
 network then matches the pair in the child while this process builds the refiner's side of
 both clouds. Threads would not do: the voxel grids, covariances and the encoder's many small
 torch calls hold the GIL (two threads were measured no faster than one,
-docs/notes/2026-12-16-every-scan-at-10hz.md). A helper that fails is restarted by a later call; the pair is then
+docs/notes/2026-12-16-every-scan-at-10hz.md). A helper that fails is restarted by a later call;
+the pair is then
 done here. The :class:`~relato_core.registrar.Registrar` composes the stages; this module only
 schedules their work between the processes (``pipeline.parallel_prepare``).
 

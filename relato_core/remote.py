@@ -4,7 +4,8 @@ a socket pair, for work that must not share the caller's interpreter.
 The odometry's cross-check (a full global registration of a tracked scan, ~200 ms of CPU) used
 to run on a thread of the node's process. On two cores that thread competed for the GIL with
 the node's executor and publishing thread between its hundreds of small torch calls, and a
-10 Hz scan that arrived during a check waited for it (the p95 of docs/notes/2026-12-16-every-scan-at-10hz.md). In a
+10 Hz scan that arrived during a check waited for it (the p95 of
+docs/notes/2026-12-16-every-scan-at-10hz.md). In a
 child process it shares nothing but the CPU, and it asks for that at a lower priority
 (``nice``), so the publication path keeps the CPU first.
 
@@ -21,7 +22,8 @@ on purpose). A child that dies is restarted on the next call; a call that takes 
 :class:`RemotePreparer` is the same child in another role: it prepares and encodes one cloud
 while the caller does the other, so that a cold pair (two new scans: the service, a benchmark
 pair) uses both cores; the work is native code and small torch calls that hold the GIL, so two
-threads of one process did not run it in parallel (measured: docs/notes/2026-12-16-every-scan-at-10hz.md).
+threads of one process did not run it in parallel (measured:
+docs/notes/2026-12-16-every-scan-at-10hz.md).
 
 Example:
     >>> remote = RemoteRegistrar(config)  # doctest: +SKIP

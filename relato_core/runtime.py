@@ -1,6 +1,7 @@
 """Process-wide settings that decide how fast the pipeline runs on a small CPU.
 
-Two measured defects of the defaults on a 2-core host (a cold KITTI pair, docs/notes/2026-12-16-every-scan-at-10hz.md):
+Two measured defects of the defaults on a 2-core host (a cold KITTI pair,
+docs/notes/2026-12-16-every-scan-at-10hz.md):
 
 - **The heap.** glibc serves an allocation above its mmap threshold (128 KiB at start, raised
   dynamically up to 32 MiB) with fresh ``mmap`` pages and returns them on free, so every

@@ -62,7 +62,8 @@ class TrainingConfig:
     train_recentre: float = 0.0  # share of pairs whose source is first moved part way (iterations)
     # how far (share of the way) a re-centred source is moved, drawn uniformly: [0.3, 1.0] never
     # passes the target, so the remaining motion always points along the source's own offset
-    # from the origin, a prior a later pass can fall back on (docs/notes/2026-12-18-cold-pair-time-and-range-filter.md);
+    # from the origin, a prior a later pass can fall back on
+    # (docs/notes/2026-12-18-cold-pair-time-and-range-filter.md);
     # [0.4, 2.0] has E[1/share] = 1: no prior on the remaining motion's direction
     train_recentre_range: list[float] = field(default_factory=lambda: [0.3, 1.0])
 

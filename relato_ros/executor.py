@@ -8,7 +8,8 @@ should start the callback competes with it for the GIL (rclpy issue #1452, fixed
 Jazzy's 7.1 in PR #1547). On two cores with the other one busy (the cross-check process, a
 driver), that contention held a 2 MB cloud between its arrival in the process and
 ``_on_points`` for 110-480 ms (measured with a second subscriber in another process, which got
-the same scans in 3-13 ms: docs/notes/2026-12-16-every-scan-at-10hz.md): the node's 10 Hz p95 misses.
+the same scans in 3-13 ms: docs/notes/2026-12-16-every-scan-at-10hz.md): the node's 10 Hz p95
+misses.
 
 :class:`PoolExecutor` is the same pool, but its spinning thread waits (blocked, without the GIL)
 until the pool thread has started the callback it was handed, and only then looks for more

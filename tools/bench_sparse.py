@@ -2,7 +2,8 @@
 simulated sensors, sparse (8, 16 beams) to dense (128 beams), and the real Ouster samples.
 
 Usage:
-    OMP_NUM_THREADS=1 python tools/bench_sparse.py [--pairs 10] [--fixed] [--png /tmp/sparse_pairs.png]
+    OMP_NUM_THREADS=1 python tools/bench_sparse.py [--pairs 10] [--fixed]
+        [--png /tmp/sparse_pairs.png]
         [--sensors vlp16,8beam,os0-32,os1-128,hdl64] [--ouster ../shared/data/ouster_samples]
 
 Per sensor model (``8beam``: every 8th ring of the OS1-64), one simulated street (no rolling

@@ -3,7 +3,8 @@
 A spinning LiDAR on a vehicle or a robot sees the ground as rings centred on itself. The
 network's yaw-variant features are taken about the sensor, and those rings tell it where the
 sensor is in each cloud whatever the scene: matched ring to ring, they pull a translation
-towards "the sensors at the same place" (docs/notes/2026-12-18-ground-out-of-the-input.md: +0.33 m along travel on the
+towards "the sensors at the same place" (docs/notes/2026-12-18-ground-out-of-the-input.md:
++0.33 m along travel on the
 simulated HDL-64E's re-centred pass with them, +0.01 m without). The network's input therefore
 leaves the ground out (``preprocess.ground``); the refiner's cloud keeps it (it holds z, roll
 and pitch).

@@ -1,7 +1,8 @@
 """Point subsampling: farthest point sampling (FPS) and random subsets, returning indices.
 
 FPS backends, measured with ``tools/bench_geometry.py`` (1024 samples, ``OMP_NUM_THREADS=1``,
-shared 2-core machine; see docs/notes/2026-12-16-green-on-every-clone.md for the figures). The default on CPU is the
+shared 2-core machine; see docs/notes/2026-12-16-green-on-every-clone.md for the figures).
+The default on CPU is the
 reference loop compiled with numba (:func:`_fps_loop`: the same indices, ~2.4x faster than fpsample
 on a 1,024-point level), else ``fpsample.fps_sampling``: exact FPS (the same indices as the
 reference loop); either is one native call that releases the GIL once, so a node's worker no longer

@@ -1,6 +1,7 @@
 """The encoder's learned part through ``torch.compile`` (``model.engine: compile``).
 
-Measured side by side with eager PyTorch, ONNX Runtime and OpenVINO (docs/notes/2026-12-18-inference-engines.md,
+Measured side by side with eager PyTorch, ONNX Runtime and OpenVINO
+(docs/notes/2026-12-18-inference-engines.md,
 ``tools/bench_engines.py``): on one CPU thread ``torch.compile`` of the *dense* embed (every
 neighbourhood slot computed, so that no branch depends on the data) takes 0.65-0.72 of the
 eager, packed embed; the other engines were slower than eager. Same features to ~4e-6.

@@ -330,7 +330,8 @@ class NetworkEstimator:
                 moved = step @ moved
                 pts = torch.from_numpy((base @ moved[:3, :3].T + moved[:3, 3]).astype(base.dtype))
                 # a new structure: re-using the first one (as training does under its rigid
-                # augmentations) lost 3-10 % of the 1.5-10 m pairs (docs/notes/2026-12-16-every-scan-at-10hz.md)
+                # augmentations) lost 3-10 % of the 1.5-10 m pairs
+                # (docs/notes/2026-12-16-every-scan-at-10hz.md)
                 src_enc = self.net.encode(pts.to(self.device)[None])
             out = self.net.match(src_enc, tgt_enc, pooled=pooled)
         coarse = step @ moved
