@@ -529,6 +529,7 @@ class MapConfig:
     retrieval_keys: int = 100  # keyframes nearest by the ring key, re-ranked by Scan Context
     candidates: int = 4  # the best re-ranked keyframes registered against
     extra_candidates: int = 4  # more when none of those verified (0: none)
+    max_refinements: int = 6  # answers refined against the map at most; more wanted: refused
     min_fitness: float = 0.55  # share of the query's structure (off the ground) on the map
     inlier_distance: float = 0.3  # m; ... within this of a map point
     max_inlier_rmse: float = 0.2  # m; their RMSE above this: refused (0.3 m map: ~0.12)
@@ -545,6 +546,7 @@ class MapConfig:
         _check(self.retrieval_keys >= 1, 'map.retrieval_keys must be >= 1')
         _check(1 <= self.candidates <= self.retrieval_keys, 'map.candidates in [1, keys]')
         _check(self.extra_candidates >= 0, 'map.extra_candidates must be >= 0')
+        _check(self.max_refinements >= 1, 'map.max_refinements must be >= 1')
         _check(0.0 < self.min_fitness <= 1.0, 'map.min_fitness must be in (0, 1]')
         _check(self.inlier_distance > 0.0, 'map.inlier_distance must be > 0')
         _check(self.max_inlier_rmse > 0.0, 'map.max_inlier_rmse must be > 0')

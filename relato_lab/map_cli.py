@@ -1,13 +1,17 @@
 """``relato map build INPUT --out MAP`` and ``relato map show MAP``: the saved map artifact.
 
 ``build`` reads a KITTI-format sequence folder (``velodyne/``, ``poses.txt`` and ``calib.txt``
-for ``Tr``; the map frame is the velodyne frame of its first frame) and writes one ``.npz``
-(relato_core/localisation/mapfile.py). Keyframes every ``map.keyframe_distance`` m or
+for ``Tr``; the map frame is the velodyne frame of its first frame) or the output folder of
+``relato replay BAG --out R`` (the scans that got an odometry, placed by the node's ``/odom`` and
+the mounting: the map frame is the replay's ``odom``; the clouds are read from ``R/bag`` when it
+holds them, ``--storage mcap``, else from the input bag the replay names) and writes one
+``.npz`` (relato_core/localisation/mapfile.py). Keyframes every ``map.keyframe_distance`` m or
 ``map.keyframe_angle_deg`` of turn (``--distance``, ``--angle``), or every N-th scan
 (``--every N``). ``show`` prints its size, extent and keyframes and writes a top-view PNG.
 
 Example:
     relato map build ../shared/data/kitti_raw_0005/sequences/00 --out drive.npz --distance 3
+    relato replay drive.bag --out run && relato map build run --out drive.npz
     relato map show drive.npz --png drive.png
 """
 
@@ -18,6 +22,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -25,15 +30,18 @@ from relato_core.config import RelatoConfig, load_config
 from relato_core.errors import DataError
 from relato_core.localisation import MapBuilder, MapData, load_map, save_map
 
-__all__ = ['configure', 'run', 'build_map', 'kitti_scans', 'write_top_view']
+__all__ = ['configure', 'run', 'build_map', 'kitti_scans', 'replay_scans', 'write_top_view']
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``build`` and ``show`` sub-commands."""
     sub = parser.add_subparsers(dest='action', metavar='ACTION', required=True)
-    build = sub.add_parser('build', help='build a map from a KITTI-format sequence')
+    build = sub.add_parser('build', help='build a map from a KITTI sequence or a replay')
     build.add_argument(
-        'input', type=Path, help='KITTI-format sequence folder (velodyne/, poses.txt, calib.txt)'
+        'input',
+        type=Path,
+        help='KITTI-format sequence folder (velodyne/, poses.txt, calib.txt) or the --out '
+        'folder of relato replay',
     )
     build.add_argument('--out', type=Path, required=True, help='the map file to write (.npz)')
     build.add_argument('--config', type=Path, help='YAML config (sections as config.py)')
@@ -67,6 +75,103 @@ def kitti_scans(
         if frame >= len(seq.poses_cam):
             break
         yield frame, seq.scan(frame), seq.pose_velo(frame)
+
+
+def replay_scans(
+    folder: Path, frames: str | None = None
+) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """``(index, scan, T_odom_sensor)`` of a ``relato replay --out`` folder: each replayed scan
+    the node published an odometry for (matched by header stamp), in the replay's ``odom``.
+    ``T_odom_sensor = T_odom_base @ T_base_sensor``, the mounting from the ``/tf_static``
+    recorded with the run (as the node took it), else the replay's ``extrinsic``.
+
+    Raises:
+        DataError: no odometry in it, or its clouds are nowhere (not in ``R/bag`` and the input
+            bag it names is gone).
+    """
+    from relato_lab.scoring import REPLAY_METADATA_KEY, read_custom_data, read_odometry
+
+    bag = folder / 'bag'
+    odom = read_odometry(bag, '/odom')
+    if len(odom) == 0:
+        raise DataError(f"{folder}: the replay has no /odom (a map needs the scans' poses)")
+    poses = dict(zip(odom.stamps_ns.tolist(), odom.poses, strict=True))
+    info = read_custom_data(bag, REPLAY_METADATA_KEY) or {}
+    source = _replay_clouds(folder, bag, info)
+    T_base_sensor = None
+    index = -1
+    for stamp, cloud in _stamped_clouds(source):
+        if stamp not in poses:
+            continue
+        index += 1
+        if not _in_range(index, frames):
+            continue
+        if T_base_sensor is None:
+            T_base_sensor = _mount(bag, odom.child_frame_id or 'base_link', cloud, info)
+        scan = (
+            cloud.xyz if cloud.intensity is None else np.column_stack([cloud.xyz, cloud.intensity])
+        )
+        yield index, scan, poses[stamp] @ T_base_sensor
+
+
+def _replay_clouds(folder: Path, bag: Path, info: dict) -> Path:
+    """The bag that holds a replay's clouds: its own (``--storage mcap``) or its input."""
+    from relato_lab.replay.bag import bag_clouds
+
+    if next(iter(bag_clouds(bag)), None) is not None:
+        return bag
+    source = Path(info.get('source_bag', ''))
+    if not info.get('source_bag') or not source.exists():
+        raise DataError(
+            f'{folder}: the replay did not keep its clouds and its input bag '
+            f'{info.get("source_bag") or "(not named)"} is not there (replay with '
+            '--storage mcap to keep them)'
+        )
+    return source
+
+
+def _stamped_clouds(bag: Path) -> Iterator[tuple[int, Any]]:
+    """``(header stamp ns, relato_core Cloud)`` of every readable PointCloud2 of a bag."""
+    from relato_core.pointcloud2 import CloudFormatError, cloud_to_numpy
+    from relato_lab.replay.bag import bag_clouds
+
+    for msg in bag_clouds(bag):
+        try:
+            cloud = cloud_to_numpy(msg)
+        except CloudFormatError:
+            continue
+        yield cloud.stamp_ns, cloud
+
+
+def _mount(bag: Path, base: str, cloud: Any, info: dict) -> np.ndarray:
+    """``T_base_sensor`` of a replay: its recorded ``/tf_static``, else its ``extrinsic``."""
+    from relato_lab.data.kitti2bag import typestore
+    from relato_lab.replay.bag import read_topic
+    from relato_ros.tf import StaticTfBuffer, TfLookupError
+
+    if cloud.frame_id == base:
+        return np.eye(4)
+    static = StaticTfBuffer()
+    store = typestore()
+    for _t, raw in read_topic(bag, '/tf_static'):
+        static.add_message(store.deserialize_cdr(raw, 'tf2_msgs/msg/TFMessage'))
+    try:
+        return np.asarray(static.lookup(base, cloud.frame_id), np.float64)
+    except TfLookupError:
+        pass
+    if info.get('extrinsic'):
+        return np.asarray(info['extrinsic'], np.float64).reshape(4, 4)
+    return np.eye(4)
+
+
+def _in_range(index: int, spec: str | None) -> bool:
+    if not spec:
+        return True
+    try:
+        first, last = (int(v) for v in spec.split(':'))
+    except ValueError as err:
+        raise DataError(f'--frames: expected FIRST:LAST, got {spec!r}') from err
+    return first <= index <= last
 
 
 def build_map(
@@ -117,9 +222,15 @@ def run(args: argparse.Namespace) -> int:
     folder = args.input
     if not folder.is_dir():
         raise DataError(f'{folder}: not a folder (a KITTI sequence or a replay output)')
-    if not (folder / 'velodyne').is_dir():
-        raise DataError(f'{folder}: no velodyne/ folder (a KITTI-format sequence with poses.txt)')
-    scans = kitti_scans(folder, args.frames)
+    if (folder / 'bag' / 'metadata.yaml').is_file():
+        scans = replay_scans(folder, args.frames)
+    elif (folder / 'velodyne').is_dir():
+        scans = kitti_scans(folder, args.frames)
+    else:
+        raise DataError(
+            f'{folder}: neither a KITTI-format sequence (velodyne/, poses.txt) nor a replay '
+            'output (bag/ of relato replay --out)'
+        )
     data = build_map(scans, config, args.every, str(folder))
     path = save_map(args.out, data)
     lo, hi = data.extent

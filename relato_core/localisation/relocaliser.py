@@ -1,22 +1,29 @@
-"""Where is this scan in the map? Retrieval, any-yaw pair registration, refinement, verification.
+"""Where is this scan in the map? Retrieval, any-yaw hypotheses, a quick check, refinement.
 
 ``Relocaliser(map).relocalise(scan)``:
 
 1. **Retrieve**: the scan's Scan Context ring key (yaw-invariant) finds the
    ``map.retrieval_keys`` nearest keyframes; the Scan Context distance over sector shifts
    re-ranks them and gives each a yaw estimate.
-2. **Register**: the best ``map.candidates`` keyframes, each with relato's pair registration
-   (:class:`~relato_core.registrar.Registrar`, any yaw, no guess needed; the Scan Context yaw
-   is one more hypothesis) against the keyframe's stored prepared scan; its best two
-   hypotheses are carried on.
-3. **Refine** each answer with GICP against the merged map around it, and **verify** it: the
-   share of the scan's structure (its points off the ground: a road fits any road) within
-   ``map.inlier_distance`` of the map, their RMSE, and the refinement's degeneracy.
-4. **Decide**: the best verified answer, unless a distinct answer (another place or heading,
+2. **Hypotheses**: the best ``map.candidates`` keyframes, each with the network's first pass
+   against the keyframe's stored prepared scan (any yaw, no guess needed): its estimates, their
+   180-degree flip, its next-best candidates and the Scan Context yaw, put into the map frame.
+3. **Quick check** of every distinct hypothesis, before any refinement: a low-resolution GICP
+   (a few hundred query points against the map on a 1 m grid), then the share of the scan's
+   structure (its points 0.3-2.5 m over the ground: a road fits any road) within twice
+   ``map.inlier_distance`` of the map. The loose tolerance makes it an upper bound of what
+   refinement can reach, so it orders the hypotheses and tells which are worth refining.
+4. **Refine and verify**, best quick check first: GICP against the full map, then the share of
+   the structure within ``map.inlier_distance``, its RMSE, the refinement's degeneracy. Only
+   what could change the decision is refined: while none verified, the hypotheses whose quick
+   check reaches ``map.min_fitness``; once one has, the distinct ones whose quick check comes
+   within ``map.ambiguity_margin`` (and a slack) of its fitness, its possible rivals. At most
+   ``map.max_refinements``: a decision that needs more is refused as *undecided*.
+5. **Decide**: the best verified answer, unless a distinct answer (another place or heading,
    ``map.distinct_*``) fits within ``map.ambiguity_margin`` of it (a symmetric corridor, a
-   repeated street: refused, with both places named). Nothing verified: the next
-   ``map.extra_candidates`` keyframes are tried, then it is refused (a scan from outside the
-   map). A refusal says why; it never returns a pose it could not verify.
+   repeated street: refused, with both places named). Nothing verified: ``map.extra_candidates``
+   more keyframes go through 2-4, then it is refused (a scan from outside the map). A refusal
+   says why; it never returns a pose it could not verify.
 
 ``hint`` (RViz's 2D pose estimate, a previous pose): keyframes near it are tried first, and the
 hint is one more hypothesis; the answer is verified as any other.
@@ -37,6 +44,7 @@ from relato_core.covariance import covariance_from_hessian, degeneracy, from_sma
 from relato_core.fitness import inlier_fitness, stride
 from relato_core.geometry import rot_z, transform_errors
 from relato_core.geometry.ground import ground_plane
+from relato_core.geometry.voxel import voxel_means
 from relato_core.localisation.descriptor import context_distance, ring_key, scan_context
 from relato_core.localisation.mapfile import MapData
 from relato_core.registrar import Registrar
@@ -44,13 +52,21 @@ from relato_core.stages import ensure_points
 
 __all__ = ['Answer', 'Relocalisation', 'Relocaliser']
 
-_REFINE_STEPS = (1.5, 0.6)  # m; GICP against the map, coarse to fine correspondence distances
+_REFINE_STEPS = (1.0, 0.6)  # m; GICP against the map, coarse to fine correspondence distances
 _SCORE_POINTS = 4000  # structure points that score an answer
 _BAND = (0.3, 2.5)  # m over the ground: the structure that scores an answer
-_HYPOTHESES = 2  # best hypotheses of each pair registration carried on
-_PAIR_MARGIN = 0.1  # a pair's next hypothesis is carried when it fits within this of the best
 _REFINE_POINTS = 3000  # query points (evenly strided) refined against the map
 _MAX_DEGENERACY = 1e-3  # weakest / strongest direction of the map refinement below: refused
+# the quick check: a low-resolution alignment and a loose score, before any refinement
+_PASSES = 1  # the network's passes per keyframe (more only refine what the quick check aligns)
+_QUICK_VOXEL = 1.0  # m; the map's coarse grid it aligns against
+_QUICK_POINTS = 300  # query points (evenly strided) it aligns
+_QUICK_STEPS = (2.0, 1.0)  # m; its correspondence distances
+_QUICK_ITERATIONS = 6  # GICP iterations per step
+_QUICK_SCORE_POINTS = 500  # structure points it scores (within 2 * map.inlier_distance)
+_RIVAL_SLACK = 0.1  # what refining may add to a quick check: rivals below bar - slack are left
+_START_SAME = (0.5, 3.0)  # m, deg: hypotheses that start this close are quick-checked once
+_SAME = (0.3, 1.0)  # m, deg: answers this close are one
 
 
 @dataclass
@@ -65,6 +81,10 @@ class Answer:
     hessian: np.ndarray | None = None
     reason: str = ''  # why it does not verify ('' when it does)
     support: set[int] = field(default_factory=set)  # keyframes whose registration found it
+    start: np.ndarray | None = None  # the hypothesis it started from
+    quick_transform: np.ndarray | None = None  # where the quick check took it
+    quick: float = 0.0  # the quick check's loose score
+    refined: bool = False  # refined against the full map (else: quick-checked only)
 
     @property
     def verified(self) -> bool:
@@ -137,6 +157,7 @@ class Relocaliser:
         self._keys = ring_key(data.kf_context)
         self._targets: list[np.ndarray | None] = [None] * len(data)
         self._map: tuple[Any, Any] | None = None
+        self._low: tuple[Any, Any] | None = None  # the quick check's map
         self._query: tuple[Any, Any] | None = None  # the last query's refinement cloud
         self._lock = threading.Lock()
 
@@ -145,6 +166,7 @@ class Relocaliser:
         with ``keyframes``, also encodes every keyframe (~35 ms each; else on first use)."""
         self.registrar.warm_up(helper=False)
         self._map_target()
+        self._coarse_map()
         if keyframes and self.registrar.abilities.can_encode:
             for kf in range(len(self.data)):
                 self.registrar.coarse.encode(self.registrar.prepare(self._target(kf)))
@@ -178,7 +200,10 @@ class Relocaliser:
             structure = self._structure(query.points)
             order = self._retrieve(pts, query, hint)
             ms['retrieve'] = (time.perf_counter() - tic) * 1e3
-            answers, tried = self._answers(pts, query, structure, order, hint, ms)
+            answers, tried, undecided = self._answers(pts, query, structure, order, hint, ms)
+            if undecided:
+                answers.sort(key=lambda a: (-a.fitness, a.rmse))
+                return _refused(undecided, ms, start, answers, tried)
             return self._decide(answers, tried, ms, start)
 
     # -- steps ---------------------------------------------------------------------------------
@@ -211,33 +236,107 @@ class Relocaliser:
         order: list[tuple[int, np.ndarray | None]],
         hint: np.ndarray | None,
         ms: dict[str, float],
-    ) -> tuple[list[Answer], int]:
-        """Refined answers of the first candidates (and the extra ones when none verified)."""
+    ) -> tuple[list[Answer], int, str]:
+        """The pool of answers (quick-checked; the promising ones refined) and the keyframes
+        registered against, in two rounds: the first ``map.candidates`` keyframes with the
+        network's first pass, then, when nothing verified, its remaining passes on those and
+        all passes on ``map.extra_candidates`` more. ``str``: why it is undecided ('' if not)."""
         m = self.config.map
-        answers: list[Answer] = []
+        pool: list[Answer] = []
         if hint is not None:
-            answers.append(self._refined(-1, hint, query, structure))
-        tried = 0
-        for limit in (m.candidates, m.candidates + m.extra_candidates):
-            for kf, guess in order[tried:limit]:
+            self._add(pool, -1, hint, query, structure, ms)
+        src = self.registrar.prepare(pts)
+        rounds = ((0, m.candidates), (m.candidates, m.candidates + m.extra_candidates))
+        tried, undecided = 0, ''
+        for first, limit in rounds:
+            for kf, guess in order[first:limit]:
                 tic = time.perf_counter()
-                res = self.registrar.register(pts, self._target(kf), initial_guess=guess)
+                coarse = self._coarse(src, kf, _PASSES)
                 ms['register'] = ms.get('register', 0.0) + (time.perf_counter() - tic) * 1e3
-                tic = time.perf_counter()
-                for T in _carried(res.hypotheses, self.config):
-                    T_map = self.data.kf_poses[kf] @ T
-                    known = [a for a in answers if _same(T_map, a.transform, 0.3, 1.0)]
-                    if known:  # refined already: this keyframe supports it
-                        known[0].support.add(kf)
-                    else:
-                        answers.append(self._refined(kf, T_map, query, structure))
-                ms['refine'] = ms.get('refine', 0.0) + (time.perf_counter() - tic) * 1e3
-                tried += 1
-                if _settled(answers, tried, self.config):
-                    return answers, tried
-            if any(a.verified for a in answers) or tried >= len(order):
+                for h in self.registrar.hypotheses(coarse, guess):
+                    self._add(pool, kf, self.data.kf_poses[kf] @ h.init, query, structure, ms)
+            tried = min(limit, len(order))
+            tic = time.perf_counter()
+            undecided = self._settle(pool, query, structure)
+            ms['refine'] = ms.get('refine', 0.0) + (time.perf_counter() - tic) * 1e3
+            if undecided or any(a.verified for a in pool) or tried >= len(order):
                 break
-        return answers, tried
+        return [a for a in pool if a.refined], tried, undecided
+
+    def _coarse(self, src: Any, kf: int, passes: int | None) -> Any:
+        """The coarse stage's estimate (the network: ``passes`` of it) of the query in ``kf``."""
+        tgt = self.registrar.prepare(self._target(kf))
+        return self.registrar.coarse(src, tgt, passes=passes)
+
+    def _add(
+        self,
+        pool: list[Answer],
+        kf: int,
+        T: np.ndarray,
+        query: Any,
+        structure: np.ndarray,
+        ms: dict[str, float],
+    ) -> None:
+        """One hypothesis ``T`` (map <- sensor) into the pool: quick-checked, unless a pooled
+        answer started there or reached the same pose (then ``kf`` supports that one)."""
+        for a in pool:
+            if _same(T, a.start, *_START_SAME) or _same(T, a.quick_transform, *_SAME):
+                a.support.add(kf)
+                return
+        tic = time.perf_counter()
+        quick_T, quick = self._quick(T, query, structure)
+        ms['quick'] = ms.get('quick', 0.0) + (time.perf_counter() - tic) * 1e3
+        for a in pool:
+            if _same(quick_T, a.quick_transform, *_SAME):
+                a.support.add(kf)
+                return
+        pool.append(Answer(kf, quick_T, 0.0, float('inf'), 0.0, None, 'not refined', {kf},
+                           start=T, quick_transform=quick_T, quick=quick))  # fmt: skip
+
+    def _quick(self, T: np.ndarray, query: Any, structure: np.ndarray) -> tuple[np.ndarray, float]:
+        """The cheap low-resolution check: ``T`` aligned with ``_QUICK_POINTS`` of the query
+        against the map's ``_QUICK_VOXEL`` grid, then the share of the query's structure within
+        ``2 * map.inlier_distance`` of the map (a loose bound of what refining could reach)."""
+        cloud, tree = self._coarse_map()
+        source = self._source(query, quick=True)
+        if source is None:
+            return T, 0.0
+        for dist in _QUICK_STEPS:
+            res = small_gicp.align(cloud, source, tree, T, 'GICP',
+                                   max_correspondence_distance=dist,
+                                   max_iterations=_QUICK_ITERATIONS)  # fmt: skip
+            T = np.asarray(res.T_target_source)
+        fine = self._map_target()[1]
+        probe = stride(structure, _QUICK_SCORE_POINTS)
+        fit, _ = inlier_fitness(probe, fine, T, 2.0 * self.config.map.inlier_distance)
+        return T, fit
+
+    def _settle(self, pool: list[Answer], query: Any, structure: np.ndarray) -> str:
+        """Refines the pooled answers, best quick check first, while one could still change
+        the decision: while none verified, those whose quick check reaches ``min_fitness -
+        _QUICK_SLACK``; once one has, the distinct ones whose quick check reaches within
+        ``ambiguity_margin + _QUICK_SLACK`` of it (a rival). The quick check's loose tolerance
+        bounds what refining reaches, so the others are left. Returns why it is undecided
+        ('' when it is not): ``map.max_refinements`` spent with answers still to refine."""
+        m = self.config.map
+        refined = sum(a.refined for a in pool)
+        for a in sorted(pool, key=lambda a: -a.quick):
+            if a.refined:
+                continue
+            best = _best_verified(pool)
+            bar = m.min_fitness
+            if best is not None:
+                if _same(a.quick_transform, best.transform, *_distinct(m)):
+                    continue  # the same place: it cannot rival the best
+                bar = best.fitness - m.ambiguity_margin - _RIVAL_SLACK
+            if a.quick < bar:
+                break
+            if refined >= m.max_refinements:
+                return (f'undecided: {m.max_refinements} answers refined and more fit '
+                        f'(quick check {a.quick:.2f})')  # fmt: skip
+            self._refine(a, query, structure)
+            refined += 1
+        return ''
 
     def _decide(
         self, answers: list[Answer], tried: int, ms: dict[str, float], start: float
@@ -246,7 +345,7 @@ class Relocaliser:
         answers.sort(key=lambda a: (-a.fitness, a.rmse))
         best = answers[0] if answers else None
         if best is None or not best.verified:
-            why = best.reason if best is not None else 'no candidate keyframe'
+            why = best.reason if best is not None else 'no hypothesis passed the quick check'
             return _refused(f'not in the map: the best answer {why}', ms, start, answers, tried)
         for rival in answers[1:]:
             if rival.fitness < best.fitness - m.ambiguity_margin:
@@ -280,12 +379,21 @@ class Relocaliser:
 
     def _refined(self, kf: int, T: np.ndarray, query: Any, structure: np.ndarray) -> Answer:
         """``T`` (map <- sensor) refined against the map and scored."""
+        answer = Answer(kf, T, 0.0, float('inf'), 0.0, None, '', {kf}, start=T, quick_transform=T)
+        self._refine(answer, query, structure)
+        return answer
+
+    def _refine(self, answer: Answer, query: Any, structure: np.ndarray) -> None:
+        """``answer`` refined with GICP against the merged map from its quick-checked pose,
+        scored and verified (in place)."""
         m = self.config.map
         cloud, tree = self._map_target()
         source = self._source(query)
+        answer.refined = True
         if source is None:
-            return Answer(kf, T, 0.0, float('inf'), 0.0, None, 'has too few points to refine')
-        res = None
+            answer.reason = 'has too few points to refine'
+            return
+        T, res = answer.quick_transform, None
         for dist in _REFINE_STEPS:
             res = small_gicp.align(
                 cloud, source, tree, T, 'GICP', max_correspondence_distance=dist, max_iterations=20
@@ -301,7 +409,8 @@ class Relocaliser:
             reason = f'fits the map loosely (RMSE {rmse:.2f} > {m.max_inlier_rmse:.2f} m)'
         elif ratio < _MAX_DEGENERACY:
             reason = f'is degenerate along the map ({ratio:.1e})'
-        return Answer(kf, T, fit, rmse, ratio, H, reason, {kf})
+        answer.transform, answer.fitness, answer.rmse = T, fit, rmse
+        answer.degeneracy, answer.hessian, answer.reason = ratio, H, reason
 
     # -- cached parts --------------------------------------------------------------------------
 
@@ -322,19 +431,22 @@ class Relocaliser:
         keep = points[band] if np.count_nonzero(band) >= 100 else points
         return stride(keep, _SCORE_POINTS)
 
-    def _source(self, query: Any) -> Any:
-        """The query's small_gicp cloud for the map refinement: at most ``_REFINE_POINTS``,
-        with their covariances (``None``: too few points)."""
-        if self._query is not None and self._query[0] is query:
-            return self._query[1]
-        pts = np.ascontiguousarray(stride(query.points, _REFINE_POINTS))
-        source = None
-        if len(pts) > self.config.refine.neighbours:
-            source = small_gicp.PointCloud(pts)
-            tree = small_gicp.KdTree(source)
-            small_gicp.estimate_covariances(source, tree, self.config.refine.neighbours)
-        self._query = (query, source)
-        return source
+    def _source(self, query: Any, quick: bool = False) -> Any:
+        """The query's small_gicp cloud for the map refinement (at most ``_REFINE_POINTS``) or
+        the quick check (``_QUICK_POINTS``), with their covariances (``None``: too few)."""
+        if self._query is None or self._query[0] is not query:
+            self._query = (query, {})
+        clouds = self._query[1]
+        if quick not in clouds:
+            n = _QUICK_POINTS if quick else _REFINE_POINTS
+            pts = np.ascontiguousarray(stride(query.points, n))
+            source = None
+            if len(pts) > self.config.refine.neighbours:
+                source = small_gicp.PointCloud(pts)
+                tree = small_gicp.KdTree(source)
+                small_gicp.estimate_covariances(source, tree, self.config.refine.neighbours)
+            clouds[quick] = source
+        return clouds[quick]
 
     def _target(self, kf: int) -> np.ndarray:
         """Keyframe ``kf``'s array for the registrar; its prepared cloud is adopted into the
@@ -371,22 +483,15 @@ class Relocaliser:
             self._map = (cloud, tree)
         return self._map
 
-
-def _carried(hypotheses: list[tuple[np.ndarray, float, float]], config: RelatoConfig) -> list:
-    """The pair's best hypothesis, and the next distinct one when it fits the keyframe nearly as
-    well (``_PAIR_MARGIN``): a rival the map must decide between."""
-    if not hypotheses:
-        return []
-    h = config.hypotheses
-    best, fit = hypotheses[0][0], hypotheses[0][1]
-    out = [best]
-    for T, f, _rmse in hypotheses[1 : _HYPOTHESES + 2]:
-        if f < fit - _PAIR_MARGIN:
-            break
-        if not _same(T, best, h.distinct_translation, h.distinct_rotation_deg):
-            out.append(T)
-            break
-    return out
+    def _coarse_map(self) -> tuple[Any, Any]:
+        """The map on the quick check's ``_QUICK_VOXEL`` grid (cloud with covariances, tree)."""
+        if self._low is None:
+            pts = voxel_means(np.asarray(self.data.map_points, np.float64), _QUICK_VOXEL)
+            cloud = small_gicp.PointCloud(np.ascontiguousarray(pts))
+            tree = small_gicp.KdTree(cloud)
+            small_gicp.estimate_covariances(cloud, tree, self.config.refine.neighbours)
+            self._low = (cloud, tree)
+        return self._low
 
 
 def _same(T: np.ndarray, U: np.ndarray, translation: float, rotation_deg: float) -> bool:
@@ -394,28 +499,14 @@ def _same(T: np.ndarray, U: np.ndarray, translation: float, rotation_deg: float)
     return bool(trans <= translation and rot <= rotation_deg)
 
 
-def _settled(answers: list[Answer], tried: int, config: RelatoConfig) -> bool:
-    """Whether the registrations so far settle it: at least two candidates, the best answer
-    verified and found from two keyframes, and no distinct answer within the margin."""
-    m = config.map
-    if tried < 2 or not answers:
-        return False
-    ranked = sorted(answers, key=lambda a: -a.fitness)
-    best = ranked[0]
-    if not best.verified:
-        return False
-    support = set().union(
-        *(
-            a.support
-            for a in answers
-            if a.verified
-            and _same(a.transform, best.transform, m.distinct_translation, m.distinct_rotation_deg)
-        )
-    )
-    rivals = [a for a in ranked[1:] if a.fitness >= best.fitness - m.ambiguity_margin
-              and not _same(a.transform, best.transform, m.distinct_translation,
-                            m.distinct_rotation_deg)]  # fmt: skip
-    return len(support) >= 2 and not rivals
+def _best_verified(pool: list[Answer]) -> Answer | None:
+    verified = [a for a in pool if a.refined and a.verified]
+    return max(verified, key=lambda a: (a.fitness, -a.rmse)) if verified else None
+
+
+def _distinct(m: Any) -> tuple[float, float]:
+    """``(m, deg)``: answers closer than the map section's ``distinct_*`` are one place."""
+    return m.distinct_translation, m.distinct_rotation_deg
 
 
 def _checked_hint(hint: np.ndarray | None) -> np.ndarray | None:
