@@ -116,9 +116,7 @@ def replay_scans(
 
 def _replay_clouds(folder: Path, bag: Path, info: dict) -> Path:
     """The bag that holds a replay's clouds: its own (``--storage mcap``) or its input."""
-    from relato_lab.replay.bag import bag_clouds
-
-    if next(iter(bag_clouds(bag)), None) is not None:
+    if _has_clouds(bag):
         return bag
     source = Path(info.get('source_bag', ''))
     if not info.get('source_bag') or not source.exists():
@@ -130,11 +128,20 @@ def _replay_clouds(folder: Path, bag: Path, info: dict) -> Path:
     return source
 
 
+def _has_clouds(bag: Path) -> bool:
+    from rosbags.rosbag2 import Reader
+
+    with Reader(bag) as reader:
+        return any(c.msgtype == 'sensor_msgs/msg/PointCloud2' for c in reader.connections)
+
+
 def _stamped_clouds(bag: Path) -> Iterator[tuple[int, Any]]:
     """``(header stamp ns, relato_core Cloud)`` of every readable PointCloud2 of a bag."""
     from relato_core.pointcloud2 import CloudFormatError, cloud_to_numpy
     from relato_lab.replay.bag import bag_clouds
 
+    if not _has_clouds(bag):  # (bag_clouds would read every message of a bag without any)
+        return
     for msg in bag_clouds(bag):
         try:
             cloud = cloud_to_numpy(msg)
