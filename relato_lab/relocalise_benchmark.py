@@ -8,6 +8,13 @@ Maps:
   queries from another sensor (``--query-sensor``) and another noise stream, anywhere along
   the drive (a random pose between frames, up to 1 m off the path) at a uniform random yaw;
   queries from outside the map: another scene (another seed's layout, another trajectory).
+* ``building`` (``--building``): a simulated two-storey building (relato_lab/data/building.py:
+  aliased corridors whose doors repeat at one period, a hall that is its own 180-degree image)
+  and a long hand-held walk through it that revisits them lap after lap (``--walk-seconds``,
+  900: ~1.1 km), the map from one sensor (``--building-map-sensor``, an OS0-64), queries from
+  another (``--building-query-sensor``, an OS1-64) and another noise stream anywhere along the
+  walk at a uniform random yaw; outside: another building (another seed's layout, the same
+  design: corridors and a hall like these) and a street.
 * ``real`` (``--real SEQ``): a real KITTI-format sequence with poses, its map every
   ``map.keyframe_distance``; queries: its scans at a random yaw; outside: the real scans of
   ``--outside-real`` folders (another drive).
@@ -102,9 +109,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--real', type=Path, help='a real KITTI-format sequence with poses')
     parser.add_argument('--outside-real', type=Path, nargs='*', default=[],
                         help='real sequences from elsewhere (velodyne/ folders)')  # fmt: skip
-    parser.add_argument('--no-sim', action='store_true', help='skip the simulated map')
+    parser.add_argument('--no-sim', action='store_true', help='skip the simulated drive')
+    parser.add_argument('--building', action='store_true', help='also the simulated building')
+    parser.add_argument('--walk-seconds', type=float, default=900.0, help='building walk (s)')
+    parser.add_argument('--building-map-sensor', default='os0-64', help='building map sensor')
+    parser.add_argument('--building-query-sensor', default='os1-64', help='its query sensor')
     parser.add_argument('--peers', default=','.join(PEERS), help='comma list (or none)')
     parser.add_argument('--peer-queries', type=int, default=20, help='queries per kind for peers')
+    parser.add_argument('--peer-limit', action='append', default=[], metavar='PEER=N',
+                        help='fewer queries per kind for one (slow) peer')  # fmt: skip
     parser.add_argument('--map-cache', type=Path, help='keep built maps here (reused)')
     parser.add_argument('--seed', type=int, default=0, help='scene and query seed')
 
@@ -116,22 +129,40 @@ def run(args: argparse.Namespace) -> int:
     unknown = set(peers) - set(PEERS)
     if unknown:
         raise DataError(f'--peers: unknown {sorted(unknown)} (of {PEERS})')
-    scenarios = list(_scenarios(args, config))
+    limits = _peer_limits(args.peer_limit, peers, args.peer_queries)
+    args.out.mkdir(parents=True, exist_ok=True)
+    scenarios: list[Scenario] = []
     outcomes: list[Outcome] = []
-    for sc in scenarios:
+    for sc in _scenarios(args, config):
+        scenarios.append(sc)
         head = f'[{sc.name}] {len(sc.data)} keyframes over {sc.data.path_length():.0f} m'
         print(f'{head}, {len(sc.inside)} in-map, {len(sc.outside)} outside queries', flush=True)
-        outcomes += _run_scenario(sc, config, peers, args.peer_queries)
-    args.out.mkdir(parents=True, exist_ok=True)
-    table = _table(outcomes, scenarios)
-    (args.out / 'relocalise.md').write_text(table)
-    rows = [o.__dict__ | {'right': o.right, 'wrong': o.wrong} for o in outcomes]
-    notes = {sc.name: sc.notes for sc in scenarios}
-    (args.out / 'relocalise.json').write_text(json.dumps({'notes': notes, 'rows': rows}))
-    _figure(args.out / 'relocalise.png', outcomes, scenarios)
+        outcomes += _run_scenario(sc, config, peers, limits)
+        _write(args.out, outcomes, scenarios)  # after each map: a crash loses no table
+    table = _write(args.out, outcomes, scenarios)
     print(table)
     print(f'wrote {args.out / "relocalise.md"}, .json, .png')
     return 0
+
+
+def _peer_limits(specs: list[str], peers: list[str], default: int) -> dict[str, int]:
+    limits = dict.fromkeys(peers, default)
+    for spec in specs:
+        name, _, n = spec.partition('=')
+        if name not in limits or not n.isdigit():
+            raise DataError(f'--peer-limit: expected PEER=N with PEER of {peers}, got {spec!r}')
+        limits[name] = int(n)
+    return limits
+
+
+def _write(out: Path, outcomes: list[Outcome], scenarios: list[Scenario]) -> str:
+    table = _table(outcomes, scenarios)
+    (out / 'relocalise.md').write_text(table)
+    rows = [o.__dict__ | {'right': o.right, 'wrong': o.wrong} for o in outcomes]
+    notes = {sc.name: sc.notes for sc in scenarios}
+    (out / 'relocalise.json').write_text(json.dumps({'notes': notes, 'rows': rows}))
+    _figure(out / 'relocalise.png', outcomes, scenarios)
+    return table
 
 
 # -- scenarios ---------------------------------------------------------------------------------
@@ -140,6 +171,8 @@ def run(args: argparse.Namespace) -> int:
 def _scenarios(args: argparse.Namespace, config: RelatoConfig) -> Iterator[Scenario]:
     if not args.no_sim:
         yield _sim_scenario(args, config)
+    if args.building:
+        yield _building_scenario(args, config)
     if args.real is not None:
         yield _real_scenario(args, config)
 
@@ -191,6 +224,43 @@ def _sim_scenario(args: argparse.Namespace, config: RelatoConfig) -> Scenario:
                     outside, notes)  # fmt: skip
 
 
+def _building_scenario(args: argparse.Namespace, config: RelatoConfig) -> Scenario:
+    from relato_lab.data.synth import SceneSimulator, sensor_model
+
+    hz = 1.0
+    frames = int(args.walk_seconds * hz) + 1
+    sim = SceneSimulator(args.seed, 'walk', frames, hz, scene='building',
+                         sensor=sensor_model(args.building_map_sensor))  # fmt: skip
+
+    def build() -> MapData:
+        builder = MapBuilder(config, source=f'sim building seed {args.seed} walk {frames} s')
+        for k in range(len(sim)):
+            scan = sim.scan(k) if builder.wants(sim.poses[k]) else np.zeros((0, 3), np.float32)
+            builder.add(scan, sim.poses[k], k)
+        return builder.finish()
+
+    name = f'building_{args.seed}_{frames}_{args.building_map_sensor}'
+    data = _cached(args.map_cache, name, build)
+    rng = np.random.default_rng(args.seed + 5)
+    sim.sensor = sensor_model(args.building_query_sensor)
+    inside = []
+    for i in range(args.queries):
+        t = rng.uniform(0, (len(sim) - 1) / hz)
+        pose = sim.poses_at(np.array([t]))[0] @ rot_z(rng.uniform(-np.pi, np.pi))
+        inside.append(Query(sim.scan_at(pose, key=(args.seed + 3000, i)), pose, f'{t:.0f} s'))
+    other = SceneSimulator(args.seed + 1, 'walk', 300, hz, scene='building', sensor=sim.sensor)
+    street = SceneSimulator(args.seed + 2, 'drive', 300, 10.0, sensor=sim.sensor)
+    outside = []
+    for i in range(args.outside):
+        where = other if i % 2 == 0 else street
+        pose = where.poses[int(rng.integers(0, len(where)))] @ rot_z(rng.uniform(-np.pi, np.pi))
+        label = 'other building' if where is other else 'street'
+        outside.append(Query(where.scan_at(pose, key=(args.seed + 4000, i)), None, label))
+    notes = {'map_sensor': args.building_map_sensor, 'walk_s': args.walk_seconds,
+             'query_sensor': args.building_query_sensor}  # fmt: skip
+    return Scenario(f'building {data.path_length():.0f} m', data, inside, outside, notes)
+
+
 def _real_scenario(args: argparse.Namespace, config: RelatoConfig) -> Scenario:
     from relato_lab.data.kitti import KittiSequence
     from relato_lab.map_cli import build_map, kitti_scans
@@ -224,7 +294,7 @@ def _turned(points: np.ndarray, T: np.ndarray) -> np.ndarray:
 
 
 def _run_scenario(
-    sc: Scenario, config: RelatoConfig, peers: list[str], peer_queries: int
+    sc: Scenario, config: RelatoConfig, peers: list[str], limits: dict[str, int]
 ) -> list[Outcome]:
     from relato_lab.relocalise_peers import make_peer
 
@@ -242,7 +312,7 @@ def _run_scenario(
         if peer is None:
             print(f'  {name}: not available, skipped')
             continue
-        methods.append((name, peer, peer_queries))
+        methods.append((name, peer, limits[name]))
     out = []
     for method, call, limit in methods:
         for inside, queries in ((True, sc.inside), (False, sc.outside)):
@@ -285,7 +355,10 @@ def _stats(rows: list[Outcome]) -> dict[str, Any]:
     inside = [o for o in rows if o.inside]
     outside = [o for o in rows if not o.inside]
     right = [o for o in inside if o.right]
-    ms = np.array([o.ms for o in rows]) if rows else np.zeros(1)
+
+    def pct(items: list[Outcome], q: float) -> float:
+        return float(np.percentile([o.ms for o in items], q)) if items else float('nan')
+
     return {
         'n_in': len(inside),
         'right': len(right),
@@ -295,15 +368,18 @@ def _stats(rows: list[Outcome]) -> dict[str, Any]:
         'refused_out': sum(not o.claimed for o in outside),
         're': float(np.median([o.re for o in right])) if right else float('nan'),
         'te': float(np.median([o.te for o in right])) if right else float('nan'),
-        'ms50': float(np.median(ms)),
-        'ms95': float(np.percentile(ms, 95)),
+        'ms50': pct(rows, 50),
+        'ms50_in': pct(inside, 50),
+        'ms50_out': pct(outside, 50),
+        'ms95_in': pct(inside, 95),
+        'ms95_out': pct(outside, 95),
     }
 
 
 def _table(outcomes: list[Outcome], scenarios: list[Scenario]) -> str:
     lines = [
-        '| map | method | in-map right | refused | confident-wrong | outside refused | '
-        'RE median (deg) | TE median (m) | ms median | ms p95 |',
+        '| map | method | in-map right | refused | confident-wrong (in / out) | outside refused | '
+        'RE / TE median | ms median (in / out) | ms p95 (in / out) | median vs relato |',
         '|---|---|---|---|---|---|---|---|---|---|',
     ]
     for sc in scenarios:
@@ -311,12 +387,14 @@ def _table(outcomes: list[Outcome], scenarios: list[Scenario]) -> str:
         base = None
         for method in methods:
             s = _stats([o for o in outcomes if o.scenario == sc.name and o.method == method])
-            wrong = s['wrong_in'] + s['n_out'] - s['refused_out']
+            wrong_out = s['n_out'] - s['refused_out']
             base = base or s['ms50']
             lines.append(
                 f'| {sc.name} | {method} | {s["right"]}/{s["n_in"]} | {s["refused_in"]} | '
-                f'{wrong} | {s["refused_out"]}/{s["n_out"]} | {s["re"]:.3f} | {s["te"]:.3f} | '
-                f'{s["ms50"]:.0f} ({s["ms50"] / base:.1f}x) | {s["ms95"]:.0f} |'
+                f'{s["wrong_in"]} / {wrong_out} | {s["refused_out"]}/{s["n_out"]} | '
+                f'{s["re"]:.2f} deg / {s["te"]:.3f} m | '
+                f'{s["ms50_in"]:.0f} / {s["ms50_out"]:.0f} | '
+                f'{s["ms95_in"]:.0f} / {s["ms95_out"]:.0f} | {s["ms50"] / base:.1f}x |'
             )
     return '\n'.join(lines) + '\n'
 

@@ -237,10 +237,9 @@ class Relocaliser:
         hint: np.ndarray | None,
         ms: dict[str, float],
     ) -> tuple[list[Answer], int, str]:
-        """The pool of answers (quick-checked; the promising ones refined) and the keyframes
-        registered against, in two rounds: the first ``map.candidates`` keyframes with the
-        network's first pass, then, when nothing verified, its remaining passes on those and
-        all passes on ``map.extra_candidates`` more. ``str``: why it is undecided ('' if not)."""
+        """The refined answers and the keyframes registered against, in two rounds: the first
+        ``map.candidates`` keyframes, then, when nothing verified, ``map.extra_candidates``
+        more. ``str``: why it is refused before any answer was compared ('' if not)."""
         m = self.config.map
         pool: list[Answer] = []
         if hint is not None:
@@ -261,7 +260,12 @@ class Relocaliser:
             ms['refine'] = ms.get('refine', 0.0) + (time.perf_counter() - tic) * 1e3
             if undecided or any(a.verified for a in pool) or tried >= len(order):
                 break
-        return [a for a in pool if a.refined], tried, undecided
+        refined = [a for a in pool if a.refined]
+        if not refined and not undecided:
+            top = max((a.quick for a in pool), default=0.0)
+            undecided = (f'not in the map: none of {len(pool)} hypotheses passed the quick check '
+                         f'(best {top:.2f} < {m.min_fitness:.2f})')  # fmt: skip
+        return refined, tried, undecided
 
     def _coarse(self, src: Any, kf: int, passes: int | None) -> Any:
         """The coarse stage's estimate (the network: ``passes`` of it) of the query in ``kf``."""
