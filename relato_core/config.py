@@ -529,7 +529,7 @@ class MapConfig:
     retrieval_keys: int = 100  # keyframes nearest by the ring key, re-ranked by Scan Context
     candidates: int = 4  # the best re-ranked keyframes registered against
     extra_candidates: int = 4  # more when none of those verified (0: none)
-    max_refinements: int = 6  # answers refined against the map at most; more wanted: refused
+    max_refinements: int = 12  # answers refined against the map at most; more wanted: refused
     min_fitness: float = 0.55  # share of the query's structure (off the ground) on the map
     inlier_distance: float = 0.3  # m; ... within this of a map point
     max_inlier_rmse: float = 0.2  # m; their RMSE above this: refused (0.3 m map: ~0.12)

@@ -55,7 +55,7 @@ __all__ = ['Answer', 'Relocalisation', 'Relocaliser']
 _REFINE_STEPS = (1.0, 0.6)  # m; GICP against the map, coarse to fine correspondence distances
 _SCORE_POINTS = 4000  # structure points that score an answer
 _BAND = (0.3, 2.5)  # m over the ground: the structure that scores an answer
-_REFINE_POINTS = 3000  # query points (evenly strided) refined against the map
+_REFINE_POINTS = 1500  # query points (evenly strided) refined against the map
 _MAX_DEGENERACY = 1e-3  # weakest / strongest direction of the map refinement below: refused
 # the quick check: a low-resolution alignment and a loose score, before any refinement
 _PASSES = 1  # the network's passes per keyframe (more only refine what the quick check aligns)

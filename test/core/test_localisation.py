@@ -160,3 +160,59 @@ def test_a_place_that_fits_twice_is_refused_as_ambiguous(sim):
     assert not res.success
     assert res.message.startswith('ambiguous'), res.message
     assert sum(a.verified for a in res.answers) >= 2
+
+
+def test_a_decision_that_needs_more_refinements_than_its_budget_is_refused(sim):
+    """The same two copies with a budget of one refinement: the rival's quick check says it
+    could fit as well, so one refinement cannot decide: refused as undecided, not placed."""
+    scan = sim.scan(40)
+    far = np.eye(4)
+    far[:3, 3] = [150.0, 0.0, 0.0]
+    builder = MapBuilder(RelatoConfig(), source='twice')
+    builder.add(scan, np.eye(4), 0)
+    builder.add(scan, far @ rot_z(np.radians(70.0)), 1)
+    config = RelatoConfig().replace('map', max_refinements=1)
+    res = Relocaliser(builder.finish(), config).relocalise(_turned(scan, np.radians(-120.0)))
+    assert not res.success
+    assert res.message.startswith('undecided'), res.message
+    assert sum(a.refined for a in res.answers) == 1
+
+
+@pytest.fixture(scope='module')
+def building():
+    """A simulated building (aliased corridors, a symmetric hall) walked through for 150 s with
+    an OS0-64 held in the hand, mapped; queries from an OS1-64."""
+    from relato_lab.data.sensors import sensor_model
+    from relato_lab.data.synth import SceneSimulator
+
+    sim = SceneSimulator(seed=2, trajectory='walk', frames=151, hz=1.0, scene='building',
+                         sensor=sensor_model('os0-64'))  # fmt: skip
+    builder = MapBuilder(RelatoConfig(), source='building')
+    for k in range(len(sim)):
+        scan = sim.scan(k) if builder.wants(sim.poses[k]) else np.zeros((0, 3), np.float32)
+        builder.add(scan, sim.poses[k], k)
+    sim.sensor = sensor_model('os1-64')
+    return sim, Relocaliser(builder.finish())
+
+
+def test_in_a_building_a_scan_is_placed_right_or_refused_never_wrong(building):
+    from relato_lab.data.synth import SceneSimulator
+
+    sim, reloc = building
+    rng = np.random.default_rng(8)
+    right = 0
+    for i, t in enumerate(rng.uniform(0, 150, 6)):
+        pose = sim.poses_at(np.array([t]))[0] @ rot_z(rng.uniform(-np.pi, np.pi))
+        res = reloc.relocalise(sim.scan_at(pose, key=(77, i)))
+        if res.success:
+            rot, trans = transform_errors(res.transform, pose)
+            assert rot < 1.0 and trans < 0.2, (t, rot, trans, res.message)
+            right += 1
+    assert right >= 4
+    # another building of the same design (corridors with doors at a period, a hall)
+    other = SceneSimulator(seed=5, trajectory='walk', frames=60, hz=1.0, scene='building',
+                           sensor=sim.sensor)  # fmt: skip
+    for k in (5, 30, 55):
+        res = reloc.relocalise(other.scan_at(other.poses[k] @ rot_z(rng.uniform(-np.pi, np.pi)),
+                                             key=(78, k)))  # fmt: skip
+        assert not res.success, res.message
