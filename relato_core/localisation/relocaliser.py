@@ -65,6 +65,9 @@ _QUICK_STEPS = (2.0, 1.0)  # m; its correspondence distances
 _QUICK_ITERATIONS = 6  # GICP iterations per step
 _QUICK_SCORE_POINTS = 500  # structure points it scores (within 2 * map.inlier_distance)
 _RIVAL_SLACK = 0.1  # what refining may add to a quick check: rivals below bar - slack are left
+_NEAR_RADIUS = 10.0  # m; keyframes this near the best answer are asked too ...
+_NEAR_KEYFRAMES = 3  # ... at most this many, the nearest first, ...
+_NEAR_ROUNDS = 2  # ... again while that moves the best answer
 _START_SAME = (0.5, 3.0)  # m, deg: hypotheses that start this close are quick-checked once
 _SAME = (0.3, 1.0)  # m, deg: answers this close are one
 
@@ -260,12 +263,56 @@ class Relocaliser:
             ms['refine'] = ms.get('refine', 0.0) + (time.perf_counter() - tic) * 1e3
             if undecided or any(a.verified for a in pool) or tried >= len(order):
                 break
+        if not undecided:
+            done = {kf for kf, _ in order[:tried]}
+            undecided = self._around_best(pool, src, done, query, structure, ms)
         refined = [a for a in pool if a.refined]
         if not refined and not undecided:
             top = max((a.quick for a in pool), default=0.0)
             undecided = (f'not in the map: none of {len(pool)} hypotheses passed the quick check '
                          f'(best {top:.2f} < {m.min_fitness:.2f})')  # fmt: skip
         return refined, tried, undecided
+
+    def _around_best(
+        self,
+        pool: list[Answer],
+        src: Any,
+        done: set[int],
+        query: Any,
+        structure: np.ndarray,
+        ms: dict[str, float],
+    ) -> str:
+        """The keyframes around the best verified answer have their say: the nearest
+        ``_NEAR_KEYFRAMES`` within ``_NEAR_RADIUS`` not registered yet, each with the network and
+        the answer as a guess. Where the map repeats (a corridor, a street) retrieval may have
+        led to a copy of the place next to the true one; the true place's own keyframes then
+        find it, and it fits better. Until the best answer stays the best (``_NEAR_ROUNDS``).
+        Returns why it is undecided ('' if not)."""
+        poses = self.data.kf_poses
+        for _ in range(_NEAR_ROUNDS):
+            best = _best_verified(pool)
+            if best is None:
+                return ''
+            gap = np.linalg.norm(poses[:, :3, 3] - best.transform[:3, 3], axis=1)
+            near = [int(k) for k in np.argsort(gap, kind='stable')
+                    if gap[k] <= _NEAR_RADIUS and int(k) not in done]  # fmt: skip
+            near = near[:_NEAR_KEYFRAMES]
+            if not near:
+                return ''
+            for kf in near:
+                done.add(kf)
+                tic = time.perf_counter()
+                coarse = self._coarse(src, kf, _PASSES)
+                ms['register'] = ms.get('register', 0.0) + (time.perf_counter() - tic) * 1e3
+                guess = np.linalg.inv(poses[kf]) @ best.transform
+                for h in self.registrar.hypotheses(coarse, guess):
+                    self._add(pool, kf, poses[kf] @ h.init, query, structure, ms)
+            tic = time.perf_counter()
+            undecided = self._settle(pool, query, structure)
+            ms['refine'] = ms.get('refine', 0.0) + (time.perf_counter() - tic) * 1e3
+            if undecided or _best_verified(pool) is best:
+                return undecided
+        return ''
 
     def _coarse(self, src: Any, kf: int, passes: int | None) -> Any:
         """The coarse stage's estimate (the network: ``passes`` of it) of the query in ``kf``."""
