@@ -65,8 +65,8 @@ _QUICK_STEPS = (2.0, 1.0)  # m; its correspondence distances
 _QUICK_ITERATIONS = 6  # GICP iterations per step
 _QUICK_SCORE_POINTS = 500  # structure points it scores (within 2 * map.inlier_distance)
 _RIVAL_SLACK = 0.1  # what refining may add to a quick check: rivals below bar - slack are left
-_NEAR_RADIUS = 10.0  # m; keyframes this near the best answer are asked too ...
-_NEAR_KEYFRAMES = 3  # ... at most this many, the nearest first, ...
+_NEAR_RADIUS = 10.0  # m; keyframes this near the best answer (in x, y) are asked too ...
+_NEAR_KEYFRAMES = 4  # ... at most this many, the nearest first, ...
 _NEAR_ROUNDS = 2  # ... again while that moves the best answer
 _START_SAME = (0.5, 3.0)  # m, deg: hypotheses that start this close are quick-checked once
 _SAME = (0.3, 1.0)  # m, deg: answers this close are one
@@ -283,17 +283,19 @@ class Relocaliser:
         ms: dict[str, float],
     ) -> str:
         """The keyframes around the best verified answer have their say: the nearest
-        ``_NEAR_KEYFRAMES`` within ``_NEAR_RADIUS`` not registered yet, each with the network and
-        the answer as a guess. Where the map repeats (a corridor, a street) retrieval may have
-        led to a copy of the place next to the true one; the true place's own keyframes then
-        find it, and it fits better. Until the best answer stays the best (``_NEAR_ROUNDS``).
+        ``_NEAR_KEYFRAMES`` within ``_NEAR_RADIUS`` (horizontally: over and under it too) not
+        registered yet, each with the network and the answer as a guess. Where the map repeats
+        (a corridor, the floors of a building, a street) retrieval may have led to a copy of
+        the place next to the true one; the true place's own keyframes then find it, and it
+        fits better. Until the best answer stays the best (``_NEAR_ROUNDS``).
         Returns why it is undecided ('' if not)."""
         poses = self.data.kf_poses
         for _ in range(_NEAR_ROUNDS):
             best = _best_verified(pool)
             if best is None:
                 return ''
-            gap = np.linalg.norm(poses[:, :3, 3] - best.transform[:3, 3], axis=1)
+            # horizontally: the floors of a building repeat one over the other
+            gap = np.linalg.norm(poses[:, :2, 3] - best.transform[:2, 3], axis=1)
             near = [int(k) for k in np.argsort(gap, kind='stable')
                     if gap[k] <= _NEAR_RADIUS and int(k) not in done]  # fmt: skip
             near = near[:_NEAR_KEYFRAMES]
