@@ -14,7 +14,8 @@ Maps:
   900: ~1.1 km), the map from one sensor (``--building-map-sensor``, an OS0-64), queries from
   another (``--building-query-sensor``, an OS1-64) and another noise stream anywhere along the
   walk at a uniform random yaw; outside: another building (another seed's layout, the same
-  design: corridors and a hall like these) and a street.
+  design: corridors and a hall like these; from its floors, not its stairwell, which is the
+  same module in every layout) and a street.
 * ``real`` (``--real SEQ``): a real KITTI-format sequence with poses, its map every
   ``map.keyframe_distance``; queries: its scans at a random yaw; outside: the real scans of
   ``--outside-real`` folders (another drive).
@@ -250,15 +251,29 @@ def _building_scenario(args: argparse.Namespace, config: RelatoConfig) -> Scenar
         inside.append(Query(sim.scan_at(pose, key=(args.seed + 3000, i)), pose, f'{t:.0f} s'))
     other = SceneSimulator(args.seed + 1, 'walk', 300, hz, scene='building', sensor=sim.sensor)
     street = SceneSimulator(args.seed + 2, 'drive', 300, 10.0, sensor=sim.sensor)
+    # the stairwell is one module in every layout (relato_lab/data/building.py): a scan taken
+    # inside the other building's is the same place as this map's, not one from elsewhere
+    storey = other.scene.layout.floor_height
+    floors = [k for k in range(len(other)) if _on_a_floor(other.poses[k], storey)]
     outside = []
     for i in range(args.outside):
         where = other if i % 2 == 0 else street
-        pose = where.poses[int(rng.integers(0, len(where)))] @ rot_z(rng.uniform(-np.pi, np.pi))
+        frames = floors if where is other else range(len(street))
+        pose = where.poses[int(rng.choice(frames))] @ rot_z(rng.uniform(-np.pi, np.pi))
         label = 'other building' if where is other else 'street'
         outside.append(Query(where.scan_at(pose, key=(args.seed + 4000, i)), None, label))
     notes = {'map_sensor': args.building_map_sensor, 'walk_s': args.walk_seconds,
              'query_sensor': args.building_query_sensor}  # fmt: skip
     return Scenario(f'building {data.path_length():.0f} m', data, inside, outside, notes)
+
+
+def _on_a_floor(pose: np.ndarray, storey: float, tolerance: float = 0.4) -> bool:
+    """Whether a hand-held pose is over one of the two floors (``storey`` m apart), not on the
+    stairs between them."""
+    from relato_lab.data.building import HAND_HEIGHT
+
+    z = float(pose[2, 3]) - HAND_HEIGHT
+    return min(abs(z), abs(z - storey)) <= tolerance
 
 
 def _real_scenario(args: argparse.Namespace, config: RelatoConfig) -> Scenario:

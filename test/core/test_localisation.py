@@ -209,10 +209,12 @@ def test_in_a_building_a_scan_is_placed_right_or_refused_never_wrong(building):
             assert rot < 1.0 and trans < 0.2, (t, rot, trans, res.message)
             right += 1
     assert right >= 3  # the others refused: the corridors repeat, the hall is symmetric
-    # another building of the same design (corridors with doors at a period, a hall)
+    # another building of the same design (corridors with doors at a period, a hall), from its
+    # floors: its stairwell is the same module as this one's (the same place, geometrically)
     other = SceneSimulator(seed=5, trajectory='walk', frames=60, hz=1.0, scene='building',
                            sensor=sim.sensor)  # fmt: skip
-    for k in (5, 30, 55):
+    floors = [k for k in range(len(other)) if abs(other.poses[k][2, 3] - 1.45) < 0.3]
+    for k in floors[:: max(1, len(floors) // 3)][:3]:
         res = reloc.relocalise(other.scan_at(other.poses[k] @ rot_z(rng.uniform(-np.pi, np.pi)),
                                              key=(78, k)))  # fmt: skip
         assert not res.success, res.message
