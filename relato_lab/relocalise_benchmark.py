@@ -13,9 +13,10 @@ Maps:
   and a long hand-held walk through it that revisits them lap after lap (``--walk-seconds``,
   900: ~1.1 km), the map from one sensor (``--building-map-sensor``, an OS0-64), queries from
   another (``--building-query-sensor``, an OS1-64) and another noise stream anywhere along the
-  walk at a uniform random yaw; outside: another building (another seed's layout, the same
-  design: corridors and a hall like these; from its floors, not its stairwell, which is the
-  same module in every layout) and a street.
+  walk at a uniform random yaw; outside: another building (of the same design, corridors and a
+  hall like these, but another door period and corridor width: two seeds can draw the same
+  corridors to a few mm; queries from its floors, two door periods or more from its stairwell,
+  which is the same module in every layout) and a street.
 * ``real`` (``--real SEQ``): a real KITTI-format sequence with poses, its map every
   ``map.keyframe_distance``; queries: its scans at a random yaw; outside: the real scans of
   ``--outside-real`` folders (another drive).
@@ -249,12 +250,14 @@ def _building_scenario(args: argparse.Namespace, config: RelatoConfig) -> Scenar
         t = rng.uniform(0, (len(sim) - 1) / hz)
         pose = sim.poses_at(np.array([t]))[0] @ rot_z(rng.uniform(-np.pi, np.pi))
         inside.append(Query(sim.scan_at(pose, key=(args.seed + 3000, i)), pose, f'{t:.0f} s'))
-    other = SceneSimulator(args.seed + 1, 'walk', 300, hz, scene='building', sensor=sim.sensor)
+    other_seed = _other_building(sim.scene.layout)
+    other = SceneSimulator(other_seed, 'walk', 300, hz, scene='building', sensor=sim.sensor)
     street = SceneSimulator(args.seed + 2, 'drive', 300, 10.0, sensor=sim.sensor)
     # the stairwell is one module in every layout (relato_lab/data/building.py): a scan taken
-    # inside the other building's is the same place as this map's, not one from elsewhere
-    storey = other.scene.layout.floor_height
-    floors = [k for k in range(len(other)) if _on_a_floor(other.poses[k], storey)]
+    # in or at the other building's is the same place as this map's, not one from elsewhere
+    floors = [
+        k for k in range(len(other)) if _away_from_stairs(other.poses[k], other.scene.layout)
+    ]
     outside = []
     for i in range(args.outside):
         where = other if i % 2 == 0 else street
@@ -263,17 +266,32 @@ def _building_scenario(args: argparse.Namespace, config: RelatoConfig) -> Scenar
         label = 'other building' if where is other else 'street'
         outside.append(Query(where.scan_at(pose, key=(args.seed + 4000, i)), None, label))
     notes = {'map_sensor': args.building_map_sensor, 'walk_s': args.walk_seconds,
-             'query_sensor': args.building_query_sensor}  # fmt: skip
+             'query_sensor': args.building_query_sensor, 'other_seed': other_seed}  # fmt: skip
     return Scenario(f'building {data.path_length():.0f} m', data, inside, outside, notes)
 
 
-def _on_a_floor(pose: np.ndarray, storey: float, tolerance: float = 0.4) -> bool:
-    """Whether a hand-held pose is over one of the two floors (``storey`` m apart), not on the
-    stairs between them."""
+def _other_building(layout: Any) -> int:
+    """The first seed after the map's whose building differs from it: another door period and
+    a corridor at least 0.2 m wider or narrower (two seeds may draw the same corridors to a few
+    mm: a scan there is the same place, not one from elsewhere)."""
+    from relato_lab.data.building import BuildingLayout
+
+    seed = layout.seed + 1
+    while True:
+        other = BuildingLayout.random(seed)
+        if other.period != layout.period and abs(other.width - layout.width) >= 0.2:
+            return seed
+        seed += 1
+
+
+def _away_from_stairs(pose: np.ndarray, layout: Any, tolerance: float = 0.4) -> bool:
+    """Whether a hand-held pose is over one of the two floors (not on the stairs between them)
+    and two door periods or more from the stairwell (whose opening it would look through)."""
     from relato_lab.data.building import HAND_HEIGHT
 
     z = float(pose[2, 3]) - HAND_HEIGHT
-    return min(abs(z), abs(z - storey)) <= tolerance
+    on_floor = min(abs(z), abs(z - layout.floor_height)) <= tolerance
+    return on_floor and float(pose[0, 3]) < layout.xs - 2.0 * layout.period
 
 
 def _real_scenario(args: argparse.Namespace, config: RelatoConfig) -> Scenario:

@@ -68,6 +68,7 @@ _RIVAL_SLACK = 0.1  # what refining may add to a quick check: rivals below bar -
 _NEAR_RADIUS = 10.0  # m; keyframes this near the best answer (in x, y) are asked too ...
 _NEAR_KEYFRAMES = 4  # ... at most this many, the nearest first, ...
 _NEAR_ROUNDS = 2  # ... again while that moves the best answer
+_ALIKE_KEYFRAMES = 3  # and the map's keyframes most like the answer's, away from it
 _START_SAME = (0.5, 3.0)  # m, deg: hypotheses that start this close are quick-checked once
 _SAME = (0.3, 1.0)  # m, deg: answers this close are one
 
@@ -287,7 +288,9 @@ class Relocaliser:
         registered yet, each with the network and the answer as a guess. Where the map repeats
         (a corridor, the floors of a building, a street) retrieval may have led to a copy of
         the place next to the true one; the true place's own keyframes then find it, and it
-        fits better. Until the best answer stays the best (``_NEAR_ROUNDS``).
+        fits better. And the keyframes elsewhere that look most like the answer's
+        (:meth:`_alike`): where the map has a copy of the place, the scan fits there too.
+        Until the best answer stays the best (``_NEAR_ROUNDS``).
         Returns why it is undecided ('' if not)."""
         poses = self.data.kf_poses
         for _ in range(_NEAR_ROUNDS):
@@ -298,7 +301,7 @@ class Relocaliser:
             gap = np.linalg.norm(poses[:, :2, 3] - best.transform[:2, 3], axis=1)
             near = [int(k) for k in np.argsort(gap, kind='stable')
                     if gap[k] <= _NEAR_RADIUS and int(k) not in done]  # fmt: skip
-            near = near[:_NEAR_KEYFRAMES]
+            near = near[:_NEAR_KEYFRAMES] + self._alike(int(np.argmin(gap)), done)
             if not near:
                 return ''
             for kf in near:
@@ -315,6 +318,22 @@ class Relocaliser:
             if undecided or _best_verified(pool) is best:
                 return undecided
         return ''
+
+    def _alike(self, kf: int, done: set[int]) -> list[int]:
+        """The ``_ALIKE_KEYFRAMES`` keyframes farther than ``_NEAR_RADIUS`` from ``kf`` that
+        look most like it (Scan Context, at any yaw), not registered yet: the map's copies of
+        the answer's place (a symmetric building's mirror image, a repeated street), where the
+        scan may fit as well: asked, so that such a rival is found, not missed."""
+        m = self.config.map
+        poses = self.data.kf_poses
+        n = min(m.retrieval_keys, len(self._keys))
+        near = np.argsort(np.linalg.norm(self._keys - self._keys[kf], axis=1), kind='stable')[:n]
+        far = near[np.linalg.norm(poses[near, :2, 3] - poses[kf, :2, 3], axis=1) > _NEAR_RADIUS]
+        if len(far) == 0:
+            return []
+        dist, _ = context_distance(self.data.kf_context[kf], self.data.kf_context[far])
+        ranked = [int(far[i]) for i in np.argsort(dist, kind='stable')]
+        return [k for k in ranked if k not in done][:_ALIKE_KEYFRAMES]
 
     def _coarse(self, src: Any, kf: int, passes: int | None) -> Any:
         """The coarse stage's estimate (the network: ``passes`` of it) of the query in ``kf``."""
