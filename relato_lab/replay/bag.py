@@ -73,6 +73,8 @@ def bag_clouds(bag: str | Path) -> Iterator[Any]:
     store = typestore()
     with Reader(Path(bag)) as reader:
         conns = [c for c in reader.connections if c.msgtype == 'sensor_msgs/msg/PointCloud2']
+        if not conns:  # rosbags reads every connection when given none
+            return
         for conn, _t, raw in reader.messages(connections=conns):
             yield store.deserialize_cdr(raw, conn.msgtype)
 

@@ -191,3 +191,13 @@ def test_score_bags_and_cli(kitti00_seq: Path, tmp_path: Path, capsys) -> None:
     assert png_path.stat().st_size > 10_000
     assert cli_main(['score', str(gt_bag)]) == 2  # no estimate in a ground-truth bag
     assert 'no estimate' in capsys.readouterr().err  # one line on stderr
+
+
+def test_a_bag_without_clouds_gives_no_clouds(tmp_path: Path) -> None:
+    """rosbags reads every connection when asked for none: an odometry-only bag must give no
+    clouds, not its odometry messages."""
+    from relato_lab.replay.bag import bag_clouds
+
+    poses = np.repeat(np.eye(4)[None], 3, axis=0)
+    _write_estimate_bag(tmp_path / 'odom_only', Trajectory.from_poses([1, 2, 3], poses), {})
+    assert list(bag_clouds(tmp_path / 'odom_only')) == []
