@@ -28,6 +28,7 @@ __all__ = [
 ]
 
 _SMALL_ANGLE = 0.1  # rad; below it se3_exp_points' coefficients use their Taylor series
+_LOG_SERIES = 1e-3  # rad; below it se3_log's coefficients do (three terms: exact there)
 
 
 def hat(w: np.ndarray) -> np.ndarray:
@@ -38,6 +39,11 @@ def hat(w: np.ndarray) -> np.ndarray:
 def se3_log(T: np.ndarray) -> np.ndarray:
     """The twist ``(v, w)`` with ``exp(twist) = T`` (rotation angle in ``[0, pi]``).
 
+    The angle is ``atan2`` of the rotation's sine and cosine parts (``arccos`` of the trace
+    alone resolves no angle below ~1e-8 rad and few digits below ~1e-5), and below
+    :data:`_LOG_SERIES` the coefficients are their series: exact to float64 rounding at every
+    angle, where the closed forms cancel (``exp(log(T))`` was off by 5e-9 m at 1e-8 rad).
+
     Args:
         T: ``(4, 4)`` rigid transform.
 
@@ -46,35 +52,36 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     """
     T = np.asarray(T, dtype=np.float64)
     R, t = T[:3, :3], T[:3, 3]
+    w_s = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # 2 sin(theta) axis
     cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    theta = float(np.arccos(cos))
-    if theta < 1e-8:
-        w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
-    elif np.pi - theta < 1e-4:
+    theta = float(np.arctan2(np.linalg.norm(w_s) / 2.0, cos))
+    t2 = theta * theta
+    if np.pi - theta < 1e-4:
         # near 180 degrees the antisymmetric part vanishes: the axis from R + I
         M = (R + np.eye(3)) / 2.0
         k = int(np.argmax(np.diag(M)))
         axis = M[:, k] / np.sqrt(max(M[k, k], 1e-12))
         axis /= np.linalg.norm(axis)
-        w_s = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
         if np.dot(axis, w_s) < 0:
             axis = -axis
         w = axis * theta
+    elif theta < _LOG_SERIES:  # theta / sin(theta), its series
+        w = w_s / 2.0 * (1.0 + t2 / 6.0 * (1.0 + t2 * 7.0 / 60.0 * (1.0 + t2 * 31.0 / 294.0)))
     else:
-        w_s = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
         w = w_s * theta / (2.0 * np.sin(theta))
     W = hat(w)
-    if theta < 1e-8:
-        V_inv = np.eye(3) - 0.5 * W
+    if theta < _LOG_SERIES:  # (1 - (theta/2) cot(theta/2)) / theta^2, its series
+        coef = (1.0 + t2 / 60.0 * (1.0 + t2 / 42.0 * (1.0 + t2 / 40.0))) / 12.0
     else:
         half = theta / 2.0
         coef = (1.0 - half * np.cos(half) / np.sin(half)) / theta**2
-        V_inv = np.eye(3) - 0.5 * W + coef * (W @ W)
+    V_inv = np.eye(3) - 0.5 * W + coef * (W @ W)
     return np.concatenate([V_inv @ t, w])
 
 
 def se3_exp(xi: np.ndarray) -> np.ndarray:
-    """The transform of a twist ``(v, w)`` (inverse of :func:`se3_log`).
+    """The transform of a twist ``(v, w)`` (inverse of :func:`se3_log`; the coefficients of
+    :func:`_coefficients`, series below :data:`_SMALL_ANGLE`).
 
     Args:
         xi: ``(6,)``.
@@ -86,18 +93,11 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     v, w = xi[:3], xi[3:]
     theta = float(np.linalg.norm(w))
     W = hat(w)
-    if theta < 1e-8:
-        R = np.eye(3) + W
-        V = np.eye(3) + 0.5 * W
-    else:
-        a = np.sin(theta) / theta
-        b = (1.0 - np.cos(theta)) / theta**2
-        c = (theta - np.sin(theta)) / theta**3
-        R = np.eye(3) + a * W + b * (W @ W)
-        V = np.eye(3) + b * W + c * (W @ W)
+    a, b, c = (float(k[0]) for k in _coefficients(np.array([theta])))
+    WW = W @ W
     T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = V @ v
+    T[:3, :3] = np.eye(3) + a * W + b * WW
+    T[:3, 3] = (np.eye(3) + b * W + c * WW) @ v
     return T
 
 

@@ -168,6 +168,18 @@ class TestDeskew:
         want = points @ pose[:3, :3].T + pose[:3, 3]
         np.testing.assert_allclose(deskew(points, times, twist), want, atol=1e-9)
 
+    @pytest.mark.parametrize(
+        'angle', [0.0, 1e-12, 1e-9, 1e-8, 1.5e-8, 1e-7, 1e-5, 1e-3, 0.1, 1.0, 3.1]
+    )
+    def test_log_and_exp_are_inverse_to_rounding_at_every_angle(self, angle: float) -> None:
+        """Below ~1e-5 rad the arccos of the trace and the closed forms' cancellations left
+        exp(log(T)) 1e-9..1e-7 m off (a hypothesis case found it at 1e-8 rad)."""
+        rng = np.random.default_rng(3)
+        for _ in range(20):
+            axis = rng.normal(size=3)
+            T = _transform(axis / np.linalg.norm(axis) * angle, rng.uniform(-20, 20, 3))
+            np.testing.assert_allclose(se3_exp(se3_log(T)), T, rtol=0, atol=1e-13)
+
     def test_rejects_bad_input(self) -> None:
         points = np.zeros((4, 3))
         with pytest.raises(DataError, match=r'times must be \(4,\)'):
