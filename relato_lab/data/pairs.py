@@ -15,9 +15,14 @@ or ``1+5+10``; overrides the run's), ``max_m`` (drop pairs farther apart, metres
 ``synth`` ``speed`` (m/s of generated trajectories), ``hz`` (scan rate: a lower rate spaces
 the scans of the pose-file scenes farther apart), ``frames`` (scans per scene), ``sensor``
 (a model of ``relato_lab.data.sensors.SENSORS``, ``hdl64`` by default; ``+``-separated names
-alternate scene by scene) and ``rolling`` (``1``: rolling acquisition, ``0`` the default).
+alternate scene by scene), ``rolling`` (``1``: rolling acquisition, ``0`` the default) and
+``scene`` (``street``, the default, or ``building``: hand-held walks through the simulated
+buildings of :mod:`relato_lab.data.building`, one building per scene; ``speed`` does not apply)
+and ``offset`` (each scene's scans start a random 0 to ``offset`` frames into its trajectory,
+``0`` the default: a building's walk then covers more of its route than its first metres).
 Example: ``synth:600:speed=12:steps=1-8`` (pairs 1.2 to ~10 m apart),
 ``synth:400:sensor=vlp16+os1-128:rolling=1``,
+``synth:800:scene=building:sensor=os0-64+os1-64:hz=2:steps=2-12`` (pairs ~1.3 to ~8 m apart),
 ``../shared/data/kitti_raw_drive_22frames:steps=1-12``.
 """
 
@@ -201,13 +206,18 @@ def cache_synth(
     hz: float = 10.0,
     sensors: tuple[str, ...] = ('hdl64',),
     rolling: bool = False,
+    scene: str = 'street',
+    offset: int = 0,
 ) -> PairCache:
     """About ``num_pairs`` simulated pairs along several scenes.
 
-    Scenes alternate between generated trajectories (``drive``, ``turns``, ``straight``, at
-    ``speed`` m/s) and the given KITTI pose files, each with ``frames_per_scene`` scans at
-    ``hz``; scene ``k`` is scanned by ``sensors[k % len(sensors)]`` (names of ``SENSORS``),
-    with rolling acquisition when ``rolling`` (truth: the poses at the scans' stamps).
+    Street scenes alternate between generated trajectories (``drive``, ``turns``,
+    ``straight``, at ``speed`` m/s) and the given KITTI pose files; building scenes are
+    hand-held walks (``walk``), each through its own building. Each scene has
+    ``frames_per_scene`` scans at ``hz``; scene ``k`` is scanned by
+    ``sensors[k % len(sensors)]`` (names of ``SENSORS``), with rolling acquisition when
+    ``rolling`` (truth: the poses at the scans' stamps), starting a random 0 to ``offset``
+    frames into its trajectory.
     """
     from relato_lab.data.sensors import sensor_model
     from relato_lab.data.synth import SceneSimulator  # heavy; only when asked for
@@ -222,11 +232,14 @@ def cache_synth(
     kinds: list[str] = []
     files = list(pose_files or [])
     for k in range(scenes):
-        if files and k % 2 == 1:
+        if scene == 'building':
+            kinds.append('walk')
+        elif files and k % 2 == 1:
             kinds.append(str(files[(k // 2) % len(files)]))
         else:
             kinds.append(('drive', 'turns', 'straight')[k % 3])
     rng = np.random.default_rng(seed)
+    tag = 'building.' if scene == 'building' else ''
     parts = []
     bar = None
     if progress:
@@ -234,18 +247,20 @@ def cache_synth(
 
         bar = tqdm(total=scenes * frames_per_scene, unit='scan', desc='synth cache')
     for k, kind in enumerate(kinds):
+        skip = int(np.random.default_rng([seed, k]).integers(0, offset + 1)) if offset else 0
         sim = SceneSimulator(
             seed=seed * 1000 + k,
             trajectory=kind,
-            frames=frames_per_scene,
+            frames=frames_per_scene + skip,
             hz=hz,
             speed=speed,
             sensor=models[k % len(models)],
             rolling=rolling,
+            scene=scene,
         )
         clouds = []
         for f in range(frames_per_scene):
-            clouds.append(_prepare(sim.scan(f), pre, variants, drop, rng))
+            clouds.append(_prepare(sim.scan(skip + f), pre, variants, drop, rng))
             if bar is not None:
                 bar.update(1)
         pairs = [(i, i + s) for s in steps for i in range(frames_per_scene - s)]
@@ -253,9 +268,9 @@ def cache_synth(
             PairCache(
                 np.stack(clouds),
                 np.array(pairs, dtype=np.int64),
-                np.stack([sim.relative(i, j) for i, j in pairs]),
+                np.stack([sim.relative(skip + i, skip + j) for i, j in pairs]),
                 [
-                    f'synth{seed}.{k}.{sensors[k % len(sensors)]}:{f}'
+                    f'synth{seed}.{k}.{tag}{sensors[k % len(sensors)]}:{skip + f}'
                     for f in range(frames_per_scene)
                 ],
             )
@@ -290,10 +305,14 @@ def build_cache(
                 n = int(name.split(':', 1)[1])
                 kw = {'speed': float(opts.pop('speed', 8.0)), 'hz': float(opts.pop('hz', 10.0))}
                 frames = int(opts.pop('frames', 31))
+                offset = int(opts.pop('offset', 0))
                 rolling = {'0': False, '1': True}[opts.pop('rolling', '0')]
             except (ValueError, KeyError) as err:
                 raise DataError(f'bad data spec {spec!r} (synth:N[:key=value...])') from err
             sensors = tuple(opts.pop('sensor', 'hdl64').split('+'))
+            scene = opts.pop('scene', 'street')
+            if scene not in ('street', 'building'):
+                raise DataError(f'data spec {spec!r}: scene must be street or building')
             _no_options_left(spec, opts)
             # every synth spec gets its own scenes (seed offset by its position)
             parts.append(
@@ -308,6 +327,8 @@ def build_cache(
                     frames_per_scene=frames,
                     sensors=sensors,
                     rolling=rolling,
+                    scene=scene,
+                    offset=offset,
                     **kw,
                 )
             )
