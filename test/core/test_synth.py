@@ -345,7 +345,28 @@ class TestTrainingSpecs:
         assert [s.rsplit('.', 1)[1] for s in scenes] == ['vlp16', 'os0-32']
         assert len(cache) == 6 and cache.clouds.shape == (8, 1, 1024, 3)
 
-    @pytest.mark.parametrize('opt', ['sensor=hdl65', 'rolling=2', 'sensor='])
+    def test_building_scenes_walk_from_an_offset(self) -> None:
+        from relato_core.config import PreprocessConfig
+        from relato_lab.data.pairs import build_cache
+        from relato_lab.data.sensors import sensor_model
+
+        spec = 'synth:2:scene=building:sensor=os0-32:hz=2:frames=3:steps=2:offset=30'
+        cache = build_cache([spec], [1], PreprocessConfig(), 1, 0.0, 3)
+        names = sorted(set(cache.names))
+        assert len(names) == 6 and all('.building.os0-32:' in n for n in names)
+        scene, frame = cache.names[0].rsplit(':', 1)
+        seed, k = (int(v) for v in scene.removeprefix('synth').split('.')[:2])
+        skip = int(frame)
+        assert 0 < skip <= 30  # the scans start inside the walk, not at its start
+        sim = SceneSimulator(
+            seed * 1000 + k, frames=skip + 3, hz=2.0, scene='building',
+            sensor=sensor_model('os0-32'),
+        )  # fmt: skip
+        np.testing.assert_allclose(cache.transforms[0], sim.relative(skip, skip + 2))
+        walked = np.linalg.norm(cache.transforms[:, :3, 3], axis=1)
+        assert np.all((walked > 0.3) & (walked < 1.6))  # 1 s of walking at 1-1.5 m/s or less
+
+    @pytest.mark.parametrize('opt', ['sensor=hdl65', 'rolling=2', 'sensor=', 'scene=house'])
     def test_bad_options_are_data_errors(self, opt: str) -> None:
         from relato_core.config import PreprocessConfig
         from relato_core.errors import DataError
