@@ -24,9 +24,10 @@ Pairs:
   ("2-4 m") and 8 m ("~8 m") forward: a sanity check of the real sensor's point pattern, not a
   pair of two scans.
 
-Writes ``OUT/rows_LABEL.json`` per weights (reused by a later run with ``--reuse``: the same
-pairs, new weights only), ``OUT/summary.md`` and a PNG (``--png``, default ``OUT/figure.png``):
-per set and band, the success of the worst level and the mean of the level medians.
+Writes ``OUT/rows_LABEL.json`` per weights (with ``--reuse`` a later run keeps the rows of
+the same weights and pairs and measures only what is new), ``OUT/summary.md`` and a PNG
+(``--png``, default ``OUT/figure.png``): per set and band, the success of the worst level and
+the mean of the level medians.
 """
 
 from __future__ import annotations
@@ -79,20 +80,28 @@ def sim_set(name: str, cache: Path, per_band: int) -> list[EvalPair]:
     return out
 
 
-def real_set(name: str, per_group: int) -> list[EvalPair]:
+def real_sets(names: list[str], per_group: int) -> list[EvalPair]:
+    """The ICP reference pairs of real sets drawn in one call (sets that share their steps, as
+    one ``relato benchmark`` run over them draws them: the same pairs as its tables)."""
     from relato_lab.benchmark import Source, collect_pairs
     from relato_lab.data.real import REAL_SETS
 
-    real = REAL_SETS[name]
-    source = Source(real.sequence(), name, real.references())
+    sources = []
+    for name in names:
+        real = REAL_SETS[name]
+        try:
+            sources.append(Source(real.sequence(), name, real.references()))
+        except DataError as err:
+            print(f'{name}: {err} -- skipped', flush=True)
+    if not sources:
+        return []
     out = []
-    for p in collect_pairs([source], REAL_STEPS[name], 0, 0, per_group):
+    for p in collect_pairs(sources, REAL_STEPS[names[0]], 0, 0, per_group):
         dist = float(np.linalg.norm(p.T_ij[:3, 3]))
         band = next((b for b, (lo, hi) in REAL_BANDS.items() if lo <= dist < hi), None)
         if band is not None:
-            out.append(
-                EvalPair(name, band, f'{p.i}-{p.j}', p.seq.scan(p.i), p.seq.scan(p.j), p.T_ij)
-            )
+            scans = p.seq.scan(p.i), p.seq.scan(p.j)
+            out.append(EvalPair(p.name, band, f'{p.i}-{p.j}', *scans, p.T_ij))
     return out
 
 
@@ -125,15 +134,26 @@ def collect(sets: list[str], cache: Path, per_band: int, per_group: int) -> list
                 pairs += sim_set(name, cache, per_band)
             elif name == 'ouster':
                 pairs += ouster_set()
-            else:
-                pairs += real_set(name, per_group)
         except DataError as err:
             print(f'{name}: {err} -- skipped', flush=True)
+    real = [name for name in sets if name in REAL_STEPS]
+    for steps in dict.fromkeys(str(REAL_STEPS[name]) for name in real):
+        pairs += real_sets([n for n in real if str(REAL_STEPS[n]) == steps], per_group)
+    unknown = [n for n in sets if not n.startswith('sim-') and n not in (*REAL_STEPS, 'ouster')]
+    if unknown:
+        raise SystemExit(f'unknown sets {unknown}')
     return pairs
 
 
-def evaluate(weights: str, pairs: list[EvalPair], levels: list[float]) -> list[dict]:
-    """One row per (pair, level) for the network of ``weights`` ('default' or a .pt)."""
+def _key(dataset: str, band: str, pair: str, level: float) -> str:
+    return f'{dataset}|{band}|{pair}|{level:g}'
+
+
+def evaluate(
+    weights: str, pairs: list[EvalPair], levels: list[float], known: dict[str, dict]
+) -> list[dict]:
+    """One row per (pair, level) for the network of ``weights`` ('default' or a .pt); rows in
+    ``known`` (by :func:`_key`) are kept, not measured again."""
     from relato_core.registrar import Registrar
 
     cfg = RelatoConfig.from_dict(
@@ -143,6 +163,9 @@ def evaluate(weights: str, pairs: list[EvalPair], levels: list[float]) -> list[d
     rows, started = [], time.monotonic()
     for n, p in enumerate(pairs):
         for level in levels:
+            if _key(p.dataset, p.band, p.key, level) in known:
+                rows.append(known[_key(p.dataset, p.band, p.key, level)])
+                continue
             Rz = rot_z(math.radians(level))
             src = p.source.copy()
             src[:, :3] = p.source[:, :3] @ Rz[:3, :3].T.astype(np.float32)
@@ -262,22 +285,18 @@ def main() -> int:
     levels = [float(v) for v in args.levels.split(',') if v]
     pairs = collect([s for s in args.sets.split(',') if s], args.out / 'sim', args.per_band,
                     args.per_group)  # fmt: skip
-    signature = [(p.dataset, p.band, p.key) for p in pairs]
     results = {}
     for item in args.weights:
         label, _, weights = item.partition('=')
         path = args.out / f'rows_{label}.json'
-        stored = json.loads(path.read_text()) if args.reuse and path.is_file() else None
-        if (
-            stored
-            and stored['pairs'] == [list(s) for s in signature]
-            and stored['levels'] == levels
-        ):
-            rows = stored['rows']
-        else:
-            rows = evaluate(weights or label, pairs, levels)
-            path.write_text(json.dumps({'weights': weights, 'pairs': signature, 'levels': levels,
-                                        'rows': rows}))  # fmt: skip
+        known = {}
+        if args.reuse and path.is_file():
+            stored = json.loads(path.read_text())
+            if stored['weights'] == weights:
+                known = {_key(r['dataset'], r['band'], r['pair'], r['level']): r
+                         for r in stored['rows']}  # fmt: skip
+        rows = evaluate(weights or label, pairs, levels, known)
+        path.write_text(json.dumps({'weights': weights, 'levels': levels, 'rows': rows}))
         results[label] = summarise(rows)
     text = table(results)
     (args.out / 'summary.md').write_text(text + '\n')
