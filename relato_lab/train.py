@@ -601,6 +601,7 @@ class Trainer:
             'batch': self.args.batch,
             'world_size': self.dist.world,
             'frozen_encoder': self.frozen,
+            'run': _run_record(self.args),
             **extra,
         }
         save_checkpoint(
@@ -775,6 +776,23 @@ class Trainer:
             self._checkpoint('last.pt', started, val)
             _plot(log_path, self.out / 'curves.png')
         return val
+
+
+RUN_RECORD = (
+    'init', 'resume', 'val_data', 'steps', 'trajectories', 'minutes', 'iters', 'lr', 'lr_final',
+    'warmup', 'yaw_start', 'yaw_ramp', 'variants', 'seed', 'clip', 'dtype',
+)  # fmt: skip
+
+
+def _run_record(args: argparse.Namespace) -> dict[str, Any]:
+    """The flags of this run that the configs do not hold (where it started, its budget and
+    schedule, its seed), as plain values for the weights' ``.yaml``."""
+    out = {}
+    for key in RUN_RECORD:
+        value = getattr(args, key, None)
+        if value is not None:
+            out[key] = value if isinstance(value, (bool, int, float)) else str(value)
+    return out
 
 
 def _move_optimizer(opt: torch.optim.Optimizer, device: torch.device) -> None:

@@ -69,15 +69,35 @@ class EvalPair:
     target: np.ndarray
     source: np.ndarray
     T: np.ndarray
+    up_t: np.ndarray | None = None  # the world's up in the target's sensor frame, where known
+    up_s: np.ndarray | None = None
 
 
 def sim_set(name: str, cache: Path, per_band: int) -> list[EvalPair]:
+    from relato_lab.data.building import read_building
     from relato_lab.data.sim_datasets import sim_pairs
 
     out = []
     for _, seq, i, j, T, band, _alias in sim_pairs([name], cache, per_band * 2, 0):
-        out.append(EvalPair(name, band, f'{i}-{j}', seq.scan(i), seq.scan(j), T))
+        building = read_building(seq.path)
+        ups = [None, None]
+        if building is not None:  # the walk's world pose of frame 0: the scans' true tilt
+            first = building[1]
+            ups = [(first @ seq.pose_velo(f))[2, :3] for f in (i, j)]
+        out.append(EvalPair(name, band, f'{i}-{j}', seq.scan(i), seq.scan(j), T, *ups))
     return out
+
+
+def levelling(up: np.ndarray) -> np.ndarray:
+    """The smallest rotation (3, 3) taking the unit vector ``up`` onto z."""
+    up = up / np.linalg.norm(up)
+    axis = np.cross(up, [0.0, 0.0, 1.0])
+    s, c = np.linalg.norm(axis), float(up[2])
+    if s < 1e-12:
+        return np.eye(3)
+    k = axis / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * K + (1 - c) * K @ K
 
 
 def real_sets(names: list[str], per_group: int) -> list[EvalPair]:
@@ -150,10 +170,16 @@ def _key(dataset: str, band: str, pair: str, level: float) -> str:
 
 
 def evaluate(
-    weights: str, pairs: list[EvalPair], levels: list[float], known: dict[str, dict]
+    weights: str,
+    pairs: list[EvalPair],
+    levels: list[float],
+    known: dict[str, dict],
+    oracle_level: bool = False,
 ) -> list[dict]:
     """One row per (pair, level) for the network of ``weights`` ('default' or a .pt); rows in
-    ``known`` (by :func:`_key`) are kept, not measured again."""
+    ``known`` (by :func:`_key`) are kept, not measured again. ``oracle_level``: where a pair
+    knows the true up of its scans, both are levelled before the network (the answer mapped
+    back): what a gravity estimate would give the network (an experiment, not a method)."""
     from relato_core.registrar import Registrar
 
     cfg = RelatoConfig.from_dict(
@@ -169,8 +195,15 @@ def evaluate(
             Rz = rot_z(math.radians(level))
             src = p.source.copy()
             src[:, :3] = p.source[:, :3] @ Rz[:3, :3].T.astype(np.float32)
-            est = reg.network_estimate(src, p.target)
-            re, te = transform_errors(est.refined, p.T @ np.linalg.inv(Rz))
+            tgt, Ls, Lt = p.target, np.eye(4), np.eye(4)
+            if oracle_level and p.up_t is not None:
+                Lt[:3, :3], Ls[:3, :3] = levelling(p.up_t), levelling(Rz[:3, :3] @ p.up_s)
+                tgt = p.target.copy()
+                tgt[:, :3] = p.target[:, :3] @ Lt[:3, :3].T.astype(np.float32)
+                src[:, :3] = src[:, :3] @ Ls[:3, :3].T.astype(np.float32)
+            est = reg.network_estimate(src, tgt)
+            answer = Lt.T @ est.refined @ Ls
+            re, te = transform_errors(answer, p.T @ np.linalg.inv(Rz))
             rows.append(
                 {'dataset': p.dataset, 'band': p.band, 'pair': p.key, 'level': level,
                  're': float(re), 'te': float(te)}
@@ -277,6 +310,11 @@ def main() -> int:
     parser.add_argument('--out', type=Path, default=Path('runs/eval_network'))
     parser.add_argument('--reuse', action='store_true', help='keep rows already in OUT')
     parser.add_argument('--png', type=Path)
+    parser.add_argument(
+        '--oracle-level',
+        action='store_true',
+        help='experiment: level building scans by their true up before the network',
+    )
     args = parser.parse_args()
     import torch
 
@@ -295,7 +333,7 @@ def main() -> int:
             if stored['weights'] == weights:
                 known = {_key(r['dataset'], r['band'], r['pair'], r['level']): r
                          for r in stored['rows']}  # fmt: skip
-        rows = evaluate(weights or label, pairs, levels, known)
+        rows = evaluate(weights or label, pairs, levels, known, args.oracle_level)
         path.write_text(json.dumps({'weights': weights, 'levels': levels, 'rows': rows}))
         results[label] = summarise(rows)
     text = table(results)
