@@ -175,11 +175,14 @@ def evaluate(
     levels: list[float],
     known: dict[str, dict],
     oracle_level: bool = False,
+    scale: float = 1.0,
 ) -> list[dict]:
     """One row per (pair, level) for the network of ``weights`` ('default' or a .pt); rows in
     ``known`` (by :func:`_key`) are kept, not measured again. ``oracle_level``: where a pair
     knows the true up of its scans, both are levelled before the network (the answer mapped
-    back): what a gravity estimate would give the network (an experiment, not a method)."""
+    back): what a gravity estimate would give the network (an experiment, not a method).
+    ``scale``: both scans scaled by it before the network, its translation scaled back (an
+    experiment: a room seen at a street's scale)."""
     from relato_core.registrar import Registrar
 
     cfg = RelatoConfig.from_dict(
@@ -201,8 +204,14 @@ def evaluate(
                 tgt = p.target.copy()
                 tgt[:, :3] = p.target[:, :3] @ Lt[:3, :3].T.astype(np.float32)
                 src[:, :3] = src[:, :3] @ Ls[:3, :3].T.astype(np.float32)
+            if scale != 1.0:
+                src, tgt = src.copy(), tgt.copy()
+                src[:, :3] *= scale
+                tgt[:, :3] *= scale
             est = reg.network_estimate(src, tgt)
-            answer = Lt.T @ est.refined @ Ls
+            net = est.refined.copy()
+            net[:3, 3] /= scale
+            answer = Lt.T @ net @ Ls
             re, te = transform_errors(answer, p.T @ np.linalg.inv(Rz))
             rows.append(
                 {'dataset': p.dataset, 'band': p.band, 'pair': p.key, 'level': level,
@@ -315,6 +324,9 @@ def main() -> int:
         action='store_true',
         help='experiment: level building scans by their true up before the network',
     )
+    parser.add_argument(
+        '--scale', type=float, default=1.0, help='experiment: scans scaled by this for the network'
+    )
     args = parser.parse_args()
     import torch
 
@@ -333,7 +345,7 @@ def main() -> int:
             if stored['weights'] == weights:
                 known = {_key(r['dataset'], r['band'], r['pair'], r['level']): r
                          for r in stored['rows']}  # fmt: skip
-        rows = evaluate(weights or label, pairs, levels, known, args.oracle_level)
+        rows = evaluate(weights or label, pairs, levels, known, args.oracle_level, args.scale)
         path.write_text(json.dumps({'weights': weights, 'levels': levels, 'rows': rows}))
         results[label] = summarise(rows)
     text = table(results)
