@@ -31,10 +31,18 @@ pytest_plugins = ('pytester',)  # test/test_suite_rules.py runs the suite's rule
 # Under pytest-xdist (tools/run_tests.sh --jobs N) each worker gets a ROS domain of its own:
 # the tests' nodes use the same topic names, and two workers' nodes must not hear each other.
 # Set at import, before any rclpy context exists.
+# Each also has a spare domain (SPARE_DOMAIN), for a test whose nodes must not meet the ones the
+# module keeps alive: tools/run_tests.sh holds twice as many ids as workers + 1, so the spares
+# are held too (base: the run's; base + 1 + k: worker k's; base + 1 + workers + k: its spare).
 _worker = os.environ.get('PYTEST_XDIST_WORKER', '')
 if _worker.startswith('gw') and 'RELATO_BASE_DOMAIN' not in os.environ:
     os.environ['RELATO_BASE_DOMAIN'] = os.environ.get('ROS_DOMAIN_ID', '150')
     os.environ['ROS_DOMAIN_ID'] = str(int(os.environ['RELATO_BASE_DOMAIN']) + 1 + int(_worker[2:]))
+if _worker.startswith('gw'):
+    _workers = int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1'))
+    SPARE_DOMAIN = int(os.environ['ROS_DOMAIN_ID']) + _workers
+else:
+    SPARE_DOMAIN = int(os.environ.get('ROS_DOMAIN_ID', '150')) + 1
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get('RELATO_DATA', ROOT.parent / 'shared' / 'data')).resolve()
@@ -52,6 +60,15 @@ def _need(path: Path) -> Path:
 def kitti00() -> Path:
     """``../shared/data/kitti_odometry_00`` (skips with a reason where it is absent)."""
     return _need(KITTI00)
+
+
+@pytest.fixture()
+def spare_domain(monkeypatch: pytest.MonkeyPatch) -> int:
+    """This test's ROS nodes on the worker's spare domain (held by tools/run_tests.sh), local
+    discovery only: nodes a module keeps alive on the worker's own domain do not see them."""
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(SPARE_DOMAIN))
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    return SPARE_DOMAIN
 
 
 @pytest.fixture(scope='session')

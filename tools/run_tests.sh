@@ -52,12 +52,13 @@ done
 par=()
 [ "$jobs" -gt 1 ] && par=(-n "$jobs" --dist loadfile)
 
-# Private DDS domains (tools/domains.sh): this run uses ROS_DOMAIN_ID and, under xdist, the
-# next $jobs ids (test/conftest.py), each held with a lock for the whole run.
+# Private DDS domains (tools/domains.sh): this run uses ROS_DOMAIN_ID, under xdist the next $jobs
+# ids, and as many spares after them (test/conftest.py: SPARE_DOMAIN), each held with a lock for
+# the whole run.
 # shellcheck disable=SC1091
 source tools/domains.sh
-if [ -z "${ROS_DOMAIN_ID:-}" ]; then reserve_domains $(( jobs + 1 )); fi
-echo "[tests] ROS_DOMAIN_ID $ROS_DOMAIN_ID (+$(( jobs > 1 ? jobs : 0 )) for the workers)"
+if [ -z "${ROS_DOMAIN_ID:-}" ]; then reserve_domains $(( 2 * (jobs + 1) )); fi
+echo "[tests] ROS_DOMAIN_ID $ROS_DOMAIN_ID (+$(( 2 * jobs + 1 )) for the workers and their spares)"
 
 targets=(test)
 for a in "${args[@]}"; do case "$a" in test/*|./test/*) targets=(); break;; esac; done

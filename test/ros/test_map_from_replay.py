@@ -6,7 +6,6 @@ whose clouds are gone is one clear error."""
 
 from __future__ import annotations
 
-import random
 import shutil
 from pathlib import Path
 
@@ -28,9 +27,7 @@ MOUNT = [0.3, 0.0, 1.2, 0.0, 0.0, 0.5]  # base_link -> velodyne: x y z (m), roll
 
 
 @pytest.fixture(autouse=True)
-def private_domain(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv('ROS_DOMAIN_ID', str(random.randint(201, 230)))
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+def private_domain(spare_domain: int) -> None:
     try:
         find_node_executable()
     except Exception as err:  # noqa: BLE001

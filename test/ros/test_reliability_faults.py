@@ -334,12 +334,10 @@ def _wait_node_up(client: Recorder, proc: subprocess.Popen, log: Path, timeout: 
 
 
 @pytest.fixture()
-def other_domain(monkeypatch) -> int:
+def other_domain(spare_domain: int) -> int:
     """A ROS domain of its own: the module's in-process node (alive until the module ends)
     must not see these scans."""
-    domain = (int(os.environ.get('ROS_DOMAIN_ID', '0')) + 37) % 100 + 101
-    monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
-    return domain
+    return spare_domain
 
 
 @pytest.fixture()

@@ -15,7 +15,6 @@ few cm).
 from __future__ import annotations
 
 import json
-import random
 from pathlib import Path
 
 import numpy as np
@@ -41,9 +40,7 @@ def node_params() -> list[str]:
 
 
 @pytest.fixture(autouse=True)
-def private_domain(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv('ROS_DOMAIN_ID', str(random.randint(201, 230)))
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+def private_domain(spare_domain: int) -> None:
     try:
         find_node_executable()
     except Exception as err:  # noqa: BLE001

@@ -11,7 +11,6 @@ The run also wrote the map (PLY + PNG), the scores, and it re-scores from the MC
 from __future__ import annotations
 
 import json
-import random
 from collections import defaultdict
 from pathlib import Path
 
@@ -54,9 +53,7 @@ def _stamp(header) -> int:
 
 
 @pytest.fixture(autouse=True)
-def private_domain(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv('ROS_DOMAIN_ID', str(random.randint(201, 230)))
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+def private_domain(spare_domain: int) -> None:
     try:
         find_node_executable()
     except Exception as err:  # noqa: BLE001
