@@ -75,14 +75,12 @@ class Prediction:
     """One scan's prediction (:meth:`MotionPrior.predict`).
 
     Attributes:
-        stamp_ns: the scan it is for.
         models: each model's ``(4, 4)`` increment ``T_ref_curr`` (empty: no motion known).
         starts: the increments to track from, the best model's first (identity alone when no
             motion is known).
         steady: the best model has been steady (:meth:`MotionPrior.steady`).
     """
 
-    stamp_ns: int
     models: dict[str, np.ndarray] = field(default_factory=dict)
     starts: list[np.ndarray] = field(default_factory=lambda: [np.eye(4)])
     steady: bool = False
@@ -145,19 +143,18 @@ class MotionPrior:
 
     def predict(
         self,
-        stamp_ns: int,
         motion: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None,
         reach: tuple[float, float],
     ) -> Prediction:
-        """The scan at ``stamp_ns``'s :class:`Prediction`: every model's increment
+        """A scan's :class:`Prediction`: every model's increment
         (:func:`hypotheses` of ``motion``, ``(twist, velocity, rotation, dt)``; ``None``: no
         motion known), the starts best first, and whether the best model is steady within
         ``reach`` (``(deg, m)``, the refinement's correction bounds)."""
         if motion is None:
-            return Prediction(int(stamp_ns))
+            return Prediction()
         models = hypotheses(*motion)
         starts = [models[m] for m in self.order()]
-        return Prediction(int(stamp_ns), models, starts, self.steady(*reach))
+        return Prediction(models, starts, self.steady(*reach))
 
     def radius(self) -> tuple[float, float]:
         """``(deg, m)``: how far the best model's next prediction may be off (``3 x`` its RMS,

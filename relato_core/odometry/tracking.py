@@ -188,7 +188,7 @@ class TrackingOdometry:
     ) -> None:
         self.aliases = aliases
         self.prior = prior if prior is not None else get_prior(VerifyConfig())
-        self._prediction = Prediction(-1)  # the last scan's (:meth:`_predict`)
+        self._prediction = Prediction()  # the scan being processed's (:meth:`_predict`)
         self.config = config if config is not None else TrackingConfig()
         self.config.validate()
         deskew = deskew if deskew is not None else DeskewConfig()
@@ -388,7 +388,7 @@ class TrackingOdometry:
             dt = max((int(stamp_ns) - ref.stamp_ns) * _NS, 0.0)
             motion = (self._twist, self._velocity, ref.pose[:3, :3], dt)
         reach = (self.config.max_correction_deg, self.config.max_correction)
-        self._prediction = self.prior.predict(stamp_ns, motion, reach)
+        self._prediction = self.prior.predict(motion, reach)
         return self._prediction
 
     def _track(
@@ -631,10 +631,7 @@ class TrackingOdometry:
         increment = rigid_inverse(ref.pose) @ pose
         covariance = answer.covariance.copy()
         if self._has_motion and dt <= _GAP_FACTOR * self._last_dt and not answer.relocalised:
-            prediction = self._prediction
-            if prediction.stamp_ns != scan.stamp_ns:  # not predicted in process (not expected)
-                prediction = self._predict(scan.stamp_ns)
-            self.prior.update(prediction.models, increment)
+            self.prior.update(self._prediction.models, increment)  # this scan's (process)
         self._twist = se3_log(increment) / dt
         self._velocity = (pose[:3, 3] - ref.pose[:3, 3]) / dt
         self._deskew_first(ref, self._twist)
