@@ -99,12 +99,12 @@ def replay_scans(
     info = read_custom_data(bag, REPLAY_METADATA_KEY) or {}
     source = _replay_clouds(folder, bag, info)
     T_base_sensor = None
-    index = -1
+    index, bounds = -1, _frame_bounds(frames)
     for stamp, cloud in _stamped_clouds(source):
         if stamp not in poses:
             continue
         index += 1
-        if not _in_range(index, frames):
+        if bounds is not None and not bounds[0] <= index <= bounds[1]:
             continue
         if T_base_sensor is None:
             T_base_sensor = _mount(bag, odom.child_frame_id or 'base_link', cloud, info)
@@ -171,14 +171,15 @@ def _mount(bag: Path, base: str, cloud: Any, info: dict) -> np.ndarray:
     return np.eye(4)
 
 
-def _in_range(index: int, spec: str | None) -> bool:
+def _frame_bounds(spec: str | None) -> tuple[int, int] | None:
+    """``--frames FIRST:LAST`` as ``(first, last)`` (None: every frame)."""
     if not spec:
-        return True
+        return None
     try:
         first, last = (int(v) for v in spec.split(':'))
     except ValueError as err:
         raise DataError(f'--frames: expected FIRST:LAST, got {spec!r}') from err
-    return first <= index <= last
+    return first, last
 
 
 def build_map(
@@ -283,13 +284,10 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def _frame_range(frames: list[int], spec: str | None) -> list[int]:
-    if not spec:
+    bounds = _frame_bounds(spec)
+    if bounds is None:
         return frames
-    try:
-        first, last = (int(v) for v in spec.split(':'))
-    except ValueError as err:
-        raise DataError(f'--frames: expected FIRST:LAST, got {spec!r}') from err
-    chosen = [f for f in frames if first <= f <= last]
+    chosen = [f for f in frames if bounds[0] <= f <= bounds[1]]
     if not chosen:
         print(f'relato map build: no frames in {spec}', file=sys.stderr)
     return chosen
